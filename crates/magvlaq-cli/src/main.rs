@@ -1,1 +1,36 @@
-fn main() {}
+//! `magvlaq`: multi-modal aerial-ground cross-view place recognition in one binary.
+
+use clap::{Parser, Subcommand};
+
+mod commands;
+mod plots;
+
+/// magvlaq: localise a vehicle's camera + LiDAR view against geo-referenced aerial tiles.
+#[derive(Parser, Debug)]
+#[command(name = "magvlaq", version, about, long_about = None)]
+struct Cli {
+    /// Log level filter (error, warn, info, debug, trace); RUST_LOG overrides it.
+    #[arg(long, global = true, default_value = "info")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Counts, coverage and extents of a KITTI360-AG or nuScenes-AG root.
+    Inspect(commands::inspect::InspectArgs),
+    /// Generate a synthetic world, train, evaluate and print the Recall@K table.
+    Demo(commands::demo::DemoArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match &cli.command {
+        Command::Inspect(a) => commands::inspect::run(a),
+        Command::Demo(a) => commands::demo::run(a),
+    }
+}

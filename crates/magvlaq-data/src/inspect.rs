@@ -40,12 +40,15 @@ impl Extent {
 }
 
 /// Counts of one sequence (or nuScenes location) within a split.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct SequenceStats {
     pub queries: usize,
     pub tiles: usize,
     /// Queries with no tile of the split within 25 m (they can never be retrieved).
     pub queries_without_tile: usize,
+    /// Extents in the sequence's UTM zone.
+    pub query_extent: Option<Extent>,
+    pub tile_extent: Option<Extent>,
 }
 
 /// Statistics of one split.
@@ -55,8 +58,6 @@ pub struct SplitStats {
     pub queries: usize,
     pub tiles: usize,
     pub queries_without_tile: usize,
-    pub query_extent: Option<Extent>,
-    pub tile_extent: Option<Extent>,
     pub sequences: BTreeMap<String, SequenceStats>,
 }
 
@@ -81,20 +82,22 @@ pub fn split_stats(view: &SplitView) -> Result<SplitStats> {
         .map_err(|e| DataError::Geo { path: view.root.clone(), source: e })?;
     let mut sequences: BTreeMap<String, SequenceStats> = BTreeMap::new();
     for (q, h) in view.queries.iter().zip(&hits) {
-        let s = sequences.entry(q.sequence.clone()).or_insert(SequenceStats { queries: 0, tiles: 0, queries_without_tile: 0 });
+        let s = sequences.entry(q.sequence.clone()).or_insert(SequenceStats::default());
         s.queries += 1;
         s.queries_without_tile += usize::from(h.is_empty());
     }
     for t in &view.tiles {
-        sequences.entry(t.sequence.clone()).or_insert(SequenceStats { queries: 0, tiles: 0, queries_without_tile: 0 }).tiles += 1;
+        sequences.entry(t.sequence.clone()).or_insert(SequenceStats::default()).tiles += 1;
+    }
+    for (name, s) in sequences.iter_mut() {
+        s.query_extent = Extent::of(view.queries.iter().filter(|q| &q.sequence == name).map(|q| q.utm));
+        s.tile_extent = Extent::of(view.tiles.iter().filter(|t| &t.sequence == name).map(|t| t.utm));
     }
     Ok(SplitStats {
         split: view.split,
         queries: view.queries.len(),
         tiles: view.tiles.len(),
         queries_without_tile: hits.iter().filter(|h| h.is_empty()).count(),
-        query_extent: Extent::of(view.queries.iter().map(|q| q.utm)),
-        tile_extent: Extent::of(view.tiles.iter().map(|t| t.utm)),
         sequences,
     })
 }

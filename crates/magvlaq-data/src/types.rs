@@ -30,7 +30,7 @@ impl FromStr for DatasetKind {
 
 impl fmt::Display for DatasetKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
+        f.pad(match self {
             Self::Kitti360Ag => "kitti360-ag",
             Self::NuscenesAg => "nuscenes-ag",
         })
@@ -64,7 +64,7 @@ impl FromStr for Split {
 
 impl fmt::Display for Split {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
+        f.pad(match self {
             Self::Train => "train",
             Self::Val => "val",
             Self::Test => "test",

@@ -112,7 +112,7 @@ fn coverage_counts_queries_without_a_tile() {
     assert_eq!(by(Split::Val).queries_without_tile, 6);
     let seq = &by(Split::Test).sequences[&sequence_name("0000")];
     assert_eq!((seq.queries, seq.tiles, seq.queries_without_tile), (6, 3, 6));
-    let ext = by(Split::Test).query_extent.unwrap();
+    let ext = seq.query_extent.unwrap();
     assert!((ext.max_e - ext.min_e - 10.0).abs() < 1e-3);
     assert!(report.calibration);
 }
