@@ -75,7 +75,12 @@ pub fn plot_inspect(views: &[SplitView], path: &Path) -> Result<()> {
             for (split, (q, t)) in splits {
                 let c = split_colour(*split);
                 chart
-                    .draw_series(t.iter().map(|&(x, y)| Rectangle::new([(x - x0 - 1.5, y - y0 - 1.5), (x - x0 + 1.5, y - y0 + 1.5)], c.mix(0.35).filled())))?
+                    .draw_series(t.iter().map(|&(x, y)| {
+                        Rectangle::new(
+                            [(x - x0 - 1.5, y - y0 - 1.5), (x - x0 + 1.5, y - y0 + 1.5)],
+                            c.mix(0.35).filled(),
+                        )
+                    }))?
                     .label(format!("{split} tiles ({})", t.len()))
                     .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 8, y + 4)], c.mix(0.35).filled()));
                 chart

@@ -85,10 +85,7 @@ fn mat34_to_4(v: &[f64]) -> Mat4 {
 
 /// `name: numbers` lines of a KITTI calibration text.
 fn named_lines(text: &str) -> BTreeMap<String, String> {
-    text.lines()
-        .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
-        .collect()
+    text.lines().filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim().to_string(), v.trim().to_string())).collect()
 }
 
 fn read(path: &Path) -> Result<String> {
@@ -187,8 +184,9 @@ impl Kitti360Calib {
                 let p = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])];
                 let c: Vec<f64> = (0..3).map(|r| t[r][0] * p[0] + t[r][1] * p[1] + t[r][2] * p[2] + t[r][3]).collect();
                 let rc: Vec<f64> = (0..3).map(|r| (0..3).map(|k| persp.r_rect[r][k] * c[k]).sum()).collect();
-                let h: Vec<f64> =
-                    (0..3).map(|r| (0..3).map(|k| persp.p_rect[r][k] * rc[k]).sum::<f64>() + persp.p_rect[r][3]).collect();
+                let h: Vec<f64> = (0..3)
+                    .map(|r| (0..3).map(|k| persp.p_rect[r][k] * rc[k]).sum::<f64>() + persp.p_rect[r][3])
+                    .collect();
                 if h[2] <= MIN_DEPTH_M {
                     return None;
                 }
@@ -243,7 +241,11 @@ pub fn invert_rigid(m: &Mat4) -> Mat4 {
 pub fn write_calibration(dir: &Path, calib: &Kitti360Calib) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     let row34 = |m: &Mat4| -> String {
-        (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| format!("{:.9e}", m[r][c])).collect::<Vec<_>>().join(" ")
+        (0..3)
+            .flat_map(|r| (0..4).map(move |c| (r, c)))
+            .map(|(r, c)| format!("{:.9e}", m[r][c]))
+            .collect::<Vec<_>>()
+            .join(" ")
     };
     let mut files = vec![(dir.join(CAM_TO_VELO_FILE), format!("{}\n", row34(&calib.cam0_to_velo)))];
     if !calib.cam_to_pose.is_empty() {

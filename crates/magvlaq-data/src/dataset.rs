@@ -120,15 +120,25 @@ impl SplitView {
     /// Loads query `i` with the chosen modalities. Images are in reference order
     /// (nuScenes: six views, concatenate with [`crate::imageio::hconcat`] if wanted).
     pub fn load_query(&self, i: usize, modalities: Modalities) -> Result<GroundObservation> {
-        let q = self.queries.get(i).ok_or_else(|| DataError::BadConfig(format!("query {i} out of range ({})", self.queries.len())))?;
-        let images = if modalities.camera { q.images.iter().map(|p| read_rgb(p)).collect::<Result<Vec<_>>>()? } else { Vec::new() };
+        let q = self
+            .queries
+            .get(i)
+            .ok_or_else(|| DataError::BadConfig(format!("query {i} out of range ({})", self.queries.len())))?;
+        let images = if modalities.camera {
+            q.images.iter().map(|p| read_rgb(p)).collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
         let points = if modalities.lidar { Some(read_points(&q.lidar, q.point_format)?) } else { None };
         Ok(GroundObservation { images, points, calib: self.calib.clone(), utm: q.utm })
     }
 
     /// Loads tile `i` (every selected map type).
     pub fn load_tile(&self, i: usize) -> Result<AerialTile> {
-        let t = self.tiles.get(i).ok_or_else(|| DataError::BadConfig(format!("tile {i} out of range ({})", self.tiles.len())))?;
+        let t = self
+            .tiles
+            .get(i)
+            .ok_or_else(|| DataError::BadConfig(format!("tile {i} out of range ({})", self.tiles.len())))?;
         let images = t.images.iter().map(|(m, p)| Ok((*m, read_rgb(p)?))).collect::<Result<Vec<_>>>()?;
         Ok(AerialTile { images, utm: t.utm })
     }

@@ -102,8 +102,13 @@ pub fn fixture_calibration() -> Kitti360Calib {
 
 /// UTM of the KITTI fixture's frame `i` of sequence `s`.
 pub fn kitti_frame_utm(spec: &KittiFixture, s: usize, i: usize) -> Result<Utm> {
-    let o = latlon_to_utm(KITTI_ORIGIN_LATLON.0, KITTI_ORIGIN_LATLON.1).map_err(|e| DataError::BadConfig(e.to_string()))?;
-    Ok(Utm { easting: o.easting + i as f64 * spec.frame_step_m, northing: o.northing + s as f64 * SEQUENCE_SPACING_M, zone: o.zone })
+    let o =
+        latlon_to_utm(KITTI_ORIGIN_LATLON.0, KITTI_ORIGIN_LATLON.1).map_err(|e| DataError::BadConfig(e.to_string()))?;
+    Ok(Utm {
+        easting: o.easting + i as f64 * spec.frame_step_m,
+        northing: o.northing + s as f64 * SEQUENCE_SPACING_M,
+        zone: o.zone,
+    })
 }
 
 /// UTM of the KITTI fixture's tile `j` of sequence `s`.
@@ -130,7 +135,10 @@ pub fn write_kitti(root: &Path, spec: &KittiFixture) -> Result<()> {
             let ll = utm_to_latlon(&u).map_err(|e| DataError::BadConfig(e.to_string()))?;
             let line = format!("{:.12} {:.12} 116.0 0.0 0.0 0.0{}\n", ll.lat, ll.lon, " 0".repeat(24));
             write_atomic(&poses.join(format!("{frame}.txt")), line.as_bytes())?;
-            write_atomic(&lidar.join(format!("{frame}.bin")), &encode_points(&cloud(spec.points_per_frame, i), PointFormat::Xyz))?;
+            write_atomic(
+                &lidar.join(format!("{frame}.bin")),
+                &encode_points(&cloud(spec.points_per_frame, i), PointFormat::Xyz),
+            )?;
             save_png(&img00.join(format!("{frame}.png")), &tiny_image(16, 8, i as u32))?;
             if spec.fisheye {
                 mkdir(&fish)?;
@@ -244,14 +252,25 @@ fn write_nuscenes_version(root: &Path, version: &str, spec: &NuscenesFixture) ->
             for j in 0..spec.tiles {
                 let u = nuscenes_tile_utm(loc, spec, j)?;
                 let ll = utm_to_latlon(&u).map_err(|e| DataError::BadConfig(e.to_string()))?;
-                save_png(&dir.join(format_tile_name(&format!("{j:07}"), u.easting, u.northing, ll.lat, ll.lon)), &tiny_image(8, 8, j as u32))?;
+                save_png(
+                    &dir.join(format_tile_name(&format!("{j:07}"), u.easting, u.northing, ll.lat, ll.lon)),
+                    &tiny_image(8, 8, j as u32),
+                )?;
             }
         }
     }
-    for (name, rows) in [("sample", samples), ("sample_data", sample_data), ("ego_pose", ego), ("calibrated_sensor", calibrated),
-        ("sensor", sensor), ("scene", scenes), ("log", logs)] {
+    for (name, rows) in [
+        ("sample", samples),
+        ("sample_data", sample_data),
+        ("ego_pose", ego),
+        ("calibrated_sensor", calibrated),
+        ("sensor", sensor),
+        ("scene", scenes),
+        ("log", logs),
+    ] {
         let path: PathBuf = tdir.join(format!("{name}.json"));
-        let text = serde_json::to_vec_pretty(&rows).map_err(|e| DataError::BadTable { path: path.clone(), reason: e.to_string() })?;
+        let text = serde_json::to_vec_pretty(&rows)
+            .map_err(|e| DataError::BadTable { path: path.clone(), reason: e.to_string() })?;
         write_atomic(&path, &text)?;
     }
     Ok(())
@@ -259,5 +278,6 @@ fn write_nuscenes_version(root: &Path, version: &str, spec: &NuscenesFixture) ->
 
 /// UTM of nuScenes fixture tile `j` of a location (on the sample track).
 pub fn nuscenes_tile_utm(location: &str, spec: &NuscenesFixture, j: usize) -> Result<Utm> {
-    local_to_utm(location, j as f64 * spec.tile_step_m, 0.0).ok_or_else(|| DataError::BadConfig(format!("unknown location {location}")))
+    local_to_utm(location, j as f64 * spec.tile_step_m, 0.0)
+        .ok_or_else(|| DataError::BadConfig(format!("unknown location {location}")))
 }

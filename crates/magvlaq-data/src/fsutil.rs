@@ -50,4 +50,3 @@ pub fn list_dirs(dir: &Path, hint: &str) -> Result<Vec<String>> {
     out.sort();
     Ok(out)
 }
-

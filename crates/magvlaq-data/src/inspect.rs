@@ -75,19 +75,20 @@ pub struct InspectReport {
 pub fn split_stats(view: &SplitView) -> Result<SplitStats> {
     let tile_pos = view.tile_utm();
     let zones: Vec<_> = view.tiles.iter().map(|t| t.zone).collect();
-    let index = RadiusIndex::new_zoned(&tile_pos, &zones).map_err(|e| DataError::Geo { path: view.root.clone(), source: e })?;
+    let index =
+        RadiusIndex::new_zoned(&tile_pos, &zones).map_err(|e| DataError::Geo { path: view.root.clone(), source: e })?;
     let qzones: Vec<_> = view.queries.iter().map(|q| q.zone).collect();
     let hits = index
         .radius_neighbours(&view.query_utm(), Some(&qzones), COVERAGE_RADIUS_M)
         .map_err(|e| DataError::Geo { path: view.root.clone(), source: e })?;
     let mut sequences: BTreeMap<String, SequenceStats> = BTreeMap::new();
     for (q, h) in view.queries.iter().zip(&hits) {
-        let s = sequences.entry(q.sequence.clone()).or_insert(SequenceStats::default());
+        let s = sequences.entry(q.sequence.clone()).or_default();
         s.queries += 1;
         s.queries_without_tile += usize::from(h.is_empty());
     }
     for t in &view.tiles {
-        sequences.entry(t.sequence.clone()).or_insert(SequenceStats::default()).tiles += 1;
+        sequences.entry(t.sequence.clone()).or_default().tiles += 1;
     }
     for (name, s) in sequences.iter_mut() {
         s.query_extent = Extent::of(view.queries.iter().filter(|q| &q.sequence == name).map(|q| q.utm));
@@ -113,7 +114,16 @@ pub fn inspect(kind: DatasetKind, root: &Path, config: &DatasetConfig) -> Result
         views.push(view);
     }
     let calibration = views.iter().any(|v| v.calib.is_some());
-    Ok((InspectReport { dataset: kind, root: root.to_path_buf(), coverage_radius_m: COVERAGE_RADIUS_M, calibration, splits }, views))
+    Ok((
+        InspectReport {
+            dataset: kind,
+            root: root.to_path_buf(),
+            coverage_radius_m: COVERAGE_RADIUS_M,
+            calibration,
+            splits,
+        },
+        views,
+    ))
 }
 
 /// Decodes every image and point file of a view (a deep check; slow on real data).

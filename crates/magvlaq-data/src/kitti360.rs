@@ -118,7 +118,8 @@ fn frames(seq: &str, d: &SeqDirs, camera: KittiCamera) -> Result<Vec<String>> {
         KittiCamera::Fisheye0203 => &d.fisheye,
     };
     let primary = list_files(primary_dir, ".png", "KITTI360-AG camera folder")?;
-    let stems = |v: &[String], ext: &str| -> Vec<String> { v.iter().map(|n| n.trim_end_matches(ext).to_string()).collect() };
+    let stems =
+        |v: &[String], ext: &str| -> Vec<String> { v.iter().map(|n| n.trim_end_matches(ext).to_string()).collect() };
     let names = stems(&primary, ".png");
     let mut others = vec![(stems(&lidar, ".bin"), &d.lidar, ".bin"), (stems(&poses, ".txt"), &d.poses, ".txt")];
     // The other camera folder, when present, must match too (the reference asserts it).
@@ -133,7 +134,13 @@ fn frames(seq: &str, d: &SeqDirs, camera: KittiCamera) -> Result<Vec<String>> {
         if other.len() != names.len() {
             return Err(DataError::CountMismatch {
                 sequence: seq.to_string(),
-                detail: format!("{} holds {} files, {} holds {}", primary_dir.display(), names.len(), dir.display(), other.len()),
+                detail: format!(
+                    "{} holds {} files, {} holds {}",
+                    primary_dir.display(),
+                    names.len(),
+                    dir.display(),
+                    other.len()
+                ),
             });
         }
         if let Some((a, _)) = names.iter().zip(other.iter()).find(|(a, b)| a != b) {
@@ -178,12 +185,15 @@ pub fn read_split(
             let z = match zone {
                 Some(z) => z,
                 None => {
-                    let z = latlon_to_utm(pose.lat, pose.lon).map_err(|e| DataError::Geo { path: pose_path.clone(), source: e })?.zone;
+                    let z = latlon_to_utm(pose.lat, pose.lon)
+                        .map_err(|e| DataError::Geo { path: pose_path.clone(), source: e })?
+                        .zone;
                     zone = Some(z);
                     z
                 }
             };
-            let u = latlon_to_utm_in_zone(pose.lat, pose.lon, z).map_err(|e| DataError::Geo { path: pose_path.clone(), source: e })?;
+            let u = latlon_to_utm_in_zone(pose.lat, pose.lon, z)
+                .map_err(|e| DataError::Geo { path: pose_path.clone(), source: e })?;
             let lidar = d.lidar.join(format!("{frame}.bin"));
             check_point_file(&lidar, opts.point_format)?;
             let image = match opts.camera {
@@ -225,12 +235,21 @@ fn read_tiles(
         let dir = aerial_dir(root, *t, seq);
         let other = list_files(&dir, ".png", "KITTI360-AG aerial tiles")?;
         if let Some(missing) = names.iter().find(|n| other.binary_search(n).is_err()) {
-            return Err(DataError::MissingFile { path: dir.join(missing), hint: format!("tile present in {}", first_dir.display()) });
+            return Err(DataError::MissingFile {
+                path: dir.join(missing),
+                hint: format!("tile present in {}", first_dir.display()),
+            });
         }
         if other.len() != names.len() {
             return Err(DataError::CountMismatch {
                 sequence: seq.to_string(),
-                detail: format!("{} holds {} tiles, {} holds {}", first_dir.display(), names.len(), dir.display(), other.len()),
+                detail: format!(
+                    "{} holds {} tiles, {} holds {}",
+                    first_dir.display(),
+                    names.len(),
+                    dir.display(),
+                    other.len()
+                ),
             });
         }
     }

@@ -8,6 +8,9 @@
 //! - [`points`], [`imageio`], [`oxts`], [`calib`], [`tiles`]: the file formats.
 //! - [`fixtures`]: tiny, valid dataset trees written from code, for tests.
 
+// Small fixed-size matrix code reads best with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 pub mod atomic;
 pub mod calib;
 pub mod dataset;

@@ -46,16 +46,12 @@ pub fn aerial_dir(root: &Path, version: &str, location: &str, map: crate::types:
 /// Options of the nuScenes-AG reader.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[derive(Default)]
 pub struct NuscenesOptions {
     /// Locations to read; empty means all four.
     pub locations: Vec<String>,
 }
 
-impl Default for NuscenesOptions {
-    fn default() -> Self {
-        Self { locations: Vec::new() }
-    }
-}
 
 #[derive(Debug, Deserialize)]
 struct Sample {
@@ -194,8 +190,8 @@ pub fn read_split(
     let keep = |i: usize, pos: usize, n: usize| -> bool {
         let val_start = n - ((n as f64) * split_cfg.val_fraction).floor() as usize;
         match split {
-            Split::Train => i % split_cfg.train_downsample == 0 && pos < val_start,
-            Split::Val => pos >= val_start && (pos - val_start) % split_cfg.val_downsample == 0,
+            Split::Train => i.is_multiple_of(split_cfg.train_downsample) && pos < val_start,
+            Split::Val => pos >= val_start && (pos - val_start).is_multiple_of(split_cfg.val_downsample),
             Split::Test => true,
         }
     };
@@ -289,7 +285,10 @@ fn read_tiles(
         let dir = aerial_dir(root, version, location, *t);
         let other = list_files(&dir, ".png", "nuScenes-AG aerial tiles")?;
         if let Some(missing) = names.iter().find(|n| other.binary_search(n).is_err()) {
-            return Err(DataError::MissingFile { path: dir.join(missing), hint: format!("tile present in {}", first.display()) });
+            return Err(DataError::MissingFile {
+                path: dir.join(missing),
+                hint: format!("tile present in {}", first.display()),
+            });
         }
     }
     let zone: UtmZone = local_to_utm(location, 0.0, 0.0)

@@ -50,16 +50,18 @@ mod tests {
     #[test]
     fn parses_a_kitti_line() {
         let p = PathBuf::from("0000000000.txt");
-        let line = "48.985236962176 8.3933799002071 116.39 0.02 -0.01 1.5707 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 4 10 5 5 5\n";
+        let line = "48.985236962176 8.3933799002071 116.39 0.02 -0.01 1.25 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 4 10 5 5 5\n";
         let o = parse_oxts(&p, line).unwrap();
         assert_eq!((o.lat, o.lon, o.alt), (48.985236962176, 8.3933799002071, 116.39));
-        assert_eq!(o.yaw, Some(1.5707));
+        assert_eq!(o.yaw, Some(1.25));
     }
 
     #[test]
     fn bad_lines_name_the_file() {
         let p = PathBuf::from("/seq/oxts/data/0000000007.txt");
-        for (text, needle) in [("", "empty"), ("48.9", "at least lat"), ("x 8.3", "lat \"x\""), ("95 8", "out of range")] {
+        for (text, needle) in
+            [("", "empty"), ("48.9", "at least lat"), ("x 8.3", "lat \"x\""), ("95 8", "out of range")]
+        {
             let e = parse_oxts(&p, text).unwrap_err().to_string();
             assert!(e.contains(needle) && e.contains("0000000007.txt"), "{e}");
         }

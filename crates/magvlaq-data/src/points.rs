@@ -39,7 +39,7 @@ pub fn check_point_file(path: &Path, format: PointFormat) -> Result<usize> {
 /// Decodes a point buffer of the given format.
 pub fn decode_points(path: &Path, bytes: &[u8], format: PointFormat) -> Result<PointCloud> {
     let record = format.record_bytes();
-    if bytes.len() % record != 0 {
+    if !bytes.len().is_multiple_of(record) {
         return Err(DataError::TruncatedPoints {
             path: path.to_path_buf(),
             len: bytes.len() as u64,

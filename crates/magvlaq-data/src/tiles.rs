@@ -26,18 +26,14 @@ pub struct TileName {
 /// is the zone east/north are expressed in; they must agree with lat/lon.
 pub fn parse_tile_name(path: &Path, zone: Option<UtmZone>) -> Result<TileName> {
     let bad = |reason: String| DataError::BadTileName { path: path.to_path_buf(), reason };
-    let stem = path
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .ok_or_else(|| bad("file name is not UTF-8".into()))?;
+    let stem = path.file_stem().and_then(|s| s.to_str()).ok_or_else(|| bad("file name is not UTF-8".into()))?;
     let fields: Vec<&str> = stem.split(TILE_FIELD_SEPARATOR).collect();
     if fields.len() < 5 {
         return Err(bad(format!("{} '@'-separated fields, need at least 5", fields.len())));
     }
     let num = |i: usize, what: &str| -> Result<f64> {
-        let v: f64 = fields[i]
-            .parse()
-            .map_err(|_| bad(format!("field {i} ({what}) {:?} is not a number", fields[i])))?;
+        let v: f64 =
+            fields[i].parse().map_err(|_| bad(format!("field {i} ({what}) {:?} is not a number", fields[i])))?;
         if v.is_finite() {
             Ok(v)
         } else {

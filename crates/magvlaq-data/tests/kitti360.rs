@@ -5,7 +5,10 @@ use std::path::Path;
 use magvlaq_data::fixtures::{kitti_frame_utm, write_kitti, KittiFixture};
 use magvlaq_data::inspect::{deep_check, inspect};
 use magvlaq_data::kitti360::{sequence_name, KittiCamera, KittiOptions};
-use magvlaq_data::{DataError, DatasetConfig, DatasetKind, MapSelection, MapType, Modalities, PointFormat, Split, SplitConfig, SplitView};
+use magvlaq_data::{
+    DataError, DatasetConfig, DatasetKind, MapSelection, MapType, Modalities, PointFormat, Split, SplitConfig,
+    SplitView,
+};
 
 const KITTI: DatasetKind = DatasetKind::Kitti360Ag;
 
@@ -31,7 +34,19 @@ fn split_counts_match_hand_computation() {
     }
     let train = open(dir.path(), Split::Train).unwrap();
     let frames: Vec<&str> = train.queries.iter().take(8).map(|q| q.frame.as_str()).collect();
-    assert_eq!(frames, ["0000000000", "0000000004", "0000000008", "0000000012", "0000000016", "0000000020", "0000000024", "0000000028"]);
+    assert_eq!(
+        frames,
+        [
+            "0000000000",
+            "0000000004",
+            "0000000008",
+            "0000000012",
+            "0000000016",
+            "0000000020",
+            "0000000024",
+            "0000000028"
+        ]
+    );
     assert_eq!(train.queries[0].sequence, sequence_name("0000"));
     assert_eq!(train.tiles[1].name.split('@').next(), Some("0000004"));
 }
@@ -71,14 +86,21 @@ fn loads_images_points_and_both_map_types() {
 fn fisheye_camera_and_explicit_sequences() {
     let dir = fixture(&KittiFixture::default());
     let cfg = DatasetConfig {
-        kitti: KittiOptions { sequences: vec!["0003".into()], camera: KittiCamera::Fisheye0203, point_format: PointFormat::Xyz },
+        kitti: KittiOptions {
+            sequences: vec!["0003".into()],
+            camera: KittiCamera::Fisheye0203,
+            point_format: PointFormat::Xyz,
+        },
         ..Default::default()
     };
     let v = SplitView::open(KITTI, dir.path(), Split::Test, &cfg).unwrap();
     assert_eq!(v.queries.len(), 6);
     assert!(v.queries[0].images[0].to_string_lossy().contains("image_0203/data_rgb"));
     assert_eq!(v.queries[0].sequence, sequence_name("0003"));
-    let cfg = DatasetConfig { kitti: KittiOptions { sequences: vec!["0099".into()], ..Default::default() }, ..Default::default() };
+    let cfg = DatasetConfig {
+        kitti: KittiOptions { sequences: vec!["0099".into()], ..Default::default() },
+        ..Default::default()
+    };
     let e = SplitView::open(KITTI, dir.path(), Split::Test, &cfg).unwrap_err().to_string();
     assert!(e.contains("missing folder") && e.contains("2013_05_28_drive_0099_sync"), "{e}");
 }
@@ -87,7 +109,10 @@ fn fisheye_camera_and_explicit_sequences() {
 fn xyzi_points_are_read_when_configured() {
     let spec = KittiFixture { points_per_frame: 16, ..Default::default() };
     let dir = fixture(&spec);
-    let cfg = DatasetConfig { kitti: KittiOptions { point_format: PointFormat::Xyzi, ..Default::default() }, ..Default::default() };
+    let cfg = DatasetConfig {
+        kitti: KittiOptions { point_format: PointFormat::Xyzi, ..Default::default() },
+        ..Default::default()
+    };
     // 16 xyz points = 192 bytes = 12 xyzi records: a valid length, read as 12 points.
     let v = SplitView::open(KITTI, dir.path(), Split::Test, &cfg).unwrap();
     let p = v.load_query(0, Modalities { camera: false, lidar: true }).unwrap().points.unwrap();

@@ -127,7 +127,9 @@ fn sample_without_a_sensor_record_is_a_count_mismatch() {
     let dir = fixture();
     let p = dir.path().join("v1.0-test/sample_data.json");
     let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    rows.retain(|r| !(r["token"].as_str().unwrap().ends_with("-s3-CAM_FRONT") && r["token"].as_str().unwrap().contains("scene-0")));
+    rows.retain(|r| {
+        !(r["token"].as_str().unwrap().ends_with("-s3-CAM_FRONT") && r["token"].as_str().unwrap().contains("scene-0"))
+    });
     std::fs::write(&p, serde_json::to_string(&rows).unwrap()).unwrap();
     let e = open(dir.path(), Split::Test).unwrap_err().to_string();
     assert!(e.contains("count mismatch") && e.contains("no CAM_FRONT record"), "{e}");

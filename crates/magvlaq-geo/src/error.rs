@@ -17,7 +17,9 @@ pub enum GeoError {
     NorthingOutOfRange { northing: f64 },
     #[error("radius must be positive and finite, got {radius}")]
     BadRadius { radius: f64 },
-    #[error("mining radii are inconsistent: positives within {positive} m must not exceed negatives beyond {negative} m")]
+    #[error(
+        "mining radii are inconsistent: positives within {positive} m must not exceed negatives beyond {negative} m"
+    )]
     BadMiningRadii { positive: f64, negative: f64 },
     #[error("kd-tree construction failed: {reason}")]
     KdTree { reason: String },

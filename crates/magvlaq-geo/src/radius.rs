@@ -55,9 +55,7 @@ fn build_tree(points: &[[f64; 2]]) -> Result<Option<ImmutableKdTree<f64, 2>>, Ge
     if let Some(p) = points.iter().find(|p| !p[0].is_finite() || !p[1].is_finite()) {
         return Err(GeoError::NotFinite { a: p[0], b: p[1] });
     }
-    ImmutableKdTree::new_from_slice(points)
-        .map(Some)
-        .map_err(|e| GeoError::KdTree { reason: format!("{e:?}") })
+    ImmutableKdTree::new_from_slice(points).map(Some).map_err(|e| GeoError::KdTree { reason: format!("{e:?}") })
 }
 
 impl RadiusIndex {

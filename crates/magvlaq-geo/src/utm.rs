@@ -144,32 +144,22 @@ fn series() -> Series {
     let n6 = n5 * n;
     let a_rect = WGS84_A / (1.0 + n) * (1.0 + n2 / 4.0 + n4 / 64.0 + n6 / 256.0);
     let alpha = [
-        n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0
-            + 7891.0 * n6 / 37800.0,
-        13.0 * n2 / 48.0 - 3.0 * n3 / 5.0 + 557.0 * n4 / 1440.0 + 281.0 * n5 / 630.0
-            - 1_983_433.0 * n6 / 1_935_360.0,
-        61.0 * n3 / 240.0 - 103.0 * n4 / 140.0 + 15061.0 * n5 / 26880.0
-            + 167_603.0 * n6 / 181_440.0,
+        n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0 + 7891.0 * n6 / 37800.0,
+        13.0 * n2 / 48.0 - 3.0 * n3 / 5.0 + 557.0 * n4 / 1440.0 + 281.0 * n5 / 630.0 - 1_983_433.0 * n6 / 1_935_360.0,
+        61.0 * n3 / 240.0 - 103.0 * n4 / 140.0 + 15061.0 * n5 / 26880.0 + 167_603.0 * n6 / 181_440.0,
         49561.0 * n4 / 161_280.0 - 179.0 * n5 / 168.0 + 6_601_661.0 * n6 / 7_257_600.0,
         34729.0 * n5 / 80640.0 - 3_418_889.0 * n6 / 1_995_840.0,
         212_378_941.0 * n6 / 319_334_400.0,
     ];
     let beta = [
-        n / 2.0 - 2.0 * n2 / 3.0 + 37.0 * n3 / 96.0 - n4 / 360.0 - 81.0 * n5 / 512.0
-            + 96199.0 * n6 / 604_800.0,
-        n2 / 48.0 + n3 / 15.0 - 437.0 * n4 / 1440.0 + 46.0 * n5 / 105.0
-            - 1_118_711.0 * n6 / 3_870_720.0,
+        n / 2.0 - 2.0 * n2 / 3.0 + 37.0 * n3 / 96.0 - n4 / 360.0 - 81.0 * n5 / 512.0 + 96199.0 * n6 / 604_800.0,
+        n2 / 48.0 + n3 / 15.0 - 437.0 * n4 / 1440.0 + 46.0 * n5 / 105.0 - 1_118_711.0 * n6 / 3_870_720.0,
         17.0 * n3 / 480.0 - 37.0 * n4 / 840.0 - 209.0 * n5 / 4480.0 + 5569.0 * n6 / 90720.0,
         4397.0 * n4 / 161_280.0 - 11.0 * n5 / 504.0 - 830_251.0 * n6 / 7_257_600.0,
         4583.0 * n5 / 161_280.0 - 108_847.0 * n6 / 3_991_680.0,
         20_648_693.0 * n6 / 638_668_800.0,
     ];
-    Series {
-        k0a: UTM_K0 * a_rect,
-        alpha,
-        beta,
-        e: (f * (2.0 - f)).sqrt(),
-    }
+    Series { k0a: UTM_K0 * a_rect, alpha, beta, e: (f * (2.0 - f)).sqrt() }
 }
 
 /// WGS84 (degrees) -> UTM in the position's standard zone.
@@ -207,11 +197,7 @@ pub fn latlon_to_utm_in_zone(lat: f64, lon: f64, zone: UtmZone) -> Result<Utm, G
         Hemisphere::North => 0.0,
         Hemisphere::South => FALSE_NORTHING_SOUTH,
     };
-    Ok(Utm {
-        easting: FALSE_EASTING + s.k0a * eta,
-        northing: false_northing + s.k0a * xi,
-        zone,
-    })
+    Ok(Utm { easting: FALSE_EASTING + s.k0a * eta, northing: false_northing + s.k0a * xi, zone })
 }
 
 /// UTM -> WGS84 (degrees).
@@ -244,10 +230,7 @@ pub fn utm_to_latlon(utm: &Utm) -> Result<LatLon, GeoError> {
     let tau_p = xi_p.sin() / (sinh_eta * sinh_eta + xi_p.cos() * xi_p.cos()).sqrt();
     let dlam = sinh_eta.atan2(xi_p.cos());
     let tau = tau_from_conformal(tau_p, s.e);
-    Ok(LatLon {
-        lat: tau.atan().to_degrees(),
-        lon: zone.central_meridian_deg() + dlam.to_degrees(),
-    })
+    Ok(LatLon { lat: tau.atan().to_degrees(), lon: zone.central_meridian_deg() + dlam.to_degrees() })
 }
 
 /// Newton's method for tau = tan(phi) from tau' = tan(conformal latitude) (Karney eq. 19-21).
@@ -260,8 +243,7 @@ fn tau_from_conformal(tau_p: f64, e: f64) -> f64 {
         let sq = (1.0 + tau * tau).sqrt();
         let sigma = (e * (e * tau / sq).atanh()).sinh();
         let tau_i = tau * (1.0 + sigma * sigma).sqrt() - sigma * sq;
-        let dtau = (tau_p - tau_i) / (1.0 + tau_i * tau_i).sqrt() * (1.0 + (1.0 - e2) * tau * tau)
-            / ((1.0 - e2) * sq);
+        let dtau = (tau_p - tau_i) / (1.0 + tau_i * tau_i).sqrt() * (1.0 + (1.0 - e2) * tau * tau) / ((1.0 - e2) * sq);
         tau += dtau;
         if dtau.abs() < TOL * tau.abs().max(1.0) {
             break;

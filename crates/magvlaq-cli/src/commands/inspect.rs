@@ -100,9 +100,15 @@ pub fn render_table(r: &InspectReport) -> String {
     );
     for s in &r.splits {
         for (name, q) in &s.sequences {
-            out.push_str(&format!("{:<6} {:<30} {:>8} {:>8} {:>12}\n", s.split, name, q.queries, q.tiles, q.queries_without_tile));
+            out.push_str(&format!(
+                "{:<6} {:<30} {:>8} {:>8} {:>12}\n",
+                s.split, name, q.queries, q.tiles, q.queries_without_tile
+            ));
         }
-        out.push_str(&format!("{:<6} {:<30} {:>8} {:>8} {:>12}\n", s.split, "(all)", s.queries, s.tiles, s.queries_without_tile));
+        out.push_str(&format!(
+            "{:<6} {:<30} {:>8} {:>8} {:>12}\n",
+            s.split, "(all)", s.queries, s.tiles, s.queries_without_tile
+        ));
     }
     out.push('\n');
     for s in &r.splits {

@@ -11,7 +11,19 @@ fn calib() -> Kitti360Calib {
     let mut fisheye = BTreeMap::new();
     fisheye.insert(
         "image_02".to_string(),
-        MeiCamera { xi: 2.2, k1: 0.016, k2: 1.65, p1: 4e-4, p2: 4e-4, gamma1: 1336.0, gamma2: 1335.0, u0: 716.9, v0: 705.7, width: 1400, height: 1400 },
+        MeiCamera {
+            xi: 2.2,
+            k1: 0.016,
+            k2: 1.65,
+            p1: 4e-4,
+            p2: 4e-4,
+            gamma1: 1336.0,
+            gamma2: 1335.0,
+            u0: 716.9,
+            v0: 705.7,
+            width: 1400,
+            height: 1400,
+        },
     );
     Kitti360Calib {
         cam0_to_velo: cam0_to_velo(),
