@@ -1,0 +1,159 @@
+use super::*;
+use crate::brute::brute_force_knn;
+use crate::store::DescriptorStore;
+use crate::testutil::XorShift;
+
+fn view(data: &[f32], dim: usize) -> Descriptors<'_> {
+    Descriptors::new(data, dim).unwrap()
+}
+
+fn config(
+    metric: Metric,
+    block_rows: usize,
+    query_chunk: usize,
+    threads: usize,
+    strategy: ParallelStrategy,
+) -> KnnConfig {
+    KnnConfig { metric, block_rows, query_chunk, threads: Some(threads), strategy }
+}
+
+/// Every combination of sizes, blocks, chunks, threads and strategies on integer data
+/// (exact in f32): the blocked search equals the brute force bit for bit, ties included.
+#[test]
+fn equals_brute_force_exactly_on_integer_data() {
+    let mut rng = XorShift::new(1);
+    for &(n, q, dim) in &[(1, 1, 1), (7, 3, 2), (100, 17, 8), (333, 40, 5), (1000, 9, 33)] {
+        let db = rng.small_ints(n * dim);
+        let qs = rng.small_ints(q * dim);
+        for metric in [Metric::L2, Metric::InnerProduct] {
+            for k in [1, 3, 10, n, n + 5] {
+                let want = brute_force_knn(view(&db, dim), view(&qs, dim), k, metric).unwrap();
+                for &(block, chunk) in &[(1, 1), (7, 4), (64, 256), (4096, 3)] {
+                    for threads in [1, 3] {
+                        for strategy in [ParallelStrategy::Tasks, ParallelStrategy::GemmThreads] {
+                            let c = config(metric, block, chunk, threads, strategy);
+                            let got = exact_knn(view(&db, dim), view(&qs, dim), k, &c).unwrap();
+                            assert_eq!(got, want, "n={n} q={q} dim={dim} k={k} {c:?}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The brute-force value of one pair, in f64.
+fn reference_value(d: &[f32], q: &[f32], metric: Metric) -> f64 {
+    match metric {
+        Metric::L2 => d.iter().zip(q).map(|(a, b)| (f64::from(*a) - f64::from(*b)).powi(2)).sum(),
+        Metric::InnerProduct => d.iter().zip(q).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum(),
+    }
+}
+
+/// Float data: same neighbours as the f64 brute force up to rounding, distances close.
+#[test]
+fn matches_brute_force_on_float_data() {
+    let mut rng = XorShift::new(2);
+    let (n, q, dim, k) = (5000, 50, 64, 10);
+    let mut db = rng.floats(n * dim);
+    let mut qs = rng.floats(q * dim);
+    crate::rows::l2_normalise_rows(&mut db, dim);
+    crate::rows::l2_normalise_rows(&mut qs, dim);
+    for metric in [Metric::L2, Metric::InnerProduct] {
+        let want = brute_force_knn(view(&db, dim), view(&qs, dim), k, metric).unwrap();
+        let c = KnnConfig { block_rows: 512, query_chunk: 16, ..KnnConfig::with_metric(metric) };
+        let got = exact_knn(view(&db, dim), view(&qs, dim), k, &c).unwrap();
+        for (qi, (gi, wi)) in got.indices.iter().zip(&want.indices).enumerate() {
+            for (r, (g, w)) in gi.iter().zip(wi).enumerate() {
+                let (dg, dw) = (got.distances[qi][r], want.distances[qi][r]);
+                assert!((dg - dw).abs() < 1e-5, "query {qi} rank {r}: {dg} vs {dw}");
+                // An index may differ only where two distances are equal up to rounding.
+                if g != w {
+                    let dg64 = reference_value(&db[g * dim..(g + 1) * dim], &qs[qi * dim..(qi + 1) * dim], metric);
+                    assert!((dg64 - f64::from(dw)).abs() < 1e-5, "query {qi} rank {r}: row {g} vs {w}");
+                }
+            }
+        }
+        assert!(got.distances.iter().all(|d| d.windows(2).all(|w| match metric {
+            Metric::L2 => w[0] <= w[1],
+            Metric::InnerProduct => w[0] >= w[1],
+        })));
+    }
+}
+
+#[test]
+fn duplicate_rows_rank_lower_index_first() {
+    let dim = 4;
+    let row = [0.5f32, -1.0, 2.0, 0.25];
+    let mut db = Vec::new();
+    for _ in 0..50 {
+        db.extend_from_slice(&[9.0, 9.0, 9.0, 9.0]);
+        db.extend_from_slice(&row);
+    }
+    for metric in [Metric::L2, Metric::InnerProduct] {
+        let c = KnnConfig { block_rows: 3, query_chunk: 1, metric, threads: Some(2), ..Default::default() };
+        let got = exact_knn(view(&db, dim), view(&row, dim), 5, &c).unwrap();
+        let want: Vec<usize> = match metric {
+            Metric::L2 => vec![1, 3, 5, 7, 9],
+            // The far rows have the largest inner product.
+            Metric::InnerProduct => vec![0, 2, 4, 6, 8],
+        };
+        assert_eq!(got.indices, vec![want]);
+    }
+    let c = KnnConfig { block_rows: 3, ..Default::default() };
+    let got = exact_knn(view(&db, dim), view(&row, dim), 2, &c).unwrap();
+    assert_eq!(got.distances, vec![vec![0.0, 0.0]], "self distance clamps to exactly 0");
+}
+
+#[test]
+fn inner_product_scores_are_returned() {
+    let db = [1.0, 0.0, 0.0, 1.0, 0.6, 0.8];
+    let got = exact_knn(view(&db, 2), view(&[0.8, 0.6], 2), 3, &KnnConfig::with_metric(Metric::InnerProduct)).unwrap();
+    assert_eq!(got.indices, vec![vec![2, 0, 1]]);
+    let want = [0.96f32, 0.8, 0.6];
+    assert!(got.distances[0].iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6));
+}
+
+#[test]
+fn empty_inputs_and_errors() {
+    let c = KnnConfig::default();
+    let got = exact_knn(view(&[], 3), view(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3), 4, &c).unwrap();
+    assert_eq!(got.indices, vec![Vec::<usize>::new(); 2]);
+    assert_eq!(got.distances.len(), 2);
+    let got = exact_knn(view(&[1.0; 6], 3), view(&[], 3), 4, &c).unwrap();
+    assert!(got.is_empty());
+
+    let db = [1.0f32; 6];
+    let huge = exact_knn(view(&db, 3), view(&[1.0; 3], 3), usize::MAX, &c).unwrap();
+    assert_eq!(huge.indices, vec![vec![0, 1]]);
+    assert!(matches!(exact_knn(view(&db, 3), view(&[1.0; 3], 3), 0, &c), Err(RetrievalError::ZeroK)));
+    let e = exact_knn(view(&db, 3), view(&[1.0; 2], 2), 1, &c).unwrap_err();
+    assert!(matches!(e, RetrievalError::DimMismatch { expected: 3, found: 2, .. }));
+    let e = exact_knn(view(&db, 3), view(&[1.0, f32::NAN, 0.0], 3), 1, &c).unwrap_err();
+    assert!(matches!(e, RetrievalError::NotFinite { what: "queries", row: 0, col: 1, .. }));
+    let e = exact_knn(view(&[0.0, f32::INFINITY], 2), view(&[1.0; 2], 2), 1, &c).unwrap_err();
+    assert!(matches!(e, RetrievalError::NotFinite { what: "database descriptors", .. }));
+    for bad in
+        [KnnConfig { block_rows: 0, ..c }, KnnConfig { query_chunk: 0, ..c }, KnnConfig { threads: Some(0), ..c }]
+    {
+        assert!(matches!(exact_knn(view(&db, 3), view(&[1.0; 3], 3), 1, &bad), Err(RetrievalError::BadConfig { .. })));
+    }
+    assert!(matches!(brute_force_knn(view(&db, 3), view(&[1.0; 3], 3), 0, Metric::L2), Err(RetrievalError::ZeroK)));
+    assert!(matches!(Descriptors::new(&db, 4), Err(RetrievalError::RaggedBuffer { .. })));
+}
+
+#[test]
+fn store_search_uses_cached_norms_and_maps_ids() {
+    let mut rng = XorShift::new(3);
+    let (n, dim) = (300, 6);
+    let data = rng.small_ints(n * dim);
+    let ids: Vec<String> = (0..n).map(|i| format!("tile_{i}")).collect();
+    let store = DescriptorStore::new(dim, data.clone(), ids, vec![[0.0; 2]; n]).unwrap();
+    let qs = rng.small_ints(4 * dim);
+    let c = KnnConfig { block_rows: 50, ..Default::default() };
+    let got = store.search(view(&qs, dim), 7, &c).unwrap();
+    assert_eq!(got, exact_knn(view(&data, dim), view(&qs, dim), 7, &c).unwrap());
+    let names = store.ids_of(&got);
+    assert_eq!(names[0][0], format!("tile_{}", got.indices[0][0]));
+    assert!(matches!(store.search(view(&qs, 2), 7, &c), Err(RetrievalError::DimMismatch { .. })));
+}

@@ -1,0 +1,156 @@
+//! Checks and helpers on flat row-major f32 matrices (`[rows, dim]` in a `&[f32]`).
+
+use crate::error::{Result, RetrievalError};
+
+/// Lanes summed independently so that the compiler vectorises the reductions.
+const LANES: usize = 8;
+
+/// Norms below this are treated as zero by [`l2_normalise_rows`] (the row is left as is).
+pub const MIN_NORM: f32 = 1e-12;
+
+/// A borrowed block of descriptors: `data` is `[rows, dim]` row-major, `dim > 0`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Descriptors<'a> {
+    data: &'a [f32],
+    dim: usize,
+    rows: usize,
+}
+
+impl<'a> Descriptors<'a> {
+    /// Views `data` as rows of `dim` floats; fails when `dim = 0` or the length is not a
+    /// multiple of `dim`. Values are checked for finiteness by the searches.
+    pub fn new(data: &'a [f32], dim: usize) -> Result<Self> {
+        let rows = row_count("descriptors", data, dim)?;
+        Ok(Self { data, dim, rows })
+    }
+
+    /// A view of a buffer already known to hold whole rows of `dim > 0` floats.
+    pub(crate) fn from_checked(data: &'a [f32], dim: usize) -> Self {
+        Self { data, dim, rows: data.len() / dim.max(1) }
+    }
+
+    /// The flat `[rows, dim]` buffer.
+    pub fn data(&self) -> &'a [f32] {
+        self.data
+    }
+
+    /// Descriptor dimension D.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.rows == 0
+    }
+}
+
+/// Number of rows of a `[rows, dim]` buffer, checking `dim > 0` and that the length is a
+/// whole number of rows.
+pub fn row_count(what: &'static str, data: &[f32], dim: usize) -> Result<usize> {
+    if dim == 0 {
+        return Err(RetrievalError::ZeroDimension);
+    }
+    if !data.len().is_multiple_of(dim) {
+        return Err(RetrievalError::RaggedBuffer { what, len: data.len(), dim });
+    }
+    Ok(data.len() / dim)
+}
+
+/// Fails on the first NaN or infinite entry of a `[rows, dim]` buffer (`dim > 0`).
+pub fn check_finite(what: &'static str, data: &[f32], dim: usize) -> Result<()> {
+    match data.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(RetrievalError::NotFinite { what, row: i / dim, col: i % dim, value: f64::from(data[i]) }),
+    }
+}
+
+/// Dot product of two equal-length slices, f32 with 8 independent partial sums.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let (ac, ar) = (a.chunks_exact(LANES), a.len() - a.len() % LANES);
+    for (x, y) in ac.zip(b.chunks_exact(LANES)) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = a[ar..].iter().zip(&b[ar..]).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Squared L2 norm of every row of a `[rows, dim]` buffer: `[rows]`. Fails when a norm
+/// overflows f32 (such rows would make distances NaN).
+pub fn squared_norms(what: &'static str, data: &[f32], dim: usize) -> Result<Vec<f32>> {
+    data.chunks_exact(dim)
+        .enumerate()
+        .map(|(row, r)| {
+            let n = dot(r, r);
+            if n.is_finite() {
+                Ok(n)
+            } else {
+                Err(RetrievalError::NormOverflow { what, row })
+            }
+        })
+        .collect()
+}
+
+/// Scales every row of a `[rows, dim]` buffer to unit L2 norm, in place. Rows with a norm
+/// below [`MIN_NORM`] are left unchanged; their number is returned.
+pub fn l2_normalise_rows(data: &mut [f32], dim: usize) -> usize {
+    if dim == 0 {
+        return 0;
+    }
+    let mut degenerate = 0;
+    for r in data.chunks_exact_mut(dim) {
+        let norm = f64::from(dot(r, r)).sqrt() as f32;
+        if norm.is_finite() && norm >= MIN_NORM {
+            let inv = 1.0 / norm;
+            r.iter_mut().for_each(|v| *v *= inv);
+        } else {
+            degenerate += 1;
+        }
+    }
+    degenerate
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_rows_and_rejects_ragged_or_zero_dim() {
+        assert_eq!(row_count("x", &[0.0; 6], 3).unwrap(), 2);
+        assert_eq!(row_count("x", &[], 3).unwrap(), 0);
+        assert!(matches!(row_count("x", &[0.0; 5], 3), Err(RetrievalError::RaggedBuffer { len: 5, dim: 3, .. })));
+        assert!(matches!(row_count("x", &[0.0; 5], 0), Err(RetrievalError::ZeroDimension)));
+    }
+
+    #[test]
+    fn finds_non_finite_entry_position() {
+        let err = check_finite("db", &[0.0, 1.0, 2.0, f32::NAN], 2).unwrap_err();
+        assert!(matches!(err, RetrievalError::NotFinite { row: 1, col: 1, .. }));
+    }
+
+    #[test]
+    fn dot_and_norms_match_naive_sums() {
+        let a: Vec<f32> = (0..21).map(|i| i as f32 - 10.0).collect();
+        let b: Vec<f32> = (0..21).map(|i| (i % 5) as f32).collect();
+        let naive: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert_eq!(dot(&a, &b), naive);
+        assert_eq!(squared_norms("q", &[3.0, 4.0, 1.0, 0.0], 2).unwrap(), vec![25.0, 1.0]);
+        assert!(matches!(squared_norms("q", &[3e30, 0.0], 2), Err(RetrievalError::NormOverflow { row: 0, .. })));
+    }
+
+    #[test]
+    fn normalises_rows_and_keeps_zero_rows() {
+        let mut d = vec![3.0, 4.0, 0.0, 0.0];
+        assert_eq!(l2_normalise_rows(&mut d, 2), 1);
+        assert!((d[0] - 0.6).abs() < 1e-7 && (d[1] - 0.8).abs() < 1e-7);
+        assert_eq!(&d[2..], &[0.0, 0.0]);
+    }
+}
