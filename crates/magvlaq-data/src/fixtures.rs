@@ -66,18 +66,19 @@ pub fn tiny_image(w: u32, h: u32, seed: u32) -> RgbImage {
     RgbImage::from_fn(w, h, |x, y| Rgb([(seed * 37 % 256) as u8, (x * 16 % 256) as u8, (y * 16 % 256) as u8]))
 }
 
-fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
+fn save_as(path: &Path, img: &RgbImage, format: image::ImageFormat) -> Result<()> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+    img.write_to(&mut std::io::Cursor::new(&mut bytes), format)
         .map_err(|e| DataError::BadImage { path: path.to_path_buf(), reason: e.to_string() })?;
     write_atomic(path, &bytes)
 }
 
+fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
+    save_as(path, img, image::ImageFormat::Png)
+}
+
 fn save_jpg(path: &Path, img: &RgbImage) -> Result<()> {
-    let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Jpeg)
-        .map_err(|e| DataError::BadImage { path: path.to_path_buf(), reason: e.to_string() })?;
-    write_atomic(path, &bytes)
+    save_as(path, img, image::ImageFormat::Jpeg)
 }
 
 fn cloud(n: usize, seed: usize) -> PointCloud {
