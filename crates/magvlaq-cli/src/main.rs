@@ -18,6 +18,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Generate a synthetic aerial-ground world in the KITTI360-AG layout.
+    Synth(commands::synth::SynthArgs),
     /// Counts, coverage and extents of a KITTI360-AG or nuScenes-AG root.
     Inspect(commands::inspect::InspectArgs),
     /// Generate a synthetic world, train, evaluate and print the Recall@K table.
@@ -30,6 +32,7 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     match &cli.command {
+        Command::Synth(a) => commands::synth::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
         Command::Demo(a) => commands::demo::run(a),
     }

@@ -1,0 +1,63 @@
+//! Atomic file writes (temporary file in the target directory, then rename) and PNG
+//! encoding.
+
+use std::io::Write;
+use std::path::Path;
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ExtendedColorType, ImageEncoder};
+
+use crate::error::SynthError;
+
+/// Writes `bytes` to `path` atomically; the parent directory must exist.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
+    let dir = path.parent().unwrap_or_else(|| Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| SynthError::io(dir, e))?;
+    tmp.write_all(bytes).map_err(|e| SynthError::io(path, e))?;
+    tmp.flush().map_err(|e| SynthError::io(path, e))?;
+    tmp.persist(path).map_err(|e| SynthError::io(path, e.error))?;
+    Ok(())
+}
+
+/// PNG bytes of an RGB8 image.
+pub fn encode_png(rgb: &[u8], width: u32, height: u32, path_for_errors: &Path) -> Result<Vec<u8>, SynthError> {
+    let mut out = Vec::with_capacity(rgb.len() / 2);
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(rgb, width, height, ExtendedColorType::Rgb8)
+        .map_err(|e| SynthError::Image { path: path_for_errors.to_path_buf(), source: e })?;
+    Ok(out)
+}
+
+/// Writes an RGB8 image as PNG, atomically.
+pub fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<(), SynthError> {
+    let bytes = encode_png(rgb, width, height, path)?;
+    write_atomic(path, &bytes)
+}
+
+/// Creates a directory and its parents.
+pub fn mkdirs(path: &Path) -> Result<(), SynthError> {
+    std::fs::create_dir_all(path).map_err(|e| SynthError::io(path, e))
+}
+
+/// C-style scientific notation with 16 fraction digits (`2.2134047507854890e+00`).
+pub fn sci(x: f64) -> String {
+    let s = format!("{x:.16e}");
+    match s.split_once('e') {
+        Some((mantissa, exp)) => {
+            let e: i32 = exp.parse().unwrap_or(0);
+            let sign = if e < 0 { '-' } else { '+' };
+            format!("{mantissa}e{sign}{:02}", e.abs())
+        }
+        None => s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn sci_is_c_style() {
+        assert_eq!(super::sci(2.213_404_750_785_489), "2.2134047507854890e+00");
+        assert_eq!(super::sci(-4.5e-4), "-4.4999999999999999e-04");
+        assert_eq!(super::sci(0.0), "0.0000000000000000e+00");
+    }
+}

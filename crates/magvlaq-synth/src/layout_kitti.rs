@@ -1,0 +1,238 @@
+//! The KITTI360-AG writer: per sequence, per frame the LiDAR `.bin`, the oxts record,
+//! image_00 and the fisheye pair; per tile a satellite and a road-map PNG; the
+//! calibration folder and `synth.json`.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::aerial::{self, TileSpec};
+use crate::calib;
+use crate::camera::{self, Mei, Pinhole};
+use crate::config::SynthConfig;
+use crate::error::SynthError;
+use crate::io::{mkdirs, write_atomic, write_png};
+use crate::lidar;
+use crate::oxts::{self, Oxts};
+use crate::rig::Rig;
+use crate::rng::{hash_keys, tag, Rng};
+use crate::tile_name::TileName;
+use crate::world::World;
+use crate::{Progress, SequenceSummary, Stage, SynthSummary};
+
+/// KITTI-360 drive numbers, in order; more sequences continue from the last.
+const DRIVES: [u32; 7] = [0, 3, 4, 5, 6, 7, 10];
+/// Most sequences a config may ask for.
+pub const MAX_SEQUENCES: usize = 64;
+/// Folder names of the tree.
+pub const VELODYNE_DIR: &str = "data_3d_voxel0.5";
+pub const POSES_DIR: &str = "data_poses";
+pub const IMAGE00_DIR: &str = "data_2d_raw_resize320";
+pub const FISHEYE_DIR: &str = "data_2d_cat0203";
+pub const SATELLITE_DIR: &str = "data_aerial_1_20_320_satellite";
+pub const ROADMAP_DIR: &str = "data_aerial_1_20_320_roadmap";
+pub const CALIB_DIR: &str = "calibration";
+/// The summary file.
+pub const SUMMARY_FILE: &str = "synth.json";
+/// Folders a previous run may have left (removed before writing again).
+const OWN_DIRS: [&str; 7] = [VELODYNE_DIR, POSES_DIR, IMAGE00_DIR, FISHEYE_DIR, SATELLITE_DIR, ROADMAP_DIR, CALIB_DIR];
+
+/// The name of sequence `k`.
+pub fn sequence_name(k: usize) -> String {
+    let drive = DRIVES.get(k).copied().unwrap_or(DRIVES[DRIVES.len() - 1] + (k + 1 - DRIVES.len()) as u32);
+    format!("2013_05_28_drive_{drive:04}_sync")
+}
+
+/// The name of frame `k`.
+pub fn frame_name(k: usize) -> String {
+    format!("{k:010}")
+}
+
+/// Paths of one frame's files.
+pub struct FramePaths {
+    pub velodyne: PathBuf,
+    pub oxts: PathBuf,
+    pub image00: PathBuf,
+    pub fisheye: PathBuf,
+}
+
+/// The per-frame files of sequence `seq`, frame `k`, under `root`.
+pub fn frame_paths(root: &Path, seq: &str, k: usize) -> FramePaths {
+    let f = frame_name(k);
+    FramePaths {
+        velodyne: root.join(VELODYNE_DIR).join(seq).join("velodyne_points/data").join(format!("{f}.bin")),
+        oxts: root.join(POSES_DIR).join(seq).join("oxts/data").join(format!("{f}.txt")),
+        image00: root.join(IMAGE00_DIR).join(seq).join("image_00/data_rect").join(format!("{f}.png")),
+        fisheye: root.join(FISHEYE_DIR).join(seq).join("image_0203/data_rgb").join(format!("{f}.png")),
+    }
+}
+
+/// Refuses a non-empty folder that is not a previous synth output; clears our folders
+/// of a previous output.
+fn prepare_root(out: &Path) -> Result<(), SynthError> {
+    if out.exists() {
+        let mut entries = std::fs::read_dir(out).map_err(|e| SynthError::io(out, e))?;
+        let non_empty = entries.next().is_some();
+        if non_empty {
+            if !out.join(SUMMARY_FILE).is_file() {
+                return Err(SynthError::Layout {
+                    path: out.to_path_buf(),
+                    reason: "exists, is not empty and holds no synth.json; refusing to write into it".into(),
+                });
+            }
+            for d in OWN_DIRS {
+                let p = out.join(d);
+                if p.is_dir() {
+                    std::fs::remove_dir_all(&p).map_err(|e| SynthError::io(&p, e))?;
+                }
+            }
+        }
+    }
+    mkdirs(out)
+}
+
+/// One sequence prepared for rendering.
+struct Prepared {
+    name: String,
+    world: World,
+    origin: [f64; 2],
+    records: Vec<Oxts>,
+    tiles: Vec<TileSpec>,
+    seq_seed: u64,
+}
+
+fn prepare(cfg: &SynthConfig, k: usize) -> Result<Prepared, SynthError> {
+    let world = World::build(cfg, k)?;
+    let seq_seed = hash_keys(&[cfg.seed, tag::SEQUENCE, k as u64]);
+    let origin = [cfg.origin.easting_m + k as f64 * cfg.origin.sequence_offset_m, cfg.origin.northing_m];
+    let records = oxts::records(
+        &world.poses,
+        origin,
+        cfg.origin.zone,
+        &cfg.gnss,
+        cfg.trajectory.frame_rate_hz,
+        &mut Rng::derive(&[seq_seed, tag::GNSS]),
+    )?;
+    let s_first = world.poses.first().map_or(0.0, |p| p.s);
+    let s_last = world.poses.last().map_or(0.0, |p| p.s);
+    let tiles = aerial::place_tiles(&world, &cfg.aerial, s_first, s_last, &mut Rng::derive(&[seq_seed, tag::TILES]));
+    Ok(Prepared { name: sequence_name(k), world, origin, records, tiles, seq_seed })
+}
+
+/// Latitude of the origin (for the ground resolution).
+fn origin_lat(cfg: &SynthConfig) -> Result<f64, SynthError> {
+    let zone = magvlaq_geo::UtmZone::new(cfg.origin.zone, magvlaq_geo::Hemisphere::North)?;
+    let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm {
+        easting: cfg.origin.easting_m,
+        northing: cfg.origin.northing_m,
+        zone,
+    })?;
+    Ok(ll.lat)
+}
+
+#[derive(Serialize)]
+struct SummaryFile<'a> {
+    generator: &'static str,
+    version: &'static str,
+    seed: u64,
+    layout: &'static str,
+    ground_resolution_m_per_px: f64,
+    sequences: &'a [SequenceSummary],
+    config: &'a SynthConfig,
+}
+
+/// Generates the KITTI360-AG tree under `out`.
+pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> Result<SynthSummary, SynthError> {
+    cfg.validate()?;
+    prepare_root(out)?;
+    let rig = Rig::new(cfg);
+    let pinhole = Pinhole::new(&cfg.camera);
+    let mei = Mei::kitti360_scaled(cfg.camera.fisheye_size);
+    let gsd = aerial::ground_resolution(origin_lat(cfg)?, cfg.aerial.zoom);
+    progress(Progress { stage: Stage::World, sequence: 0, done: 0, total: 0 });
+    let prepared: Vec<Prepared> = (0..cfg.sequences).map(|k| prepare(cfg, k)).collect::<Result<_, _>>()?;
+    let total: usize = prepared.iter().map(|p| p.world.poses.len() + p.tiles.len()).sum();
+    let mut done = 0usize;
+    calib::write_all(&out.join(CALIB_DIR), &rig, &pinhole, &mei)?;
+    let zone = magvlaq_geo::UtmZone::new(cfg.origin.zone, magvlaq_geo::Hemisphere::North)?;
+    let mut summaries = Vec::with_capacity(prepared.len());
+    for (k, seq) in prepared.iter().enumerate() {
+        let first = frame_paths(out, &seq.name, 0);
+        for p in [&first.velodyne, &first.oxts, &first.image00, &first.fisheye] {
+            if let Some(dir) = p.parent() {
+                mkdirs(dir)?;
+            }
+        }
+        let mut points_total = 0usize;
+        for (f, (pose, rec)) in seq.world.poses.iter().zip(&seq.records).enumerate() {
+            let paths = frame_paths(out, &seq.name, f);
+            let noise_key = hash_keys(&[seq.seed_for_frame(f)]);
+            let raw = lidar::scan(&seq.world, &cfg.lidar, &rig.velodyne, pose, noise_key);
+            let points = lidar::voxel_subsample(&raw, cfg.lidar.voxel_m);
+            points_total += points.len();
+            write_atomic(&paths.velodyne, &lidar::to_bin(&points))?;
+            write_atomic(&paths.oxts, rec.line().as_bytes())?;
+            let img = camera::render_pinhole(&seq.world, &pinhole, &rig.cam00, pose);
+            write_png(&paths.image00, &img, pinhole.width, pinhole.height)?;
+            let left = camera::render_fisheye(&seq.world, &mei, &rig.cam02, pose);
+            let right = camera::render_fisheye(&seq.world, &mei, &rig.cam03, pose);
+            let side = mei.width as usize;
+            let pair = camera::concat_side_by_side(&left, &right, side, mei.height as usize);
+            write_png(&paths.fisheye, &pair, mei.width * 2, mei.height)?;
+            done += 1;
+            progress(Progress { stage: Stage::Frames, sequence: k, done, total });
+        }
+        let sat_dir = out.join(SATELLITE_DIR).join(&seq.name);
+        let map_dir = out.join(ROADMAP_DIR).join(&seq.name);
+        mkdirs(&sat_dir)?;
+        mkdirs(&map_dir)?;
+        for tile in &seq.tiles {
+            let east = seq.origin[0] + tile.x;
+            let north = seq.origin[1] + tile.y;
+            let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm { easting: east, northing: north, zone })?;
+            let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
+            let sat = aerial::render_satellite(
+                &seq.world,
+                &cfg.aerial,
+                tile,
+                gsd,
+                hash_keys(&[seq.seq_seed, tag::SAT_NOISE]),
+            );
+            write_png(&sat_dir.join(&name), &sat, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
+            let map = aerial::render_roadmap(&seq.world, &cfg.aerial, tile, gsd);
+            write_png(&map_dir.join(&name), &map, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
+            done += 1;
+            progress(Progress { stage: Stage::Tiles, sequence: k, done, total });
+        }
+        summaries.push(SequenceSummary {
+            name: seq.name.clone(),
+            frames: seq.world.poses.len(),
+            tiles: seq.tiles.len(),
+            buildings: seq.world.buildings().len(),
+            primitives: seq.world.bvh.prims.len(),
+            mean_points: points_total as f64 / seq.world.poses.len().max(1) as f64,
+            origin_easting: seq.origin[0],
+            origin_northing: seq.origin[1],
+            path_length_m: seq.world.poses.last().map_or(0.0, |p| p.s) - seq.world.poses.first().map_or(0.0, |p| p.s),
+        });
+    }
+    let file = SummaryFile {
+        generator: "magvlaq-synth",
+        version: env!("CARGO_PKG_VERSION"),
+        seed: cfg.seed,
+        layout: "kitti360-ag",
+        ground_resolution_m_per_px: gsd,
+        sequences: &summaries,
+        config: cfg,
+    };
+    let json = serde_json::to_string_pretty(&file)?;
+    write_atomic(&out.join(SUMMARY_FILE), json.as_bytes())?;
+    progress(Progress { stage: Stage::Done, sequence: cfg.sequences.saturating_sub(1), done, total });
+    Ok(SynthSummary { root: out.to_path_buf(), ground_resolution_m_per_px: gsd, sequences: summaries })
+}
+
+impl Prepared {
+    fn seed_for_frame(&self, f: usize) -> u64 {
+        hash_keys(&[self.seq_seed, tag::LIDAR_NOISE, f as u64])
+    }
+}
