@@ -200,6 +200,64 @@ impl Kitti360Calib {
     }
 }
 
+impl Kitti360Calib {
+    /// Velodyne -> fisheye camera `cam` ("image_02" / "image_03"):
+    /// inv(cam_to_pose[cam]) * cam_to_pose["image_00"] * velo_to_cam0, as the reference.
+    pub fn velo_to_camera(&self, cam: &str) -> Option<Mat4> {
+        let cam_pose = self.cam_to_pose.get(cam)?;
+        let cam0_pose = self.cam_to_pose.get("image_00")?;
+        Some(matmul4(&matmul4(&invert_rigid(cam_pose), cam0_pose), &self.velo_to_cam0()))
+    }
+
+    /// Projects velodyne points into fisheye camera `cam` (MEI model, tangential terms
+    /// ignored as in the reference) at `image_size`. Returns `(u, v, depth)` for points in
+    /// front of the camera (depth > 0.1 m) that land inside the image.
+    /// points: [N][x, y, z] -> [N] Option<(u, v, depth)>
+    pub fn project_to_fisheye(
+        &self,
+        cam: &str,
+        points: &[[f32; 3]],
+        image_size: [u32; 2],
+    ) -> Option<Vec<Option<[f32; 3]>>> {
+        let m = self.fisheye.get(cam)?;
+        let t = self.velo_to_camera(cam)?;
+        let sx = f64::from(image_size[0]) / f64::from(m.width.max(1));
+        let sy = f64::from(image_size[1]) / f64::from(m.height.max(1));
+        let out = points
+            .iter()
+            .map(|p| {
+                let p = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])];
+                let c: Vec<f64> = (0..3).map(|r| t[r][0] * p[0] + t[r][1] * p[1] + t[r][2] * p[2] + t[r][3]).collect();
+                if c[2] <= MIN_DEPTH_M {
+                    return None;
+                }
+                let norm = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt().max(1e-8);
+                let (x, y, z) = (c[0] / norm, c[1] / norm, c[2] / norm);
+                let denom = z + m.xi;
+                let (x, y) = (x / denom, y / denom);
+                let ro2 = x * x + y * y;
+                let distort = 1.0 + m.k1 * ro2 + m.k2 * ro2 * ro2;
+                let u = (m.gamma1 * x * distort + m.u0) * sx;
+                let v = (m.gamma2 * y * distort + m.v0) * sy;
+                let inside = u >= 0.0 && v >= 0.0 && u < f64::from(image_size[0]) && v < f64::from(image_size[1]);
+                inside.then_some([u as f32, v as f32, c[2] as f32])
+            })
+            .collect();
+        Some(out)
+    }
+}
+
+/// Product of two 4x4 matrices.
+pub fn matmul4(a: &Mat4, b: &Mat4) -> Mat4 {
+    let mut out = [[0.0; 4]; 4];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[r][c] = (0..4).map(|k| a[r][k] * b[k][c]).sum();
+        }
+    }
+    out
+}
+
 /// Points closer than this to the image plane are not projected.
 pub const MIN_DEPTH_M: f64 = 0.1;
 

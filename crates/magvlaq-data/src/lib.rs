@@ -20,6 +20,7 @@ mod fsutil;
 pub mod imageio;
 pub mod inspect;
 pub mod kitti360;
+pub mod lidar;
 pub mod nuscenes;
 pub mod oxts;
 pub mod points;

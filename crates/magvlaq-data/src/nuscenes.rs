@@ -52,7 +52,6 @@ pub struct NuscenesOptions {
     pub locations: Vec<String>,
 }
 
-
 #[derive(Debug, Deserialize)]
 struct Sample {
     token: String,

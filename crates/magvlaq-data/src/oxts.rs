@@ -50,7 +50,8 @@ mod tests {
     #[test]
     fn parses_a_kitti_line() {
         let p = PathBuf::from("0000000000.txt");
-        let line = "48.985236962176 8.3933799002071 116.39 0.02 -0.01 1.25 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 4 10 5 5 5\n";
+        let line =
+            "48.985236962176 8.3933799002071 116.39 0.02 -0.01 1.25 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 4 10 5 5 5\n";
         let o = parse_oxts(&p, line).unwrap();
         assert_eq!((o.lat, o.lon, o.alt), (48.985236962176, 8.3933799002071, 116.39));
         assert_eq!(o.yaw, Some(1.25));

@@ -1,0 +1,112 @@
+//! Utonia's 9 input channels per sampled point: `[x, y, z] * 0.2`, RGB in [0, 1], normal
+//! (the MAG-VLAQ order `cat([coord, rgb, normal])`). A missing or dropped channel group is
+//! zeros, as in the reference.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{DataError, Result};
+use crate::lidar::grid::{grid_sample, GridSampleMode};
+use crate::lidar::normals::{estimate_normals, DEFAULT_NORMAL_K};
+
+/// Channels of the Utonia input.
+pub const UTONIA_IN_CHANNELS: usize = 9;
+/// The LiDAR sits at the origin of its own frame; normals point to it.
+pub const SENSOR_ORIGIN: [f32; 3] = [0.0; 3];
+
+/// How a scan becomes Utonia input.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UtoniaInputConfig {
+    pub sampling: GridSampleMode,
+    pub normal_k: usize,
+    /// Feed the RGB channels (zeros when false or when no colours are given).
+    pub use_rgb: bool,
+    /// Feed the normal channels (zeros when false).
+    pub use_normals: bool,
+}
+
+impl Default for UtoniaInputConfig {
+    fn default() -> Self {
+        Self { sampling: GridSampleMode::FirstInOrder, normal_k: DEFAULT_NORMAL_K, use_rgb: true, use_normals: true }
+    }
+}
+
+/// One scan ready for Utonia, `M` sampled points.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct UtoniaInput {
+    /// Scaled coordinates `[M][3]`.
+    pub coord: Vec<[f32; 3]>,
+    /// Grid coordinates `[M][3]`, non-negative.
+    pub grid: Vec<[i32; 3]>,
+    /// Features `[M][9]`: scaled xyz, rgb, normal.
+    pub feat: Vec<[f32; UTONIA_IN_CHANNELS]>,
+}
+
+impl UtoniaInput {
+    pub fn len(&self) -> usize {
+        self.coord.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.coord.is_empty()
+    }
+}
+
+/// Builds Utonia input from a scan `[N][3]` (velodyne frame, metres) and optional
+/// per-point colours `[N][3]` in [0, 1]. Normals are estimated on the full scan before
+/// sampling, as the reference does.
+pub fn utonia_input(points: &[[f32; 3]], colours: Option<&[[f32; 3]]>, cfg: &UtoniaInputConfig) -> Result<UtoniaInput> {
+    if let Some(c) = colours {
+        if c.len() != points.len() {
+            return Err(DataError::BadConfig(format!("{} colours for {} points", c.len(), points.len())));
+        }
+    }
+    let normals = if cfg.use_normals { Some(estimate_normals(points, cfg.normal_k, SENSOR_ORIGIN)?) } else { None };
+    let s = grid_sample(points, cfg.sampling);
+    let feat = s
+        .indices
+        .iter()
+        .zip(&s.coord)
+        .map(|(&i, c)| {
+            let rgb = if cfg.use_rgb { colours.map_or([0.0; 3], |col| col[i]) } else { [0.0; 3] };
+            let n = normals.as_ref().map_or([0.0; 3], |n| n[i]);
+            [c[0], c[1], c[2], rgb[0], rgb[1], rgb[2], n[0], n[1], n[2]]
+        })
+        .collect();
+    Ok(UtoniaInput { coord: s.coord, grid: s.grid, feat })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ground() -> Vec<[f32; 3]> {
+        (0..900).map(|i| [(i % 30) as f32 * 0.1, (i / 30) as f32 * 0.1, -1.7]).collect()
+    }
+
+    #[test]
+    fn channels_are_coord_rgb_normal() {
+        let pts = ground();
+        let cols: Vec<[f32; 3]> = pts.iter().map(|p| [p[0] / 3.0, 0.5, 1.0]).collect();
+        let x = utonia_input(&pts, Some(&cols), &UtoniaInputConfig::default()).unwrap();
+        // 10 cm spacing is coarser than the 5 cm grid: nothing merges.
+        assert_eq!(x.len(), 900);
+        for (k, f) in x.feat.iter().enumerate() {
+            assert_eq!(&f[0..3], &x.coord[k]);
+            assert!((f[2] + 0.34).abs() < 1e-6, "z scaled by 0.2");
+            assert_eq!(f[4], 0.5);
+            assert!((f[8] - 1.0).abs() < 1e-5, "ground normal +z toward the sensor");
+        }
+    }
+
+    #[test]
+    fn dropped_groups_are_zeros() {
+        let pts = ground();
+        let cols = vec![[1.0; 3]; pts.len()];
+        let cfg = UtoniaInputConfig { use_rgb: false, use_normals: false, ..Default::default() };
+        let x = utonia_input(&pts, Some(&cols), &cfg).unwrap();
+        assert!(x.feat.iter().all(|f| f[3..].iter().all(|v| *v == 0.0)));
+        let x = utonia_input(&pts, None, &UtoniaInputConfig::default()).unwrap();
+        assert!(x.feat.iter().all(|f| f[3..6].iter().all(|v| *v == 0.0)), "no camera: black");
+        assert!(utonia_input(&pts, Some(&cols[..3]), &UtoniaInputConfig::default()).is_err());
+    }
+}
