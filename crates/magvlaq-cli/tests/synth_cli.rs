@@ -21,7 +21,8 @@ fn synth_tiny_is_read_by_inspect() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(image::open(&preview).is_ok());
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join("synth.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("synth.json")).unwrap()).unwrap();
 
     let out = magvlaq()
         .args(["inspect", "--dataset", "kitti360-ag", "--maps", "both", "--deep", "--json", "--root"])

@@ -1,0 +1,206 @@
+//! Frozen-prefix cache: the output of the frozen blocks of each image, keyed by the image
+//! content, a fingerprint of the frozen weights and a preprocessing hash, kept in memory
+//! and optionally on disk (one safetensors file per image and context).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Tensor, TensorData};
+use sha2::{Digest, Sha256};
+
+use crate::encoders::dinov2::TokenGrid;
+use crate::encoders::ImageEncoder;
+use crate::error::{ModelError, Result};
+use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
+
+/// Name of the hidden state inside a disk entry.
+const HIDDEN_KEY: &str = "hidden";
+/// Prefix of kept block outputs inside a disk entry.
+const KEPT_PREFIX: &str = "kept.";
+
+/// One image's frozen-prefix result: the hidden state after the prefix and the raw outputs
+/// of the output blocks that lie inside it, each `[T, C]` row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CachedPrefix {
+    /// Token layout.
+    pub grid: TokenGrid,
+    /// `[T, C]` after the last frozen block.
+    pub hidden: Vec<f32>,
+    /// (block, `[T, C]` raw output) for output blocks inside the prefix.
+    pub kept: Vec<(usize, Vec<f32>)>,
+}
+
+/// Hit/miss counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CacheStats {
+    /// Entries served from memory or disk.
+    pub hits: usize,
+    /// Entries computed.
+    pub misses: usize,
+    /// Times the weight fingerprint was recomputed.
+    pub rebinds: usize,
+}
+
+/// The cache. Create one per preprocessing setting; bind happens on use.
+#[derive(Debug)]
+pub struct PrefixCache {
+    preprocess_hash: String,
+    disk: Option<PathBuf>,
+    memory: HashMap<String, CachedPrefix>,
+    /// Parameter ids + prefix length of the encoder the fingerprint was computed for.
+    bound_ids: Vec<u64>,
+    context: String,
+    /// Counters.
+    pub stats: CacheStats,
+}
+
+struct Fingerprint {
+    ids: Vec<u64>,
+    hasher: Option<Sha256>,
+}
+
+impl ModuleVisitor for Fingerprint {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.ids.push(param.id.val());
+        if let Some(h) = self.hasher.as_mut() {
+            let data = param.val().into_data();
+            h.update(format!("{:?}", data.shape()).as_bytes());
+            h.update(&data.bytes()[..]);
+        }
+    }
+}
+
+impl PrefixCache {
+    /// A memory cache; `preprocess_hash` identifies the preprocessing (see
+    /// [`crate::preprocess::Preprocess::hash`]).
+    pub fn in_memory(preprocess_hash: &str) -> Self {
+        Self {
+            preprocess_hash: preprocess_hash.to_string(),
+            disk: None,
+            memory: HashMap::new(),
+            bound_ids: Vec::new(),
+            context: String::new(),
+            stats: CacheStats::default(),
+        }
+    }
+
+    /// A memory cache backed by files under `dir`.
+    pub fn on_disk(preprocess_hash: &str, dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        let mut cache = Self::in_memory(preprocess_hash);
+        cache.disk = Some(dir.to_path_buf());
+        Ok(cache)
+    }
+
+    /// Entries in memory.
+    pub fn len(&self) -> usize {
+        self.memory.len()
+    }
+
+    /// Whether memory holds no entry.
+    pub fn is_empty(&self) -> bool {
+        self.memory.is_empty()
+    }
+
+    /// The current context digest (weights of the prefix, its length, output blocks and
+    /// preprocessing).
+    pub fn context(&self) -> &str {
+        &self.context
+    }
+
+    fn prefix_params(encoder: &ImageEncoder, prefix: usize, hash: bool) -> Fingerprint {
+        let mut f = Fingerprint { ids: vec![prefix as u64], hasher: hash.then(Sha256::new) };
+        encoder.vit.embeddings.visit(&mut f);
+        for block in &encoder.vit.blocks[..prefix] {
+            block.visit(&mut f);
+        }
+        f
+    }
+
+    /// Recomputes the weight fingerprint when the encoder's prefix parameters (by id) or
+    /// the prefix length changed. Parameter ids change whenever weights are (re)loaded.
+    pub fn bind(&mut self, encoder: &ImageEncoder, prefix: usize) {
+        let ids = Self::prefix_params(encoder, prefix, false).ids;
+        if ids == self.bound_ids && !self.context.is_empty() {
+            return;
+        }
+        let f = Self::prefix_params(encoder, prefix, true);
+        let mut h = f.hasher.unwrap_or_default();
+        h.update(format!("{:?}|{}", encoder.out_blocks, self.preprocess_hash).as_bytes());
+        self.context = hex(&h.finalize());
+        self.bound_ids = ids;
+        self.stats.rebinds += 1;
+    }
+
+    /// The key of one image `[1, 3, H, W]` under the current context.
+    pub fn key(&self, image: TensorData) -> Result<String> {
+        let data = image.convert::<f32>();
+        let mut h = Sha256::new();
+        h.update(self.context.as_bytes());
+        h.update(format!("{:?}", data.shape()).as_bytes());
+        h.update(&data.bytes()[..]);
+        Ok(hex(&h.finalize()))
+    }
+
+    fn path(&self, key: &str) -> Option<PathBuf> {
+        self.disk.as_ref().map(|d| d.join(format!("{key}.safetensors")))
+    }
+
+    /// Looks an entry up in memory, then on disk.
+    pub fn get(&mut self, key: &str) -> Result<Option<CachedPrefix>> {
+        if let Some(e) = self.memory.get(key) {
+            self.stats.hits += 1;
+            return Ok(Some(e.clone()));
+        }
+        if let Some(path) = self.path(key).filter(|p| p.is_file()) {
+            let dict = read_safetensors(&path)?;
+            if let Some(entry) = decode_entry(&dict) {
+                self.stats.hits += 1;
+                self.memory.insert(key.to_string(), entry.clone());
+                return Ok(Some(entry));
+            }
+        }
+        self.stats.misses += 1;
+        Ok(None)
+    }
+
+    /// Stores an entry (and writes it to disk for a disk cache).
+    pub fn insert(&mut self, key: &str, entry: CachedPrefix) -> Result<()> {
+        if let Some(path) = self.path(key) {
+            write_safetensors(&path, &encode_entry(&entry)?)?;
+        }
+        self.memory.insert(key.to_string(), entry);
+        Ok(())
+    }
+
+    /// Drops every memory entry (disk files stay; their keys include the context).
+    pub fn clear(&mut self) {
+        self.memory.clear();
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn encode_entry(e: &CachedPrefix) -> Result<StateDict> {
+    let t = e.grid.tokens();
+    let c = e.hidden.len() / t.max(1);
+    let mut dict = StateDict::new();
+    dict.insert(HIDDEN_KEY.into(), RawTensor::new(vec![t, c], e.hidden.clone())?);
+    for (k, v) in &e.kept {
+        dict.insert(format!("{KEPT_PREFIX}{k}"), RawTensor::new(vec![t, c], v.clone())?);
+    }
+    dict.insert("grid".into(), RawTensor::new(vec![3], vec![e.grid.prefix as f32, e.grid.h as f32, e.grid.w as f32])?);
+    Ok(dict)
+}
+
+fn decode_entry(dict: &StateDict) -> Option<CachedPrefix> {
+    let g = &dict.get("grid")?.data;
+    let grid = TokenGrid { prefix: g[0] as usize, h: g[1] as usize, w: g[2] as usize };
+    let hidden = dict.get(HIDDEN_KEY)?.data.clone();
+    let kept =
+        dict.iter().filter_map(|(k, v)| Some((k.strip_prefix(KEPT_PREFIX)?.parse().ok()?, v.data.clone()))).collect();
+    Some(CachedPrefix { grid, hidden, kept })
+}

@@ -1,0 +1,117 @@
+//! The DINOv2 vision transformer.
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig};
+use burn::tensor::{Device, Tensor};
+
+use super::block::Block;
+use super::config::Dinov2Config;
+use super::embed::Embeddings;
+use super::TokenGrid;
+use crate::error::{ModelError, Result};
+
+/// DINOv2 ViT: embeddings, `depth` blocks, final LayerNorm.
+#[derive(Module, Debug)]
+pub struct Dinov2 {
+    /// Patch, CLS, register and position embeddings.
+    pub embeddings: Embeddings,
+    /// Transformer blocks.
+    pub blocks: Vec<Block>,
+    /// Final LayerNorm (HF `layernorm`, hub `norm`).
+    pub norm: LayerNorm,
+    /// The architecture.
+    #[module(skip)]
+    pub config: Dinov2Config,
+}
+
+impl Dinov2 {
+    /// A randomly initialised model of `config`.
+    pub fn new(config: &Dinov2Config, device: &Device) -> Result<Self> {
+        config.validate()?;
+        Ok(Self {
+            embeddings: Embeddings::new(config, device),
+            blocks: (0..config.depth).map(|_| Block::new(config, device)).collect(),
+            norm: LayerNormConfig::new(config.dim).with_epsilon(config.layer_norm_eps).init(device),
+            config: config.clone(),
+        })
+    }
+
+    /// The token grid of an input batch, checking its shape.
+    pub fn grid(&self, dims: [usize; 4]) -> Result<TokenGrid> {
+        self.embeddings.grid(dims, self.config.num_prefix_tokens())
+    }
+
+    /// images: [B, 3, H, W] -> [B, T, C], T = 1 + R + (H/14)(W/14), before any block.
+    pub fn embed(&self, images: Tensor<4>) -> Result<(Tensor<3>, TokenGrid)> {
+        let grid = self.grid(images.dims())?;
+        Ok((self.embeddings.forward(images, grid), grid))
+    }
+
+    /// Runs blocks `range`, pushing the raw (pre-norm) output of each block in `keep`.
+    /// x: [B, T, C] -> [B, T, C]
+    pub fn run_blocks(
+        &self,
+        mut x: Tensor<3>,
+        grid: TokenGrid,
+        range: std::ops::Range<usize>,
+        keep: &[usize],
+        kept: &mut Vec<(usize, Tensor<3>)>,
+    ) -> Tensor<3> {
+        for i in range {
+            x = self.blocks[i].forward(x, grid);
+            if keep.contains(&i) {
+                kept.push((i, x.clone()));
+            }
+        }
+        x
+    }
+
+    /// Final norm, then drop CLS and registers.
+    /// x: [B, T, C] -> [B, N, C], N = grid.h * grid.w
+    pub fn patch_tokens(&self, x: Tensor<3>, grid: TokenGrid) -> Tensor<3> {
+        let n = grid.h * grid.w;
+        self.norm.forward(x).narrow(1, grid.prefix, n)
+    }
+
+    /// HF `last_hidden_state`: final-normed tokens of all positions.
+    /// images: [B, 3, H, W] -> [B, T, C]
+    pub fn last_hidden_state(&self, images: Tensor<4>) -> Result<Tensor<3>> {
+        let (x, grid) = self.embed(images)?;
+        let depth = self.blocks.len();
+        let x = self.run_blocks(x, grid, 0..depth, &[], &mut Vec::new());
+        Ok(self.norm.forward(x))
+    }
+
+    /// Patch tokens (CLS and registers dropped) of each block in `out_blocks`, each passed
+    /// through the final LayerNorm (as torch-hub `get_intermediate_layers(norm=True)` and
+    /// HF `Dinov2Backbone` do), in the order of `out_blocks`.
+    /// images: [B, 3, H, W] -> one [B, N, C] per entry, N = (H/14)(W/14)
+    pub fn tokens(&self, images: Tensor<4>, out_blocks: &[usize]) -> Result<Vec<Tensor<3>>> {
+        self.check_blocks(out_blocks)?;
+        let (x, grid) = self.embed(images)?;
+        let last = out_blocks.iter().copied().max().unwrap_or(0);
+        let mut kept = Vec::new();
+        self.run_blocks(x, grid, 0..last + 1, out_blocks, &mut kept);
+        Ok(self.select(kept, grid, out_blocks))
+    }
+
+    /// Orders and normalises kept raw block outputs.
+    pub fn select(&self, kept: Vec<(usize, Tensor<3>)>, grid: TokenGrid, out_blocks: &[usize]) -> Vec<Tensor<3>> {
+        out_blocks
+            .iter()
+            .filter_map(|b| kept.iter().find(|(i, _)| i == b))
+            .map(|(_, x)| self.patch_tokens(x.clone(), grid))
+            .collect()
+    }
+
+    /// Errors unless every index is a block of this model and the list is not empty.
+    pub fn check_blocks(&self, out_blocks: &[usize]) -> Result<()> {
+        let depth = self.blocks.len();
+        if out_blocks.is_empty() || out_blocks.iter().any(|&b| b >= depth) {
+            return Err(ModelError::Config(format!(
+                "output blocks {out_blocks:?} must be a non-empty list of indices below {depth}"
+            )));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,129 @@
+//! The image encoder used by the model: a DINOv2 with an adaptation mode and a list of
+//! output blocks; optionally served through the frozen-prefix cache.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::dinov2::{Dinov2, TokenGrid};
+use crate::adapt::AdaptMode;
+use crate::cache::{CachedPrefix, PrefixCache};
+use crate::error::{ModelError, Result};
+
+/// DINOv2 + adaptation + selected blocks.
+#[derive(Module, Debug)]
+pub struct ImageEncoder {
+    /// The ViT (with LoRA/adapters when the mode adds them).
+    pub vit: Dinov2,
+    /// 0-based blocks whose patch tokens are returned, in order.
+    #[module(skip)]
+    pub out_blocks: Vec<usize>,
+    /// The adaptation mode that was applied.
+    #[module(skip)]
+    pub mode: AdaptMode,
+}
+
+fn to_f32(t: Tensor<3>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+}
+
+impl ImageEncoder {
+    /// Applies `mode` to `vit`; `out_blocks` defaults to the config's last-third ends.
+    pub fn new(vit: Dinov2, mode: AdaptMode, out_blocks: Option<Vec<usize>>, device: &Device) -> Result<Self> {
+        let out_blocks = out_blocks.unwrap_or_else(|| vit.config.default_out_blocks());
+        vit.check_blocks(&out_blocks)?;
+        let vit = mode.apply(vit, device)?;
+        Ok(Self { vit, out_blocks, mode })
+    }
+
+    /// Blocks `0..frozen_prefix()` have no trainable parameters and are cacheable.
+    pub fn frozen_prefix(&self) -> usize {
+        let last = self.out_blocks.iter().copied().max().unwrap_or(0);
+        self.mode.first_trainable_block(self.vit.blocks.len()).min(last + 1)
+    }
+
+    /// Patch tokens of each output block, final-normed, CLS and registers dropped.
+    /// images: [B, 3, H, W] -> one [B, N, C] per output block, N = (H/14)(W/14)
+    pub fn tokens(&self, images: Tensor<4>) -> Result<Vec<Tensor<3>>> {
+        self.vit.tokens(images, &self.out_blocks)
+    }
+
+    /// As [`tokens`](Self::tokens), but the frozen prefix of each image comes from
+    /// `cache` when present (computed and stored otherwise), so only the trainable blocks
+    /// run. `cache` is rebound (and its stale entries ignored) when the prefix weights
+    /// changed.
+    /// images: [B, 3, H, W] -> one [B, N, C] per output block
+    pub fn tokens_cached(&self, images: Tensor<4>, cache: &mut PrefixCache) -> Result<Vec<Tensor<3>>> {
+        let grid = self.vit.grid(images.dims())?;
+        let prefix = self.frozen_prefix();
+        cache.bind(self, prefix);
+        let [b, _, _, _] = images.dims();
+        let device = images.device();
+        let mut keys = Vec::with_capacity(b);
+        let mut entries: Vec<Option<CachedPrefix>> = Vec::with_capacity(b);
+        let mut missing = Vec::new();
+        for i in 0..b {
+            let one = images.clone().narrow(0, i, 1);
+            let key = cache.key(one.into_data())?;
+            let hit = cache.get(&key)?;
+            if hit.is_none() {
+                missing.push(i);
+            }
+            entries.push(hit);
+            keys.push(key);
+        }
+        if !missing.is_empty() {
+            let idx = Tensor::<1, burn::tensor::Int>::from_data(
+                TensorData::new(missing.iter().map(|&i| i as i64).collect::<Vec<_>>(), [missing.len()]),
+                &device,
+            );
+            let batch = images.select(0, idx);
+            let (x, _) = self.vit.embed(batch)?;
+            let mut kept = Vec::new();
+            let x = self.vit.run_blocks(x, grid, 0..prefix, &self.out_blocks, &mut kept);
+            let x = to_f32(x)?;
+            let kept: Vec<(usize, Vec<f32>)> =
+                kept.into_iter().map(|(k, t)| Ok((k, to_f32(t)?))).collect::<Result<_>>()?;
+            let per = grid.tokens() * self.vit.config.dim;
+            for (j, &i) in missing.iter().enumerate() {
+                let entry = CachedPrefix {
+                    grid,
+                    hidden: x[j * per..(j + 1) * per].to_vec(),
+                    kept: kept.iter().map(|(k, v)| (*k, v[j * per..(j + 1) * per].to_vec())).collect(),
+                };
+                cache.insert(&keys[i], entry.clone())?;
+                entries[i] = Some(entry);
+            }
+        }
+        let entries: Vec<CachedPrefix> = entries.into_iter().flatten().collect();
+        self.finish(entries, grid, prefix, &device)
+    }
+
+    fn finish(
+        &self,
+        entries: Vec<CachedPrefix>,
+        grid: TokenGrid,
+        prefix: usize,
+        device: &Device,
+    ) -> Result<Vec<Tensor<3>>> {
+        let b = entries.len();
+        let (t, c) = (grid.tokens(), self.vit.config.dim);
+        let stack = |rows: Vec<&[f32]>| -> Tensor<3> {
+            let data: Vec<f32> = rows.concat();
+            Tensor::from_data(TensorData::new(data, [b, t, c]), device)
+        };
+        let hidden = stack(entries.iter().map(|e| e.hidden.as_slice()).collect());
+        let mut kept = Vec::new();
+        for &blk in self.out_blocks.iter().filter(|&&k| k < prefix) {
+            let rows: Option<Vec<&[f32]>> =
+                entries.iter().map(|e| e.kept.iter().find(|(k, _)| *k == blk).map(|(_, v)| v.as_slice())).collect();
+            let rows = rows.ok_or_else(|| ModelError::Config(format!("cache lacks block {blk}")))?;
+            kept.push((blk, stack(rows)));
+        }
+        let last = self.out_blocks.iter().copied().max().unwrap_or(0);
+        self.vit.run_blocks(hidden, grid, prefix..last + 1, &self.out_blocks, &mut kept);
+        Ok(self.vit.select(kept, grid, &self.out_blocks))
+    }
+}
