@@ -5,6 +5,7 @@ developer; never needed at build or test time).
 Needs torch, transformers (>= 5 renames attention keys in memory; the files written here
 use the checkpoint names), safetensors, numpy and Pillow:
     python3 tools/make_dinov2_fixtures.py crates/magvlaq-model/tests/fixtures
+    python3 tools/make_dinov2_fixtures.py crates/magvlaq-model/tests/fixtures preprocess
 """
 import sys
 from pathlib import Path
@@ -156,18 +157,46 @@ def structured_image(h, w):
     return np.clip(np.stack([r, gch, b], -1).round(), 0, 255).astype(np.uint8)
 
 
+IMAGENET = ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225])
+MAGVLAQ_LOADER = ([0.5, 0.5, 0.5], [0.22, 0.22, 0.22])
+
+
+def to_tensor_normalize(arr, mean, std):
+    """torchvision ToTensor + Normalize, written out (torchvision need not be installed):
+    HWC uint8 -> CHW float32 / 255, then (x - mean) / std in float32."""
+    x = torch.from_numpy(arr.copy()).permute(2, 0, 1).contiguous().to(torch.float32).div(255)
+    m = torch.tensor(mean, dtype=torch.float32)[:, None, None]
+    s = torch.tensor(std, dtype=torch.float32)[:, None, None]
+    return x.sub(m).div(s)
+
+
 def preprocess(out):
+    """torchvision's Resize on a PIL image is PIL's Image.resize(size, BILINEAR) (its
+    default interpolation; PIL always antialiases)."""
     img = structured_image(75, 100)
     t = {"image": torch.from_numpy(img.copy())}
     for h, w in [(42, 56), (150, 120)]:
         res = np.asarray(Image.fromarray(img).resize((w, h), Image.BILINEAR))
         t[f"bilinear_{h}x{w}"] = torch.from_numpy(res.copy())
-    save_file(t, str(out / "preprocess.safetensors"))
+    # Noise stresses the fixed-point rounding: non-integer down-, up- and mixed scaling.
+    noise = np.random.default_rng(SEED).integers(0, 256, size=(37, 53, 3), dtype=np.uint8)
+    t["noise"] = torch.from_numpy(noise.copy())
+    for h, w in [(23, 31), (61, 17), (37, 20), (14, 53)]:
+        res = np.asarray(Image.fromarray(noise).resize((w, h), Image.BILINEAR))
+        t[f"noise_bilinear_{h}x{w}"] = torch.from_numpy(res.copy())
+    small = np.asarray(Image.fromarray(img).resize((56, 42), Image.BILINEAR))
+    t["imagenet_42x56"] = to_tensor_normalize(small, *IMAGENET)
+    t["magvlaq_42x56"] = to_tensor_normalize(small, *MAGVLAQ_LOADER)
+    save_file({k: v.contiguous() for k, v in t.items()}, str(out / "preprocess.safetensors"))
 
 
 def main():
+    """Arguments: [out dir] [only: preprocess]."""
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "crates/magvlaq-model/tests/fixtures")
     out.mkdir(parents=True, exist_ok=True)
+    if len(sys.argv) > 2 and sys.argv[2] == "preprocess":
+        preprocess(out)
+        return
     torch.manual_seed(SEED)
     bicubic(out)
     family(out, "mlp")

@@ -12,6 +12,7 @@ use sha2::{Digest, Sha256};
 use crate::encoders::dinov2::TokenGrid;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
+use crate::preprocess::Preprocess;
 use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
 
 /// Name of the hidden state inside a disk entry.
@@ -83,6 +84,16 @@ impl PrefixCache {
             context: String::new(),
             stats: CacheStats::default(),
         }
+    }
+
+    /// A memory cache for images preprocessed by `preprocess` (keyed by its hash).
+    pub fn for_preprocess(preprocess: &Preprocess) -> Self {
+        Self::in_memory(&preprocess.hash())
+    }
+
+    /// A disk-backed cache under `dir` for images preprocessed by `preprocess`.
+    pub fn on_disk_for(preprocess: &Preprocess, dir: &Path) -> Result<Self> {
+        Self::on_disk(&preprocess.hash(), dir)
     }
 
     /// A memory cache backed by files under `dir`.

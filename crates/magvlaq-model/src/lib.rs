@@ -2,9 +2,15 @@
 //! frozen-prefix cache, and weight import (safetensors, torch `.pth`, ONNX).
 
 pub mod adapt;
+pub mod aggregate;
 pub mod cache;
 pub mod encoders;
 pub mod error;
+pub mod fusion;
+pub mod head;
+pub mod init;
+pub mod ops;
+pub mod preprocess;
 pub mod weights;
 
 pub use burn;

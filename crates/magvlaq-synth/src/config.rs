@@ -131,6 +131,62 @@ pub struct OriginConfig {
     pub sequence_offset_m: f64,
 }
 
+/// The nuScenes-AG layout's own sensor geometry, scenes and tile density (used only with
+/// [`Layout::NuscenesAg`]; the world, trajectory, LiDAR azimuth steps, range noise and
+/// voxel size, tile size, zoom, jitter and GNSS-free poses come from the other sections).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct NuscenesConfig {
+    /// Locations (nuScenes map names) the sequences are assigned to, in turn.
+    pub locations: Vec<String>,
+    /// Size of the six `_size256` camera images (px).
+    pub camera_width: u32,
+    pub camera_height: u32,
+    /// Horizontal field of view of every camera (degrees).
+    pub camera_hfov_deg: f64,
+    /// Camera height above ground (m).
+    pub camera_height_m: f64,
+    /// LIDAR_TOP: beams, elevation range (degrees), range (m) and height (m).
+    pub lidar_beams: u32,
+    pub lidar_elevation_max_deg: f32,
+    pub lidar_elevation_min_deg: f32,
+    pub lidar_max_range_m: f32,
+    pub lidar_height_m: f64,
+    /// Nominal samples per scene (a drive is cut into scenes of about this length).
+    pub samples_per_scene: usize,
+    /// Samples of each sequence's test drive, as a fraction of `frames_per_sequence`.
+    pub test_fraction: f64,
+    /// Tile spacing along the path (m), denser than KITTI's: train keeps every 4th tile.
+    pub tile_spacing_min_m: f64,
+    pub tile_spacing_max_m: f64,
+}
+
+/// The four nuScenes locations, in the order sequences are assigned to them by default
+/// (so two sequences already cover Singapore, UTM 48N, and Boston, UTM 19T).
+pub const NUSCENES_LOCATIONS: [&str; 4] =
+    ["singapore-onenorth", "boston-seaport", "singapore-queenstown", "singapore-hollandvillage"];
+
+impl Default for NuscenesConfig {
+    fn default() -> Self {
+        Self {
+            locations: NUSCENES_LOCATIONS.iter().map(|s| s.to_string()).collect(),
+            camera_width: 256,
+            camera_height: 144,
+            camera_hfov_deg: 70.0,
+            camera_height_m: 1.5,
+            lidar_beams: 32,
+            lidar_elevation_max_deg: 10.67,
+            lidar_elevation_min_deg: -30.67,
+            lidar_max_range_m: 70.0,
+            lidar_height_m: 1.84,
+            samples_per_scene: 40,
+            test_fraction: 0.25,
+            tile_spacing_min_m: 2.0,
+            tile_spacing_max_m: 3.5,
+        }
+    }
+}
+
 /// The full configuration of a synthetic world.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SynthConfig {
@@ -145,6 +201,9 @@ pub struct SynthConfig {
     pub aerial: AerialConfig,
     pub gnss: GnssConfig,
     pub origin: OriginConfig,
+    /// Only used by the nuScenes-AG layout.
+    #[serde(default)]
+    pub nuscenes: NuscenesConfig,
 }
 
 fn bad(field: &'static str, value: impl ToString, reason: &'static str) -> SynthError {
@@ -264,6 +323,49 @@ impl SynthConfig {
         non_negative("gnss.yaw_noise_deg", g.yaw_noise_deg)?;
         if !(1..=60).contains(&self.origin.zone) {
             return Err(bad("origin.zone", self.origin.zone, "must be in 1..=60"));
+        }
+        self.nuscenes.validate()
+    }
+}
+
+impl NuscenesConfig {
+    /// Checks every value (also called for the KITTI layout: the defaults are valid).
+    pub fn validate(&self) -> Result<(), SynthError> {
+        if self.locations.is_empty() {
+            return Err(bad("nuscenes.locations", "[]", "needs at least one location"));
+        }
+        if let Some(l) = self.locations.iter().find(|l| !NUSCENES_LOCATIONS.contains(&l.as_str())) {
+            return Err(bad("nuscenes.locations", l, "must be one of the four nuScenes locations"));
+        }
+        for (name, side) in
+            [("nuscenes.camera_width", self.camera_width), ("nuscenes.camera_height", self.camera_height)]
+        {
+            if side == 0 || side > MAX_IMAGE_SIDE {
+                return Err(bad(name, side, "must be in 1..=4096"));
+            }
+        }
+        if !(10.0..=170.0).contains(&self.camera_hfov_deg) {
+            return Err(bad("nuscenes.camera_hfov_deg", self.camera_hfov_deg, "must be in 10..=170"));
+        }
+        positive("nuscenes.camera_height_m", self.camera_height_m)?;
+        if self.lidar_beams == 0 || self.lidar_beams > 1024 {
+            return Err(bad("nuscenes.lidar_beams", self.lidar_beams, "must be in 1..=1024"));
+        }
+        let (hi, lo) = (self.lidar_elevation_max_deg, self.lidar_elevation_min_deg);
+        if !(hi > lo && hi < 90.0 && lo > -90.0) {
+            return Err(bad("nuscenes.lidar_elevation_max_deg", hi, "needs -90 < min < max < 90"));
+        }
+        positive("nuscenes.lidar_max_range_m", f64::from(self.lidar_max_range_m))?;
+        positive("nuscenes.lidar_height_m", self.lidar_height_m)?;
+        if self.samples_per_scene == 0 {
+            return Err(bad("nuscenes.samples_per_scene", 0, "must be >= 1"));
+        }
+        if !(self.test_fraction > 0.0 && self.test_fraction <= 1.0) {
+            return Err(bad("nuscenes.test_fraction", self.test_fraction, "must be in (0, 1]"));
+        }
+        positive("nuscenes.tile_spacing_min_m", self.tile_spacing_min_m)?;
+        if !(self.tile_spacing_max_m >= self.tile_spacing_min_m && self.tile_spacing_max_m.is_finite()) {
+            return Err(bad("nuscenes.tile_spacing_max_m", self.tile_spacing_max_m, "must be >= min"));
         }
         Ok(())
     }

@@ -1,5 +1,5 @@
-//! Atomic file writes (temporary file in the target directory, then rename) and PNG
-//! encoding.
+//! Atomic file writes (temporary file in the target directory, then rename) and PNG /
+//! JPEG encoding.
 
 use std::io::Write;
 use std::path::Path;
@@ -32,6 +32,18 @@ pub fn encode_png(rgb: &[u8], width: u32, height: u32, path_for_errors: &Path) -
 pub fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<(), SynthError> {
     let bytes = encode_png(rgb, width, height, path)?;
     write_atomic(path, &bytes)
+}
+
+/// JPEG quality of the written camera images.
+pub const JPEG_QUALITY: u8 = 90;
+
+/// Writes an RGB8 image as baseline JPEG (deterministic encoder), atomically.
+pub fn write_jpeg(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<(), SynthError> {
+    let mut out = Vec::with_capacity(rgb.len() / 8);
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
+        .write_image(rgb, width, height, ExtendedColorType::Rgb8)
+        .map_err(|e| SynthError::Image { path: path.to_path_buf(), source: e })?;
+    write_atomic(path, &out)
 }
 
 /// Creates a directory and its parents.

@@ -67,9 +67,9 @@ pub fn frame_paths(root: &Path, seq: &str, k: usize) -> FramePaths {
     }
 }
 
-/// Refuses a non-empty folder that is not a previous synth output; clears our folders
-/// of a previous output.
-fn prepare_root(out: &Path) -> Result<(), SynthError> {
+/// Refuses a non-empty folder that is not a previous synth output; clears the folders a
+/// previous output of either layout left.
+pub(crate) fn prepare_root(out: &Path) -> Result<(), SynthError> {
     if out.exists() {
         let mut entries = std::fs::read_dir(out).map_err(|e| SynthError::io(out, e))?;
         let non_empty = entries.next().is_some();
@@ -80,8 +80,16 @@ fn prepare_root(out: &Path) -> Result<(), SynthError> {
                     reason: "exists, is not empty and holds no synth.json; refusing to write into it".into(),
                 });
             }
-            for d in OWN_DIRS {
-                let p = out.join(d);
+            let mut own: Vec<PathBuf> = Vec::new();
+            for e in std::fs::read_dir(out).map_err(|e| SynthError::io(out, e))? {
+                let e = e.map_err(|e| SynthError::io(out, e))?;
+                let name = e.file_name().to_string_lossy().into_owned();
+                if OWN_DIRS.contains(&name.as_str()) || crate::layout_nuscenes::owns_dir(&name) {
+                    own.push(e.path());
+                }
+            }
+            own.sort();
+            for p in own {
                 if p.is_dir() {
                     std::fs::remove_dir_all(&p).map_err(|e| SynthError::io(&p, e))?;
                 }
@@ -120,7 +128,7 @@ fn prepare(cfg: &SynthConfig, k: usize) -> Result<Prepared, SynthError> {
 }
 
 /// Latitude of the origin (for the ground resolution).
-fn origin_lat(cfg: &SynthConfig) -> Result<f64, SynthError> {
+pub(crate) fn origin_lat(cfg: &SynthConfig) -> Result<f64, SynthError> {
     let zone = magvlaq_geo::UtmZone::new(cfg.origin.zone, magvlaq_geo::Hemisphere::North)?;
     let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm {
         easting: cfg.origin.easting_m,
@@ -139,6 +147,27 @@ struct SummaryFile<'a> {
     ground_resolution_m_per_px: f64,
     sequences: &'a [SequenceSummary],
     config: &'a SynthConfig,
+}
+
+/// Writes `synth.json` (the marker that lets a later run replace this output).
+pub(crate) fn write_summary(
+    out: &Path,
+    cfg: &SynthConfig,
+    layout: &'static str,
+    gsd: f64,
+    sequences: &[SequenceSummary],
+) -> Result<(), SynthError> {
+    let file = SummaryFile {
+        generator: "magvlaq-synth",
+        version: env!("CARGO_PKG_VERSION"),
+        seed: cfg.seed,
+        layout,
+        ground_resolution_m_per_px: gsd,
+        sequences,
+        config: cfg,
+    };
+    let json = serde_json::to_string_pretty(&file)?;
+    write_atomic(&out.join(SUMMARY_FILE), json.as_bytes())
 }
 
 /// Generates the KITTI360-AG tree under `out`.
@@ -214,19 +243,10 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
             origin_easting: seq.origin[0],
             origin_northing: seq.origin[1],
             path_length_m: seq.world.poses.last().map_or(0.0, |p| p.s) - seq.world.poses.first().map_or(0.0, |p| p.s),
+            nuscenes: None,
         });
     }
-    let file = SummaryFile {
-        generator: "magvlaq-synth",
-        version: env!("CARGO_PKG_VERSION"),
-        seed: cfg.seed,
-        layout: "kitti360-ag",
-        ground_resolution_m_per_px: gsd,
-        sequences: &summaries,
-        config: cfg,
-    };
-    let json = serde_json::to_string_pretty(&file)?;
-    write_atomic(&out.join(SUMMARY_FILE), json.as_bytes())?;
+    write_summary(out, cfg, "kitti360-ag", gsd, &summaries)?;
     progress(Progress { stage: Stage::Done, sequence: cfg.sequences.saturating_sub(1), done, total });
     Ok(SynthSummary { root: out.to_path_buf(), ground_resolution_m_per_px: gsd, sequences: summaries })
 }

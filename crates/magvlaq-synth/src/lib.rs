@@ -1,4 +1,4 @@
-//! magvlaq-synth: a procedural aerial-ground world written as KITTI360-AG.
+//! magvlaq-synth: a procedural aerial-ground world written as KITTI360-AG or nuScenes-AG.
 //!
 //! A car drives through a generated city (jittered street grid with diagonal avenues,
 //! lane markings, sidewalks, building blocks with correlated facade and roof colours,
@@ -7,7 +7,11 @@
 //! parallel with rayon); satellite and road-map tiles show the same places from above;
 //! oxts records carry noisy lat/lon in UTM zone 32 North (Karlsruhe).
 //!
-//! - [`generate`]: write a tree for a [`SynthConfig`] (see [`SynthConfig::preset`]).
+//! - [`generate`]: write a tree for a [`SynthConfig`] (see [`SynthConfig::preset`] and
+//!   [`SynthConfig::preset_for`]) in its [`Layout`]: [`layout_kitti`] (KITTI360-AG, UTM 32U)
+//!   or [`layout_nuscenes`] (devkit tables, six cameras, LIDAR_TOP, per-version and
+//!   per-location tiles at the Singapore and Boston map origins; test drives are separate
+//!   areas from the trainval drives).
 //! - [`write_preview`]: a contact sheet of a written tree (camera, LiDAR bird's-eye view,
 //!   satellite and road-map tile per row).
 //! - [`World`]: one sequence's geometry, for tests and tools that need the ground truth.
@@ -25,6 +29,7 @@ pub mod error;
 pub mod ground;
 pub mod io;
 pub mod layout_kitti;
+pub mod layout_nuscenes;
 pub mod lidar;
 pub mod math;
 pub mod noise;
@@ -45,7 +50,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use config::{
-    AerialConfig, CameraConfig, CityConfig, GnssConfig, Layout, LidarConfig, OriginConfig, SynthConfig,
+    AerialConfig, CameraConfig, CityConfig, GnssConfig, Layout, LidarConfig, NuscenesConfig, OriginConfig, SynthConfig,
     TrajectoryConfig,
 };
 pub use error::SynthError;
@@ -89,6 +94,9 @@ pub struct SequenceSummary {
     pub origin_easting: f64,
     pub origin_northing: f64,
     pub path_length_m: f64,
+    /// nuScenes-AG only: location, zone and the trainval / test drives of this sequence.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nuscenes: Option<layout_nuscenes::NuscenesSequence>,
 }
 
 /// What [`generate`] wrote.
@@ -117,10 +125,6 @@ impl SynthSummary {
 pub fn generate(config: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> Result<SynthSummary, SynthError> {
     match config.layout {
         Layout::Kitti360Ag => layout_kitti::generate(config, out, progress),
-        Layout::NuscenesAg => Err(SynthError::BadConfig {
-            field: "layout",
-            value: "nuscenes-ag".into(),
-            reason: "the nuScenes-AG writer is not implemented yet; use kitti360-ag",
-        }),
+        Layout::NuscenesAg => layout_nuscenes::generate(config, out, progress),
     }
 }

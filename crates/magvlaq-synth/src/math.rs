@@ -112,6 +112,37 @@ pub fn mat3_transpose(m: &Mat3) -> Mat3 {
     r
 }
 
+/// Unit quaternion `[w, x, y, z]` of a rotation matrix (sign chosen with w >= 0).
+pub fn mat3_to_quat(m: &Mat3) -> [f64; 4] {
+    let tr = m[0][0] + m[1][1] + m[2][2];
+    let q = if tr > 0.0 {
+        let s = (tr + 1.0).sqrt() * 2.0;
+        [0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
+        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
+        [(m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s]
+    } else if m[1][1] > m[2][2] {
+        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
+        [(m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s]
+    } else {
+        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
+        [(m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s]
+    };
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let sign = if q[0] < 0.0 { -1.0 } else { 1.0 };
+    q.map(|v| sign * v / n)
+}
+
+/// Rotation matrix of a unit quaternion `[w, x, y, z]`.
+pub fn quat_to_mat3(q: [f64; 4]) -> Mat3 {
+    let [w, x, y, z] = q;
+    [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+    ]
+}
+
 /// 2D helpers on `[f32; 2]`.
 pub mod v2 {
     pub fn sub(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
@@ -146,5 +177,25 @@ pub mod v2 {
     /// Left normal (rotate +90 degrees).
     pub fn left(a: [f32; 2]) -> [f32; 2] {
         [-a[1], a[0]]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quaternions_round_trip() {
+        let cam: Mat3 = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
+        for m in [rot_z(0.3), rot_z(-std::f64::consts::FRAC_PI_2), rot_z(3.1), mat3_mul(&rot_z(1.9), &cam), cam] {
+            let back = quat_to_mat3(mat3_to_quat(&m));
+            for i in 0..3 {
+                for j in 0..3 {
+                    assert!((back[i][j] - m[i][j]).abs() < 1e-12, "{m:?} {back:?}");
+                }
+            }
+        }
+        let q = mat3_to_quat(&rot_z(-std::f64::consts::FRAC_PI_2));
+        assert!((q[0] - 0.5f64.sqrt()).abs() < 1e-12 && (q[3] + 0.5f64.sqrt()).abs() < 1e-12);
     }
 }

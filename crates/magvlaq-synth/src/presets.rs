@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::{
-    AerialConfig, CameraConfig, CityConfig, GnssConfig, Layout, LidarConfig, OriginConfig, SynthConfig,
+    AerialConfig, CameraConfig, CityConfig, GnssConfig, Layout, LidarConfig, NuscenesConfig, OriginConfig, SynthConfig,
     TrajectoryConfig,
 };
 
@@ -35,6 +35,8 @@ impl std::str::FromStr for Preset {
 pub const KITTI360_RECT_SIZE: (u32, u32) = (1408, 376);
 /// The width of `data_2d_raw_resize320`.
 pub const RESIZED_WIDTH: u32 = 320;
+/// Samples per trainval drive of the nuScenes-AG `tiny` preset.
+pub const NUSCENES_TINY_FRAMES: usize = 24;
 /// Easting/northing of the default origin (UTM 32U, Karlsruhe).
 pub const KARLSRUHE_EASTING: f64 = 455_000.0;
 pub const KARLSRUHE_NORTHING: f64 = 5_425_000.0;
@@ -54,11 +56,24 @@ impl SynthConfig {
                 frames_per_sequence: 40,
                 lidar: LidarConfig { azimuth_steps: 360, ..base.lidar.clone() },
                 camera: CameraConfig { fisheye_size: 128, ..base.camera.clone() },
+                nuscenes: NuscenesConfig { samples_per_scene: 20, ..base.nuscenes.clone() },
                 ..base
             },
             Preset::Small => Self { frames_per_sequence: 400, ..base },
             Preset::Medium => Self { sequences: 4, frames_per_sequence: 1200, ..base },
         }
+    }
+
+    /// The configuration of a preset for a layout. KITTI360-AG is [`Self::preset`]; for
+    /// nuScenes-AG (six cameras per sample, denser tiles) `tiny` drives 24 samples per
+    /// sequence instead of 40 so that it still generates in seconds.
+    pub fn preset_for(preset: Preset, layout: Layout, seed: u64) -> Self {
+        let mut cfg = Self::preset(preset, seed);
+        cfg.layout = layout;
+        if layout == Layout::NuscenesAg && preset == Preset::Tiny {
+            cfg.frames_per_sequence = NUSCENES_TINY_FRAMES;
+        }
+        cfg
     }
 
     fn base(seed: u64) -> Self {
@@ -123,6 +138,7 @@ impl SynthConfig {
                 northing_m: KARLSRUHE_NORTHING,
                 sequence_offset_m: 3000.0,
             },
+            nuscenes: NuscenesConfig::default(),
         }
     }
 }

@@ -1,5 +1,5 @@
-//! `magvlaq synth`: generate a synthetic aerial-ground world (KITTI360-AG layout) and,
-//! optionally, a preview contact sheet.
+//! `magvlaq synth`: generate a synthetic aerial-ground world (KITTI360-AG or nuScenes-AG
+//! layout) and, optionally (KITTI360-AG), a preview contact sheet.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,8 +22,11 @@ pub enum PresetArg {
 /// On-disk layout.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LayoutArg {
+    /// KITTI360-AG: forward camera, fisheye pair, 64-beam LiDAR, oxts, calibration.
     #[value(name = "kitti360-ag")]
     Kitti360Ag,
+    /// nuScenes-AG: devkit tables (v1.0-trainval, v1.0-test), six 256 px cameras,
+    /// LIDAR_TOP x y z intensity ring, Singapore / Boston map origins.
     #[value(name = "nuscenes-ag")]
     NuscenesAg,
 }
@@ -40,10 +43,12 @@ pub struct SynthArgs {
     /// Random seed: the same seed gives byte-identical files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// On-disk layout.
+    /// On-disk layout: kitti360-ag, or nuscenes-ag (each sequence gives a trainval and a
+    /// separate test drive at a nuScenes location; the tiny preset drives 24 samples).
     #[arg(long, value_enum, default_value = "kitti360-ag")]
     pub layout: LayoutArg,
-    /// Write a contact sheet (camera, LiDAR bird's-eye view, satellite, road map) here.
+    /// Write a contact sheet (camera, LiDAR bird's-eye view, satellite, road map) here
+    /// (kitti360-ag only).
     #[arg(long, value_name = "PNG")]
     pub preview: Option<PathBuf>,
     /// Rows of the preview.
@@ -86,11 +91,11 @@ impl SynthArgs {
             PresetArg::Small => Preset::Small,
             PresetArg::Medium => Preset::Medium,
         };
-        let mut cfg = SynthConfig::preset(preset, self.seed);
-        cfg.layout = match self.layout {
+        let layout = match self.layout {
             LayoutArg::Kitti360Ag => Layout::Kitti360Ag,
             LayoutArg::NuscenesAg => Layout::NuscenesAg,
         };
+        let mut cfg = SynthConfig::preset_for(preset, layout, self.seed);
         if let Some(v) = self.sequences {
             cfg.sequences = v;
         }
@@ -133,6 +138,9 @@ fn stage_name(stage: Stage) -> &'static str {
 pub fn run(args: &SynthArgs) -> anyhow::Result<()> {
     let cfg = args.config();
     cfg.validate().context("invalid synth configuration")?;
+    if args.preview.is_some() && cfg.layout != Layout::Kitti360Ag {
+        anyhow::bail!("--preview reads a KITTI360-AG tree; it is not available with --layout nuscenes-ag");
+    }
     if args.print_config {
         println!("{}", serde_json::to_string_pretty(&cfg).context("serialising the config")?);
         return Ok(());

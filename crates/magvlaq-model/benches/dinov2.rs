@@ -1,0 +1,151 @@
+//! CPU benchmark of the DINOv2 encoder (random weights): ViT-S/14 and ViT-B/14 forward
+//! at 224 x 224, batch 8, and the training step (forward + backward + AdamW step, loss =
+//! mean of the last block's patch tokens) with the last 2 blocks trainable, with and
+//! without the frozen-prefix cache.
+//!
+//! Each case runs in its own child process so that its peak resident memory (VmHWM) is its
+//! own. Output: one line per case, `case=<name> ms_per_image=<best> peak_mb=<VmHWM>`,
+//! the same format as `tools/bench_dinov2_torch.py` (compare with
+//! `tools/bench_dinov2.sh`).
+//!
+//! Environment: `DINOV2_BENCH_REPS` (timed repetitions, best kept; default 3),
+//! `DINOV2_BENCH_CASES` (comma list; default all). Run:
+//! `cargo bench -p magvlaq-model --bench dinov2 [--features x86v4]`.
+
+use std::error::Error;
+use std::process::Command;
+use std::time::Instant;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor};
+use magvlaq_model::adapt::AdaptMode;
+use magvlaq_model::cache::PrefixCache;
+use magvlaq_model::encoders::dinov2::{Dinov2, Dinov2Config, Dinov2Preset};
+use magvlaq_model::encoders::ImageEncoder;
+use magvlaq_model::preprocess::{Preprocess, DEFAULT_SIZE};
+
+/// Images per batch.
+const BATCH: usize = 8;
+/// Untimed runs before timing (the cached cases fill the cache here).
+const WARMUP: usize = 1;
+/// Default timed repetitions.
+const DEFAULT_REPS: usize = 3;
+/// Trainable blocks at the end of the network.
+const TRAINABLE_BLOCKS: usize = 2;
+/// AdamW learning rate (the value is irrelevant to the timing).
+const LEARNING_RATE: f64 = 1e-5;
+/// Seed of the random weights and inputs.
+const SEED: u64 = 17;
+/// Environment variable that makes this process run one case.
+const CASE_VAR: &str = "DINOV2_BENCH_CASE";
+/// All cases, in report order.
+const CASES: [&str; 6] = ["fwd-s", "fwd-b", "train-s", "train-s-cached", "train-b", "train-b-cached"];
+
+type Res<T> = std::result::Result<T, Box<dyn Error>>;
+
+/// Peak resident set size of this process in MiB (VmHWM), 0 where unavailable.
+fn peak_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn reps() -> usize {
+    std::env::var("DINOV2_BENCH_REPS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(DEFAULT_REPS)
+}
+
+/// Best wall time in ms of `reps` runs of `f` after the warm-up.
+fn best_ms(mut f: impl FnMut() -> Res<()>) -> Res<f64> {
+    for _ in 0..WARMUP {
+        f()?;
+    }
+    let mut best = f64::INFINITY;
+    for _ in 0..reps() {
+        let t = Instant::now();
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(best)
+}
+
+fn preset(name: &str) -> Res<Dinov2Preset> {
+    match name {
+        "s" => Ok(Dinov2Preset::Small),
+        "b" => Ok(Dinov2Preset::Base),
+        other => Err(format!("unknown preset {other}").into()),
+    }
+}
+
+fn images(device: &Device) -> Tensor<4> {
+    Tensor::random([BATCH, 3, DEFAULT_SIZE, DEFAULT_SIZE], Distribution::Normal(0.0, 1.0), device)
+}
+
+fn forward(p: Dinov2Preset) -> Res<f64> {
+    let device = Device::flex();
+    device.seed(SEED);
+    let vit = Dinov2::new(&Dinov2Config::preset(p, false), &device)?;
+    let x = images(&device);
+    best_ms(|| {
+        let out = vit.last_hidden_state(x.clone())?;
+        let _ = out.into_data();
+        Ok(())
+    })
+}
+
+fn train(p: Dinov2Preset, cached: bool) -> Res<f64> {
+    let device = Device::flex().autodiff();
+    device.seed(SEED);
+    let config = Dinov2Config::preset(p, false);
+    let last = config.depth - 1;
+    let vit = Dinov2::new(&config, &device)?;
+    let mut enc = Some(ImageEncoder::new(vit, AdaptMode::LastK(TRAINABLE_BLOCKS), Some(vec![last]), &device)?);
+    let mut optim = AdamWConfig::new().init();
+    let mut cache = PrefixCache::for_preprocess(&Preprocess::default());
+    let x = images(&device);
+    best_ms(|| {
+        let model = enc.take().ok_or("encoder lost")?;
+        let tokens = if cached { model.tokens_cached(x.clone(), &mut cache)? } else { model.tokens(x.clone())? };
+        let loss = tokens.into_iter().next().ok_or("no tokens")?.mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        enc = Some(optim.step(LEARNING_RATE, model, grads));
+        Ok(())
+    })
+}
+
+fn run_case(case: &str) -> Res<()> {
+    let mut parts = case.split('-');
+    let kind = parts.next().unwrap_or_default();
+    let p = preset(parts.next().unwrap_or_default())?;
+    let cached = parts.next() == Some("cached");
+    let ms = match kind {
+        "fwd" => forward(p)?,
+        "train" => train(p, cached)?,
+        other => return Err(format!("unknown case kind {other}").into()),
+    };
+    println!("case={case} ms_per_image={:.2} peak_mb={:.0}", ms / BATCH as f64, peak_mb());
+    Ok(())
+}
+
+fn main() -> Res<()> {
+    if let Ok(case) = std::env::var(CASE_VAR) {
+        return run_case(&case);
+    }
+    let wanted = std::env::var("DINOV2_BENCH_CASES").unwrap_or_else(|_| CASES.join(","));
+    println!(
+        "# burn-flex DINOv2, {DEFAULT_SIZE}x{DEFAULT_SIZE}, batch {BATCH}, best of {} (x86v4 feature: {})",
+        reps(),
+        cfg!(feature = "x86v4")
+    );
+    let exe = std::env::current_exe()?;
+    for case in wanted.split(',').map(str::trim).filter(|c| !c.is_empty()) {
+        let out = Command::new(&exe).env(CASE_VAR, case).output()?;
+        if !out.status.success() {
+            return Err(format!("case {case} failed: {}", String::from_utf8_lossy(&out.stderr)).into());
+        }
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+    }
+    Ok(())
+}

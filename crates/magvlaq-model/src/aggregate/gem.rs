@@ -1,0 +1,65 @@
+//! GeM pooling over tokens (the pooling baseline, REFERENCE 2.5):
+//! g = (mean_n clamp(x_n, eps)^p)^(1/p), p learnable (init 3), then Linear -> out, L2.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::init::{linear, SeededRng};
+use crate::ops::{l2_normalize, masked_mean_tokens};
+
+/// Floor of GeM's clamp (the reference's eps).
+pub const GEM_EPS: f64 = 1e-6;
+
+/// GeM hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GemConfig {
+    pub token_dim: usize,
+    pub out_dim: usize,
+    pub p: f64,
+}
+
+impl Default for GemConfig {
+    fn default() -> Self {
+        Self { token_dim: 256, out_dim: 512, p: 3.0 }
+    }
+}
+
+/// GeM + projection.
+#[derive(Module, Debug)]
+pub struct Gem {
+    /// The exponent, `[1]`.
+    pub p: Param<Tensor<1>>,
+    pub proj: Linear,
+}
+
+impl Gem {
+    pub fn new(cfg: &GemConfig, seed: u64, device: &Device) -> Result<Self> {
+        if cfg.token_dim == 0 || cfg.out_dim == 0 || cfg.p <= 0.0 {
+            return Err(ModelError::Config(format!("GeM needs positive dims and p: {cfg:?}")));
+        }
+        let mut rng = SeededRng::new(seed);
+        Ok(Self {
+            p: Param::from_tensor(Tensor::<1>::from_floats([cfg.p as f32], device)),
+            proj: linear(cfg.token_dim, cfg.out_dim, &mut rng, device),
+        })
+    }
+
+    /// The pooled vector before the projection.
+    /// tokens: [B, N, C], mask: [B, N] -> [B, C]
+    pub fn pool(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<2> {
+        let p3 = self.p.val().reshape([1, 1, 1]);
+        let powered = tokens.clamp_min(GEM_EPS).log().mul(p3).exp();
+        let mean = masked_mean_tokens(powered, mask);
+        let p2 = self.p.val().reshape([1, 1]);
+        mean.log().div(p2).exp()
+    }
+
+    /// tokens: [B, N, C], mask: [B, N] -> [B, out], L2-normalised
+    pub fn forward(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<2> {
+        l2_normalize(self.proj.forward(self.pool(tokens, mask)))
+    }
+}

@@ -1,0 +1,11 @@
+//! Aggregators: tokens -> one L2-normalised descriptor per sample. One trait-like enum
+//! selected by config: GeM pooling, VLAQ (static queries) and ODE-conditioned VLAQ (the
+//! ground side's queries shifted by DeltaQ of the fused state).
+
+pub mod deltaq;
+pub mod gem;
+pub mod vlaq;
+
+pub use deltaq::{DeltaQ, DeltaQConfig};
+pub use gem::{Gem, GemConfig};
+pub use vlaq::{Vlaq, VlaqConfig};

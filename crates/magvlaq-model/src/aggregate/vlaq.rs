@@ -1,0 +1,122 @@
+//! VLAQ: query-residual aggregation (REFERENCE 2.2).
+//!
+//! z_n = Linear(C -> D)(x_n); S queries q_s (orthogonal init);
+//! alpha[n, s] = softmax_n(z_n . q_s / sqrt(D)); v_s = sum_n alpha[n, s] (z_n - q_s);
+//! v_s <- v_s / ||v_s||; out = L2(Linear(S*D -> out)(dropout(flatten(v)))).
+//! The ground side may shift the queries per sample (`q_bias`), the aerial side never.
+
+use burn::module::{Module, Param};
+use burn::nn::{Dropout, DropoutConfig, Linear};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::init::{linear, orthogonal_values, tensor, SeededRng};
+use crate::ops::{l2_normalize, masked_softmax_tokens};
+
+/// VLAQ hyper-parameters (paper: S = 64, D = 64, tokens 256, out 512).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VlaqConfig {
+    pub n_queries: usize,
+    pub query_dim: usize,
+    pub token_dim: usize,
+    pub out_dim: usize,
+    pub dropout: f64,
+    /// Intra-normalise each query's residual.
+    pub intra_norm: bool,
+}
+
+impl Default for VlaqConfig {
+    fn default() -> Self {
+        Self { n_queries: 64, query_dim: 64, token_dim: 256, out_dim: 512, dropout: 0.0, intra_norm: true }
+    }
+}
+
+/// The VLAQ aggregator.
+#[derive(Module, Debug)]
+pub struct Vlaq {
+    /// Token projection C -> D (None when C == D, as the reference's Identity).
+    pub token_proj: Option<Linear>,
+    /// Query prototypes `[S, D]`.
+    pub q_k: Param<Tensor<2>>,
+    pub dropout: Dropout,
+    /// `[S*D, out]`.
+    pub out_proj: Linear,
+    pub n_queries: usize,
+    pub query_dim: usize,
+    pub token_dim: usize,
+    pub intra_norm: bool,
+}
+
+impl Vlaq {
+    /// A seeded VLAQ.
+    pub fn new(cfg: &VlaqConfig, seed: u64, device: &Device) -> Result<Self> {
+        if cfg.n_queries == 0 || cfg.query_dim == 0 || cfg.token_dim == 0 || cfg.out_dim == 0 {
+            return Err(ModelError::Config(format!("VLAQ dimensions must be positive: {cfg:?}")));
+        }
+        let mut rng = SeededRng::new(seed);
+        let token_proj = (cfg.token_dim != cfg.query_dim).then(|| linear(cfg.token_dim, cfg.query_dim, &mut rng, device));
+        let q = tensor(orthogonal_values(cfg.n_queries, cfg.query_dim, &mut rng), [cfg.n_queries, cfg.query_dim], device);
+        Ok(Self {
+            token_proj,
+            q_k: Param::from_tensor(q),
+            dropout: DropoutConfig::new(cfg.dropout).init(),
+            out_proj: linear(cfg.n_queries * cfg.query_dim, cfg.out_dim, &mut rng, device),
+            n_queries: cfg.n_queries,
+            query_dim: cfg.query_dim,
+            token_dim: cfg.token_dim,
+            intra_norm: cfg.intra_norm,
+        })
+    }
+
+    /// The shared query prototypes `[S, D]`.
+    pub fn queries(&self) -> Tensor<2> {
+        self.q_k.val()
+    }
+
+    /// The per-query residuals before the output projection.
+    /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D] -> [B, S, D]
+    pub fn residuals(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, q_bias: Option<Tensor<3>>) -> Result<Tensor<3>> {
+        let [b, n, c] = tokens.dims();
+        if c != self.token_dim {
+            return Err(ModelError::shape([b, n, self.token_dim], [b, n, c]));
+        }
+        if let Some(m) = &mask {
+            if m.dims() != [b, n] {
+                return Err(ModelError::shape([b, n], m.dims()));
+            }
+        }
+        let z = match &self.token_proj {
+            Some(p) => p.forward(tokens),
+            None => tokens,
+        };
+        let d = self.query_dim;
+        let q = self.q_k.val().unsqueeze_dim::<3>(0).expand([b, self.n_queries, d]);
+        let q = match q_bias {
+            Some(bias) => {
+                if bias.dims() != [b, self.n_queries, d] {
+                    return Err(ModelError::shape([b, self.n_queries, d], bias.dims()));
+                }
+                q + bias
+            }
+            None => q,
+        };
+        // scores [B, N, S] = z q^T / sqrt(D); softmax over tokens.
+        let scores = z.clone().matmul(q.clone().swap_dims(1, 2)).div_scalar((d as f64).sqrt());
+        let alpha = masked_softmax_tokens(scores, mask);
+        // sum_n alpha[n, s] (z_n - q_s) = alpha^T z - (sum_n alpha[n, s]) q_s
+        let weight = alpha.clone().sum_dim(1).swap_dims(1, 2); // [B, S, 1]
+        let residual = alpha.swap_dims(1, 2).matmul(z) - q * weight;
+        Ok(residual)
+    }
+
+    /// tokens: [B, N, C], mask: [B, N], q_bias: [B, S, D] -> descriptor [B, out], L2-normalised
+    pub fn forward(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, q_bias: Option<Tensor<3>>) -> Result<Tensor<2>> {
+        let v = self.residuals(tokens, mask, q_bias)?;
+        let v = if self.intra_norm { l2_normalize(v) } else { v };
+        let [b, s, d] = v.dims();
+        let flat = self.dropout.forward(v).reshape([b, s * d]);
+        Ok(l2_normalize(self.out_proj.forward(flat)))
+    }
+}

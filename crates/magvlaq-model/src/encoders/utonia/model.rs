@@ -1,0 +1,168 @@
+//! The Utonia encoder: stem, then stages of (grid pooling,) blocks; features of selected
+//! stages with their coordinates and per-cloud offsets.
+
+use burn::module::{Module, Param};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Tensor};
+
+use super::block::Block;
+use super::config::UtoniaConfig;
+use super::geometry::{StageGeometry, UtoniaBatch};
+use super::pooling::GridPooling;
+use crate::error::{ModelError, Result};
+
+/// The stem: `Linear(9 -> C0) -> LN -> GELU` (state-dict `embedding.stem.{linear,norm}`).
+#[derive(Module, Debug)]
+pub struct Embedding {
+    /// Linear 9 -> C0.
+    pub linear: Linear,
+    /// LayerNorm over C0.
+    pub norm: LayerNorm,
+    /// `[1, C0]` masked-modelling token of the released weights (unused by the encoder).
+    pub mask_token: Option<Param<Tensor<2>>>,
+}
+
+impl Embedding {
+    /// x: [N, 9] -> [N, C0]
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        gelu(self.norm.forward(self.linear.forward(x)))
+    }
+}
+
+/// One stage: grid pooling (stages 1..) and blocks (state-dict `enc.enc{s}`).
+#[derive(Module, Debug)]
+pub struct Stage {
+    /// Pooling from the previous stage.
+    pub down: Option<GridPooling>,
+    /// Blocks.
+    pub blocks: Vec<Block>,
+}
+
+/// Features of one stage.
+#[derive(Debug, Clone)]
+pub struct StageOutput {
+    /// Stage index.
+    pub stage: usize,
+    /// `[N_s, C_s]` features, cloud after cloud, in the stage's voxel order.
+    pub feat: Tensor<2>,
+    /// `[N_s]` scaled coordinates (pooled stages: mean of the merged input points).
+    pub coord: Vec<[f32; 3]>,
+    /// `[N_s]` voxel coordinates at this stage's resolution.
+    pub grid: Vec<[u32; 3]>,
+    /// Cumulative ends of the clouds in `feat` (Pointcept's `offset`).
+    pub offsets: Vec<usize>,
+}
+
+impl StageOutput {
+    /// Row range of cloud `b` in `feat`.
+    pub fn cloud_range(&self, b: usize) -> std::ops::Range<usize> {
+        let start = if b == 0 { 0 } else { self.offsets[b - 1] };
+        start..self.offsets[b]
+    }
+}
+
+/// Utonia / PTv3 mode 3, encoder only.
+#[derive(Module, Debug)]
+pub struct Utonia {
+    /// Stem.
+    pub embedding: Embedding,
+    /// Stages.
+    pub stages: Vec<Stage>,
+    /// The architecture.
+    #[module(skip)]
+    pub config: UtoniaConfig,
+}
+
+impl Utonia {
+    /// A randomly initialised encoder of `config` (parameters are created lazily).
+    pub fn new(config: &UtoniaConfig, device: &Device) -> Result<Self> {
+        config.validate()?;
+        let c0 = config.channels[0];
+        let embedding = Embedding {
+            linear: LinearConfig::new(config.in_channels, c0).init(device),
+            norm: LayerNormConfig::new(c0).with_epsilon(config.layer_norm_eps).init(device),
+            mask_token: config.mask_token.then(|| Initializer::Zeros.init([1, c0], device)),
+        };
+        let stages = (0..config.stages())
+            .map(|s| Stage {
+                down: (s > 0).then(|| {
+                    GridPooling::new(config.channels[s - 1], config.channels[s], config.layer_norm_eps, device)
+                }),
+                blocks: (0..config.depths[s]).map(|i| Block::new(config, s, i, device)).collect(),
+            })
+            .collect();
+        Ok(Self { embedding, stages, config: config.clone() })
+    }
+
+    /// Errors unless `out_stages` is a non-empty list of stages of this model.
+    pub fn check_stages(&self, out_stages: &[usize]) -> Result<()> {
+        let n = self.stages.len();
+        if out_stages.is_empty() || out_stages.iter().any(|&s| s >= n) {
+            return Err(ModelError::Config(format!("output stages {out_stages:?} must be a non-empty list below {n}")));
+        }
+        Ok(())
+    }
+
+    /// Runs stage `s` (its pooling, then its blocks) on the voxels of `geo`.
+    /// x: [N_{s-1}, C_{s-1}] (stage 0: [N_0, C_0] from the stem) -> [N_s, C_s]
+    pub fn run_stage(&self, s: usize, x: Tensor<2>, geo: &StageGeometry) -> Result<Tensor<2>> {
+        let stage = &self.stages[s];
+        let mut x = match (&stage.down, &geo.pooled_from) {
+            (Some(down), Some(clusters)) => down.forward(x, clusters)?,
+            (None, None) => x,
+            _ => return Err(ModelError::Config(format!("stage {s}: pooling and geometry disagree"))),
+        };
+        let [n, c] = x.dims();
+        if n != geo.len() || c != self.config.channels[s] {
+            return Err(ModelError::shape([geo.len(), self.config.channels[s]], [n, c]));
+        }
+        for block in &stage.blocks {
+            x = block.forward(x, geo);
+        }
+        Ok(x)
+    }
+
+    /// Stage outputs of `out_stages` (in that order) for a batch whose geometry covers
+    /// the last of them.
+    pub fn forward(&self, batch: &UtoniaBatch, out_stages: &[usize]) -> Result<Vec<StageOutput>> {
+        self.check_stages(out_stages)?;
+        let last = out_stages.iter().copied().max().unwrap_or(0);
+        Ok(self.forward_from(batch, 0, self.embedding.forward(batch.feat.clone()), out_stages, last)?.0)
+    }
+
+    /// Continues a forward pass: `x` is the input of stage `first` (the stem output when
+    /// `first` is 0, else the output of stage `first - 1`); runs stages `first..=last` and
+    /// returns the outputs of `out_stages` inside that range and the output of stage `last`.
+    pub fn forward_from(
+        &self,
+        batch: &UtoniaBatch,
+        first: usize,
+        mut x: Tensor<2>,
+        out_stages: &[usize],
+        last: usize,
+    ) -> Result<(Vec<StageOutput>, Tensor<2>)> {
+        if last >= batch.stages.len() || last >= self.stages.len() {
+            return Err(ModelError::Config(format!(
+                "stage {last} requested; the batch has geometry for {} stages",
+                batch.stages.len()
+            )));
+        }
+        let mut kept = Vec::new();
+        for s in first..=last {
+            let geo = &batch.stages[s];
+            x = self.run_stage(s, x, geo)?;
+            if out_stages.contains(&s) {
+                kept.push(StageOutput {
+                    stage: s,
+                    feat: x.clone(),
+                    coord: geo.coord.clone(),
+                    grid: geo.grid.clone(),
+                    offsets: geo.offsets.clone(),
+                });
+            }
+        }
+        let ordered = out_stages.iter().filter_map(|s| kept.iter().find(|o| o.stage == *s).cloned()).collect();
+        Ok((ordered, x))
+    }
+}

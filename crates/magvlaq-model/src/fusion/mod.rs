@@ -1,0 +1,5 @@
+//! RGB-LiDAR fusion.
+
+pub mod ode;
+
+pub use ode::{OdeBlock, OdeFusion, OdeFusionConfig, OdeSolver};

@@ -1,0 +1,113 @@
+//! Configuration of the MAG-VLAQ head: projectors, fusion, aggregation.
+
+use serde::{Deserialize, Serialize};
+
+use crate::aggregate::{DeltaQConfig, GemConfig, VlaqConfig};
+use crate::error::{ModelError, Result};
+use crate::fusion::OdeFusionConfig;
+
+/// Which aggregator turns tokens into descriptors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum AggregatorKind {
+    /// GeM pooling + Linear (the pooling baseline).
+    Gem,
+    /// VLAQ with the shared, static queries on both sides.
+    Vlaq,
+    /// VLAQ whose ground-side queries are shifted by DeltaQ of the ODE-fused state.
+    #[default]
+    OdecVlaq,
+}
+
+/// The head's hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HeadConfig {
+    /// Token width after projection (256).
+    pub token_dim: usize,
+    /// Width of the ground image tokens (DINOv2 dim: 1024 for L, 384 for S).
+    pub image_dim: usize,
+    /// Width of the aerial image tokens.
+    pub aerial_dim: usize,
+    /// Width of the LiDAR features of each selected stage (utonia-base stages 0, 2, 4:
+    /// 54, 216, 576).
+    pub lidar_dims: Vec<usize>,
+    /// Number of aerial map types fused by the aerial branch (1 or 2).
+    pub map_types: usize,
+    /// One image projector shared by all scales (the reference code) instead of one per
+    /// scale (REFERENCE 2: "one per modality, per scale").
+    pub share_image_projection: bool,
+    /// LayerNorm on the projected tokens before aggregation (the paper; the code has none).
+    pub token_norm: bool,
+    pub aggregator: AggregatorKind,
+    pub descriptor_dim: usize,
+    pub vlaq: VlaqConfig,
+    pub deltaq: DeltaQConfig,
+    pub fusion: OdeFusionConfig,
+    pub gem_p: f64,
+    /// Seed of every initialiser of the head.
+    pub seed: u64,
+}
+
+impl Default for HeadConfig {
+    fn default() -> Self {
+        Self {
+            token_dim: 256,
+            image_dim: 1024,
+            aerial_dim: 1024,
+            lidar_dims: vec![54, 216, 576],
+            map_types: 1,
+            share_image_projection: false,
+            token_norm: true,
+            aggregator: AggregatorKind::OdecVlaq,
+            descriptor_dim: 512,
+            vlaq: VlaqConfig::default(),
+            deltaq: DeltaQConfig::default(),
+            fusion: OdeFusionConfig::default(),
+            gem_p: 3.0,
+            seed: 0,
+        }
+    }
+}
+
+impl HeadConfig {
+    /// Number of scales (LiDAR stages = image blocks).
+    pub fn scales(&self) -> usize {
+        self.lidar_dims.len()
+    }
+
+    /// Checks the pieces agree with each other.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ModelError::Config(m));
+        if self.token_dim == 0 || self.image_dim == 0 || self.aerial_dim == 0 || self.descriptor_dim == 0 {
+            return bad(format!("head widths must be positive: {self:?}"));
+        }
+        if self.lidar_dims.is_empty() || self.lidar_dims.contains(&0) {
+            return bad(format!("lidar_dims must list positive stage widths, got {:?}", self.lidar_dims));
+        }
+        if self.map_types == 0 {
+            return bad("map_types must be >= 1".into());
+        }
+        if self.vlaq.token_dim != self.token_dim || self.vlaq.out_dim != self.descriptor_dim {
+            return bad(format!(
+                "vlaq.token_dim {} / out_dim {} must equal token_dim {} / descriptor_dim {}",
+                self.vlaq.token_dim, self.vlaq.out_dim, self.token_dim, self.descriptor_dim
+            ));
+        }
+        if self.deltaq.state_dim != self.token_dim || self.fusion.dim != self.token_dim {
+            return bad("deltaq.state_dim and fusion.dim must equal token_dim".into());
+        }
+        Ok(())
+    }
+
+    /// The fusion config this head uses: per-scale summaries are already projected to
+    /// token_dim, so h_l is the identity (REFERENCE 2.1: "identity where already 256").
+    pub fn fusion_config(&self) -> OdeFusionConfig {
+        OdeFusionConfig { dim: self.token_dim, image_dims: vec![self.token_dim; self.scales()], lidar_dims: vec![self.token_dim; self.scales()], ..self.fusion.clone() }
+    }
+
+    /// The GeM config of the pooling baseline.
+    pub fn gem_config(&self) -> GemConfig {
+        GemConfig { token_dim: self.token_dim, out_dim: self.descriptor_dim, p: self.gem_p }
+    }
+}

@@ -1,0 +1,19 @@
+//! The MAG-VLAQ head (REFERENCE 2): projectors per modality and scale, Neural-ODE fusion,
+//! the aggregator, and the descriptors both branches and the losses need. The encoders
+//! (DINOv2, Utonia) feed it tokens; it never sees pixels or points.
+//!
+//! - Ground: LN(proj(image tokens of the last scale)) ++ LN(proj(LiDAR tokens of the last
+//!   stage)) -> aggregator, with the queries shifted by DeltaQ(e_fuse) for ODE-C VLAQ.
+//! - Aerial: per map type proj -> LN -> aggregator with the shared queries -> mean -> L2.
+//! - Modality-only ground descriptors (for the distance-consistency loss): GeM pooling of
+//!   each modality's last-scale tokens, as the reference's image / voxel pooling heads.
+//!
+//! A missing modality (sensor failure) contributes no tokens and no fusion term.
+
+pub mod config;
+pub mod model;
+pub mod tokens;
+
+pub use config::{AggregatorKind, HeadConfig};
+pub use model::{GroundOutput, MagVlaqHead};
+pub use tokens::PointTokens;

@@ -1,0 +1,223 @@
+//! The head module and its forwards.
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::{Device, Tensor};
+
+use crate::aggregate::{DeltaQ, Gem, Vlaq};
+use crate::error::{ModelError, Result};
+use crate::fusion::OdeFusion;
+use crate::head::config::{AggregatorKind, HeadConfig};
+use crate::head::tokens::PointTokens;
+use crate::init::{linear, SeededRng};
+use crate::ops::l2_normalize;
+
+/// LayerNorm epsilon of the token norms (PyTorch default).
+const TOKEN_LN_EPS: f64 = 1e-5;
+/// Seed offsets of the head's parts, so each gets its own stream.
+const SEED_VLAQ: u64 = 1;
+const SEED_DELTAQ: u64 = 2;
+const SEED_FUSION: u64 = 3;
+const SEED_GEM: u64 = 4;
+const SEED_IMAGE_ONLY: u64 = 5;
+const SEED_LIDAR_ONLY: u64 = 6;
+
+/// The ground branch's results.
+#[derive(Debug, Clone)]
+pub struct GroundOutput {
+    /// The fused descriptor `[B, out]`, L2-normalised.
+    pub descriptor: Tensor<2>,
+    /// The query shift used, `[B, S, D]` (ODE-C VLAQ only), for the L_q penalty.
+    pub query_shift: Option<Tensor<3>>,
+}
+
+/// Projectors, fusion and aggregation of MAG-VLAQ.
+#[derive(Module, Debug)]
+pub struct MagVlaqHead {
+    /// Ground image projector per scale (one entry when shared).
+    pub image_proj: Vec<Linear>,
+    /// LiDAR projector per stage.
+    pub lidar_proj: Vec<Linear>,
+    /// Aerial projector per map type.
+    pub aerial_proj: Vec<Linear>,
+    pub image_norm: Option<LayerNorm>,
+    pub lidar_norm: Option<LayerNorm>,
+    pub aerial_norm: Option<LayerNorm>,
+    pub vlaq: Option<Vlaq>,
+    pub gem: Option<Gem>,
+    pub deltaq: Option<DeltaQ>,
+    pub fusion: Option<OdeFusion>,
+    /// Image-only and LiDAR-only pooling heads (raw last-scale tokens -> out).
+    pub image_only: Gem,
+    pub lidar_only: Gem,
+    pub shared_image_projection: bool,
+}
+
+impl MagVlaqHead {
+    /// A seeded head.
+    pub fn new(cfg: &HeadConfig, device: &Device) -> Result<Self> {
+        cfg.validate()?;
+        let mut rng = SeededRng::new(cfg.seed);
+        let n_img = if cfg.share_image_projection { 1 } else { cfg.scales() };
+        let image_proj = (0..n_img).map(|_| linear(cfg.image_dim, cfg.token_dim, &mut rng, device)).collect();
+        let lidar_proj = cfg.lidar_dims.iter().map(|d| linear(*d, cfg.token_dim, &mut rng, device)).collect();
+        let aerial_proj = (0..cfg.map_types).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
+        let norm = || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
+        let uses_vlaq = matches!(cfg.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq);
+        let odec = cfg.aggregator == AggregatorKind::OdecVlaq;
+        let vlaq = if uses_vlaq { Some(Vlaq::new(&cfg.vlaq, cfg.seed.wrapping_add(SEED_VLAQ), device)?) } else { None };
+        let deltaq = if odec {
+            Some(DeltaQ::new(&cfg.deltaq, cfg.vlaq.n_queries, cfg.vlaq.query_dim, cfg.seed.wrapping_add(SEED_DELTAQ), device)?)
+        } else {
+            None
+        };
+        let fusion = if odec { Some(OdeFusion::new(&cfg.fusion_config(), cfg.seed.wrapping_add(SEED_FUSION), device)?) } else { None };
+        let gem = if cfg.aggregator == AggregatorKind::Gem {
+            Some(Gem::new(&cfg.gem_config(), cfg.seed.wrapping_add(SEED_GEM), device)?)
+        } else {
+            None
+        };
+        let only = |dim: usize, seed: u64| {
+            Gem::new(&crate::aggregate::GemConfig { token_dim: dim, out_dim: cfg.descriptor_dim, p: cfg.gem_p }, seed, device)
+        };
+        Ok(Self {
+            image_proj,
+            lidar_proj,
+            aerial_proj,
+            image_norm: norm(),
+            lidar_norm: norm(),
+            aerial_norm: norm(),
+            vlaq,
+            gem,
+            deltaq,
+            fusion,
+            image_only: only(cfg.image_dim, cfg.seed.wrapping_add(SEED_IMAGE_ONLY))?,
+            lidar_only: only(*cfg.lidar_dims.last().unwrap_or(&cfg.token_dim), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
+            shared_image_projection: cfg.share_image_projection,
+        })
+    }
+
+    fn scales(&self) -> usize {
+        self.lidar_proj.len()
+    }
+
+    fn image_projector(&self, scale: usize) -> &Linear {
+        if self.shared_image_projection {
+            &self.image_proj[0]
+        } else {
+            &self.image_proj[scale]
+        }
+    }
+
+    fn norm3(norm: &Option<LayerNorm>, x: Tensor<3>) -> Tensor<3> {
+        match norm {
+            Some(n) => n.forward(x),
+            None => x,
+        }
+    }
+
+    fn aggregate(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, shift: Option<Tensor<3>>) -> Result<Tensor<2>> {
+        match (&self.vlaq, &self.gem) {
+            (Some(v), _) => v.forward(tokens, mask, shift),
+            (None, Some(g)) => Ok(g.forward(tokens, mask)),
+            (None, None) => Err(ModelError::Config("the head has no aggregator".into())),
+        }
+    }
+
+    /// The ground descriptor from the available modalities.
+    /// image: L x [B, N_l, C_img] (shallow first), lidar: L stages of [N_s, C_s] with
+    /// offsets -> [B, out]
+    pub fn ground(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundOutput> {
+        let l = self.scales();
+        if image.is_none() && lidar.is_none() {
+            return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into()));
+        }
+        if let Some(img) = image {
+            if img.len() != l {
+                return Err(ModelError::shape(format!("{l} image scales"), img.len()));
+            }
+        }
+        if let Some(pts) = lidar {
+            if pts.len() != l {
+                return Err(ModelError::shape(format!("{l} LiDAR stages"), pts.len()));
+            }
+        }
+        let b = match (image, lidar) {
+            (Some(img), _) => img[0].dims()[0],
+            (None, Some(pts)) => pts[0].batch(),
+            (None, None) => 0,
+        };
+        if let (Some(img), Some(pts)) = (image, lidar) {
+            if pts.iter().any(|p| p.batch() != b) || img.iter().any(|t| t.dims()[0] != b) {
+                return Err(ModelError::shape(format!("batch {b} in every scale"), "different batch sizes"));
+            }
+        }
+        // Projected tokens per scale.
+        let z_img: Option<Vec<Tensor<3>>> =
+            image.map(|img| img.iter().enumerate().map(|(i, t)| self.image_projector(i).forward(t.clone())).collect());
+        let z_pts: Option<Vec<PointTokens>> =
+            lidar.map(|pts| pts.iter().zip(&self.lidar_proj).map(|(p, proj)| p.map(|f| proj.forward(f))).collect());
+        // Fusion -> query shift.
+        let query_shift = match (&self.fusion, &self.deltaq, &self.vlaq) {
+            (Some(fusion), Some(dq), Some(vlaq)) => {
+                let img_sum: Option<Vec<Tensor<2>>> =
+                    z_img.as_ref().map(|z| z.iter().map(|t| t.clone().mean_dim(1).squeeze_dim(1)).collect());
+                let pts_sum: Option<Vec<Tensor<2>>> = z_pts.as_ref().map(|z| z.iter().map(PointTokens::mean).collect());
+                let e = fusion.forward(img_sum.as_deref(), pts_sum.as_deref())?;
+                Some(dq.forward(e, vlaq.queries()))
+            }
+            _ => None,
+        };
+        // Ground tokens of the last scale: LN(image) ++ LN(LiDAR), padded with a mask.
+        let mut parts = Vec::new();
+        let mut masks = Vec::new();
+        if let Some(z) = &z_img {
+            let t = Self::norm3(&self.image_norm, z[l - 1].clone());
+            let [tb, tn, _] = t.dims();
+            masks.push(Tensor::<2>::ones([tb, tn], &t.device()));
+            parts.push(t);
+        }
+        if let Some(z) = &z_pts {
+            let (t, m) = z[l - 1].padded();
+            parts.push(Self::norm3(&self.lidar_norm, t));
+            masks.push(m);
+        }
+        let tokens = Tensor::cat(parts, 1);
+        let mask = Tensor::cat(masks, 1);
+        let descriptor = self.aggregate(tokens, Some(mask), query_shift.clone())?;
+        Ok(GroundOutput { descriptor, query_shift })
+    }
+
+    /// The aerial descriptor: one token set per map type, each projected by its own
+    /// layer, aggregated with the shared queries, averaged, L2-normalised.
+    /// tiles: T x [B, N, C_aer] -> [B, out]
+    pub fn aerial(&self, tiles: &[Tensor<3>]) -> Result<Tensor<2>> {
+        if tiles.len() != self.aerial_proj.len() {
+            return Err(ModelError::shape(format!("{} map types", self.aerial_proj.len()), tiles.len()));
+        }
+        let mut sum: Option<Tensor<2>> = None;
+        for (t, proj) in tiles.iter().zip(&self.aerial_proj) {
+            let z = Self::norm3(&self.aerial_norm, proj.forward(t.clone()));
+            let d = self.aggregate(z, None, None)?;
+            sum = Some(match sum {
+                Some(s) => s + d,
+                None => d,
+            });
+        }
+        let sum = sum.ok_or_else(|| ModelError::Config("no aerial map type".into()))?;
+        Ok(l2_normalize(sum.div_scalar(tiles.len() as f64)))
+    }
+
+    /// Image-only ground descriptor (GeM over the last scale's raw tokens).
+    /// image_last: [B, N, C_img] -> [B, out]
+    pub fn image_only(&self, image_last: Tensor<3>) -> Tensor<2> {
+        self.image_only.forward(image_last, None)
+    }
+
+    /// LiDAR-only ground descriptor (GeM over the last stage's raw features).
+    /// lidar_last: [N, C_last] with offsets -> [B, out]
+    pub fn lidar_only(&self, lidar_last: &PointTokens) -> Tensor<2> {
+        let (t, m) = lidar_last.padded();
+        self.lidar_only.forward(t, Some(m))
+    }
+}

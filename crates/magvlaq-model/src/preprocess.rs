@@ -1,0 +1,299 @@
+//! Image preprocessing for the DINOv2 encoder: resize, scale to [0, 1], normalise.
+//!
+//! The resize reproduces torchvision's `Resize((h, w))` on a PIL image bit for bit.
+//! torchvision's default interpolation is `InterpolationMode.BILINEAR`, and for PIL input
+//! it calls `PIL.Image.resize(size, Image.BILINEAR)`, which always antialiases (the
+//! `antialias` argument only concerns tensor input; PIL's filter support widens with the
+//! downscale factor). PIL resamples 8-bit images in two separable passes, horizontal first,
+//! with coefficients rounded to 22-bit fixed point and each pass rounded back to `u8`; this
+//! module follows the same arithmetic, so its output equals PIL's exactly (tested against
+//! PIL-made fixtures).
+//!
+//! Then `ToTensor` (`u8 / 255` in f32) and `Normalize(mean, std)` (`(x - mean) / std` in
+//! f32). The default normalisation is ImageNet's mean/std (as the paper and the issue
+//! state). Note: the MAG-VLAQ data loader itself uses `TVT.Resize((s, s))` followed by
+//! `Normalize(mean = 0.5, std = 0.22)` on every channel; [`Normalization::MagVlaqLoader`]
+//! selects that.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{ModelError, Result};
+
+/// The default square input side (DINOv2 at 16 x 16 patches).
+pub const DEFAULT_SIZE: usize = 224;
+/// ImageNet channel means (RGB).
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations (RGB).
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// Channel mean of the MAG-VLAQ data loader.
+pub const MAGVLAQ_LOADER_MEAN: [f32; 3] = [0.5, 0.5, 0.5];
+/// Channel standard deviation of the MAG-VLAQ data loader.
+pub const MAGVLAQ_LOADER_STD: [f32; 3] = [0.22, 0.22, 0.22];
+/// Colour channels.
+const CHANNELS: usize = 3;
+/// Largest 8-bit value (torchvision `ToTensor` divides by it).
+const U8_MAX: f32 = 255.0;
+/// Fractional bits of PIL's fixed-point resampling coefficients (32 - 8 - 2).
+const PRECISION_BITS: u32 = 22;
+/// Support radius of PIL's bilinear (triangle) filter.
+const BILINEAR_SUPPORT: f64 = 1.0;
+/// Version tag of the preprocessing algorithm, part of [`Preprocess::hash`].
+const HASH_VERSION: &str = "magvlaq-preprocess-v1|pil-bilinear-aa";
+
+/// Channel normalisation applied after scaling to [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub enum Normalization {
+    /// ImageNet mean/std ([`IMAGENET_MEAN`], [`IMAGENET_STD`]): paper and issue default.
+    #[default]
+    ImageNet,
+    /// The MAG-VLAQ loader's mean 0.5 / std 0.22 on every channel.
+    MagVlaqLoader,
+    /// Explicit per-channel mean and std (RGB).
+    Custom {
+        /// Channel means.
+        mean: [f32; 3],
+        /// Channel standard deviations (all > 0).
+        std: [f32; 3],
+    },
+}
+
+impl Normalization {
+    /// (mean, std) per RGB channel.
+    pub fn mean_std(&self) -> ([f32; 3], [f32; 3]) {
+        match *self {
+            Self::ImageNet => (IMAGENET_MEAN, IMAGENET_STD),
+            Self::MagVlaqLoader => (MAGVLAQ_LOADER_MEAN, MAGVLAQ_LOADER_STD),
+            Self::Custom { mean, std } => (mean, std),
+        }
+    }
+}
+
+/// Resize + normalise settings. `Default` is 224 x 224 with ImageNet mean/std.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Preprocess {
+    /// Output height in pixels (DINOv2 needs a multiple of 14).
+    pub height: usize,
+    /// Output width in pixels (DINOv2 needs a multiple of 14).
+    pub width: usize,
+    /// Channel normalisation.
+    pub normalization: Normalization,
+}
+
+impl Default for Preprocess {
+    fn default() -> Self {
+        Self::square(DEFAULT_SIZE)
+    }
+}
+
+impl Preprocess {
+    /// `size x size` with ImageNet normalisation.
+    pub fn square(size: usize) -> Self {
+        Self { height: size, width: size, normalization: Normalization::ImageNet }
+    }
+
+    /// The same settings with another normalisation.
+    pub fn with_normalization(mut self, normalization: Normalization) -> Self {
+        self.normalization = normalization;
+        self
+    }
+
+    /// Errors on an empty output size or a non-positive / non-finite std or mean.
+    pub fn validate(&self) -> Result<()> {
+        if self.height == 0 || self.width == 0 {
+            return Err(ModelError::Config(format!("preprocess size {}x{} must be > 0", self.height, self.width)));
+        }
+        let (mean, std) = self.normalization.mean_std();
+        if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) || mean.iter().any(|m| !m.is_finite()) {
+            return Err(ModelError::Config(format!("normalisation mean {mean:?} / std {std:?} is invalid")));
+        }
+        Ok(())
+    }
+
+    /// A digest of the settings (hex sha256), stable across runs and platforms: the key
+    /// of the frozen-prefix cache (see [`crate::cache::PrefixCache::for_preprocess`]).
+    pub fn hash(&self) -> String {
+        let (mean, std) = self.normalization.mean_std();
+        let bits = |v: [f32; 3]| v.map(|x| format!("{:08x}", x.to_bits())).join(",");
+        let text = format!("{HASH_VERSION}|{}x{}|mean={}|std={}", self.height, self.width, bits(mean), bits(std));
+        Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// Resizes to `height x width` exactly as PIL's bilinear `Image.resize` does.
+    pub fn resize(&self, image: &RgbImage) -> Result<RgbImage> {
+        self.validate()?;
+        resize_bilinear_pil(image, self.width, self.height)
+    }
+
+    /// One image -> [1, 3, height, width], resized and normalised.
+    pub fn image(&self, image: &RgbImage, device: &Device) -> Result<Tensor<4>> {
+        self.batch(std::slice::from_ref(image), device)
+    }
+
+    /// Images -> [B, 3, height, width], each resized and normalised (B = images.len() > 0).
+    pub fn batch(&self, images: &[RgbImage], device: &Device) -> Result<Tensor<4>> {
+        if images.is_empty() {
+            return Err(ModelError::Config("preprocess needs at least one image".into()));
+        }
+        let plane = self.height * self.width;
+        let mut data = Vec::with_capacity(images.len() * CHANNELS * plane);
+        for image in images {
+            let resized = self.resize(image)?;
+            data.extend(self.normalize(&resized));
+        }
+        Ok(Tensor::from_data(TensorData::new(data, [images.len(), CHANNELS, self.height, self.width]), device))
+    }
+
+    /// `ToTensor` + `Normalize` of an already resized image: CHW row-major f32 values,
+    /// `(v / 255 - mean) / std` in f32 as torchvision computes it.
+    pub fn normalize(&self, image: &RgbImage) -> Vec<f32> {
+        let (mean, std) = self.normalization.mean_std();
+        let raw = image.as_raw();
+        let plane = raw.len() / CHANNELS;
+        let mut out = Vec::with_capacity(raw.len());
+        for c in 0..CHANNELS {
+            out.extend((0..plane).map(|p| (raw[p * CHANNELS + c] as f32 / U8_MAX - mean[c]) / std[c]));
+        }
+        out
+    }
+}
+
+/// One output pixel's source window and its fixed-point weights.
+struct Taps {
+    /// (first source index, weights) per output index.
+    windows: Vec<(usize, Vec<i32>)>,
+}
+
+/// PIL's `precompute_coeffs` + `normalize_coeffs_8bpc` for the bilinear filter over the
+/// whole input (no box).
+fn taps(in_size: usize, out_size: usize) -> Taps {
+    let scale = in_size as f64 / out_size as f64;
+    let filter_scale = scale.max(1.0);
+    let support = BILINEAR_SUPPORT * filter_scale;
+    let inv = 1.0 / filter_scale;
+    let one = f64::from(1u32 << PRECISION_BITS);
+    let windows = (0..out_size)
+        .map(|o| {
+            let center = (o as f64 + 0.5) * scale;
+            // C's (int) truncation, then clamping, as PIL does.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(in_size as i64).max(lo as i64) as usize;
+            let w: Vec<f64> = (lo..hi)
+                .map(|x| {
+                    let t = ((x as f64 - center + 0.5) * inv).abs();
+                    if t < 1.0 {
+                        1.0 - t
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let total: f64 = w.iter().sum();
+            let fixed = w
+                .iter()
+                .map(|&k| {
+                    let k = if total != 0.0 { k / total } else { k };
+                    if k < 0.0 {
+                        (-0.5 + k * one) as i32
+                    } else {
+                        (0.5 + k * one) as i32
+                    }
+                })
+                .collect();
+            (lo, fixed)
+        })
+        .collect();
+    Taps { windows }
+}
+
+/// Rounds a fixed-point accumulator back to `u8` (PIL's `clip8`).
+fn clip8(acc: i64) -> u8 {
+    (acc >> PRECISION_BITS).clamp(0, i64::from(u8::MAX)) as u8
+}
+
+/// Rounding bias added before the shift.
+const HALF: i64 = 1 << (PRECISION_BITS - 1);
+
+/// Resizes an RGB image to `width x height` as PIL's `Image.resize(.., BILINEAR)`:
+/// antialiased triangle filter, horizontal pass then vertical, 8-bit fixed point.
+pub fn resize_bilinear_pil(image: &RgbImage, width: usize, height: usize) -> Result<RgbImage> {
+    let (in_w, in_h) = (image.width() as usize, image.height() as usize);
+    if width == 0 || height == 0 || in_w == 0 || in_h == 0 {
+        return Err(ModelError::shape(format!("non-empty {width}x{height}"), format!("{in_w}x{in_h} -> {width}x{height}")));
+    }
+    let out_w = u32::try_from(width).map_err(|_| ModelError::Config(format!("width {width} too large")))?;
+    let out_h = u32::try_from(height).map_err(|_| ModelError::Config(format!("height {height} too large")))?;
+    let src = image.as_raw();
+    // Horizontal pass (only when the width changes), over all rows.
+    let (row_data, row_w) = if width != in_w {
+        let t = taps(in_w, width);
+        let mut out = vec![0u8; in_h * width * CHANNELS];
+        for y in 0..in_h {
+            let row = &src[y * in_w * CHANNELS..(y + 1) * in_w * CHANNELS];
+            for (x, (lo, w)) in t.windows.iter().enumerate() {
+                for c in 0..CHANNELS {
+                    let acc = w
+                        .iter()
+                        .enumerate()
+                        .fold(HALF, |a, (i, &k)| a + i64::from(row[(lo + i) * CHANNELS + c]) * i64::from(k));
+                    out[(y * width + x) * CHANNELS + c] = clip8(acc);
+                }
+            }
+        }
+        (out, width)
+    } else {
+        (src.clone(), in_w)
+    };
+    // Vertical pass (only when the height changes).
+    let data = if height != in_h {
+        let t = taps(in_h, height);
+        let stride = row_w * CHANNELS;
+        let mut out = vec![0u8; height * stride];
+        for (y, (lo, w)) in t.windows.iter().enumerate() {
+            for i in 0..stride {
+                let acc =
+                    w.iter().enumerate().fold(HALF, |a, (j, &k)| a + i64::from(row_data[(lo + j) * stride + i]) * i64::from(k));
+                out[y * stride + i] = clip8(acc);
+            }
+        }
+        out
+    } else {
+        row_data
+    };
+    RgbImage::from_raw(out_w, out_h, data).ok_or_else(|| ModelError::shape([height, width, CHANNELS], "buffer size"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hash_is_stable_and_tracks_settings() {
+        let a = Preprocess::default();
+        assert_eq!(a.hash(), Preprocess::square(DEFAULT_SIZE).hash());
+        assert_eq!(a.hash().len(), 64);
+        assert_ne!(a.hash(), Preprocess::square(DEFAULT_SIZE + 14).hash());
+        assert_ne!(a.hash(), a.with_normalization(Normalization::MagVlaqLoader).hash());
+        let same = Normalization::Custom { mean: IMAGENET_MEAN, std: IMAGENET_STD };
+        assert_eq!(a.hash(), a.with_normalization(same).hash());
+    }
+
+    #[test]
+    fn invalid_settings_are_errors() {
+        assert!(Preprocess::square(0).validate().is_err());
+        let bad = Normalization::Custom { mean: [0.0; 3], std: [1.0, 0.0, 1.0] };
+        assert!(Preprocess::default().with_normalization(bad).validate().is_err());
+        assert!(Preprocess::default().batch(&[], &Device::flex()).is_err());
+    }
+
+    #[test]
+    fn same_size_is_identity_and_constant_stays_constant() {
+        let img = RgbImage::from_fn(5, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 50, 7]));
+        assert_eq!(resize_bilinear_pil(&img, 5, 4).ok(), Some(img));
+        let flat = RgbImage::from_pixel(9, 7, image::Rgb([200, 13, 255]));
+        let out = resize_bilinear_pil(&flat, 4, 11).expect("resize");
+        assert!(out.pixels().all(|p| p.0 == [200, 13, 255]));
+    }
+}

@@ -1,0 +1,156 @@
+//! The MAG-VLAQ head: ground / aerial / modality-only descriptors, sensor failure,
+//! padding invariance, alpha = 0 equivalence with static VLAQ.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_model::aggregate::{DeltaQConfig, VlaqConfig};
+use magvlaq_model::fusion::OdeFusionConfig;
+use magvlaq_model::head::{AggregatorKind, HeadConfig, MagVlaqHead, PointTokens};
+use magvlaq_model::init::SeededRng;
+
+const TOKEN: usize = 16;
+const OUT: usize = 12;
+
+fn cfg(kind: AggregatorKind) -> HeadConfig {
+    HeadConfig {
+        token_dim: TOKEN,
+        image_dim: 8,
+        aerial_dim: 10,
+        lidar_dims: vec![5, 6, 7],
+        map_types: 2,
+        aggregator: kind,
+        descriptor_dim: OUT,
+        vlaq: VlaqConfig { n_queries: 4, query_dim: 4, token_dim: TOKEN, out_dim: OUT, ..Default::default() },
+        deltaq: DeltaQConfig { state_dim: TOKEN, rank: 3, ..Default::default() },
+        fusion: OdeFusionConfig { dim: TOKEN, ..Default::default() },
+        seed: 11,
+        ..Default::default()
+    }
+}
+
+fn rand(shape: &[usize], seed: u64, dev: &Device) -> Vec<f32> {
+    let mut r = SeededRng::new(seed);
+    let _ = dev;
+    (0..shape.iter().product::<usize>()).map(|_| r.normal() as f32).collect()
+}
+
+fn t3(shape: [usize; 3], seed: u64, dev: &Device) -> Tensor<3> {
+    Tensor::from_data(TensorData::new(rand(&shape, seed, dev), shape), dev)
+}
+
+fn points(counts: &[usize], dim: usize, seed: u64, dev: &Device) -> PointTokens {
+    let n: usize = counts.iter().sum();
+    let mut offsets = vec![0];
+    for c in counts {
+        offsets.push(offsets.last().unwrap() + c);
+    }
+    PointTokens::new(Tensor::from_data(TensorData::new(rand(&[n, dim], seed, dev), [n, dim]), dev), offsets).unwrap()
+}
+
+fn vals(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+fn inputs(dev: &Device, counts: &[usize]) -> (Vec<Tensor<3>>, Vec<PointTokens>) {
+    let b = counts.len();
+    let img = (0..3).map(|l| t3([b, 6, 8], 100 + l as u64, dev)).collect();
+    let pts = [5, 6, 7].iter().enumerate().map(|(l, d)| points(counts, *d, 200 + l as u64, dev)).collect();
+    (img, pts)
+}
+
+fn assert_unit(rows: &[f32]) {
+    for r in rows.chunks(OUT) {
+        let n: f32 = r.iter().map(|x| x * x).sum();
+        assert!((n - 1.0).abs() < 1e-4, "descriptor norm^2 {n}");
+    }
+}
+
+#[test]
+fn every_descriptor_is_unit_length_and_shaped() {
+    let dev = Device::flex();
+    for kind in [AggregatorKind::Gem, AggregatorKind::Vlaq, AggregatorKind::OdecVlaq] {
+        let head = MagVlaqHead::new(&cfg(kind), &dev).unwrap();
+        let (img, pts) = inputs(&dev, &[9, 4]);
+        let g = head.ground(Some(&img), Some(&pts)).unwrap();
+        assert_eq!(g.descriptor.dims(), [2, OUT]);
+        assert_eq!(g.query_shift.is_some(), kind == AggregatorKind::OdecVlaq);
+        assert_unit(&vals(g.descriptor));
+        let a = head.aerial(&[t3([3, 5, 10], 1, &dev), t3([3, 5, 10], 2, &dev)]).unwrap();
+        assert_eq!(a.dims(), [3, OUT]);
+        assert_unit(&vals(a));
+        assert_unit(&vals(head.image_only(img[2].clone())));
+        assert_unit(&vals(head.lidar_only(&pts[2])));
+        assert!(head.aerial(&[t3([3, 5, 10], 1, &dev)]).is_err(), "two map types configured");
+    }
+}
+
+#[test]
+fn alpha_zero_odec_vlaq_equals_static_vlaq() {
+    let dev = Device::flex();
+    let odec = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let stat = MagVlaqHead::new(&cfg(AggregatorKind::Vlaq), &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let a = vals(odec.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    let b = vals(stat.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    assert_eq!(a, b, "alpha = 0: the ground queries are the aerial ones");
+}
+
+#[test]
+fn padding_does_not_change_a_cloud_descriptor() {
+    let dev = Device::flex();
+    let head = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let both = vals(head.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    // Sample 1 alone (4 points, no padding) must equal its row in the padded batch.
+    let img1: Vec<Tensor<3>> = img.iter().map(|t| t.clone().narrow(0, 1, 1)).collect();
+    let pts1: Vec<PointTokens> =
+        pts.iter().map(|p| PointTokens::new(p.feat.clone().narrow(0, 9, 4), vec![0, 4]).unwrap()).collect();
+    let alone = vals(head.ground(Some(&img1), Some(&pts1)).unwrap().descriptor);
+    for (x, y) in alone.iter().zip(&both[OUT..]) {
+        assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+    }
+}
+
+#[test]
+fn sensor_failure_drops_tokens_not_zero_fills() {
+    let dev = Device::flex();
+    let head = MagVlaqHead::new(&cfg(AggregatorKind::Vlaq), &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let both = vals(head.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    let cam = vals(head.ground(Some(&img), None).unwrap().descriptor);
+    let lid = vals(head.ground(None, Some(&pts)).unwrap().descriptor);
+    assert_ne!(both, cam);
+    assert_ne!(both, lid);
+    assert_unit(&cam);
+    assert_unit(&lid);
+    // Camera-only = the aggregator over the projected, normed image tokens alone.
+    let z = head.image_norm.as_ref().unwrap().forward(head.image_proj[2].forward(img[2].clone()));
+    let manual = vals(head.vlaq.as_ref().unwrap().forward(z, None, None).unwrap());
+    for (x, y) in cam.iter().zip(&manual) {
+        assert!((x - y).abs() < 1e-5);
+    }
+    // Zero-filled LiDAR is a different thing from a failed LiDAR.
+    let zeros: Vec<PointTokens> = pts.iter().map(|p| p.map(|f| f.zeros_like())).collect();
+    let zero_filled = vals(head.ground(Some(&img), Some(&zeros)).unwrap().descriptor);
+    assert_ne!(zero_filled, cam);
+    assert!(head.ground(None, None).is_err());
+    assert!(head.ground(Some(&img[..2]), None).is_err(), "three scales expected");
+}
+
+#[test]
+fn paper_head_parameter_count() {
+    // Paper head: DINOv2-L (1024) tokens, utonia-base stages 0, 2, 4 (54, 216, 576), one
+    // map type, VLAQ S = D = 64 -> 512, DeltaQ rank 64, three ODE blocks of 256.
+    let dev = Device::flex();
+    let head = MagVlaqHead::new(&HeadConfig::default(), &dev).unwrap();
+    let lin = |i: usize, o: usize| i * o + o;
+    let want = 3 * lin(1024, 256)                         // image projectors, per scale
+        + lin(54, 256) + lin(216, 256) + lin(576, 256)    // LiDAR projectors
+        + lin(1024, 256)                                  // aerial projector
+        + 3 * 2 * 256                                     // three token LayerNorms
+        + lin(256, 64) + 64 * 64 + lin(4096, 512)         // VLAQ: token proj, queries, out
+        + lin(256, 64) + lin(64, 4096) + 1                // DeltaQ + alpha
+        + 3 * lin(256, 256)                               // ODE blocks
+        + (1 + lin(1024, 512)) + (1 + lin(576, 512)); // image-only and LiDAR-only GeM heads
+    assert_eq!(head.num_params(), want);
+}

@@ -1,0 +1,773 @@
+//! The nuScenes-AG writer: the same worlds, ray caster and tiles as the KITTI writer,
+//! written as nuScenes devkit tables (`v1.0-trainval`, `v1.0-test`), six resized cameras,
+//! LIDAR_TOP `.pcd.bin` clouds and per-version, per-location aerial tiles.
+//!
+//! - **Drives**: config sequence `k` is assigned to location `nuscenes.locations[k % n]`
+//!   and gives two drives in separate areas of that location's map: a trainval drive (the
+//!   KITTI writer's world `k`, `frames_per_sequence` samples) and a test drive (its own
+//!   world, `ceil(frames_per_sequence * test_fraction)` samples). Trainval and test are
+//!   therefore different drives over geographically distinct streets. Each drive is one
+//!   log, cut into scenes of about `samples_per_scene` consecutive samples.
+//! - **Placement**: the drives of one UTM zone (Singapore 48N, Boston 19T) are laid side
+//!   by side eastwards, 500 m apart, north-east of every map origin of that zone, so
+//!   that areas never overlap across drives or locations (the test index holds all cities).
+//! - **Positions**: ego-pose translations invert the reader's rule: UTM = origin UTM of
+//!   the location + (x, y), with (x, y) first rotated clockwise by 1.5 degrees in Boston;
+//!   the writer applies the counter-clockwise rotation. Ego yaw is the heading in the map
+//!   frame (the world heading, plus 1.5 degrees in Boston); ego z = 0 on the ground.
+//! - **Frames**: ego x forward, y left, z up, origin on the ground at the trajectory
+//!   point (the rear axle). LIDAR_TOP has nuScenes axes, x right, y forward, z up: its
+//!   calibrated_sensor rotation (sensor -> ego) is a -90 degree turn about z,
+//!   `[w, x, y, z] = [0.7071, 0, 0, -0.7071]`. Cameras have x right, y down, z along the
+//!   optical axis; mounting yaws +55, 0, -55, +110, 180, -110 degrees.
+//! - **Files**: `sample_data.filename` is `samples/<CHANNEL>/<log>__<CHANNEL>__<t>.jpg`;
+//!   the JPEG is written at `samples/<CHANNEL>_size256/...` (what the reader opens), and
+//!   `width`, `height` and `camera_intrinsic` describe that resized image. Points are
+//!   float32 x y z intensity ring (ring 0 = top beam). Only key frames are written.
+//! - **Tiles**: `aerial_<version>_<location>_1_20_320_{satellite,roadmap}/`, named
+//!   `<idx>@<east>@<north>@<lat>@<lon>.png` in the location's zone, at the zoom's ground
+//!   resolution at the location's latitude, placed along the drives every 2-3.5 m (the
+//!   reader keeps every 4th train tile).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use magvlaq_geo::{latlon_to_utm, utm_to_latlon, Utm, UtmZone};
+use serde::{Deserialize, Serialize};
+
+use crate::aerial::{self, TileSpec};
+use crate::camera::{self, Pinhole};
+use crate::config::{AerialConfig, CameraConfig, LidarConfig, SynthConfig};
+use crate::error::SynthError;
+use crate::io::{mkdirs, write_atomic, write_jpeg, write_png};
+use crate::layout_kitti::{prepare_root, write_summary};
+use crate::lidar;
+use crate::math::{mat3_to_quat, Mat3};
+use crate::rig::Mount;
+use crate::rng::{hash_keys, mix64, tag, Rng};
+use crate::tile_name::TileName;
+use crate::world::World;
+use crate::{Progress, SequenceSummary, Stage, SynthSummary};
+
+/// Devkit versions.
+pub const TRAINVAL_VERSION: &str = "v1.0-trainval";
+pub const TEST_VERSION: &str = "v1.0-test";
+pub const VERSIONS: [&str; 2] = [TRAINVAL_VERSION, TEST_VERSION];
+/// Channels.
+pub const LIDAR_CHANNEL: &str = "LIDAR_TOP";
+pub const CAMERAS: [&str; 6] =
+    ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"];
+/// Mounting yaw of each camera (degrees, counter-clockwise from forward).
+pub const CAMERA_YAWS_DEG: [f64; 6] = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0];
+/// Camera positions in the ego frame (x forward, y left; m), roughly nuScenes'.
+const CAMERA_XY_M: [[f64; 2]; 6] = [[1.52, 0.49], [1.70, 0.0], [1.55, -0.49], [1.04, 0.48], [0.03, 0.0], [1.04, -0.48]];
+/// LIDAR_TOP position in the ego frame (x forward; m); its height is configured.
+const LIDAR_X_M: f64 = 0.94;
+/// The resized camera folders carry this suffix.
+pub const CAMERA_SIZE_SUFFIX: &str = "_size256";
+/// Boston's map frame is rotated clockwise by this angle relative to UTM.
+pub const BOSTON_ROTATION_DEG: f64 = 1.5;
+pub const BOSTON: &str = "boston-seaport";
+/// Map origins (lat, lon) of the four locations (the reader's constants).
+pub const LOCATION_ORIGINS: [(&str, f64, f64); 4] = [
+    ("boston-seaport", 42.336849169438615, -71.05785369873047),
+    ("singapore-onenorth", 1.2882100868743724, 103.78475189208984),
+    ("singapore-hollandvillage", 1.2993652317780957, 103.78217697143555),
+    ("singapore-queenstown", 1.2782562240223188, 103.76741409301758),
+];
+/// Drives start this far east and north of every map origin of their zone (m).
+const PLACEMENT_MARGIN_M: f64 = 300.0;
+/// Gap between the areas of consecutive drives of a zone (m).
+const DRIVE_GAP_M: f64 = 500.0;
+/// Margin around a world's intersections counted as its area (m).
+const WORLD_MARGIN_M: f64 = 100.0;
+/// World ids of the test drives start here (trainval drive k uses world k).
+const TEST_WORLD_BASE: usize = 1 << 20;
+/// Start of the first log (2018-07-23 00:00:00 UTC, seconds); one drive per day.
+const FIRST_DAY_UNIX_S: i64 = 1_532_304_000;
+/// Local start hour of every log.
+const LOCAL_START_HOUR: i64 = 10;
+/// Random stream of the tokens.
+const TOKEN_TAG: u64 = 0x70CE;
+/// Table ids in token keys.
+const T_SAMPLE: u64 = 1;
+const T_SAMPLE_DATA: u64 = 2;
+const T_CALIBRATED: u64 = 3;
+const T_SENSOR: u64 = 4;
+const T_SCENE: u64 = 5;
+const T_LOG: u64 = 6;
+
+/// A deterministic 32-hex-digit token.
+pub fn token(seed: u64, keys: &[u64]) -> String {
+    let mut all = vec![seed, TOKEN_TAG];
+    all.extend_from_slice(keys);
+    let h = hash_keys(&all);
+    format!("{h:016x}{:016x}", mix64(h ^ 0x5DEE_CE66_D1CE_4E5B))
+}
+
+/// Whether a top-level folder name belongs to a nuScenes-AG output of this generator.
+pub fn owns_dir(name: &str) -> bool {
+    VERSIONS.contains(&name) || name == "samples" || (name.starts_with("aerial_v1.0-") && name.contains("_1_20_320_"))
+}
+
+/// A tile folder: `aerial_<version>_<location>_1_20_320_{satellite,roadmap}`.
+pub fn aerial_dir(root: &Path, version: &str, location: &str, satellite: bool) -> PathBuf {
+    let kind = if satellite { "satellite" } else { "roadmap" };
+    root.join(format!("aerial_{version}_{location}_1_20_320_{kind}"))
+}
+
+/// Where the image of a camera `sample_data.filename` is written (`_size256` folder).
+pub fn resized_camera_path(root: &Path, filename: &str) -> PathBuf {
+    let mut parts: Vec<String> = filename.split('/').map(str::to_string).collect();
+    let n = parts.len();
+    if n >= 2 {
+        parts[n - 2].push_str(CAMERA_SIZE_SUFFIX);
+    }
+    root.join(parts.join("/"))
+}
+
+fn unknown_location(location: &str) -> SynthError {
+    SynthError::BadConfig {
+        field: "nuscenes.locations",
+        value: location.to_string(),
+        reason: "must be one of the four nuScenes locations",
+    }
+}
+
+/// UTM of a location's map origin.
+pub fn map_origin(location: &str) -> Result<Utm, SynthError> {
+    let (_, lat, lon) =
+        LOCATION_ORIGINS.iter().find(|(l, _, _)| *l == location).ok_or_else(|| unknown_location(location))?;
+    Ok(latlon_to_utm(*lat, *lon)?)
+}
+
+fn boston_sin_cos(location: &str) -> (f64, f64) {
+    if location == BOSTON {
+        BOSTON_ROTATION_DEG.to_radians().sin_cos()
+    } else {
+        (0.0, 1.0)
+    }
+}
+
+/// The reader's rule: UTM (east, north) of a map-frame position.
+pub fn map_to_utm(location: &str, x: f64, y: f64) -> Result<[f64; 2], SynthError> {
+    let o = map_origin(location)?;
+    let (s, c) = boston_sin_cos(location);
+    Ok([o.easting + x * c + y * s, o.northing - x * s + y * c])
+}
+
+/// The inverse of [`map_to_utm`]: the map-frame position of a UTM (east, north).
+pub fn utm_to_map(location: &str, east: f64, north: f64) -> Result<[f64; 2], SynthError> {
+    let o = map_origin(location)?;
+    let (dx, dy) = (east - o.easting, north - o.northing);
+    let (s, c) = boston_sin_cos(location);
+    Ok([dx * c - dy * s, dx * s + dy * c])
+}
+
+/// The map-frame yaw of a heading measured from UTM east (radians).
+pub fn map_yaw(location: &str, utm_yaw: f64) -> f64 {
+    if location == BOSTON {
+        utm_yaw + BOSTON_ROTATION_DEG.to_radians()
+    } else {
+        utm_yaw
+    }
+}
+
+/// One drive's share of a [`NuscenesSequence`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NuscenesDrive {
+    pub version: String,
+    pub logfile: String,
+    pub samples: usize,
+    pub scenes: usize,
+    pub tiles: usize,
+    /// UTM (east, north) of the drive's world origin: sample UTM = this + pose (x, y).
+    pub utm_origin: [f64; 2],
+    pub path_length_m: f64,
+}
+
+/// What the nuScenes-AG writer wrote for one config sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NuscenesSequence {
+    pub location: String,
+    pub zone: u8,
+    pub ground_resolution_m_per_px: f64,
+    pub trainval: NuscenesDrive,
+    pub test: NuscenesDrive,
+}
+
+/// One planned drive: its world, placement and names.
+#[derive(Debug, Clone)]
+pub struct Drive {
+    /// Index into [`VERSIONS`].
+    pub version: usize,
+    pub sequence: usize,
+    pub location: String,
+    pub world: World,
+    pub zone: UtmZone,
+    pub utm_origin: [f64; 2],
+    pub seed: u64,
+    pub vehicle: &'static str,
+    pub logfile: String,
+    pub date: String,
+    pub start_us: u64,
+    pub tiles: Vec<TileSpec>,
+}
+
+impl Drive {
+    /// UTM (east, north) of sample `f`.
+    pub fn sample_utm(&self, f: usize) -> [f64; 2] {
+        let p = &self.world.poses[f];
+        [self.utm_origin[0] + p.x, self.utm_origin[1] + p.y]
+    }
+}
+
+/// Samples of a sequence's test drive.
+pub fn test_samples(cfg: &SynthConfig) -> usize {
+    ((cfg.frames_per_sequence as f64 * cfg.nuscenes.test_fraction).ceil() as usize).max(2)
+}
+
+/// Scene lengths of a drive of `n` samples: `ceil(n / samples_per_scene)` near-equal parts.
+pub fn scene_lengths(n: usize, per_scene: usize) -> Vec<usize> {
+    let k = n.div_ceil(per_scene.max(1)).max(1);
+    (0..k).map(|i| n / k + usize::from(i < n % k)).collect()
+}
+
+/// Howard Hinnant's civil-from-days: (year, month, day) of days since 1970-01-01.
+fn civil_from_days(z: i64) -> (i64, i64, i64) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+/// Vehicle, UTC offset (hours) and its text for a location.
+fn vehicle_and_tz(location: &str) -> (&'static str, i64, &'static str) {
+    if location == BOSTON {
+        ("n008", -4, "-0400")
+    } else {
+        ("n015", 8, "+0800")
+    }
+}
+
+/// Plans every drive: trainval and test drive of each sequence, in sequence order.
+pub fn plan(cfg: &SynthConfig) -> Result<Vec<Drive>, SynthError> {
+    let nus = &cfg.nuscenes;
+    let mut test_cfg = cfg.clone();
+    test_cfg.frames_per_sequence = test_samples(cfg);
+    let aerial_cfg = tile_config(cfg);
+    // Per zone: the anchor north-east of all its map origins and the running east cursor.
+    let mut cursors: BTreeMap<u8, ([f64; 2], f64)> = BTreeMap::new();
+    let mut drives = Vec::with_capacity(2 * cfg.sequences);
+    for k in 0..cfg.sequences {
+        let location = nus.locations[k % nus.locations.len()].clone();
+        let origin = map_origin(&location)?;
+        for version in 0..VERSIONS.len() {
+            let (world_id, wcfg) = if version == 0 { (k, cfg) } else { (TEST_WORLD_BASE + k, &test_cfg) };
+            let world = World::build(wcfg, world_id)?;
+            let seed = hash_keys(&[cfg.seed, tag::SEQUENCE, world_id as u64]);
+            let entry = match cursors.get(&origin.zone.number) {
+                Some(e) => *e,
+                None => {
+                    let mut anchor = [f64::MIN, f64::MIN];
+                    for (l, _, _) in LOCATION_ORIGINS {
+                        let o = map_origin(l)?;
+                        if o.zone == origin.zone {
+                            anchor = [anchor[0].max(o.easting), anchor[1].max(o.northing)];
+                        }
+                    }
+                    ([anchor[0] + PLACEMENT_MARGIN_M, anchor[1] + PLACEMENT_MARGIN_M], 0.0)
+                }
+            };
+            let (anchor, cursor) = entry;
+            let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            for n in &world.net.nodes {
+                for a in 0..2 {
+                    lo[a] = lo[a].min(f64::from(n[a]) - WORLD_MARGIN_M);
+                    hi[a] = hi[a].max(f64::from(n[a]) + WORLD_MARGIN_M);
+                }
+            }
+            let utm_origin = [anchor[0] + cursor - lo[0], anchor[1] - lo[1]];
+            cursors.insert(origin.zone.number, (anchor, cursor + (hi[0] - lo[0]) + DRIVE_GAP_M));
+            let s_first = world.poses.first().map_or(0.0, |p| p.s);
+            let s_last = world.poses.last().map_or(0.0, |p| p.s);
+            let tiles =
+                aerial::place_tiles(&world, &aerial_cfg, s_first, s_last, &mut Rng::derive(&[seed, tag::TILES]));
+            let (vehicle, tz, tz_text) = vehicle_and_tz(&location);
+            let day = (2 * k + version) as i64;
+            let start_s = FIRST_DAY_UNIX_S + day * 86_400 + (LOCAL_START_HOUR - tz) * 3600;
+            let local = start_s + tz * 3600;
+            let (y, m, d) = civil_from_days(local.div_euclid(86_400));
+            let secs = local.rem_euclid(86_400);
+            let logfile = format!(
+                "{vehicle}-{y:04}-{m:02}-{d:02}-{:02}-{:02}-{:02}{tz_text}",
+                secs / 3600,
+                secs % 3600 / 60,
+                secs % 60
+            );
+            drives.push(Drive {
+                version,
+                sequence: k,
+                location: location.clone(),
+                world,
+                zone: origin.zone,
+                utm_origin,
+                seed,
+                vehicle,
+                logfile,
+                date: format!("{y:04}-{m:02}-{d:02}"),
+                start_us: (start_s as u64) * 1_000_000,
+                tiles,
+            });
+        }
+    }
+    Ok(drives)
+}
+
+/// The aerial config with the nuScenes tile spacing.
+fn tile_config(cfg: &SynthConfig) -> AerialConfig {
+    AerialConfig {
+        spacing_min_m: cfg.nuscenes.tile_spacing_min_m,
+        spacing_max_m: cfg.nuscenes.tile_spacing_max_m,
+        ..cfg.aerial.clone()
+    }
+}
+
+/// The six cameras and LIDAR_TOP in the ego frame.
+#[derive(Debug, Clone)]
+pub struct NuscenesRig {
+    pub lidar: Mount,
+    pub cameras: [Mount; 6],
+    pub pinhole: Pinhole,
+    pub lidar_cfg: LidarConfig,
+}
+
+impl NuscenesRig {
+    pub fn new(cfg: &SynthConfig) -> Self {
+        let n = &cfg.nuscenes;
+        // Columns: sensor x right, y forward, z up, in ego coordinates.
+        let lidar_rot: Mat3 = [[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
+        let cameras = std::array::from_fn(|i| {
+            let (s, c) = CAMERA_YAWS_DEG[i].to_radians().sin_cos();
+            // Columns: x right, y down, z along the optical axis.
+            let rot: Mat3 = [[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]];
+            Mount { rot, pos: [CAMERA_XY_M[i][0], CAMERA_XY_M[i][1], n.camera_height_m] }
+        });
+        let cam_cfg = CameraConfig {
+            width: n.camera_width,
+            height: n.camera_height,
+            hfov_deg: n.camera_hfov_deg,
+            height_m: n.camera_height_m,
+            ..cfg.camera.clone()
+        };
+        let lidar_cfg = LidarConfig {
+            beams: n.lidar_beams,
+            elevation_max_deg: n.lidar_elevation_max_deg,
+            elevation_min_deg: n.lidar_elevation_min_deg,
+            max_range_m: n.lidar_max_range_m,
+            height_m: n.lidar_height_m,
+            ..cfg.lidar.clone()
+        };
+        Self {
+            lidar: Mount { rot: lidar_rot, pos: [LIDAR_X_M, 0.0, n.lidar_height_m] },
+            cameras,
+            pinhole: Pinhole::new(&cam_cfg),
+            lidar_cfg,
+        }
+    }
+
+    /// The 3x3 intrinsic matrix of the resized cameras.
+    pub fn intrinsic(&self) -> Vec<[f64; 3]> {
+        let p = &self.pinhole;
+        vec![[p.fx, 0.0, p.cx], [0.0, p.fy, p.cy], [0.0, 0.0, 1.0]]
+    }
+}
+
+#[derive(Serialize)]
+struct SampleRow {
+    token: String,
+    timestamp: u64,
+    prev: String,
+    next: String,
+    scene_token: String,
+}
+
+#[derive(Serialize)]
+struct SampleDataRow {
+    token: String,
+    sample_token: String,
+    ego_pose_token: String,
+    calibrated_sensor_token: String,
+    timestamp: u64,
+    fileformat: &'static str,
+    is_key_frame: bool,
+    height: u32,
+    width: u32,
+    filename: String,
+    prev: String,
+    next: String,
+}
+
+#[derive(Serialize)]
+struct EgoPoseRow {
+    token: String,
+    timestamp: u64,
+    rotation: [f64; 4],
+    translation: [f64; 3],
+}
+
+#[derive(Serialize)]
+struct CalibratedSensorRow {
+    token: String,
+    sensor_token: String,
+    translation: [f64; 3],
+    rotation: [f64; 4],
+    camera_intrinsic: Vec<[f64; 3]>,
+}
+
+#[derive(Serialize)]
+struct SensorRow {
+    token: String,
+    channel: &'static str,
+    modality: &'static str,
+}
+
+#[derive(Serialize)]
+struct SceneRow {
+    token: String,
+    log_token: String,
+    nbr_samples: usize,
+    first_sample_token: String,
+    last_sample_token: String,
+    name: String,
+    description: String,
+}
+
+#[derive(Serialize)]
+struct LogRow {
+    token: String,
+    logfile: String,
+    vehicle: &'static str,
+    date_captured: String,
+    location: String,
+}
+
+/// The rows of one version's tables.
+#[derive(Default)]
+struct Tables {
+    sample: Vec<SampleRow>,
+    sample_data: Vec<SampleDataRow>,
+    ego_pose: Vec<EgoPoseRow>,
+    calibrated_sensor: Vec<CalibratedSensorRow>,
+    sensor: Vec<SensorRow>,
+    scene: Vec<SceneRow>,
+    log: Vec<LogRow>,
+}
+
+impl Tables {
+    fn write(&self, dir: &Path) -> Result<(), SynthError> {
+        mkdirs(dir)?;
+        fn put<T: Serialize>(dir: &Path, name: &str, rows: &[T]) -> Result<(), SynthError> {
+            let text = serde_json::to_vec_pretty(rows)?;
+            write_atomic(&dir.join(format!("{name}.json")), &text)
+        }
+        put(dir, "sample", &self.sample)?;
+        put(dir, "sample_data", &self.sample_data)?;
+        put(dir, "ego_pose", &self.ego_pose)?;
+        put(dir, "calibrated_sensor", &self.calibrated_sensor)?;
+        put(dir, "sensor", &self.sensor)?;
+        put(dir, "scene", &self.scene)?;
+        put(dir, "log", &self.log)
+    }
+}
+
+/// Channels in table order: LIDAR_TOP, then the cameras.
+fn channels() -> [&'static str; 7] {
+    let mut c = [LIDAR_CHANNEL; 7];
+    c[1..].copy_from_slice(&CAMERAS);
+    c
+}
+
+fn opt_token(t: Option<String>) -> String {
+    t.unwrap_or_default()
+}
+
+/// Generates the nuScenes-AG tree under `out`.
+pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> Result<SynthSummary, SynthError> {
+    cfg.validate()?;
+    prepare_root(out)?;
+    progress(Progress { stage: Stage::World, sequence: 0, done: 0, total: 0 });
+    let drives = plan(cfg)?;
+    let rig = NuscenesRig::new(cfg);
+    let total: usize = drives.iter().map(|d| d.world.poses.len() + d.tiles.len()).sum();
+    let mut done = 0usize;
+    let chans = channels();
+    let mut tables: [Tables; 2] = Default::default();
+    for (v, t) in tables.iter_mut().enumerate() {
+        for (c, ch) in chans.iter().enumerate() {
+            t.sensor.push(SensorRow {
+                token: token(cfg.seed, &[T_SENSOR, v as u64, c as u64]),
+                channel: ch,
+                modality: if c == 0 { "lidar" } else { "camera" },
+            });
+        }
+    }
+    // Only the folders that hold files: the cameras' `_size256` copies and LIDAR_TOP.
+    mkdirs(&out.join("samples").join(LIDAR_CHANNEL))?;
+    for ch in CAMERAS {
+        mkdirs(&out.join("samples").join(format!("{ch}{CAMERA_SIZE_SUFFIX}")))?;
+    }
+    let intrinsic = rig.intrinsic();
+    let frame_us = 1e6 / cfg.trajectory.frame_rate_hz;
+    // Running tile index per (version, location) folder.
+    let mut tile_count: BTreeMap<(usize, String), usize> = BTreeMap::new();
+    let mut scene_count = [0usize; 2];
+    let mut parts: Vec<NuscenesDrive> = Vec::with_capacity(drives.len());
+    let mut points = vec![0usize; drives.len()];
+    let mut gsds: Vec<f64> = Vec::with_capacity(drives.len());
+    for (di, drive) in drives.iter().enumerate() {
+        let v = drive.version;
+        let dk = di as u64;
+        let t = &mut tables[v];
+        let log_token = token(cfg.seed, &[T_LOG, v as u64, dk]);
+        t.log.push(LogRow {
+            token: log_token.clone(),
+            logfile: drive.logfile.clone(),
+            vehicle: drive.vehicle,
+            date_captured: drive.date.clone(),
+            location: drive.location.clone(),
+        });
+        let mounts: Vec<&Mount> = std::iter::once(&rig.lidar).chain(rig.cameras.iter()).collect();
+        let cal_tokens: Vec<String> =
+            (0..chans.len()).map(|c| token(cfg.seed, &[T_CALIBRATED, v as u64, dk, c as u64])).collect();
+        for (c, m) in mounts.iter().enumerate() {
+            t.calibrated_sensor.push(CalibratedSensorRow {
+                token: cal_tokens[c].clone(),
+                sensor_token: t.sensor[c].token.clone(),
+                translation: m.pos,
+                rotation: mat3_to_quat(&m.rot),
+                camera_intrinsic: if c == 0 { Vec::new() } else { intrinsic.clone() },
+            });
+        }
+        let n = drive.world.poses.len();
+        let sample_token = |f: usize| token(cfg.seed, &[T_SAMPLE, v as u64, dk, f as u64]);
+        let sd_token = |f: usize, c: usize| token(cfg.seed, &[T_SAMPLE_DATA, v as u64, dk, f as u64, c as u64]);
+        let lengths = scene_lengths(n, cfg.nuscenes.samples_per_scene);
+        let mut first = 0usize;
+        for (j, len) in lengths.iter().enumerate() {
+            let last = first + len - 1;
+            scene_count[v] += 1;
+            let scene_token = token(cfg.seed, &[T_SCENE, v as u64, dk, j as u64]);
+            t.scene.push(SceneRow {
+                token: scene_token.clone(),
+                log_token: log_token.clone(),
+                nbr_samples: *len,
+                first_sample_token: sample_token(first),
+                last_sample_token: sample_token(last),
+                name: format!("scene-{:04}", scene_count[v]),
+                description: format!(
+                    "synthetic {} drive {} (sequence {}), part {} of {}",
+                    drive.location,
+                    drive.logfile,
+                    drive.sequence,
+                    j + 1,
+                    lengths.len()
+                ),
+            });
+            for f in first..=last {
+                let timestamp = drive.start_us + (f as f64 * frame_us).round() as u64;
+                let prev = (f > first).then(|| f - 1);
+                let next = (f < last).then(|| f + 1);
+                t.sample.push(SampleRow {
+                    token: sample_token(f),
+                    timestamp,
+                    prev: opt_token(prev.map(sample_token)),
+                    next: opt_token(next.map(sample_token)),
+                    scene_token: scene_token.clone(),
+                });
+                let pose = &drive.world.poses[f];
+                let utm = drive.sample_utm(f);
+                let xy = utm_to_map(&drive.location, utm[0], utm[1])?;
+                let yaw = map_yaw(&drive.location, pose.yaw);
+                let rotation = [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()];
+                for (c, ch) in chans.iter().enumerate() {
+                    let tok = sd_token(f, c);
+                    let is_cam = c > 0;
+                    let filename = if is_cam {
+                        format!("samples/{ch}/{}__{ch}__{timestamp}.jpg", drive.logfile)
+                    } else {
+                        format!("samples/{ch}/{}__{ch}__{timestamp}.pcd.bin", drive.logfile)
+                    };
+                    if is_cam {
+                        let img = camera::render_pinhole(&drive.world, &rig.pinhole, mounts[c], pose);
+                        write_jpeg(&resized_camera_path(out, &filename), &img, rig.pinhole.width, rig.pinhole.height)?;
+                    } else {
+                        let key = hash_keys(&[drive.seed, tag::LIDAR_NOISE, f as u64]);
+                        let raw = lidar::scan_returns(&drive.world, &rig.lidar_cfg, &rig.lidar, pose, key);
+                        let kept = lidar::voxel_keep(&raw, cfg.lidar.voxel_m, |r| r.p);
+                        points[di] += kept.len();
+                        write_atomic(&out.join(&filename), &lidar::to_bin5(&kept))?;
+                    }
+                    t.ego_pose.push(EgoPoseRow {
+                        token: tok.clone(),
+                        timestamp,
+                        rotation,
+                        translation: [xy[0], xy[1], 0.0],
+                    });
+                    t.sample_data.push(SampleDataRow {
+                        token: tok.clone(),
+                        sample_token: sample_token(f),
+                        ego_pose_token: tok,
+                        calibrated_sensor_token: cal_tokens[c].clone(),
+                        timestamp,
+                        fileformat: if is_cam { "jpg" } else { "pcd" },
+                        is_key_frame: true,
+                        height: if is_cam { rig.pinhole.height } else { 0 },
+                        width: if is_cam { rig.pinhole.width } else { 0 },
+                        filename,
+                        prev: opt_token(prev.map(|p| sd_token(p, c))),
+                        next: opt_token(next.map(|p| sd_token(p, c))),
+                    });
+                }
+                done += 1;
+                progress(Progress { stage: Stage::Frames, sequence: drive.sequence, done, total });
+            }
+            first = last + 1;
+        }
+        let lat0 = LOCATION_ORIGINS.iter().find(|(l, _, _)| *l == drive.location).map_or(0.0, |o| o.1);
+        let gsd = aerial::ground_resolution(lat0, cfg.aerial.zoom);
+        gsds.push(gsd);
+        let sat_dir = aerial_dir(out, VERSIONS[v], &drive.location, true);
+        let map_dir = aerial_dir(out, VERSIONS[v], &drive.location, false);
+        mkdirs(&sat_dir)?;
+        mkdirs(&map_dir)?;
+        let counter = tile_count.entry((v, drive.location.clone())).or_insert(0);
+        for spec in &drive.tiles {
+            let tile = TileSpec { index: *counter + spec.index, ..*spec };
+            let east = drive.utm_origin[0] + tile.x;
+            let north = drive.utm_origin[1] + tile.y;
+            let ll = utm_to_latlon(&Utm { easting: east, northing: north, zone: drive.zone })?;
+            let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
+            let sat = aerial::render_satellite(
+                &drive.world,
+                &cfg.aerial,
+                &tile,
+                gsd,
+                hash_keys(&[drive.seed, tag::SAT_NOISE]),
+            );
+            write_png(&sat_dir.join(&name), &sat, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
+            let map = aerial::render_roadmap(&drive.world, &cfg.aerial, &tile, gsd);
+            write_png(&map_dir.join(&name), &map, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
+            done += 1;
+            progress(Progress { stage: Stage::Tiles, sequence: drive.sequence, done, total });
+        }
+        *counter += drive.tiles.len();
+        parts.push(NuscenesDrive {
+            version: VERSIONS[v].to_string(),
+            logfile: drive.logfile.clone(),
+            samples: n,
+            scenes: lengths.len(),
+            tiles: drive.tiles.len(),
+            utm_origin: drive.utm_origin,
+            path_length_m: drive.world.poses.last().map_or(0.0, |p| p.s)
+                - drive.world.poses.first().map_or(0.0, |p| p.s),
+        });
+    }
+    for (v, t) in tables.iter().enumerate() {
+        t.write(&out.join(VERSIONS[v]))?;
+    }
+    // One summary per sequence: its trainval drive (2k) and test drive (2k + 1).
+    let mut summaries = Vec::with_capacity(cfg.sequences);
+    for k in 0..cfg.sequences {
+        let (tv, te) = (&drives[2 * k], &drives[2 * k + 1]);
+        let (ptv, pte) = (parts[2 * k].clone(), parts[2 * k + 1].clone());
+        summaries.push(SequenceSummary {
+            name: format!("{}-{}", tv.location, tv.logfile),
+            frames: ptv.samples + pte.samples,
+            tiles: ptv.tiles + pte.tiles,
+            buildings: tv.world.buildings().len() + te.world.buildings().len(),
+            primitives: tv.world.bvh.prims.len() + te.world.bvh.prims.len(),
+            mean_points: (points[2 * k] + points[2 * k + 1]) as f64 / (ptv.samples + pte.samples).max(1) as f64,
+            origin_easting: tv.utm_origin[0],
+            origin_northing: tv.utm_origin[1],
+            path_length_m: ptv.path_length_m + pte.path_length_m,
+            nuscenes: Some(NuscenesSequence {
+                location: tv.location.clone(),
+                zone: tv.zone.number,
+                ground_resolution_m_per_px: gsds[2 * k],
+                trainval: ptv,
+                test: pte,
+            }),
+        });
+    }
+    let gsd = gsds.first().copied().unwrap_or(0.0);
+    write_summary(out, cfg, "nuscenes-ag", gsd, &summaries)?;
+    progress(Progress { stage: Stage::Done, sequence: cfg.sequences.saturating_sub(1), done, total });
+    Ok(SynthSummary { root: out.to_path_buf(), ground_resolution_m_per_px: gsd, sequences: summaries })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn map_and_utm_are_inverse_and_match_the_reader_rule() {
+        for (l, _, _) in LOCATION_ORIGINS {
+            let o = map_origin(l).expect("origin");
+            let u = map_to_utm(l, 120.0, -35.0).expect("utm");
+            let m = utm_to_map(l, u[0], u[1]).expect("map");
+            assert!((m[0] - 120.0).abs() < 1e-9 && (m[1] + 35.0).abs() < 1e-9);
+            if l == BOSTON {
+                // Clockwise: a step along map x goes slightly south in UTM.
+                let a = map_to_utm(l, 100.0, 0.0).expect("utm");
+                assert!(a[1] < o.northing && (a[1] - o.northing + 100.0 * 1.5f64.to_radians().sin()).abs() < 1e-9);
+                assert_eq!(o.zone.number, 19);
+            } else {
+                assert_eq!((u[0] - o.easting, u[1] - o.northing), (120.0, -35.0));
+                assert_eq!(o.zone.number, 48);
+            }
+        }
+    }
+
+    #[test]
+    fn scenes_cover_the_drive() {
+        assert_eq!(scene_lengths(40, 20), vec![20, 20]);
+        assert_eq!(scene_lengths(45, 20), vec![15, 15, 15]);
+        assert_eq!(scene_lengths(10, 20), vec![10]);
+        assert_eq!(scene_lengths(401, 40).iter().sum::<usize>(), 401);
+    }
+
+    #[test]
+    fn dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(FIRST_DAY_UNIX_S / 86_400), (2018, 7, 23));
+        assert_eq!(civil_from_days(FIRST_DAY_UNIX_S / 86_400 + 40), (2018, 9, 1));
+    }
+
+    #[test]
+    fn tokens_are_hex_and_distinct() {
+        let a = token(1, &[T_SAMPLE, 0, 0, 3]);
+        assert_eq!(a.len(), 32);
+        assert!(a.chars().all(|c| c.is_ascii_hexdigit()));
+        assert_ne!(a, token(1, &[T_SAMPLE, 0, 0, 4]));
+        assert_ne!(a, token(2, &[T_SAMPLE, 0, 0, 3]));
+    }
+
+    #[test]
+    fn lidar_rotation_is_the_nuscenes_one() {
+        let rig = NuscenesRig::new(&SynthConfig::preset(crate::Preset::Tiny, 0));
+        let q = mat3_to_quat(&rig.lidar.rot);
+        let h = 0.5f64.sqrt();
+        assert!((q[0] - h).abs() < 1e-12 && q[1].abs() < 1e-12 && q[2].abs() < 1e-12 && (q[3] + h).abs() < 1e-12);
+        // CAM_FRONT looks forward, CAM_BACK backward, CAM_FRONT_LEFT to the front left.
+        let axis = |i: usize| [rig.cameras[i].rot[0][2], rig.cameras[i].rot[1][2], rig.cameras[i].rot[2][2]];
+        assert!((axis(1)[0] - 1.0).abs() < 1e-12);
+        assert!((axis(4)[0] + 1.0).abs() < 1e-12);
+        assert!(axis(0)[0] > 0.5 && axis(0)[1] > 0.8);
+    }
+}

@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Runs the burn-flex DINOv2 benchmark (crates/magvlaq-model/benches/dinov2.rs) and the
+# PyTorch baseline (tools/bench_dinov2_torch.py, needs torch + transformers) on this
+# machine, each ROUNDS times, and prints the best ms/image of each case and the ratio
+# burn / PyTorch. Both sides run with the same glibc malloc tunables: by default large
+# buffers are served from the heap and kept (no mmap/munmap + page faults per tensor);
+# set GLIBC_TUNABLES= (empty) to measure the plain allocator.
+#   tools/bench_dinov2.sh [ROUNDS=2] [REPS=3]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROUNDS=${1:-2}
+REPS=${2:-3}
+export GLIBC_TUNABLES=${GLIBC_TUNABLES-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}
+FEATURES=${DINOV2_BENCH_FEATURES-x86v4}
+OUT=$(mktemp -d)
+cargo bench -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} --no-run >/dev/null 2>&1
+for r in $(seq "$ROUNDS"); do
+  DINOV2_BENCH_REPS=$REPS cargo bench -q -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} 2>/dev/null \
+    | tee -a "$OUT/burn.txt"
+  python3 tools/bench_dinov2_torch.py "$REPS" | tee -a "$OUT/torch.txt"
+done
+python3 - "$OUT/burn.txt" "$OUT/torch.txt" <<'PY'
+import re, sys
+def best(path):
+    out = {}
+    for line in open(path):
+        m = re.match(r"case=(\S+) ms_per_image=(\S+) peak_mb=(\S+)", line)
+        if m:
+            c, ms, mb = m.group(1), float(m.group(2)), float(m.group(3))
+            old = out.get(c)
+            out[c] = (min(ms, old[0]) if old else ms, max(mb, old[1]) if old else mb)
+    return out
+b, t = best(sys.argv[1]), best(sys.argv[2])
+print(f"\n{'case':<16}{'burn ms/img':>12}{'torch ms/img':>14}{'ratio':>8}{'burn MB':>9}{'torch MB':>10}")
+for c in ["fwd-s", "fwd-b", "train-s", "train-s-cached", "train-b", "train-b-cached"]:
+    ref = c.replace("-cached", "") if c.endswith("-cached") else c
+    if c in b and ref in t:
+        print(f"{c:<16}{b[c][0]:>12.1f}{t[ref][0]:>14.1f}{b[c][0] / t[ref][0]:>8.2f}{b[c][1]:>9.0f}{t[ref][1]:>10.0f}")
+for c in ["train-s-prefix", "train-b-prefix"]:
+    if c in t:
+        print(f"{c:<16}{'':>12}{t[c][0]:>14.1f}{'':>8}{'':>9}{t[c][1]:>10.0f}")
+print("ratio: burn / PyTorch uncached (cached rows: burn cached / PyTorch uncached step);")
+print("train-*-prefix: PyTorch on a precomputed frozen prefix, for reference.")
+PY
