@@ -59,7 +59,14 @@ pub fn linear_xavier_zero_bias(d_in: usize, d_out: usize, rng: &mut SeededRng, d
     linear_with(d_in, d_out, bound, None, rng, device)
 }
 
-fn linear_with(d_in: usize, d_out: usize, w_bound: f64, b_bound: Option<f64>, rng: &mut SeededRng, device: &Device) -> Linear {
+fn linear_with(
+    d_in: usize,
+    d_out: usize,
+    w_bound: f64,
+    b_bound: Option<f64>,
+    rng: &mut SeededRng,
+    device: &Device,
+) -> Linear {
     let w = tensor(uniform_values(d_in * d_out, w_bound, rng), [d_in, d_out], device);
     let b = match b_bound {
         Some(bound) => tensor(uniform_values(d_out, bound, rng), [d_out], device),
@@ -77,10 +84,10 @@ pub fn orthogonal_values(rows: usize, cols: usize, rng: &mut SeededRng) -> Vec<f
     let mut vecs: Vec<Vec<f64>> = (0..n).map(|_| (0..m).map(|_| rng.normal()).collect()).collect();
     for i in 0..n {
         for j in 0..i {
-            let d: f64 = (0..m).map(|k| vecs[i][k] * vecs[j][k]).sum();
-            for k in 0..m {
-                vecs[i][k] -= d * vecs[j][k];
-            }
+            let (done, rest) = vecs.split_at_mut(i);
+            let (vi, vj) = (&mut rest[0], &done[j]);
+            let d: f64 = vi.iter().zip(vj).map(|(a, b)| a * b).sum();
+            vi.iter_mut().zip(vj).for_each(|(a, b)| *a -= d * b);
         }
         let norm = vecs[i].iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-300);
         vecs[i].iter_mut().for_each(|x| *x /= norm);
@@ -107,7 +114,9 @@ mod tests {
             let (a, b, len) = if r <= c { (r, r, c) } else { (c, c, r) };
             for i in 0..a {
                 for j in 0..b {
-                    let d: f64 = (0..len).map(|k| if r <= c { q[i * c + k] * q[j * c + k] } else { q[k * c + i] * q[k * c + j] }).sum();
+                    let d: f64 = (0..len)
+                        .map(|k| if r <= c { q[i * c + k] * q[j * c + k] } else { q[k * c + i] * q[k * c + j] })
+                        .sum();
                     assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-12, "{r}x{c}");
                 }
             }

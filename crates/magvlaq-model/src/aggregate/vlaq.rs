@@ -56,8 +56,10 @@ impl Vlaq {
             return Err(ModelError::Config(format!("VLAQ dimensions must be positive: {cfg:?}")));
         }
         let mut rng = SeededRng::new(seed);
-        let token_proj = (cfg.token_dim != cfg.query_dim).then(|| linear(cfg.token_dim, cfg.query_dim, &mut rng, device));
-        let q = tensor(orthogonal_values(cfg.n_queries, cfg.query_dim, &mut rng), [cfg.n_queries, cfg.query_dim], device);
+        let token_proj =
+            (cfg.token_dim != cfg.query_dim).then(|| linear(cfg.token_dim, cfg.query_dim, &mut rng, device));
+        let q =
+            tensor(orthogonal_values(cfg.n_queries, cfg.query_dim, &mut rng), [cfg.n_queries, cfg.query_dim], device);
         Ok(Self {
             token_proj,
             q_k: Param::from_tensor(q),
@@ -77,7 +79,12 @@ impl Vlaq {
 
     /// The per-query residuals before the output projection.
     /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D] -> [B, S, D]
-    pub fn residuals(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, q_bias: Option<Tensor<3>>) -> Result<Tensor<3>> {
+    pub fn residuals(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+    ) -> Result<Tensor<3>> {
         let [b, n, c] = tokens.dims();
         if c != self.token_dim {
             return Err(ModelError::shape([b, n, self.token_dim], [b, n, c]));

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::aggregate::{DeltaQConfig, GemConfig, VlaqConfig};
+use crate::aggregate::{BoqConfig, DeltaQConfig, GemConfig, VlaqConfig};
 use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusionConfig;
 
@@ -12,6 +12,8 @@ use crate::fusion::OdeFusionConfig;
 pub enum AggregatorKind {
     /// GeM pooling + Linear (the pooling baseline).
     Gem,
+    /// Bag-of-Queries (the BoQ baseline).
+    Boq,
     /// VLAQ with the shared, static queries on both sides.
     Vlaq,
     /// VLAQ whose ground-side queries are shifted by DeltaQ of the ODE-fused state.
@@ -45,6 +47,7 @@ pub struct HeadConfig {
     pub deltaq: DeltaQConfig,
     pub fusion: OdeFusionConfig,
     pub gem_p: f64,
+    pub boq: BoqConfig,
     /// Seed of every initialiser of the head.
     pub seed: u64,
 }
@@ -65,6 +68,7 @@ impl Default for HeadConfig {
             deltaq: DeltaQConfig::default(),
             fusion: OdeFusionConfig::default(),
             gem_p: 3.0,
+            boq: BoqConfig::default(),
             seed: 0,
         }
     }
@@ -94,6 +98,14 @@ impl HeadConfig {
                 self.vlaq.token_dim, self.vlaq.out_dim, self.token_dim, self.descriptor_dim
             ));
         }
+        if self.aggregator == AggregatorKind::Boq
+            && (self.boq.token_dim != self.token_dim || self.boq.dim * self.boq.row_dim != self.descriptor_dim)
+        {
+            return bad(format!(
+                "boq.token_dim must equal token_dim and boq.dim * boq.row_dim the descriptor_dim {}",
+                self.descriptor_dim
+            ));
+        }
         if self.deltaq.state_dim != self.token_dim || self.fusion.dim != self.token_dim {
             return bad("deltaq.state_dim and fusion.dim must equal token_dim".into());
         }
@@ -103,7 +115,12 @@ impl HeadConfig {
     /// The fusion config this head uses: per-scale summaries are already projected to
     /// token_dim, so h_l is the identity (REFERENCE 2.1: "identity where already 256").
     pub fn fusion_config(&self) -> OdeFusionConfig {
-        OdeFusionConfig { dim: self.token_dim, image_dims: vec![self.token_dim; self.scales()], lidar_dims: vec![self.token_dim; self.scales()], ..self.fusion.clone() }
+        OdeFusionConfig {
+            dim: self.token_dim,
+            image_dims: vec![self.token_dim; self.scales()],
+            lidar_dims: vec![self.token_dim; self.scales()],
+            ..self.fusion.clone()
+        }
     }
 
     /// The GeM config of the pooling baseline.

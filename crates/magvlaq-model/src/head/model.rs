@@ -4,7 +4,7 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor};
 
-use crate::aggregate::{DeltaQ, Gem, Vlaq};
+use crate::aggregate::{Boq, DeltaQ, Gem, Vlaq};
 use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusion;
 use crate::head::config::{AggregatorKind, HeadConfig};
@@ -21,6 +21,7 @@ const SEED_FUSION: u64 = 3;
 const SEED_GEM: u64 = 4;
 const SEED_IMAGE_ONLY: u64 = 5;
 const SEED_LIDAR_ONLY: u64 = 6;
+const SEED_BOQ: u64 = 7;
 
 /// The ground branch's results.
 #[derive(Debug, Clone)]
@@ -45,6 +46,7 @@ pub struct MagVlaqHead {
     pub aerial_norm: Option<LayerNorm>,
     pub vlaq: Option<Vlaq>,
     pub gem: Option<Gem>,
+    pub boq: Option<Boq>,
     pub deltaq: Option<DeltaQ>,
     pub fusion: Option<OdeFusion>,
     /// Image-only and LiDAR-only pooling heads (raw last-scale tokens -> out).
@@ -62,23 +64,43 @@ impl MagVlaqHead {
         let image_proj = (0..n_img).map(|_| linear(cfg.image_dim, cfg.token_dim, &mut rng, device)).collect();
         let lidar_proj = cfg.lidar_dims.iter().map(|d| linear(*d, cfg.token_dim, &mut rng, device)).collect();
         let aerial_proj = (0..cfg.map_types).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
-        let norm = || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
+        let norm =
+            || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
         let uses_vlaq = matches!(cfg.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq);
         let odec = cfg.aggregator == AggregatorKind::OdecVlaq;
         let vlaq = if uses_vlaq { Some(Vlaq::new(&cfg.vlaq, cfg.seed.wrapping_add(SEED_VLAQ), device)?) } else { None };
         let deltaq = if odec {
-            Some(DeltaQ::new(&cfg.deltaq, cfg.vlaq.n_queries, cfg.vlaq.query_dim, cfg.seed.wrapping_add(SEED_DELTAQ), device)?)
+            Some(DeltaQ::new(
+                &cfg.deltaq,
+                cfg.vlaq.n_queries,
+                cfg.vlaq.query_dim,
+                cfg.seed.wrapping_add(SEED_DELTAQ),
+                device,
+            )?)
         } else {
             None
         };
-        let fusion = if odec { Some(OdeFusion::new(&cfg.fusion_config(), cfg.seed.wrapping_add(SEED_FUSION), device)?) } else { None };
+        let fusion = if odec {
+            Some(OdeFusion::new(&cfg.fusion_config(), cfg.seed.wrapping_add(SEED_FUSION), device)?)
+        } else {
+            None
+        };
         let gem = if cfg.aggregator == AggregatorKind::Gem {
             Some(Gem::new(&cfg.gem_config(), cfg.seed.wrapping_add(SEED_GEM), device)?)
         } else {
             None
         };
+        let boq = if cfg.aggregator == AggregatorKind::Boq {
+            Some(Boq::new(&cfg.boq, cfg.seed.wrapping_add(SEED_BOQ), device)?)
+        } else {
+            None
+        };
         let only = |dim: usize, seed: u64| {
-            Gem::new(&crate::aggregate::GemConfig { token_dim: dim, out_dim: cfg.descriptor_dim, p: cfg.gem_p }, seed, device)
+            Gem::new(
+                &crate::aggregate::GemConfig { token_dim: dim, out_dim: cfg.descriptor_dim, p: cfg.gem_p },
+                seed,
+                device,
+            )
         };
         Ok(Self {
             image_proj,
@@ -89,6 +111,7 @@ impl MagVlaqHead {
             aerial_norm: norm(),
             vlaq,
             gem,
+            boq,
             deltaq,
             fusion,
             image_only: only(cfg.image_dim, cfg.seed.wrapping_add(SEED_IMAGE_ONLY))?,
@@ -117,10 +140,11 @@ impl MagVlaqHead {
     }
 
     fn aggregate(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, shift: Option<Tensor<3>>) -> Result<Tensor<2>> {
-        match (&self.vlaq, &self.gem) {
-            (Some(v), _) => v.forward(tokens, mask, shift),
-            (None, Some(g)) => Ok(g.forward(tokens, mask)),
-            (None, None) => Err(ModelError::Config("the head has no aggregator".into())),
+        match (&self.vlaq, &self.gem, &self.boq) {
+            (Some(v), _, _) => v.forward(tokens, mask, shift),
+            (None, Some(g), _) => Ok(g.forward(tokens, mask)),
+            (None, None, Some(b)) => Ok(b.forward(tokens, mask)),
+            (None, None, None) => Err(ModelError::Config("the head has no aggregator".into())),
         }
     }
 
