@@ -4,6 +4,7 @@
 pub mod adapt;
 pub mod aggregate;
 pub mod cache;
+pub mod checkpoint;
 pub mod encoders;
 pub mod error;
 pub mod fusion;

@@ -1,0 +1,135 @@
+//! Checkpoints: a module's weights as safetensors, with a JSON file beside it holding the
+//! config the weights belong to, its hash and the weights' sha256. Loading with another
+//! config, a damaged file, or weights that do not fit the module is a clear error.
+//!
+//! `run/model.safetensors` + `run/model.json`; both written atomically.
+
+use std::path::{Path, PathBuf};
+
+use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{MismatchedKey, ModelError, Result};
+use crate::weights::import_onnx::{sha256_file, sha256_hex};
+
+/// Version of the checkpoint layout.
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
+/// What the JSON beside the weights holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    pub format: u32,
+    /// sha256 of the canonical JSON of `config`.
+    pub config_hash: String,
+    pub config: serde_json::Value,
+    /// sha256 of the weights file.
+    pub weights_sha256: String,
+    pub generator: String,
+}
+
+/// The JSON path beside a weights path.
+pub fn meta_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// sha256 of a config's canonical JSON (serde_json writes struct fields in order).
+pub fn config_hash<C: Serialize>(config: &C) -> Result<(String, serde_json::Value)> {
+    let value = serde_json::to_value(config).map_err(|e| ModelError::Config(format!("config is not serialisable: {e}")))?;
+    let text = serde_json::to_string(&value).map_err(|e| ModelError::Config(e.to_string()))?;
+    Ok((sha256_hex(text.as_bytes()), value))
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| ModelError::Format { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// Saves every tensor of `module` to `weights` and the config beside it.
+pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &Path) -> Result<CheckpointMeta> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    module.save_into(&mut store).map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    let bytes = store.get_bytes().map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    write_atomic(weights, &bytes)?;
+    let (hash, value) = config_hash(config)?;
+    let meta = CheckpointMeta {
+        format: CHECKPOINT_FORMAT,
+        config_hash: hash,
+        config: value,
+        weights_sha256: sha256_hex(&bytes),
+        generator: format!("magvlaq-model {}", env!("CARGO_PKG_VERSION")),
+    };
+    let json = serde_json::to_vec_pretty(&meta).map_err(|e| ModelError::Config(e.to_string()))?;
+    write_atomic(&meta_path(weights), &json)?;
+    Ok(meta)
+}
+
+/// Reads a checkpoint's metadata.
+pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
+    let p = meta_path(weights);
+    let text = std::fs::read_to_string(&p).map_err(|e| ModelError::io(&p, e))?;
+    let meta: CheckpointMeta = serde_json::from_str(&text).map_err(|e| ModelError::Format { path: p.clone(), reason: e.to_string() })?;
+    if meta.format != CHECKPOINT_FORMAT {
+        return Err(ModelError::Format { path: p, reason: format!("checkpoint format {} (this build reads {CHECKPOINT_FORMAT})", meta.format) });
+    }
+    Ok(meta)
+}
+
+/// Top-level (dotted) keys whose values differ between two configs.
+fn differing_keys(a: &serde_json::Value, b: &serde_json::Value, prefix: &str, out: &mut Vec<String>) {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            for k in keys {
+                let name = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match (x.get(k), y.get(k)) {
+                    (Some(u), Some(v)) => differing_keys(u, v, &name, out),
+                    _ => out.push(name),
+                }
+            }
+        }
+        _ if a != b => out.push(prefix.to_string()),
+        _ => {}
+    }
+}
+
+/// Loads `weights` into `module`, refusing another config, a damaged file, or tensors
+/// that do not fit.
+pub fn load<M: ModuleSnapshot, C: Serialize>(module: &mut M, config: &C, weights: &Path) -> Result<CheckpointMeta> {
+    let meta = read_meta(weights)?;
+    let (hash, value) = config_hash(config)?;
+    if hash != meta.config_hash {
+        let mut keys = Vec::new();
+        differing_keys(&meta.config, &value, "", &mut keys);
+        return Err(ModelError::Config(format!(
+            "checkpoint {} was saved with another config (differing keys: {})",
+            weights.display(),
+            if keys.is_empty() { "unknown".to_string() } else { keys.join(", ") }
+        )));
+    }
+    let found = sha256_file(weights)?;
+    if found != meta.weights_sha256 {
+        return Err(ModelError::Checksum { path: weights.to_path_buf(), expected: meta.weights_sha256, found });
+    }
+    // Partial loads are allowed at the store so the result can be reported as one error.
+    let mut store = SafetensorsStore::from_file(weights).allow_partial(true);
+    let res = module.load_from(&mut store).map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    let mismatched: Vec<MismatchedKey> = res
+        .errors
+        .iter()
+        .filter_map(|e| match e {
+            ApplyError::ShapeMismatch { path, expected, found } => {
+                Some(MismatchedKey { key: path.clone(), expected: expected.to_vec(), found: found.to_vec() })
+            }
+            _ => None,
+        })
+        .collect();
+    if !res.missing.is_empty() || !res.unused.is_empty() || !res.errors.is_empty() {
+        return Err(ModelError::Weights {
+            missing: res.missing.iter().map(|(k, _)| k.clone()).collect(),
+            unexpected: res.unused.clone(),
+            mismatched,
+        });
+    }
+    Ok(meta)
+}

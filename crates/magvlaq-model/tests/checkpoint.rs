@@ -1,0 +1,80 @@
+//! Checkpoint round trip, config mismatch, damage and mis-fitting weights.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_model::aggregate::{DeltaQConfig, VlaqConfig};
+use magvlaq_model::checkpoint::{load, meta_path, save};
+use magvlaq_model::fusion::OdeFusionConfig;
+use magvlaq_model::head::{AggregatorKind, HeadConfig, MagVlaqHead};
+use magvlaq_model::ModelError;
+
+fn cfg(seed: u64) -> HeadConfig {
+    HeadConfig {
+        token_dim: 8,
+        image_dim: 6,
+        aerial_dim: 6,
+        lidar_dims: vec![4, 5],
+        descriptor_dim: 10,
+        vlaq: VlaqConfig { n_queries: 3, query_dim: 4, token_dim: 8, out_dim: 10, ..Default::default() },
+        deltaq: DeltaQConfig { state_dim: 8, rank: 2, ..Default::default() },
+        fusion: OdeFusionConfig { dim: 8, ..Default::default() },
+        seed,
+        ..Default::default()
+    }
+}
+
+fn aerial(head: &MagVlaqHead, dev: &Device) -> Vec<f32> {
+    let x: Vec<f32> = (0..2 * 3 * 6).map(|i| (i as f32 * 0.37).sin()).collect();
+    let t = Tensor::<3>::from_data(TensorData::new(x, [2, 3, 6]), dev);
+    head.aerial(&[t]).unwrap().into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn round_trip_restores_every_weight() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let a = MagVlaqHead::new(&cfg(1), &dev).unwrap();
+    save(&a, &cfg(1), &path).unwrap();
+    assert!(meta_path(&path).is_file());
+    // Same architecture, other initial weights: loading makes them equal.
+    let mut b = MagVlaqHead::new(&cfg(2), &dev).unwrap();
+    assert_ne!(aerial(&a, &dev), aerial(&b, &dev));
+    load(&mut b, &cfg(1), &path).unwrap();
+    assert_eq!(aerial(&a, &dev), aerial(&b, &dev));
+}
+
+#[test]
+fn another_config_is_refused_with_the_differing_keys() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    save(&MagVlaqHead::new(&cfg(1), &dev).unwrap(), &cfg(1), &path).unwrap();
+    let mut other = cfg(1);
+    other.vlaq.dropout = 0.5;
+    other.token_norm = false;
+    let mut m = MagVlaqHead::new(&other, &dev).unwrap();
+    let e = load(&mut m, &other, &path).unwrap_err().to_string();
+    assert!(e.contains("another config") && e.contains("vlaq.dropout") && e.contains("token_norm"), "{e}");
+}
+
+#[test]
+fn damaged_and_misfitting_checkpoints_are_refused() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    save(&MagVlaqHead::new(&cfg(1), &dev).unwrap(), &cfg(1), &path).unwrap();
+    // Weights that do not fit the module (a GeM head has no VLAQ, DeltaQ or fusion).
+    let mut gem = MagVlaqHead::new(&HeadConfig { aggregator: AggregatorKind::Gem, ..cfg(1) }, &dev).unwrap();
+    let e = load(&mut gem, &cfg(1), &path).unwrap_err();
+    assert!(matches!(e, ModelError::Weights { .. }), "{e}");
+    // A flipped byte.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x55;
+    std::fs::write(&path, bytes).unwrap();
+    let mut m = MagVlaqHead::new(&cfg(1), &dev).unwrap();
+    assert!(matches!(load(&mut m, &cfg(1), &path), Err(ModelError::Checksum { .. })));
+    // No metadata.
+    std::fs::remove_file(meta_path(&path)).unwrap();
+    assert!(load(&mut m, &cfg(1), &path).unwrap_err().to_string().contains("model.json"));
+}
