@@ -5,6 +5,7 @@ pub mod adapt;
 pub mod aggregate;
 pub mod cache;
 pub mod checkpoint;
+pub mod config;
 pub mod encoders;
 pub mod error;
 pub mod fusion;

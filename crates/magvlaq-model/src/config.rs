@@ -1,0 +1,169 @@
+//! The whole model's configuration: both DINOv2 branches, Utonia, the head. Presets live
+//! in `configs/*.toml`; any key can be overridden with `key.path=value` strings (the CLI's
+//! `--set`). Unknown keys are errors that name the key.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::adapt::AdaptMode;
+use crate::encoders::dinov2::Dinov2Preset;
+use crate::encoders::utonia::{UtoniaAdapt, UtoniaPreset};
+use crate::error::{ModelError, Result};
+use crate::head::HeadConfig;
+
+/// One DINOv2 branch (ground camera or aerial tiles).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageBranchConfig {
+    pub preset: Dinov2Preset,
+    /// Four register tokens (the reg4 checkpoints).
+    #[serde(default)]
+    pub registers: bool,
+    /// Weights: a name known to `magvlaq weights get` or a file path; none = random.
+    #[serde(default)]
+    pub weights: Option<String>,
+    pub adapt: AdaptMode,
+    /// Blocks whose patch tokens are the scales (shallow first).
+    pub out_blocks: Vec<usize>,
+    /// Square input size in pixels (a multiple of 14).
+    pub input_size: usize,
+}
+
+/// The Utonia branch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LidarBranchConfig {
+    pub preset: UtoniaPreset,
+    #[serde(default)]
+    pub weights: Option<String>,
+    pub adapt: UtoniaAdapt,
+    /// Stages whose features are the scales (MAG-VLAQ: 0, 2, 4).
+    pub out_stages: Vec<usize>,
+}
+
+/// Everything that decides the model's architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub name: String,
+    pub image: ImageBranchConfig,
+    pub aerial: ImageBranchConfig,
+    pub lidar: LidarBranchConfig,
+    pub head: HeadConfig,
+}
+
+fn bad(path: &str, reason: impl std::fmt::Display) -> ModelError {
+    ModelError::Format { path: path.into(), reason: reason.to_string() }
+}
+
+/// Sets `key.path` in a TOML table to `value` (parsed as a TOML value, else a string).
+pub fn set_key(root: &mut toml::Table, assignment: &str) -> Result<()> {
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| ModelError::Config(format!("override {assignment:?} is not key=value")))?;
+    let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut table = root;
+    for (i, p) in parts.iter().enumerate() {
+        if i + 1 == parts.len() {
+            if !table.contains_key(*p) {
+                return Err(ModelError::Config(format!("override {key:?}: no key {p:?} here (known: {})", keys(table))));
+            }
+            table.insert((*p).to_string(), value);
+            return Ok(());
+        }
+        table = match table.get_mut(*p) {
+            Some(toml::Value::Table(t)) => t,
+            _ => return Err(ModelError::Config(format!("override {key:?}: {p:?} is not a table of the config"))),
+        };
+    }
+    Err(ModelError::Config(format!("override {assignment:?} has an empty key")))
+}
+
+fn keys(t: &toml::Table) -> String {
+    t.keys().cloned().collect::<Vec<_>>().join(", ")
+}
+
+impl ModelConfig {
+    /// Parses TOML text, applies overrides, validates. `origin` names the source in errors.
+    pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self> {
+        let mut table: toml::Table = text.parse().map_err(|e| bad(origin, e))?;
+        // Defaults first, so a preset may leave head keys out and overrides still find them.
+        let defaults: toml::Table = toml::Table::try_from(HeadConfig::default()).map_err(|e| bad(origin, e))?;
+        if let Some(toml::Value::Table(head)) = table.get_mut("head") {
+            merge_missing(head, &defaults);
+        }
+        for o in overrides {
+            set_key(&mut table, o)?;
+        }
+        let cfg: ModelConfig = toml::Value::Table(table).try_into().map_err(|e| bad(origin, e))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a preset file.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        Self::from_toml(&text, &path.display().to_string(), overrides)
+    }
+
+    /// The resolved config as TOML (saved beside every run).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| ModelError::Config(e.to_string()))
+    }
+
+    /// The pieces must agree: token widths, scale counts, input sizes.
+    pub fn validate(&self) -> Result<()> {
+        self.head.validate()?;
+        let scales = self.head.scales();
+        for (name, b) in [("image", &self.image), ("aerial", &self.aerial)] {
+            if b.input_size == 0 || !b.input_size.is_multiple_of(14) {
+                return Err(ModelError::Config(format!("{name}.input_size {} must be a positive multiple of 14", b.input_size)));
+            }
+        }
+        if self.image.out_blocks.len() != scales || self.lidar.out_stages.len() != scales {
+            return Err(ModelError::Config(format!(
+                "image.out_blocks ({}) and lidar.out_stages ({}) must both list head.lidar_dims' {scales} scales",
+                self.image.out_blocks.len(),
+                self.lidar.out_stages.len()
+            )));
+        }
+        let dim = |p: Dinov2Preset| crate::encoders::dinov2::Dinov2Config::preset(p, false).dim;
+        if dim(self.image.preset) != self.head.image_dim || dim(self.aerial.preset) != self.head.aerial_dim {
+            return Err(ModelError::Config(format!(
+                "head.image_dim {} / aerial_dim {} must be the DINOv2 widths {} / {}",
+                self.head.image_dim,
+                self.head.aerial_dim,
+                dim(self.image.preset),
+                dim(self.aerial.preset)
+            )));
+        }
+        let utonia = crate::encoders::utonia::UtoniaConfig::preset(self.lidar.preset);
+        let widths: Vec<usize> = self
+            .lidar
+            .out_stages
+            .iter()
+            .map(|&s| utonia.channels.get(s).copied().ok_or_else(|| ModelError::Config(format!("lidar stage {s} does not exist"))))
+            .collect::<Result<_>>()?;
+        if widths != self.head.lidar_dims {
+            return Err(ModelError::Config(format!("head.lidar_dims {:?} must be the Utonia stage widths {widths:?}", self.head.lidar_dims)));
+        }
+        Ok(())
+    }
+}
+
+fn merge_missing(dst: &mut toml::Table, defaults: &toml::Table) {
+    for (k, v) in defaults {
+        match (dst.get_mut(k), v) {
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge_missing(d, s),
+            (Some(_), _) => {}
+            (None, _) => {
+                dst.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}

@@ -1,0 +1,43 @@
+//! The shipped presets parse, validate and round-trip; overrides and errors.
+
+use std::path::PathBuf;
+
+use magvlaq_model::config::ModelConfig;
+use magvlaq_model::encoders::dinov2::Dinov2Preset;
+use magvlaq_model::head::{AggregatorKind, MagVlaqHead};
+
+fn preset(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(format!("{name}.toml"))
+}
+
+#[test]
+fn paper_and_demo_presets_load() {
+    let paper = ModelConfig::load(&preset("paper"), &[]).unwrap();
+    assert_eq!(paper.image.preset, Dinov2Preset::Large);
+    assert_eq!(paper.head.vlaq.n_queries, 64);
+    assert_eq!(paper.head.fusion.step, 0.1);
+    assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
+    let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
+    assert_eq!(demo.image.weights.as_deref(), Some("dinov2-small"));
+    assert_eq!(demo.head.descriptor_dim, 256);
+    // The demo head builds.
+    MagVlaqHead::new(&demo.head, &burn::tensor::Device::flex()).unwrap();
+    // Resolved TOML round-trips.
+    let again = ModelConfig::from_toml(&paper.to_toml().unwrap(), "resolved", &[]).unwrap();
+    assert_eq!(again, paper);
+}
+
+#[test]
+fn overrides_apply_and_unknown_keys_are_named() {
+    let sets = vec!["head.aggregator=\"vlaq\"".to_string(), "head.vlaq.dropout=0.25".into(), "name=ablation".into()];
+    let c = ModelConfig::load(&preset("paper"), &sets).unwrap();
+    assert_eq!(c.head.aggregator, AggregatorKind::Vlaq);
+    assert_eq!(c.head.vlaq.dropout, 0.25);
+    assert_eq!(c.name, "ablation");
+    let e = ModelConfig::load(&preset("paper"), &["head.vlaq.dropuot=0.1".into()]).unwrap_err().to_string();
+    assert!(e.contains("dropuot") && e.contains("dropout"), "{e}");
+    let e = ModelConfig::load(&preset("paper"), &["head.lidar_dims=[54, 216]".into()]).unwrap_err().to_string();
+    assert!(e.contains("lidar_dims") || e.contains("scales"), "{e}");
+    let e = ModelConfig::from_toml("name = 3", "inline", &[]).unwrap_err().to_string();
+    assert!(e.contains("inline"), "{e}");
+}
