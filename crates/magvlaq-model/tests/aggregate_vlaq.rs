@@ -24,15 +24,18 @@ fn t2(v: &[f64], s: [usize; 2], d: &Device) -> Tensor<2> {
 }
 
 /// Brute-force VLAQ residuals: tokens already in query space (no projection).
+#[allow(clippy::too_many_arguments)]
 fn vlaq_loops(z: &[f64], mask: &[f64], q: &[f64], bias: &[f64], b: usize, n: usize, s: usize, d: usize) -> Vec<f64> {
     let mut out = vec![0.0; b * s * d];
     for bi in 0..b {
         for si in 0..s {
             let qs: Vec<f64> = (0..d).map(|k| q[si * d + k] + bias[(bi * s + si) * d + k]).collect();
-            let scores: Vec<f64> =
-                (0..n).map(|ni| (0..d).map(|k| z[(bi * n + ni) * d + k] * qs[k]).sum::<f64>() / (d as f64).sqrt()).collect();
+            let scores: Vec<f64> = (0..n)
+                .map(|ni| (0..d).map(|k| z[(bi * n + ni) * d + k] * qs[k]).sum::<f64>() / (d as f64).sqrt())
+                .collect();
             let m = (0..n).filter(|&ni| mask[bi * n + ni] > 0.5).map(|ni| scores[ni]).fold(f64::MIN, f64::max);
-            let e: Vec<f64> = (0..n).map(|ni| if mask[bi * n + ni] > 0.5 { (scores[ni] - m).exp() } else { 0.0 }).collect();
+            let e: Vec<f64> =
+                (0..n).map(|ni| if mask[bi * n + ni] > 0.5 { (scores[ni] - m).exp() } else { 0.0 }).collect();
             let tot: f64 = e.iter().sum();
             for k in 0..d {
                 out[(bi * s + si) * d + k] = (0..n).map(|ni| e[ni] / tot * (z[(bi * n + ni) * d + k] - qs[k])).sum();
@@ -54,7 +57,8 @@ fn vlaq_residuals_match_loops_with_mask_and_bias() {
     let mask = vec![1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0];
     let q = values(vlaq.queries());
     let got = values(
-        vlaq.residuals(t3(&z, [b, n, d], &dev), Some(t2(&mask, [b, n], &dev)), Some(t3(&bias, [b, s, d], &dev))).unwrap(),
+        vlaq.residuals(t3(&z, [b, n, d], &dev), Some(t2(&mask, [b, n], &dev)), Some(t3(&bias, [b, s, d], &dev)))
+            .unwrap(),
     );
     let want = vlaq_loops(&z, &mask, &q, &bias, b, n, s, d);
     for (g, w) in got.iter().zip(&want) {
@@ -62,7 +66,8 @@ fn vlaq_residuals_match_loops_with_mask_and_bias() {
     }
     // Padding is invisible: sample 0 with its 3 real tokens only gives the same result.
     let z0: Vec<f64> = z[..3 * d].to_vec();
-    let only = values(vlaq.residuals(t3(&z0, [1, 3, d], &dev), None, Some(t3(&bias[..s * d], [1, s, d], &dev))).unwrap());
+    let only =
+        values(vlaq.residuals(t3(&z0, [1, 3, d], &dev), None, Some(t3(&bias[..s * d], [1, s, d], &dev))).unwrap());
     for (g, w) in only.iter().zip(&got[..s * d]) {
         assert!((g - w).abs() < 1e-5);
     }
@@ -167,13 +172,23 @@ fn gem_matches_its_formula() {
 fn ode_fusion_matches_euler_loops() {
     let dev = Device::flex();
     let c = 4;
-    let cfg = OdeFusionConfig { dim: c, image_dims: vec![c, 6], lidar_dims: vec![c, c], solver: OdeSolver::Euler, step: 0.1, detach_state: true };
+    let cfg = OdeFusionConfig {
+        dim: c,
+        image_dims: vec![c, 6],
+        lidar_dims: vec![c, c],
+        solver: OdeSolver::Euler,
+        step: 0.1,
+        detach_state: true,
+    };
     let fusion = OdeFusion::new(&cfg, 3, &dev).unwrap();
     let img = [rand_vec(c, 1), rand_vec(6, 2)];
     let pts = [rand_vec(c, 3), rand_vec(c, 4)];
     let e = values(
         fusion
-            .forward(Some(&[t2(&img[0], [1, c], &dev), t2(&img[1], [1, 6], &dev)]), Some(&[t2(&pts[0], [1, c], &dev), t2(&pts[1], [1, c], &dev)]))
+            .forward(
+                Some(&[t2(&img[0], [1, c], &dev), t2(&img[1], [1, 6], &dev)]),
+                Some(&[t2(&pts[0], [1, c], &dev), t2(&pts[1], [1, c], &dev)]),
+            )
             .unwrap(),
     );
     let lin = |l: &burn::nn::Linear, x: &[f64]| -> Vec<f64> {
@@ -201,7 +216,12 @@ fn ode_fusion_matches_euler_loops() {
     // RK4 of dx/dt = relu(Wx + b) differs from Euler but agrees with a fine Euler.
     let rk = OdeFusion::new(&OdeFusionConfig { solver: OdeSolver::Rk4, ..cfg.clone() }, 3, &dev).unwrap();
     let fine = OdeFusion::new(&OdeFusionConfig { step: 0.001, ..cfg.clone() }, 3, &dev).unwrap();
-    let args = || (vec![t2(&img[0], [1, c], &dev), t2(&img[1], [1, 6], &dev)], vec![t2(&pts[0], [1, c], &dev), t2(&pts[1], [1, c], &dev)]);
+    let args = || {
+        (
+            vec![t2(&img[0], [1, c], &dev), t2(&img[1], [1, 6], &dev)],
+            vec![t2(&pts[0], [1, c], &dev), t2(&pts[1], [1, c], &dev)],
+        )
+    };
     let (a, b) = args();
     let e_rk = values(rk.forward(Some(&a), Some(&b)).unwrap());
     let (a, b) = args();
