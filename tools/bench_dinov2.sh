@@ -2,20 +2,21 @@
 # Runs the burn-flex DINOv2 benchmark (crates/magvlaq-model/benches/dinov2.rs) and the
 # PyTorch baseline (tools/bench_dinov2_torch.py, needs torch + transformers) on this
 # machine, each ROUNDS times, and prints the best ms/image of each case and the ratio
-# burn / PyTorch. Both sides run with the same glibc malloc tunables: by default large
-# buffers are served from the heap and kept (no mmap/munmap + page faults per tensor);
-# set GLIBC_TUNABLES= (empty) to measure the plain allocator.
+# burn / PyTorch. The burn side runs with BURN_GLIBC_TUNABLES (default: large buffers
+# come from the heap and stay mapped, which removes the mmap/munmap + page-fault churn of
+# burn-flex's per-op allocations, ~15% of its forward); set BURN_GLIBC_TUNABLES= (empty)
+# for the plain allocator. PyTorch runs with the environment as it is.
 #   tools/bench_dinov2.sh [ROUNDS=2] [REPS=3]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROUNDS=${1:-2}
 REPS=${2:-3}
-export GLIBC_TUNABLES=${GLIBC_TUNABLES-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}
+BURN_TUNABLES=${BURN_GLIBC_TUNABLES-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}
 FEATURES=${DINOV2_BENCH_FEATURES-x86v4}
 OUT=$(mktemp -d)
 cargo bench -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} --no-run >/dev/null 2>&1
 for r in $(seq "$ROUNDS"); do
-  DINOV2_BENCH_REPS=$REPS cargo bench -q -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} 2>/dev/null \
+  GLIBC_TUNABLES=$BURN_TUNABLES DINOV2_BENCH_REPS=$REPS cargo bench -q -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} 2>/dev/null \
     | tee -a "$OUT/burn.txt"
   python3 tools/bench_dinov2_torch.py "$REPS" | tee -a "$OUT/torch.txt"
 done

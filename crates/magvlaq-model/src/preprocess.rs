@@ -221,7 +221,10 @@ const HALF: i64 = 1 << (PRECISION_BITS - 1);
 pub fn resize_bilinear_pil(image: &RgbImage, width: usize, height: usize) -> Result<RgbImage> {
     let (in_w, in_h) = (image.width() as usize, image.height() as usize);
     if width == 0 || height == 0 || in_w == 0 || in_h == 0 {
-        return Err(ModelError::shape(format!("non-empty {width}x{height}"), format!("{in_w}x{in_h} -> {width}x{height}")));
+        return Err(ModelError::shape(
+            format!("non-empty {width}x{height}"),
+            format!("{in_w}x{in_h} -> {width}x{height}"),
+        ));
     }
     let out_w = u32::try_from(width).map_err(|_| ModelError::Config(format!("width {width} too large")))?;
     let out_h = u32::try_from(height).map_err(|_| ModelError::Config(format!("height {height} too large")))?;
@@ -253,8 +256,10 @@ pub fn resize_bilinear_pil(image: &RgbImage, width: usize, height: usize) -> Res
         let mut out = vec![0u8; height * stride];
         for (y, (lo, w)) in t.windows.iter().enumerate() {
             for i in 0..stride {
-                let acc =
-                    w.iter().enumerate().fold(HALF, |a, (j, &k)| a + i64::from(row_data[(lo + j) * stride + i]) * i64::from(k));
+                let acc = w
+                    .iter()
+                    .enumerate()
+                    .fold(HALF, |a, (j, &k)| a + i64::from(row_data[(lo + j) * stride + i]) * i64::from(k));
                 out[y * stride + i] = clip8(acc);
             }
         }

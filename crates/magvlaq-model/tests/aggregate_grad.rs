@@ -25,14 +25,32 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
 
 fn parts(dev: &Device) -> Parts {
     let fusion = OdeFusion::new(
-        &OdeFusionConfig { dim: C, image_dims: vec![C, C], lidar_dims: vec![C, C], detach_state: false, ..Default::default() },
+        &OdeFusionConfig {
+            dim: C,
+            image_dims: vec![C, C],
+            lidar_dims: vec![C, C],
+            detach_state: false,
+            ..Default::default()
+        },
         1,
         dev,
     )
     .unwrap();
-    let mut dq = DeltaQ::new(&DeltaQConfig { state_dim: C, rank: 5, max_ratio: 0.0, bias_scale: 1.0, ..Default::default() }, S, D, 2, dev).unwrap();
+    let mut dq = DeltaQ::new(
+        &DeltaQConfig { state_dim: C, rank: 5, max_ratio: 0.0, bias_scale: 1.0, ..Default::default() },
+        S,
+        D,
+        2,
+        dev,
+    )
+    .unwrap();
     dq.alpha = Param::from_tensor(Tensor::from_floats([ALPHA], dev));
-    let vlaq = Vlaq::new(&VlaqConfig { n_queries: S, query_dim: D, token_dim: C, out_dim: 5, dropout: 0.0, intra_norm: true }, 3, dev).unwrap();
+    let vlaq = Vlaq::new(
+        &VlaqConfig { n_queries: S, query_dim: D, token_dim: C, out_dim: 5, dropout: 0.0, intra_norm: true },
+        3,
+        dev,
+    )
+    .unwrap();
     Parts { fusion, dq, vlaq }
 }
 

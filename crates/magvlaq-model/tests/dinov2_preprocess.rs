@@ -69,8 +69,8 @@ fn cache_is_keyed_by_the_preprocessing_hash() {
     let img = image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([(x * 6) as u8, (y * 8) as u8, 90]));
     let pre = Preprocess::square(28);
     let x = pre.image(&img, &device).expect("pre");
-    let enc = ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), &device)
-        .expect("encoder");
+    let enc =
+        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), &device).expect("encoder");
     let dir = tempfile::tempdir().expect("tmp");
     let mut cache = PrefixCache::on_disk_for(&pre, dir.path()).expect("cache");
     enc.tokens_cached(x.clone(), &mut cache).expect("fill");
@@ -82,5 +82,5 @@ fn cache_is_keyed_by_the_preprocessing_hash() {
     let mut miss = PrefixCache::on_disk_for(&other, dir.path()).expect("cache");
     enc.tokens_cached(x, &mut miss).expect("miss");
     assert_eq!((miss.stats.hits, miss.stats.misses), (0, 1));
-    assert_ne!(PrefixCache::for_preprocess(&pre).context(), "never bound yet");
+    assert!(PrefixCache::for_preprocess(&pre).is_empty());
 }

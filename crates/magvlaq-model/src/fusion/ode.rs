@@ -44,7 +44,14 @@ pub struct OdeFusionConfig {
 
 impl Default for OdeFusionConfig {
     fn default() -> Self {
-        Self { dim: 256, image_dims: vec![256; 3], lidar_dims: vec![256; 3], solver: OdeSolver::Euler, step: 0.1, detach_state: true }
+        Self {
+            dim: 256,
+            image_dims: vec![256; 3],
+            lidar_dims: vec![256; 3],
+            solver: OdeSolver::Euler,
+            step: 0.1,
+            detach_state: true,
+        }
     }
 }
 
@@ -113,7 +120,11 @@ impl OdeFusion {
         let image_proj = cfg.image_dims.iter().map(|d| proj(*d, &mut rng)).collect();
         let lidar_proj = cfg.lidar_dims.iter().map(|d| proj(*d, &mut rng)).collect();
         let blocks = (0..scales)
-            .map(|_| OdeBlock { func: linear(cfg.dim, cfg.dim, &mut rng, device), steps, rk4: cfg.solver == OdeSolver::Rk4 })
+            .map(|_| OdeBlock {
+                func: linear(cfg.dim, cfg.dim, &mut rng, device),
+                steps,
+                rk4: cfg.solver == OdeSolver::Rk4,
+            })
             .collect();
         Ok(Self { image_proj, lidar_proj, blocks, dim: cfg.dim, detach_state: cfg.detach_state })
     }
@@ -135,12 +146,16 @@ impl OdeFusion {
                 }
             }
         }
-        let b = image.or(lidar).and_then(|v| v.first()).map(|t| t.dims()[0]).ok_or_else(|| {
-            ModelError::Config("ODE fusion needs at least one modality".into())
-        })?;
-        let device = image.or(lidar).and_then(|v| v.first()).map(|t| t.device()).ok_or_else(|| {
-            ModelError::Config("ODE fusion needs at least one modality".into())
-        })?;
+        let b = image
+            .or(lidar)
+            .and_then(|v| v.first())
+            .map(|t| t.dims()[0])
+            .ok_or_else(|| ModelError::Config("ODE fusion needs at least one modality".into()))?;
+        let device = image
+            .or(lidar)
+            .and_then(|v| v.first())
+            .map(|t| t.device())
+            .ok_or_else(|| ModelError::Config("ODE fusion needs at least one modality".into()))?;
         let apply = |p: &Option<Linear>, x: Tensor<2>| match p {
             Some(p) => p.forward(x),
             None => x,
