@@ -11,6 +11,7 @@ pub mod error;
 pub mod fusion;
 pub mod head;
 pub mod init;
+pub mod magvlaq;
 pub mod ops;
 pub mod preprocess;
 pub mod weights;

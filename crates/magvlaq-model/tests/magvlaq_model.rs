@@ -1,0 +1,119 @@
+//! The whole model end to end on random weights: ground (both sensors, each failing),
+//! aerial, modality-only descriptors; the paper preset's parameter count.
+
+use std::path::PathBuf;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_data::lidar::{utonia_input, UtoniaInput, UtoniaInputConfig};
+use magvlaq_model::config::ModelConfig;
+use magvlaq_model::init::SeededRng;
+use magvlaq_model::magvlaq::MagVlaq;
+
+const SMALL_TEST_CONFIG: &str = r#"
+name = "test"
+[image]
+preset = "Small"
+adapt = { LastK = 2 }
+out_blocks = [3, 7, 11]
+input_size = 28
+[aerial]
+preset = "Small"
+adapt = "Frozen"
+out_blocks = [3, 7, 11]
+input_size = 28
+[lidar]
+preset = "tiny"
+adapt = { last_stages = 1 }
+out_stages = [0, 1, 2]
+[head]
+token_dim = 32
+image_dim = 384
+aerial_dim = 384
+lidar_dims = [18, 18, 36]
+descriptor_dim = 24
+[head.vlaq]
+n_queries = 4
+query_dim = 8
+token_dim = 32
+out_dim = 24
+[head.deltaq]
+state_dim = 32
+rank = 4
+alpha_init = 0.5
+[head.fusion]
+dim = 32
+"#;
+
+fn images(b: usize, seed: u64, dev: &Device) -> Tensor<4> {
+    let mut r = SeededRng::new(seed);
+    let v: Vec<f32> = (0..b * 3 * 28 * 28).map(|_| r.normal() as f32).collect();
+    Tensor::from_data(TensorData::new(v, [b, 3, 28, 28]), dev)
+}
+
+/// A street corner: ground plane and a wall, 2 m x 2 m, 10 cm spacing.
+fn cloud(shift: f32) -> UtoniaInput {
+    let mut pts = Vec::new();
+    for i in 0..20 {
+        for j in 0..20 {
+            pts.push([i as f32 * 0.1 + shift, j as f32 * 0.1, -1.7]);
+            pts.push([2.0 + shift, i as f32 * 0.1, j as f32 * 0.1 - 1.7]);
+        }
+    }
+    utonia_input(&pts, None, &UtoniaInputConfig::default()).unwrap()
+}
+
+fn unit_rows(t: Tensor<2>) {
+    let [_, d] = t.dims();
+    let v = t.into_data().try_to_vec::<f32>().unwrap();
+    for row in v.chunks(d) {
+        assert!((row.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+    }
+}
+
+#[test]
+fn ground_and_aerial_descriptors_end_to_end() {
+    let dev = Device::flex();
+    let cfg = ModelConfig::from_toml(SMALL_TEST_CONFIG, "test", &[]).unwrap();
+    let model = MagVlaq::new(&cfg, None, &dev).unwrap();
+    let clouds = [cloud(0.0), cloud(0.5)];
+    let both = model.ground(Some(images(2, 1, &dev)), Some(&clouds), &dev).unwrap();
+    assert_eq!(both.descriptor.dims(), [2, 24]);
+    assert!(both.query_shift.is_some());
+    unit_rows(both.descriptor.clone());
+    let cam = model.ground(Some(images(2, 1, &dev)), None, &dev).unwrap().descriptor;
+    let lid = model.ground(None, Some(&clouds), &dev).unwrap().descriptor;
+    unit_rows(cam.clone());
+    unit_rows(lid.clone());
+    let b = both.descriptor.into_data().try_to_vec::<f32>().unwrap();
+    assert_ne!(b, cam.into_data().try_to_vec::<f32>().unwrap());
+    assert_ne!(b, lid.into_data().try_to_vec::<f32>().unwrap());
+    let a = model.aerial(&[images(3, 2, &dev)]).unwrap();
+    assert_eq!(a.dims(), [3, 24]);
+    unit_rows(a);
+    unit_rows(model.image_only(images(2, 3, &dev)).unwrap());
+    unit_rows(model.lidar_only(&clouds, &dev).unwrap());
+    assert!(model.ground(Some(images(3, 1, &dev)), Some(&clouds), &dev).is_err(), "3 images, 2 clouds");
+    assert!(model.ground(None, None, &dev).is_err());
+}
+
+#[test]
+fn paper_preset_parameter_count() {
+    let dev = Device::flex();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/paper.toml");
+    let cfg = ModelConfig::load(&path, &[]).unwrap();
+    let model = MagVlaq::new(&cfg, None, &dev).unwrap();
+    // HF Dinov2Model ViT-L/14 has 304,368,640 parameters; 1,024 of them are the mask token,
+    // which only masked-image pretraining uses, so this model leaves it out.
+    let vit_l = 304_368_640 - 1024;
+    let (img, aer) = (model.image.num_params(), model.aerial.num_params());
+    // Utonia-base: 137,253,816 state-dict values (REFERENCE 4).
+    let utonia = model.lidar.num_params();
+    let head = model.head.num_params();
+    eprintln!("paper: image {img}, aerial {aer}, lidar {utonia}, head {head}, total {}", model.num_params());
+    assert_eq!(img, vit_l);
+    assert_eq!(aer, vit_l);
+    assert_eq!(utonia, 137_253_816);
+    assert_eq!(model.num_params(), img + aer + utonia + head);
+    assert_eq!(model.num_params(), 750_676_027);
+}
