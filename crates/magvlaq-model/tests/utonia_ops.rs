@@ -156,7 +156,8 @@ fn pooling_clusters_merge_by_half_grid_per_cloud() {
     assert_eq!(c.grid, vec![[0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 1, 1]]);
     assert_eq!(c.offsets, vec![2, 4]);
     assert_eq!(c.cluster_of, vec![1, 0, 0, 3, 2, 3]);
-    let coord = vec![[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [3.0, 4.0, 5.0], [1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [3.0, 3.0, 3.0]];
+    let coord =
+        vec![[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [3.0, 4.0, 5.0], [1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [3.0, 3.0, 3.0]];
     let mean = c.mean(&coord);
     assert_eq!(mean[0], [2.0, 3.0, 4.0]);
     assert_eq!(mean[3], [2.0, 2.0, 2.0]);

@@ -24,8 +24,10 @@ fn morton_codes_by_hand() {
 #[test]
 fn hilbert_codes_by_hand_and_reference() {
     // Depth 1: bits (x, y, z) Gray-decoded: 000 001 011 010 110 111 101 100 in curve order.
-    let d1: Vec<u64> =
-        [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]].iter().map(|g| hilbert3(*g, 1)).collect();
+    let d1: Vec<u64> = [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 1], [1, 0, 0], [1, 0, 1], [1, 1, 0], [1, 1, 1]]
+        .iter()
+        .map(|g| hilbert3(*g, 1))
+        .collect();
     assert_eq!(d1, vec![0, 1, 3, 2, 7, 6, 4, 5]);
     for (g, d, want) in [
         ([1, 2, 3], 2, 22),

@@ -1,13 +1,16 @@
 //! Serialised patch attention: qkv projection, 3D RoPE on q and k, softmax attention inside
 //! each patch of a serialisation (padded patches copy points of their predecessor, and
-//! the copies' outputs are dropped), output projection.
+//! the copies' outputs are dropped), output projection. Without a gradient to track the
+//! patches run through [`patch_attention`](super::fused_attention::patch_attention);
+//! otherwise through burn's differentiable `attention`.
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
+use super::fused_attention::patch_attention;
 use super::geometry::LayoutTensors;
 use super::rope::Rope;
 
@@ -50,12 +53,21 @@ impl SerializedAttention {
         // RoPE is per point, so rotating before the patch gather equals rotating after it.
         let qkv = Tensor::stack::<4>(vec![q, k, part(2)], 1).reshape([n, QKV * c]);
         let padded = qkv.select(0, layout.gather.clone());
+        if !padded.is_tracked() {
+            if let Ok(data) = padded.clone().into_data().convert::<f32>().try_into_vec::<f32>() {
+                let out = patch_attention(&data, h, d, &layout.groups);
+                let slots = out.len() / c;
+                let out = Tensor::<2>::from_data(TensorData::new(out, [slots, c]), &padded.device());
+                return self.proj.forward(out.select(0, layout.scatter.clone()));
+            }
+        }
         let mut outs = Vec::with_capacity(layout.groups.len());
         let mut start = 0;
         for g in &layout.groups {
             let slots = g.len * g.count;
             // [G*L, 3C] -> [G, L, 3, H, d] -> [3, G, H, L, d]
-            let t = padded.clone().narrow(0, start, slots).reshape([g.count, g.len, QKV, h, d]).permute([2, 0, 3, 1, 4]);
+            let t =
+                padded.clone().narrow(0, start, slots).reshape([g.count, g.len, QKV, h, d]).permute([2, 0, 3, 1, 4]);
             let qkv_part = |i: usize| t.clone().narrow(0, i, 1).reshape([g.count, h, g.len, d]);
             let o = attention(qkv_part(0), qkv_part(1), qkv_part(2), None, None, AttentionModuleOptions::default());
             // [G, H, L, d] -> [G*L, C]

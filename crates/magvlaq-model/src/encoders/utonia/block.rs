@@ -57,7 +57,11 @@ impl Block {
         let hidden = c * config.mlp_ratio;
         let inv_freq = config.rope_inv_freq(config.head_dim(stage));
         Self {
-            cpe: Cpe { conv: SubMConv3d::new(c, c, device), linear: LinearConfig::new(c, c).init(device), norm: norm() },
+            cpe: Cpe {
+                conv: SubMConv3d::new(c, c, device),
+                linear: LinearConfig::new(c, c).init(device),
+                norm: norm(),
+            },
             norm1: norm(),
             attn: SerializedAttention::new(c, config.heads[stage], config.qkv_bias, inv_freq, device),
             norm2: norm(),

@@ -144,7 +144,8 @@ impl UtoniaConfig {
         if n == 0 {
             return Err(ModelError::Config("utonia needs at least one stage".into()));
         }
-        for (name, len) in [("depths", self.depths.len()), ("heads", self.heads.len()), ("patch_size", self.patch_size.len())]
+        for (name, len) in
+            [("depths", self.depths.len()), ("heads", self.heads.len()), ("patch_size", self.patch_size.len())]
         {
             if len != n {
                 return Err(ModelError::Config(format!("utonia {name} has {len} entries for {n} stages")));

@@ -58,7 +58,11 @@ impl UtoniaAdapt {
             model.embedding = model.embedding.set_require_grad(true);
         }
         let stages = std::mem::take(&mut model.stages);
-        model.stages = stages.into_iter().enumerate().map(|(s, st)| if s >= first { st.set_require_grad(true) } else { st }).collect();
+        model.stages = stages
+            .into_iter()
+            .enumerate()
+            .map(|(s, st)| if s >= first { st.set_require_grad(true) } else { st })
+            .collect();
         for stage in &mut model.stages {
             for block in &mut stage.blocks {
                 block.attn.rope = block.attn.rope.clone().no_grad();

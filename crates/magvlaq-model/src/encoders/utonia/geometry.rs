@@ -128,7 +128,11 @@ impl StageGeometry {
             .iter()
             .enumerate()
             .filter(|(k, o)| *k != CENTRE && !o.input.is_empty())
-            .map(|(k, o)| OffsetTensors { k, input: index_tensor(&o.input, device), output: index_tensor(&o.output, device) })
+            .map(|(k, o)| OffsetTensors {
+                k,
+                input: index_tensor(&o.input, device),
+                output: index_tensor(&o.output, device),
+            })
             .collect();
         Ok(Self {
             grid,

@@ -45,7 +45,9 @@ pub fn voxel_key(cloud: usize, g: [i64; 3]) -> Option<u64> {
     if g.iter().any(|&v| !(0..=AXIS_MASK).contains(&v)) {
         return None;
     }
-    Some((cloud as u64) << (3 * AXIS_BITS) | (g[0] as u64) << (2 * AXIS_BITS) | (g[1] as u64) << AXIS_BITS | g[2] as u64)
+    Some(
+        (cloud as u64) << (3 * AXIS_BITS) | (g[0] as u64) << (2 * AXIS_BITS) | (g[1] as u64) << AXIS_BITS | g[2] as u64,
+    )
 }
 
 /// Offset `(a - 1, b - 1, c - 1)` of flat kernel index `k = 9a + 3b + c`.

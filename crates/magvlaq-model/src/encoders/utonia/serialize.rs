@@ -70,33 +70,25 @@ pub fn morton3(g: [u32; 3], depth: u32) -> u64 {
 /// bits of axis 0 are inverted, else the lower bits of axes 0 and d are exchanged; the
 /// bits, interleaved MSB first as (x, y, z), are then Gray-decoded (prefix XOR).
 pub fn hilbert3(g: [u32; 3], depth: u32) -> u64 {
-    let nb = depth as usize;
-    let mut bits = [[false; MAX_DEPTH as usize + 5]; DIMS];
-    for (d, axis) in bits.iter_mut().enumerate() {
-        for (b, bit) in axis.iter_mut().enumerate().take(nb) {
-            *bit = (g[d] >> (nb - 1 - b)) & 1 == 1;
-        }
-    }
-    for bit in 0..nb {
+    let mut axes = g;
+    for bit in (0..depth).rev() {
+        let lower = (1u32 << bit) - 1;
         for dim in 0..DIMS {
-            let set = bits[dim][bit];
-            for lo in bit + 1..nb {
-                if set {
-                    bits[0][lo] = !bits[0][lo];
-                } else {
-                    let flip = bits[0][lo] ^ bits[dim][lo];
-                    bits[dim][lo] ^= flip;
-                    bits[0][lo] ^= flip;
-                }
+            if (axes[dim] >> bit) & 1 == 1 {
+                axes[0] ^= lower;
+            } else {
+                let flip = (axes[0] ^ axes[dim]) & lower;
+                axes[0] ^= flip;
+                axes[dim] ^= flip;
             }
         }
     }
     let mut code = 0u64;
-    let mut acc = false;
-    for bit in 0..nb {
-        for axis in &bits {
-            acc ^= axis[bit];
-            code = code << 1 | u64::from(acc);
+    let mut acc = 0u64;
+    for bit in (0..depth).rev() {
+        for axis in axes {
+            acc ^= u64::from((axis >> bit) & 1);
+            code = code << 1 | acc;
         }
     }
     code

@@ -53,7 +53,11 @@ impl<'a> Loader<'a> {
         };
         self.used.insert(key.to_string());
         if t.shape != shape {
-            self.mismatched.push(MismatchedKey { key: key.to_string(), expected: shape.to_vec(), found: t.shape.clone() });
+            self.mismatched.push(MismatchedKey {
+                key: key.to_string(),
+                expected: shape.to_vec(),
+                found: t.shape.clone(),
+            });
             return None;
         }
         Some(t)
@@ -163,7 +167,8 @@ pub fn utonia_state_dict(model: &Utonia) -> Result<StateDict> {
     };
     let raw = |data: burn::tensor::TensorData| -> Result<RawTensor> {
         let shape = data.shape().to_vec();
-        let v = data.convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::Config(format!("readback: {e:?}")))?;
+        let v =
+            data.convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::Config(format!("readback: {e:?}")))?;
         RawTensor::new(shape, v)
     };
     let linear = |l: &Linear| -> Result<Vec<(String, RawTensor)>> {
@@ -205,14 +210,20 @@ pub fn utonia_state_dict(model: &Utonia) -> Result<StateDict> {
             let w = block.cpe.conv.weight.val().permute([2, 0, 1]).reshape([c_out, 3, 3, 3, c_in]);
             group(
                 &format!("{b}.cpe.0"),
-                vec![("weight".into(), raw(w.into_data())?), ("bias".into(), raw(block.cpe.conv.bias.val().into_data())?)],
+                vec![
+                    ("weight".into(), raw(w.into_data())?),
+                    ("bias".into(), raw(block.cpe.conv.bias.val().into_data())?),
+                ],
             );
             group(&format!("{b}.cpe.1"), linear(&block.cpe.linear)?);
             group(&format!("{b}.cpe.2"), norm(&block.cpe.norm)?);
             group(&format!("{b}.norm1.0"), norm(&block.norm1)?);
             group(&format!("{b}.attn.qkv"), linear(&block.attn.qkv)?);
             group(&format!("{b}.attn.proj"), linear(&block.attn.proj)?);
-            group(&format!("{b}.attn.rope"), vec![("inv_freq".into(), raw(block.attn.rope.inv_freq.val().into_data())?)]);
+            group(
+                &format!("{b}.attn.rope"),
+                vec![("inv_freq".into(), raw(block.attn.rope.inv_freq.val().into_data())?)],
+            );
             group(&format!("{b}.norm2.0"), norm(&block.norm2)?);
             group(&format!("{b}.mlp.0.fc1"), linear(&block.mlp.fc1)?);
             group(&format!("{b}.mlp.0.fc2"), linear(&block.mlp.fc2)?);

@@ -1,0 +1,170 @@
+//! Utonia forward (and last-stage backward) on a synthetic 64-beam LiDAR scan.
+//!
+//! `cargo run --release -p magvlaq-model [--features x86v4] --example utonia_bench --
+//! [preset] [--backward] [--profile]` with preset `base`, `base-mag-vlaq` (default),
+//! `small` or `tiny`. Prints the voxels after sampling and per stage, the time of each
+//! phase and the peak resident memory; `--profile` times the parts of one block per stage.
+
+use std::time::Instant;
+
+use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
+use magvlaq_model::burn::tensor::activation::gelu;
+use magvlaq_model::burn::tensor::{Device, Tensor};
+use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
+
+/// HDL-64E-like geometry: 64 beams from +2 to -24.8 degrees, 2048 azimuth steps.
+const BEAMS: usize = 64;
+const AZIMUTHS: usize = 2048;
+const ELEV_TOP_DEG: f64 = 2.0;
+const ELEV_BOTTOM_DEG: f64 = -24.8;
+const SENSOR_HEIGHT: f64 = 1.73;
+const MAX_RANGE: f64 = 80.0;
+/// Street canyon half width and car boxes.
+const STREET_HALF_WIDTH: f64 = 9.0;
+
+/// Distance along a ray to the scene (ground, two facades, parked cars), if within range.
+fn cast(dir: [f64; 3]) -> Option<f64> {
+    let mut best = f64::INFINITY;
+    if dir[2] < -1e-6 {
+        best = best.min(-SENSOR_HEIGHT / dir[2]);
+    }
+    if dir[1].abs() > 1e-6 {
+        let t = STREET_HALF_WIDTH / dir[1].abs();
+        let z = t * dir[2];
+        if z < 12.0 - SENSOR_HEIGHT {
+            best = best.min(t);
+        }
+    }
+    // Cars: boxes of 4.5 x 1.8 x 1.5 m every 7 m along both kerbs.
+    for i in -10..=10 {
+        for side in [-1.0, 1.0] {
+            let lo = [i as f64 * 7.0, side * 6.5 - 0.9, -SENSOR_HEIGHT];
+            let hi = [lo[0] + 4.5, lo[1] + 1.8, -SENSOR_HEIGHT + 1.5];
+            let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+            for a in 0..3 {
+                if dir[a].abs() < 1e-9 {
+                    if 0.0 < lo[a] || 0.0 > hi[a] {
+                        t0 = f64::INFINITY;
+                    }
+                    continue;
+                }
+                let (ta, tb) = (lo[a] / dir[a], hi[a] / dir[a]);
+                t0 = t0.max(ta.min(tb));
+                t1 = t1.min(ta.max(tb));
+            }
+            if t0 <= t1 && t0 > 0.0 {
+                best = best.min(t0);
+            }
+        }
+    }
+    (best < MAX_RANGE).then_some(best)
+}
+
+fn scan() -> Vec<[f32; 3]> {
+    let mut pts = Vec::with_capacity(BEAMS * AZIMUTHS);
+    for b in 0..BEAMS {
+        let elev = (ELEV_TOP_DEG + (ELEV_BOTTOM_DEG - ELEV_TOP_DEG) * b as f64 / (BEAMS - 1) as f64).to_radians();
+        for a in 0..AZIMUTHS {
+            let az = a as f64 / AZIMUTHS as f64 * std::f64::consts::TAU;
+            let dir = [elev.cos() * az.cos(), elev.cos() * az.sin(), elev.sin()];
+            if let Some(t) = cast(dir) {
+                pts.push([(t * dir[0]) as f32, (t * dir[1]) as f32, (t * dir[2]) as f32]);
+            }
+        }
+    }
+    pts
+}
+
+fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn sync(t: &Tensor<2>) -> f64 {
+    let s: f32 = t.clone().sum().into_scalar();
+    f64::from(s)
+}
+
+/// Seconds of `f`, synchronised on its output.
+fn timed(f: impl FnOnce() -> Tensor<2>) -> f64 {
+    let t = Instant::now();
+    let y = f();
+    sync(&y);
+    t.elapsed().as_secs_f64()
+}
+
+/// Times the convolution, attention and MLP of one block of every stage.
+fn profile(model: &Utonia, batch: &UtoniaBatch) {
+    let mut total = 0.0;
+    for (s, geo) in batch.stages.iter().enumerate() {
+        let Some(block) = model.stages[s].blocks.first() else { continue };
+        let c = model.config.channels[s];
+        let x = Tensor::<2>::ones([geo.len(), c], &batch.feat.device()) * 0.1;
+        let conv = timed(|| block.cpe.conv.forward(x.clone(), &geo.offset_tensors));
+        let attn = timed(|| block.attn.forward(x.clone(), &geo.coord_tensor, &geo.layout_tensors[0]));
+        let mlp = timed(|| block.mlp.fc2.forward(gelu(block.mlp.fc1.forward(x.clone()))));
+        let whole = timed(|| block.forward(x.clone(), geo));
+        let depth = model.config.depths[s] as f64;
+        total += whole * depth;
+        println!(
+            "  stage {s}: N {} C {c} pairs {}: per block conv {conv:.3} s, attn {attn:.3} s, mlp {mlp:.3} s, \
+             block {whole:.3} s; x{depth} = {:.2} s",
+            geo.len(),
+            geo.neighbours.pairs(),
+            whole * depth
+        );
+    }
+    println!("  blocks total {total:.2} s");
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let preset = match args.iter().find(|a| !a.starts_with("--")).map(String::as_str) {
+        Some("base") => UtoniaPreset::Base,
+        Some("small") => UtoniaPreset::Small,
+        Some("tiny") => UtoniaPreset::Tiny,
+        _ => UtoniaPreset::BaseMagVlaq,
+    };
+    let backward = args.iter().any(|a| a == "--backward");
+    let t = Instant::now();
+    let points = scan();
+    let input = utonia_input(&points, None, &UtoniaInputConfig::default())?;
+    println!("scan: {} points -> {} voxels ({:.2} s, normals + sampling)", points.len(), input.len(), t.elapsed().as_secs_f64());
+
+    let config = UtoniaConfig::preset(preset);
+    let stages = config.stages();
+    let device = if backward { Device::flex().autodiff() } else { Device::flex() };
+    let t = Instant::now();
+    let model = Utonia::new(&config, &device)?;
+    let mode = if backward { UtoniaAdapt::LastStages(1) } else { UtoniaAdapt::Frozen };
+    let encoder = UtoniaEncoder::new(model, mode, Some(vec![stages - 1]))?;
+    println!("{preset:?}: model built in {:.2} s", t.elapsed().as_secs_f64());
+    let t = Instant::now();
+    let batch = UtoniaBatch::new(std::slice::from_ref(&input), &config, stages, &device)?;
+    let counts: Vec<usize> = batch.stages.iter().map(|s| s.len()).collect();
+    println!("geometry: voxels per stage {counts:?} ({:.2} s)", t.elapsed().as_secs_f64());
+    if args.iter().any(|a| a == "--profile") {
+        profile(&encoder.model, &batch);
+    }
+    for run in 0..2 {
+        let t = Instant::now();
+        let out = encoder.encode(&batch)?;
+        let feat = out[0].feat.clone();
+        let sum: f32 = feat.clone().sum().into_scalar();
+        println!("forward {run}: {:.2} s (checksum {sum:.3})", t.elapsed().as_secs_f64());
+        if backward {
+            let t = Instant::now();
+            let grads = feat.sum().backward();
+            let trained = &encoder.model.stages[stages - 1].blocks[0].attn.qkv.weight;
+            let has = trained.val().grad(&grads).is_some();
+            println!("backward (last stage): {:.2} s, grad present {has}", t.elapsed().as_secs_f64());
+        }
+    }
+    println!("peak RSS {:.0} MiB", peak_rss_mib());
+    Ok(())
+}
