@@ -34,20 +34,25 @@ pub fn meta_path(weights: &Path) -> PathBuf {
 
 /// sha256 of a config's canonical JSON (serde_json writes struct fields in order).
 pub fn config_hash<C: Serialize>(config: &C) -> Result<(String, serde_json::Value)> {
-    let value = serde_json::to_value(config).map_err(|e| ModelError::Config(format!("config is not serialisable: {e}")))?;
+    let value =
+        serde_json::to_value(config).map_err(|e| ModelError::Config(format!("config is not serialisable: {e}")))?;
     let text = serde_json::to_string(&value).map_err(|e| ModelError::Config(e.to_string()))?;
     Ok((sha256_hex(text.as_bytes()), value))
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| ModelError::Format { path: path.to_path_buf(), reason: e.to_string() })
+    magvlaq_data::atomic::write_atomic(path, bytes)
+        .map_err(|e| ModelError::Format { path: path.to_path_buf(), reason: e.to_string() })
 }
 
 /// Saves every tensor of `module` to `weights` and the config beside it.
 pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &Path) -> Result<CheckpointMeta> {
     let mut store = SafetensorsStore::from_bytes(None);
-    module.save_into(&mut store).map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
-    let bytes = store.get_bytes().map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    module
+        .save_into(&mut store)
+        .map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    let bytes =
+        store.get_bytes().map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
     write_atomic(weights, &bytes)?;
     let (hash, value) = config_hash(config)?;
     let meta = CheckpointMeta {
@@ -66,9 +71,13 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
 pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
     let p = meta_path(weights);
     let text = std::fs::read_to_string(&p).map_err(|e| ModelError::io(&p, e))?;
-    let meta: CheckpointMeta = serde_json::from_str(&text).map_err(|e| ModelError::Format { path: p.clone(), reason: e.to_string() })?;
+    let meta: CheckpointMeta =
+        serde_json::from_str(&text).map_err(|e| ModelError::Format { path: p.clone(), reason: e.to_string() })?;
     if meta.format != CHECKPOINT_FORMAT {
-        return Err(ModelError::Format { path: p, reason: format!("checkpoint format {} (this build reads {CHECKPOINT_FORMAT})", meta.format) });
+        return Err(ModelError::Format {
+            path: p,
+            reason: format!("checkpoint format {} (this build reads {CHECKPOINT_FORMAT})", meta.format),
+        });
     }
     Ok(meta)
 }
@@ -113,7 +122,9 @@ pub fn load<M: ModuleSnapshot, C: Serialize>(module: &mut M, config: &C, weights
     }
     // Partial loads are allowed at the store so the result can be reported as one error.
     let mut store = SafetensorsStore::from_file(weights).allow_partial(true);
-    let res = module.load_from(&mut store).map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    let res = module
+        .load_from(&mut store)
+        .map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
     let mismatched: Vec<MismatchedKey> = res
         .errors
         .iter()

@@ -71,7 +71,10 @@ pub fn set_key(root: &mut toml::Table, assignment: &str) -> Result<()> {
     for (i, p) in parts.iter().enumerate() {
         if i + 1 == parts.len() {
             if !table.contains_key(*p) {
-                return Err(ModelError::Config(format!("override {key:?}: no key {p:?} here (known: {})", keys(table))));
+                return Err(ModelError::Config(format!(
+                    "override {key:?}: no key {p:?} here (known: {})",
+                    keys(table)
+                )));
             }
             table.insert((*p).to_string(), value);
             return Ok(());
@@ -122,7 +125,10 @@ impl ModelConfig {
         let scales = self.head.scales();
         for (name, b) in [("image", &self.image), ("aerial", &self.aerial)] {
             if b.input_size == 0 || !b.input_size.is_multiple_of(14) {
-                return Err(ModelError::Config(format!("{name}.input_size {} must be a positive multiple of 14", b.input_size)));
+                return Err(ModelError::Config(format!(
+                    "{name}.input_size {} must be a positive multiple of 14",
+                    b.input_size
+                )));
             }
         }
         if self.image.out_blocks.len() != scales || self.lidar.out_stages.len() != scales {
@@ -147,10 +153,19 @@ impl ModelConfig {
             .lidar
             .out_stages
             .iter()
-            .map(|&s| utonia.channels.get(s).copied().ok_or_else(|| ModelError::Config(format!("lidar stage {s} does not exist"))))
+            .map(|&s| {
+                utonia
+                    .channels
+                    .get(s)
+                    .copied()
+                    .ok_or_else(|| ModelError::Config(format!("lidar stage {s} does not exist")))
+            })
             .collect::<Result<_>>()?;
         if widths != self.head.lidar_dims {
-            return Err(ModelError::Config(format!("head.lidar_dims {:?} must be the Utonia stage widths {widths:?}", self.head.lidar_dims)));
+            return Err(ModelError::Config(format!(
+                "head.lidar_dims {:?} must be the Utonia stage widths {widths:?}",
+                self.head.lidar_dims
+            )));
         }
         Ok(())
     }

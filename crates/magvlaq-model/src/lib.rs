@@ -7,6 +7,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod config;
 pub mod encoders;
+pub mod embed;
 pub mod error;
 pub mod fusion;
 pub mod head;

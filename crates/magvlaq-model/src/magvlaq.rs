@@ -30,7 +30,11 @@ pub struct MagVlaq {
     pub head: MagVlaqHead,
 }
 
-fn image_branch(cfg: &ImageBranchConfig, resolve: Option<WeightsResolver<'_>>, device: &Device) -> Result<ImageEncoder> {
+fn image_branch(
+    cfg: &ImageBranchConfig,
+    resolve: Option<WeightsResolver<'_>>,
+    device: &Device,
+) -> Result<ImageEncoder> {
     let mut vit = Dinov2::new(&Dinov2Config::preset(cfg.preset, cfg.registers), device)?;
     if let (Some(name), Some(resolve)) = (&cfg.weights, resolve) {
         vit = load_dinov2(vit, read_state_dict(&resolve(name)?)?)?;
@@ -75,12 +79,20 @@ impl MagVlaq {
     }
 
     /// The ground descriptor. images: [B, 3, H, W]; clouds: B Utonia inputs -> [B, out]
-    pub fn ground(&self, images: Option<Tensor<4>>, clouds: Option<&[UtoniaInput]>, device: &Device) -> Result<GroundOutput> {
+    pub fn ground(
+        &self,
+        images: Option<Tensor<4>>,
+        clouds: Option<&[UtoniaInput]>,
+        device: &Device,
+    ) -> Result<GroundOutput> {
         let img = images.map(|x| self.image.tokens(x)).transpose()?;
         let pts = clouds.map(|c| self.lidar_tokens(c, device)).transpose()?;
         if let (Some(i), Some(c)) = (&img, clouds) {
             if i[0].dims()[0] != c.len() {
-                return Err(ModelError::shape(format!("{} clouds for {} images", i[0].dims()[0], i[0].dims()[0]), c.len()));
+                return Err(ModelError::shape(
+                    format!("{} clouds for {} images", i[0].dims()[0], i[0].dims()[0]),
+                    c.len(),
+                ));
             }
         }
         self.head.ground(img.as_deref(), pts.as_deref())
@@ -88,8 +100,10 @@ impl MagVlaq {
 
     /// The aerial descriptor. tiles: one [B, 3, H, W] per map type -> [B, out]
     pub fn aerial(&self, tiles: &[Tensor<4>]) -> Result<Tensor<2>> {
-        let tokens: Vec<Tensor<3>> =
-            tiles.iter().map(|t| self.aerial.tokens(t.clone()).map(|mut v| v.remove(v.len() - 1))).collect::<Result<_>>()?;
+        let tokens: Vec<Tensor<3>> = tiles
+            .iter()
+            .map(|t| self.aerial.tokens(t.clone()).map(|mut v| v.remove(v.len() - 1)))
+            .collect::<Result<_>>()?;
         self.head.aerial(&tokens)
     }
 

@@ -57,6 +57,8 @@ pub enum RetrievalError {
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
     /// File system errors, with the path involved.
+    #[error("{path}: not a 2-D little-endian float32 .npy file: {reason}")]
+    Npy { path: PathBuf, reason: String },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
 }

@@ -41,6 +41,7 @@ pub mod brute;
 pub mod error;
 pub mod knn;
 pub mod markdown;
+pub mod npy;
 pub mod positives;
 pub mod recall;
 pub mod report;

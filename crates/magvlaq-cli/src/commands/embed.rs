@@ -1,0 +1,126 @@
+//! `magvlaq embed`: descriptors of a dataset split (ground or aerial side) as `.npy`, with
+//! ids, UTM positions and zones in a JSON file beside it, so any tool can evaluate them.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_model::burn::tensor::Device;
+use magvlaq_model::config::ModelConfig;
+use magvlaq_model::embed::{embed_split, Drop, EmbedOptions, Side};
+use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_model::weights::fetch::get_weights;
+use serde::Serialize;
+
+/// Options of `magvlaq embed`.
+#[derive(Args, Debug)]
+pub struct EmbedArgs {
+    /// Model preset (TOML), e.g. configs/demo.toml.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override config keys: --set head.vlaq.dropout=0.1 (repeatable).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Trained weights (model.safetensors with model.json beside it). Without one the
+    /// encoders use the pretrained weights the config names and the head is untrained.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    #[arg(long)]
+    pub dataset: DatasetKind,
+    #[arg(long)]
+    pub root: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    /// ground (queries) or aerial (tiles).
+    #[arg(long)]
+    pub side: String,
+    #[arg(long, default_value = "satellite")]
+    pub maps: MapSelection,
+    /// Drop a sensor at test time: camera or lidar.
+    #[arg(long)]
+    pub drop: Option<String>,
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Output .npy ([N, D] float32); ids go to the same name with .ids.json.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Serialize)]
+struct Rows<'a> {
+    side: Side,
+    split: Split,
+    dataset: DatasetKind,
+    ids: &'a [String],
+    utm: &'a [[f64; 2]],
+    zones: &'a [magvlaq_geo::UtmZone],
+}
+
+/// The JSON path beside a descriptor file.
+pub fn ids_path(npy: &Path) -> PathBuf {
+    npy.with_extension("ids.json")
+}
+
+/// Resolves a config's `weights` entry: a name `magvlaq weights get` knows, or a path.
+pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
+    let p = PathBuf::from(name);
+    if p.is_file() {
+        return Ok(p);
+    }
+    get_weights(name, &mut |line| tracing::info!("{line}"))
+}
+
+/// Loads a model as configured, with a checkpoint when given.
+pub fn load_model(cfg: &ModelConfig, checkpoint: Option<&Path>, device: &Device) -> Result<MagVlaq> {
+    let mut model = MagVlaq::new(cfg, Some(&resolve_weights), device).context("building the model")?;
+    match checkpoint {
+        Some(k) => {
+            magvlaq_model::checkpoint::load(&mut model, cfg, k)
+                .with_context(|| format!("loading the checkpoint {}", k.display()))?;
+        }
+        None => tracing::warn!("no --checkpoint: the head is untrained (random); descriptors are a baseline only"),
+    }
+    Ok(model)
+}
+
+/// Runs `magvlaq embed`.
+pub fn run(args: &EmbedArgs) -> Result<()> {
+    let cfg =
+        ModelConfig::load(&args.config, &args.set).with_context(|| format!("reading {}", args.config.display()))?;
+    let side = match args.side.as_str() {
+        "ground" => Side::Ground,
+        "aerial" => Side::Aerial,
+        other => anyhow::bail!("--side {other:?}: ground or aerial"),
+    };
+    let drop = match args.drop.as_deref() {
+        None => None,
+        Some("camera") => Some(Drop::Camera),
+        Some("lidar") => Some(Drop::Lidar),
+        Some(other) => anyhow::bail!("--drop {other:?}: camera or lidar"),
+    };
+    let data_cfg = DatasetConfig { maps: args.maps, ..Default::default() };
+    let view = SplitView::open(args.dataset, &args.root, args.split, &data_cfg)
+        .with_context(|| format!("opening the {} split of {}", args.split, args.root.display()))?;
+    let device = Device::flex();
+    let model = load_model(&cfg, args.checkpoint.as_deref(), &device)?;
+    let n = if side == Side::Ground { view.queries.len() } else { view.tiles.len() };
+    let bar = ProgressBar::new(n as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")?.progress_chars("=> "),
+    );
+    bar.set_message(format!("embed {}", args.side));
+    let opts = EmbedOptions { batch: args.batch, drop, ..Default::default() };
+    let emb = embed_split(&model, &cfg, &view, side, &opts, &device, &|done, _| bar.set_position(done as u64))
+        .context("embedding the split")?;
+    bar.finish_and_clear();
+    magvlaq_retrieval::npy::write_npy(&args.out, &emb.data, emb.ids.len(), emb.dim)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    let rows = Rows { side, split: args.split, dataset: args.dataset, ids: &emb.ids, utm: &emb.utm, zones: &emb.zones };
+    let ids = ids_path(&args.out);
+    magvlaq_data::atomic::write_atomic(&ids, &serde_json::to_vec_pretty(&rows)?)
+        .with_context(|| format!("writing {}", ids.display()))?;
+    println!("{} descriptors of dimension {} -> {} (+ {})", emb.ids.len(), emb.dim, args.out.display(), ids.display());
+    Ok(())
+}
