@@ -1,13 +1,15 @@
-//! MAG-VLAQ burn modules: the DINOv2 image encoder, its adaptation modes and
-//! frozen-prefix cache, and weight import (safetensors, torch `.pth`, ONNX).
+//! MAG-VLAQ burn modules: the DINOv2 and Utonia encoders, adaptation modes and the
+//! frozen-prefix cache, Neural-ODE fusion, the aggregators (GeM, BoQ, VLAQ, ODE-C VLAQ),
+//! the MAG-VLAQ head and whole model, checkpoints, configs, split embedding, and weight
+//! import (safetensors, torch `.pth`, ONNX).
 
 pub mod adapt;
 pub mod aggregate;
 pub mod cache;
 pub mod checkpoint;
 pub mod config;
-pub mod encoders;
 pub mod embed;
+pub mod encoders;
 pub mod error;
 pub mod fusion;
 pub mod head;

@@ -46,7 +46,8 @@ fn mha(m: &mut MultiHeadAttention, sd: &StateDict, p: &str, dev: &Device) {
 #[test]
 fn boq_matches_the_official_module() {
     let dev = Device::flex();
-    let sd = read_safetensors(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/head/boq.safetensors")).unwrap();
+    let sd =
+        read_safetensors(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/head/boq.safetensors")).unwrap();
     let cfg = BoqConfig { token_dim: 12, dim: D, n_queries: 3, n_blocks: 2, row_dim: 2 };
     let mut boq = Boq::new(&cfg, 0, &dev).unwrap();
     boq.proj = linear(&sd, "proj", &dev);

@@ -32,7 +32,10 @@ fn get<const K: usize>(sd: &StateDict, key: &str, dev: &Device) -> Tensor<K> {
 /// torch Linear stores [out, in]; burn [in, out].
 fn linear(sd: &StateDict, prefix: &str, dev: &Device) -> Linear {
     let w: Tensor<2> = get(sd, &format!("{prefix}.weight"), dev);
-    Linear { weight: Param::from_tensor(w.transpose()), bias: Some(Param::from_tensor(get(sd, &format!("{prefix}.bias"), dev))) }
+    Linear {
+        weight: Param::from_tensor(w.transpose()),
+        bias: Some(Param::from_tensor(get(sd, &format!("{prefix}.bias"), dev))),
+    }
 }
 
 fn assert_close<const K: usize>(got: Tensor<K>, want: Tensor<K>, what: &str) {

@@ -8,9 +8,9 @@
 //! points, which lie on no grid. Padding tokens are masked in every attention.
 
 use burn::module::{Module, Param};
+use burn::nn::activation::ActivationConfig;
 use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
-use burn::nn::activation::ActivationConfig;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -68,8 +68,15 @@ pub struct Boq {
 
 impl Boq {
     pub fn new(cfg: &BoqConfig, seed: u64, device: &Device) -> Result<Self> {
-        if cfg.dim == 0 || !cfg.dim.is_multiple_of(BOQ_HEAD_DIM) || cfg.n_queries == 0 || cfg.n_blocks == 0 || cfg.row_dim == 0 {
-            return Err(ModelError::Config(format!("BoQ needs d a positive multiple of {BOQ_HEAD_DIM} and positive sizes: {cfg:?}")));
+        if cfg.dim == 0
+            || !cfg.dim.is_multiple_of(BOQ_HEAD_DIM)
+            || cfg.n_queries == 0
+            || cfg.n_blocks == 0
+            || cfg.row_dim == 0
+        {
+            return Err(ModelError::Config(format!(
+                "BoQ needs d a positive multiple of {BOQ_HEAD_DIM} and positive sizes: {cfg:?}"
+            )));
         }
         let heads = cfg.dim / BOQ_HEAD_DIM;
         let mut rng = SeededRng::new(seed);
