@@ -134,7 +134,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = Instant::now();
     let points = scan();
     let input = utonia_input(&points, None, &UtoniaInputConfig::default())?;
-    println!("scan: {} points -> {} voxels ({:.2} s, normals + sampling)", points.len(), input.len(), t.elapsed().as_secs_f64());
+    println!(
+        "scan: {} points -> {} voxels ({:.2} s, normals + sampling)",
+        points.len(),
+        input.len(),
+        t.elapsed().as_secs_f64()
+    );
 
     let config = UtoniaConfig::preset(preset);
     let stages = config.stages();

@@ -50,7 +50,8 @@ fn dense_index(g: [u32; 3]) -> usize {
 fn kernel_offsets_follow_9a_3b_c() {
     assert_eq!(kernel_offset(0), [-1, -1, -1]);
     assert_eq!(kernel_offset(13), [0, 0, 0]);
-    assert_eq!(kernel_offset(9 * 2 + 3 * 0 + 1), [1, -1, 0]);
+    // a = 2, b = 0, c = 1.
+    assert_eq!(kernel_offset(19), [1, -1, 0]);
     assert_eq!(kernel_offset(26), [1, 1, 1]);
 }
 
@@ -174,4 +175,36 @@ fn pooling_clusters_merge_by_half_grid_per_cloud() {
     let grads = m.sum().backward();
     // The gradient reaches the maximal row of each cluster and channel only.
     assert_eq!(values(h.grad(&grads).expect("grad")), vec![1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0]);
+}
+
+#[test]
+fn fused_patch_attention_matches_burn_attention() {
+    use magvlaq_model::burn::tensor::module::attention;
+    use magvlaq_model::burn::tensor::ops::AttentionModuleOptions;
+    use magvlaq_model::encoders::utonia::fused_attention::patch_attention;
+    use magvlaq_model::encoders::utonia::patches::PatchGroup;
+    let device = Device::flex();
+    for (heads, d) in [(2usize, 18usize), (3, 12)] {
+        let c = heads * d;
+        // Patch lengths that are not multiples of the kernel's 8-row and 16-lane blocks.
+        let groups = [PatchGroup { len: 37, count: 2 }, PatchGroup { len: 5, count: 1 }];
+        let p: usize = groups.iter().map(|g| g.len * g.count).sum();
+        let qkv = Tensor::<2>::random([p, 3 * c], Distribution::Normal(0.0, 2.0), &device);
+        let fused = patch_attention(&values(qkv.clone()), heads, d, &groups);
+        let mut start = 0;
+        let mut reference = Vec::new();
+        for g in groups {
+            let t = qkv
+                .clone()
+                .narrow(0, start, g.len * g.count)
+                .reshape([g.count, g.len, 3, heads, d])
+                .permute([2, 0, 3, 1, 4]);
+            let part = |i: usize| t.clone().narrow(0, i, 1).reshape([g.count, heads, g.len, d]);
+            let o = attention(part(0), part(1), part(2), None, None, AttentionModuleOptions::default());
+            reference.extend(values(o.swap_dims(1, 2).reshape([g.len * g.count, c])));
+            start += g.len * g.count;
+        }
+        let err = max_abs_diff(&fused, &reference);
+        assert!(err < 1e-5, "heads {heads} dim {d}: {err}");
+    }
 }

@@ -16,115 +16,215 @@ const LOG2E: f32 = std::f32::consts::LOG2_E;
 /// Below this, exp underflows to 0 in f32.
 const EXP_MIN: f32 = -87.0;
 /// Cephes `expf` polynomial for e^r - 1 - r on [-ln2/2, ln2/2] (highest degree first).
-const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
 /// f32 exponent bias.
-const EXP_BIAS: i32 = 127;
+const EXP_BIAS: u32 = 127;
+/// 1.5 * 2^23: adding it rounds an f32 of magnitude < 2^22 to an integer held in the
+/// low mantissa bits.
+const ROUND_MAGIC: f32 = 12_582_912.0;
 const MANTISSA_BITS: u32 = 23;
 
-/// e^x for x <= 0 (relative error ~1e-7), written branch-free so loops over it vectorise.
+/// e^x for x <= 0 (relative error ~1e-7), branch-free and cast-free (round-to-nearest by
+/// the 1.5 * 2^23 trick, 2^n by integer bit arithmetic) so that loops over it vectorise.
 #[inline(always)]
 fn exp_neg(x: f32) -> f32 {
     let x = x.max(EXP_MIN);
-    let n = (x * LOG2E + 0.5).floor();
+    let t = x.mul_add(LOG2E, ROUND_MAGIC);
+    let n = t - ROUND_MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
     let mut p = EXP_POLY[0];
     for c in &EXP_POLY[1..] {
         p = p.mul_add(r, *c);
     }
     let e = (p * r * r + r) + 1.0;
-    e * f32::from_bits(((n as i32 + EXP_BIAS) as u32) << MANTISSA_BITS)
+    let n_bits = t.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
+    e * f32::from_bits(n_bits.wrapping_add(EXP_BIAS) << MANTISSA_BITS)
 }
+
+/// Query rows processed together (their accumulators stay in registers).
+const ROWS: usize = 8;
 
 /// Scratch of one (patch, head) job.
 struct Scratch {
+    /// `[d, padded]` keys, transposed.
     kt: Vec<f32>,
-    vt: Vec<f32>,
+    /// `[padded, dp]` values, rows padded to whole lanes.
+    vp: Vec<f32>,
+    /// `[ROWS, padded]` scores, then probabilities.
     scores: Vec<f32>,
+    /// `[ROWS, d]` scaled queries.
+    qs: Vec<f32>,
 }
 
-/// One head of one patch: q, k, v rows of `len` slots read from `qkv` `[P, 3, H, d]`
-/// starting at slot `start`; writes `[len, d]` into `out`.
-#[inline(always)]
-fn head_job(qkv: &[f32], start: usize, len: usize, head: usize, heads: usize, d: usize, out: &mut [f32], s: &mut Scratch) {
-    let c = heads * d;
-    let row = |slot: usize, part: usize| {
-        let base = (start + slot) * 3 * c + part * c + head * d;
-        &qkv[base..base + d]
-    };
-    let padded = len.div_ceil(LANES) * LANES;
-    s.kt.clear();
-    s.kt.resize(d * padded, 0.0);
-    s.vt.clear();
-    s.vt.resize(d * padded, 0.0);
-    s.scores.clear();
-    s.scores.resize(padded, 0.0);
-    for j in 0..len {
-        let (k, v) = (row(j, 1), row(j, 2));
-        for t in 0..d {
-            s.kt[t * padded + j] = k[t];
-            s.vt[t * padded + j] = v[t];
-        }
+impl Scratch {
+    fn new() -> Self {
+        Self { kt: Vec::new(), vp: Vec::new(), scores: Vec::new(), qs: Vec::new() }
     }
-    let scale = 1.0 / (d as f32).sqrt();
-    for i in 0..len {
-        let q = row(i, 0);
-        let scores = &mut s.scores[..padded];
-        scores.fill(0.0);
-        for (t, &qt) in q.iter().enumerate() {
-            let qt = qt * scale;
-            let kt = &s.kt[t * padded..(t + 1) * padded];
-            for (sc, &kv) in scores.iter_mut().zip(kt) {
-                *sc = kv.mul_add(qt, *sc);
+}
+
+fn reset(v: &mut Vec<f32>, n: usize, value: f32) {
+    v.clear();
+    v.resize(n, value);
+}
+
+/// One head of one patch: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
+#[derive(Debug, Clone, Copy)]
+struct Job<'a> {
+    qkv: &'a [f32],
+    start: usize,
+    len: usize,
+    head: usize,
+    heads: usize,
+    d: usize,
+}
+
+impl Job<'_> {
+    /// Row of q (part 0), k (1) or v (2) of slot `slot` of the patch.
+    #[inline(always)]
+    fn row(&self, slot: usize, part: usize) -> &[f32] {
+        let c = self.heads * self.d;
+        let base = (self.start + slot) * 3 * c + part * c + self.head * self.d;
+        &self.qkv[base..base + self.d]
+    }
+}
+
+/// Scores of `ROWS` query rows (scaled, `[ROWS, d]`) against every key (`[d, padded]`).
+#[inline(always)]
+fn scores_block(qs: &[f32], kt: &[f32], scores: &mut [f32], d: usize, padded: usize) {
+    for jc in (0..padded).step_by(LANES) {
+        let mut acc = [[0f32; LANES]; ROWS];
+        for t in 0..d {
+            let k = &kt[t * padded + jc..t * padded + jc + LANES];
+            for (r, a) in acc.iter_mut().enumerate() {
+                let q = qs[r * d + t];
+                for l in 0..LANES {
+                    a[l] = k[l].mul_add(q, a[l]);
+                }
             }
         }
-        // Padded tail columns are not keys: their weight underflows to ~0.
-        scores[len..].fill(f32::NEG_INFINITY);
-        let max = scores[..len].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        for (r, a) in acc.iter().enumerate() {
+            scores[r * padded + jc..r * padded + jc + LANES].copy_from_slice(a);
+        }
+    }
+}
+
+/// Softmax numerators in place over the first `len` columns of each row (the padded tail
+/// becomes 0); returns 1 / row sum.
+#[inline(always)]
+fn softmax_rows(scores: &mut [f32], len: usize, padded: usize) -> [f32; ROWS] {
+    let mut inv = [0f32; ROWS];
+    for (r, row) in scores.chunks_exact_mut(padded).enumerate() {
+        row[len..].fill(f32::NEG_INFINITY);
+        let max = row[..len].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         let mut sum = [0f32; LANES];
-        for chunk in scores.chunks_exact_mut(LANES) {
+        for chunk in row.chunks_exact_mut(LANES) {
             for (l, v) in chunk.iter_mut().enumerate() {
                 *v = exp_neg(*v - max);
                 sum[l] += *v;
             }
         }
-        scores[len..].fill(0.0);
-        let inv = 1.0 / sum.iter().sum::<f32>();
-        let o = &mut out[i * d..(i + 1) * d];
-        for (t, ot) in o.iter_mut().enumerate() {
-            let vt = &s.vt[t * padded..(t + 1) * padded];
-            let mut acc = [0f32; LANES];
-            for (pc, vc) in scores.chunks_exact(LANES).zip(vt.chunks_exact(LANES)) {
-                for l in 0..LANES {
-                    acc[l] = pc[l].mul_add(vc[l], acc[l]);
+        row[len..].fill(0.0);
+        inv[r] = 1.0 / sum.iter().sum::<f32>();
+    }
+    inv
+}
+
+/// Attention of one job, written into `out` `[len, d]`.
+#[inline(always)]
+fn head_job(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+    let (len, d) = (job.len, job.d);
+    let padded = len.div_ceil(LANES) * LANES;
+    let dp = d.div_ceil(LANES) * LANES;
+    reset(&mut s.kt, d * padded, 0.0);
+    reset(&mut s.vp, padded * dp, 0.0);
+    reset(&mut s.scores, ROWS * padded, 0.0);
+    reset(&mut s.qs, ROWS * d, 0.0);
+    for j in 0..len {
+        let (k, v) = (job.row(j, 1), job.row(j, 2));
+        for (t, &kv) in k.iter().enumerate() {
+            s.kt[t * padded + j] = kv;
+        }
+        s.vp[j * dp..j * dp + d].copy_from_slice(v);
+    }
+    let scale = 1.0 / (d as f32).sqrt();
+    for i0 in (0..len).step_by(ROWS) {
+        let rows = ROWS.min(len - i0);
+        s.qs.fill(0.0);
+        for r in 0..rows {
+            for (dst, &q) in s.qs[r * d..(r + 1) * d].iter_mut().zip(job.row(i0 + r, 0)) {
+                *dst = q * scale;
+            }
+        }
+        scores_block(&s.qs, &s.kt, &mut s.scores, d, padded);
+        let inv = softmax_rows(&mut s.scores, len, padded);
+        for c0 in (0..dp).step_by(LANES) {
+            let mut acc = [[0f32; LANES]; ROWS];
+            for j in 0..len {
+                let v = &s.vp[j * dp + c0..j * dp + c0 + LANES];
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let p = s.scores[r * padded + j];
+                    for l in 0..LANES {
+                        a[l] = v[l].mul_add(p, a[l]);
+                    }
                 }
             }
-            *ot = acc.iter().sum::<f32>() * inv;
+            let width = LANES.min(d - c0);
+            for r in 0..rows {
+                let o = &mut out[(i0 + r) * d + c0..(i0 + r) * d + c0 + width];
+                for (dst, &a) in o.iter_mut().zip(&acc[r][..width]) {
+                    *dst = a * inv[r];
+                }
+            }
         }
     }
 }
 
-/// The job loop, compiled once per instruction set.
-#[inline(always)]
-fn run_jobs(qkv: &[f32], heads: usize, d: usize, jobs: &[(usize, usize, usize)], outs: &mut [Vec<f32>]) {
-    outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(
-        || Scratch { kt: Vec::new(), vt: Vec::new(), scores: Vec::new() },
-        |scratch, (out, &(start, len, head))| {
-            out.resize(len * d, 0.0);
-            head_job(qkv, start, len, head, heads, d, out, scratch);
-        },
-    );
+/// Instruction sets the kernel is compiled for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Baseline,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn run_jobs_avx2(qkv: &[f32], heads: usize, d: usize, jobs: &[(usize, usize, usize)], outs: &mut [Vec<f32>]) {
-    run_jobs(qkv, heads, d, jobs, outs);
+fn detect() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let fma = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+        if fma && is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        if fma {
+            return Isa::Avx2;
+        }
+    }
+    Isa::Baseline
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-fn run_jobs_avx512(qkv: &[f32], heads: usize, d: usize, jobs: &[(usize, usize, usize)], outs: &mut [Vec<f32>]) {
-    run_jobs(qkv, heads, d, jobs, outs);
+fn head_job_avx512(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+    head_job(job, out, s);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn head_job_avx2(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+    head_job(job, out, s);
+}
+
+fn dispatch(isa: Isa, job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+    match isa {
+        // SAFETY: `detect` found every feature these functions are compiled with.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { head_job_avx512(job, out, s) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { head_job_avx2(job, out, s) },
+        Isa::Baseline => head_job(job, out, s),
+    }
 }
 
 /// Patch attention of a padded sequence: `qkv` is `[P, 3, H, d]` row-major (q and k
@@ -143,20 +243,11 @@ pub fn patch_attention(qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup
         }
     }
     let mut outs = vec![Vec::new(); jobs.len()];
-    #[cfg(target_arch = "x86_64")]
-    {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports every feature the function is compiled with.
-            unsafe { run_jobs_avx512(qkv, heads, d, &jobs, &mut outs) };
-        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            // SAFETY: as above.
-            unsafe { run_jobs_avx2(qkv, heads, d, &jobs, &mut outs) };
-        } else {
-            run_jobs(qkv, heads, d, &jobs, &mut outs);
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    run_jobs(qkv, heads, d, &jobs, &mut outs);
+    let isa = detect();
+    outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(Scratch::new, |scratch, (out, &(start, len, head))| {
+        out.resize(len * d, 0.0);
+        dispatch(isa, Job { qkv, start, len, head, heads, d }, out, scratch);
+    });
     let mut out = vec![0f32; start * c];
     for (&(slot, len, h), o) in jobs.iter().zip(&outs) {
         for i in 0..len {
