@@ -3,6 +3,7 @@
 pub mod dinov2;
 pub mod fetch;
 pub mod import_onnx;
+pub(crate) mod loader;
 pub mod onnx;
 pub mod state_dict;
 

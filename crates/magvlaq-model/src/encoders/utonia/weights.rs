@@ -2,17 +2,16 @@
 //! or a safetensors conversion) onto [`Utonia`], with every missing, unexpected and
 //! mis-shaped key listed on failure.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 
 use burn::module::Param;
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::{Device, Tensor, TensorData};
 
 use super::model::Utonia;
 use super::neighbours::KERNEL_VOLUME;
 use super::sparse_conv::SubMConv3d;
-use crate::error::{MismatchedKey, ModelError, Result};
+use crate::error::{ModelError, Result};
+use crate::weights::loader::{strip_prefixes, Loader};
 use crate::weights::state_dict::{read_pth, read_safetensors, RawTensor, StateDict};
 
 /// Top-level key of the released checkpoint.
@@ -29,69 +28,12 @@ pub fn read_utonia_state_dict(path: &Path) -> Result<StateDict> {
     read_pth(path, Some(CHECKPOINT_KEY)).or_else(|_| read_pth(path, None))
 }
 
-fn strip_prefixes(dict: StateDict) -> StateDict {
-    let Some(prefix) = STRIP_PREFIXES.iter().find(|p| !dict.is_empty() && dict.keys().all(|k| k.starts_with(*p)))
-    else {
-        return dict;
-    };
-    dict.into_iter().map(|(k, v)| (k[prefix.len()..].to_string(), v)).collect()
-}
-
-struct Loader<'a> {
-    dict: &'a StateDict,
-    device: Device,
-    used: BTreeSet<String>,
-    missing: Vec<String>,
-    mismatched: Vec<MismatchedKey>,
-}
-
-impl<'a> Loader<'a> {
-    fn take(&mut self, key: &str, shape: &[usize]) -> Option<&'a RawTensor> {
-        let Some(t) = self.dict.get(key) else {
-            self.missing.push(key.to_string());
-            return None;
-        };
-        self.used.insert(key.to_string());
-        if t.shape != shape {
-            self.mismatched.push(MismatchedKey {
-                key: key.to_string(),
-                expected: shape.to_vec(),
-                found: t.shape.clone(),
-            });
-            return None;
-        }
-        Some(t)
-    }
-
-    fn tensor<const D: usize>(&self, data: Vec<f32>, shape: [usize; D]) -> Tensor<D> {
-        Tensor::from_data(TensorData::new(data, shape), &self.device)
-    }
-
-    fn param<const D: usize>(&mut self, target: &mut Param<Tensor<D>>, key: &str) {
-        let shape: [usize; D] = target.shape().dims();
-        if let Some(t) = self.take(key, &shape) {
-            let require_grad = target.is_require_grad();
-            *target = Param::from_tensor(self.tensor(t.data.clone(), shape)).set_require_grad(require_grad);
-        }
-    }
-
-    fn norm(&mut self, norm: &mut LayerNorm, prefix: &str) {
-        self.param(&mut norm.gamma, &format!("{prefix}.weight"));
-        if let Some(beta) = norm.beta.as_mut() {
-            self.param(beta, &format!("{prefix}.bias"));
-        }
-    }
-
+impl Loader<'_> {
     /// torch `[out, in]` -> burn `[in, out]`.
     fn linear(&mut self, linear: &mut Linear, prefix: &str) {
         let [d_in, d_out] = linear.weight.shape().dims();
         if let Some(t) = self.take(&format!("{prefix}.weight"), &[d_out, d_in]) {
-            let mut w = vec![0.0; t.data.len()];
-            for o in 0..d_out {
-                for i in 0..d_in {
-                    w[i * d_out + o] = t.data[o * d_in + i];
-                }
-            }
+            let w = Loader::transposed(&t.data, d_out, d_in);
             linear.weight = Param::from_tensor(self.tensor(w, [d_in, d_out]));
         }
         if let Some(bias) = linear.bias.as_mut() {
@@ -121,10 +63,10 @@ impl<'a> Loader<'a> {
 /// `module.` / `backbone.`) into `model`, or fails listing every missing, unexpected and
 /// mis-shaped key.
 pub fn load_utonia(model: Utonia, dict: StateDict) -> Result<Utonia> {
-    let dict = strip_prefixes(dict);
+    let dict = strip_prefixes(dict, &STRIP_PREFIXES);
     let mut model = model;
     let device = model.embedding.norm.gamma.val().device();
-    let mut l = Loader { dict: &dict, device, used: BTreeSet::new(), missing: Vec::new(), mismatched: Vec::new() };
+    let mut l = Loader::new(&dict, device);
     let e = &mut model.embedding;
     l.linear(&mut e.linear, "embedding.stem.linear");
     l.norm(&mut e.norm, "embedding.stem.norm");
@@ -151,10 +93,7 @@ pub fn load_utonia(model: Utonia, dict: StateDict) -> Result<Utonia> {
             l.linear(&mut block.mlp.fc2, &format!("{b}.mlp.0.fc2"));
         }
     }
-    let unexpected: Vec<String> = dict.keys().filter(|k| !l.used.contains(*k)).cloned().collect();
-    if !l.missing.is_empty() || !unexpected.is_empty() || !l.mismatched.is_empty() {
-        return Err(ModelError::Weights { missing: l.missing, unexpected, mismatched: l.mismatched });
-    }
+    l.finish(&[])?;
     Ok(model)
 }
 
