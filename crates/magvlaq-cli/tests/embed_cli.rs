@@ -6,39 +6,10 @@ use std::process::Command;
 use magvlaq_retrieval::npy::read_npy;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 
-const CONFIG: &str = r#"
-name = "embed-test"
-[image]
-preset = "Small"
-adapt = "Frozen"
-out_blocks = [3, 7, 11]
-input_size = 28
-[aerial]
-preset = "Small"
-adapt = "Frozen"
-out_blocks = [3, 7, 11]
-input_size = 28
-[lidar]
-preset = "tiny"
-adapt = "frozen"
-out_stages = [0, 1, 2]
-[head]
-token_dim = 32
-image_dim = 384
-aerial_dim = 384
-lidar_dims = [18, 18, 36]
-descriptor_dim = 24
-[head.vlaq]
-n_queries = 4
-query_dim = 8
-token_dim = 32
-out_dim = 24
-[head.deltaq]
-state_dim = 32
-rank = 4
-[head.fusion]
-dim = 32
-"#;
+/// The shipped tiny preset (random weights, 28 px images, the tiny Utonia).
+fn tiny_config() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml")
+}
 
 fn magvlaq() -> Command {
     Command::new(env!("CARGO_BIN_EXE_magvlaq"))
@@ -49,8 +20,7 @@ fn embed_both_sides_and_evaluate() {
     let dir = tempfile::tempdir().unwrap();
     let world = dir.path().join("world");
     generate(&SynthConfig::preset(Preset::Tiny, 2), &world, &|_| {}).unwrap();
-    let cfg = dir.path().join("model.toml");
-    std::fs::write(&cfg, CONFIG).unwrap();
+    let cfg = tiny_config();
     let run = |side: &str, out: &str, extra: &[&str]| {
         let o = magvlaq()
             .args(["embed", "--dataset", "kitti360-ag", "--split", "test", "--side", side, "--batch", "4", "--config"])

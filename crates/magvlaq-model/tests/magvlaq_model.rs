@@ -10,40 +10,20 @@ use magvlaq_model::config::ModelConfig;
 use magvlaq_model::init::SeededRng;
 use magvlaq_model::magvlaq::MagVlaq;
 
-const SMALL_TEST_CONFIG: &str = r#"
-name = "test"
-[image]
-preset = "Small"
-adapt = { LastK = 2 }
-out_blocks = [3, 7, 11]
-input_size = 28
-[aerial]
-preset = "Small"
-adapt = "Frozen"
-out_blocks = [3, 7, 11]
-input_size = 28
-[lidar]
-preset = "tiny"
-adapt = { last_stages = 1 }
-out_stages = [0, 1, 2]
-[head]
-token_dim = 32
-image_dim = 384
-aerial_dim = 384
-lidar_dims = [18, 18, 36]
-descriptor_dim = 24
-[head.vlaq]
-n_queries = 4
-query_dim = 8
-token_dim = 32
-out_dim = 24
-[head.deltaq]
-state_dim = 32
-rank = 4
-alpha_init = 0.5
-[head.fusion]
-dim = 32
-"#;
+/// The shipped tiny preset, with the ground camera's last 2 blocks trainable and an open
+/// DeltaQ gate so the query shift is non-zero.
+fn tiny_config() -> ModelConfig {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    ModelConfig::load(
+        &path,
+        &[
+            "image.adapt={ LastK = 2 }".into(),
+            "lidar.adapt={ last_stages = 1 }".into(),
+            "head.deltaq.alpha_init=0.5".into(),
+        ],
+    )
+    .unwrap()
+}
 
 fn images(b: usize, seed: u64, dev: &Device) -> Tensor<4> {
     let mut r = SeededRng::new(seed);
@@ -74,7 +54,7 @@ fn unit_rows(t: Tensor<2>) {
 #[test]
 fn ground_and_aerial_descriptors_end_to_end() {
     let dev = Device::flex();
-    let cfg = ModelConfig::from_toml(SMALL_TEST_CONFIG, "test", &[]).unwrap();
+    let cfg = tiny_config();
     let model = MagVlaq::new(&cfg, None, &dev).unwrap();
     let clouds = [cloud(0.0), cloud(0.5)];
     let both = model.ground(Some(images(2, 1, &dev)), Some(&clouds), &dev).unwrap();
