@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod commands;
 mod plots;
+pub mod report;
 
 /// magvlaq: localise a vehicle's camera + LiDAR view against geo-referenced aerial tiles.
 #[derive(Parser, Debug)]
@@ -27,6 +28,10 @@ enum Command {
     Weights(commands::weights::WeightsCommand),
     /// Descriptors of a dataset split (ground or aerial) as .npy with ids beside them.
     Embed(commands::embed::EmbedArgs),
+    /// Train a preset on a dataset into a run directory (or --resume one).
+    Train(commands::train::TrainArgs),
+    /// Recall@K of a trained run (results.json/md, curves, strips, heatmaps).
+    Eval(commands::eval::EvalArgs),
     /// Generate a synthetic world, train, evaluate and print the Recall@K table.
     Demo(commands::demo::DemoArgs),
 }
@@ -41,6 +46,8 @@ fn main() -> anyhow::Result<()> {
         Command::Inspect(a) => commands::inspect::run(a),
         Command::Weights(c) => commands::weights::run(c),
         Command::Embed(a) => commands::embed::run(a),
+        Command::Train(a) => commands::train::run(a),
+        Command::Eval(a) => commands::eval::run(a),
         Command::Demo(a) => commands::demo::run(a),
     }
 }

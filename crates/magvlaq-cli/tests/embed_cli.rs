@@ -40,7 +40,7 @@ fn embed_both_sides_and_evaluate() {
     let (q, nq, d) = read_npy(&dir.path().join("q.npy")).unwrap();
     let (db, ndb, d2) = read_npy(&dir.path().join("db.npy")).unwrap();
     let (q2, _, _) = read_npy(&dir.path().join("q_nolidar.npy")).unwrap();
-    assert_eq!((d, d2), (24, 24));
+    assert_eq!((d, d2), (64, 64));
     assert_ne!(q, q2, "dropping the LiDAR changes the descriptors");
     // Rows match the ids beside them and the split's size (6 test frames per sequence).
     let ids: serde_json::Value =

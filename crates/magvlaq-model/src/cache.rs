@@ -4,6 +4,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
@@ -32,6 +33,45 @@ pub struct CachedPrefix {
     pub kept: Vec<(usize, Vec<f32>)>,
 }
 
+/// A string-keyed map behind `Arc<Mutex<..>>`: clones share the entries.
+#[derive(Debug)]
+pub struct SharedMap<V>(Arc<Mutex<HashMap<String, V>>>);
+
+impl<V> Default for SharedMap<V> {
+    fn default() -> Self {
+        Self(Arc::new(Mutex::new(HashMap::new())))
+    }
+}
+
+impl<V> Clone for SharedMap<V> {
+    fn clone(&self) -> Self {
+        Self(Arc::clone(&self.0))
+    }
+}
+
+impl<V: Clone> SharedMap<V> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, V>> {
+        // A panic while holding the lock cannot leave a half-written entry (inserts are
+        // single calls), so a poisoned map is still consistent.
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    pub fn get(&self, key: &str) -> Option<V> {
+        self.lock().get(key).cloned()
+    }
+    pub fn insert(&self, key: String, value: V) {
+        self.lock().insert(key, value);
+    }
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.lock().is_empty()
+    }
+    pub fn clear(&self) {
+        self.lock().clear();
+    }
+}
+
 /// Hit/miss counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct CacheStats {
@@ -43,12 +83,14 @@ pub struct CacheStats {
     pub rebinds: usize,
 }
 
-/// The cache. Create one per preprocessing setting; bind happens on use.
-#[derive(Debug)]
+/// The cache. Create one per preprocessing setting; bind happens on use. Clones share
+/// the stored entries (each keeps its own binding and counters).
+#[derive(Debug, Clone)]
 pub struct PrefixCache {
     preprocess_hash: String,
     disk: Option<PathBuf>,
-    memory: HashMap<String, CachedPrefix>,
+    /// Shared by clones (several runs, or threads, serve from one store).
+    memory: SharedMap<CachedPrefix>,
     /// Parameter ids + prefix length of the encoder the fingerprint was computed for.
     bound_ids: Vec<u64>,
     context: String,
@@ -56,9 +98,10 @@ pub struct PrefixCache {
     pub stats: CacheStats,
 }
 
-struct Fingerprint {
-    ids: Vec<u64>,
-    hasher: Option<Sha256>,
+/// Parameter ids (and, with a hasher, a digest of their values) of visited modules.
+pub(crate) struct Fingerprint {
+    pub(crate) ids: Vec<u64>,
+    pub(crate) hasher: Option<Sha256>,
 }
 
 impl ModuleVisitor for Fingerprint {
@@ -79,7 +122,7 @@ impl PrefixCache {
         Self {
             preprocess_hash: preprocess_hash.to_string(),
             disk: None,
-            memory: HashMap::new(),
+            memory: SharedMap::default(),
             bound_ids: Vec::new(),
             context: String::new(),
             stats: CacheStats::default(),
@@ -162,7 +205,7 @@ impl PrefixCache {
     pub fn get(&mut self, key: &str) -> Result<Option<CachedPrefix>> {
         if let Some(e) = self.memory.get(key) {
             self.stats.hits += 1;
-            return Ok(Some(e.clone()));
+            return Ok(Some(e));
         }
         if let Some(path) = self.path(key).filter(|p| p.is_file()) {
             let dict = read_safetensors(&path)?;
@@ -191,7 +234,7 @@ impl PrefixCache {
     }
 }
 
-fn hex(bytes: &[u8]) -> String {
+pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 

@@ -12,6 +12,9 @@ use crate::encoders::utonia::{UtoniaAdapt, UtoniaPreset};
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
 
+/// The training table of a preset file, which the model config skips.
+pub const TRAIN_TABLE: &str = "train";
+
 /// One DINOv2 branch (ground camera or aerial tiles).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -93,8 +96,13 @@ fn keys(t: &toml::Table) -> String {
 
 impl ModelConfig {
     /// Parses TOML text, applies overrides, validates. `origin` names the source in errors.
+    /// A preset's `[train]` table (read by magvlaq-train) is not part of the model and is
+    /// skipped, as are overrides of it.
     pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self> {
         let mut table: toml::Table = text.parse().map_err(|e| bad(origin, e))?;
+        table.remove(TRAIN_TABLE);
+        let overrides: Vec<&String> =
+            overrides.iter().filter(|o| !o.trim_start().starts_with(&format!("{TRAIN_TABLE}."))).collect();
         // Defaults first, so a preset may leave head keys out and overrides still find them.
         let defaults: toml::Table = toml::Table::try_from(HeadConfig::default()).map_err(|e| bad(origin, e))?;
         if let Some(toml::Value::Table(head)) = table.get_mut("head") {

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::magvlaq::MagVlaq;
+use crate::magvlaq::{BranchCaches, MagVlaq};
 use crate::preprocess::Preprocess;
 
 /// Which branch embeds the split.
@@ -66,40 +66,50 @@ fn data_err(e: magvlaq_data::DataError) -> ModelError {
     ModelError::Config(e.to_string())
 }
 
-/// One ground sample's inputs: the (concatenated) image and the Utonia cloud.
-fn ground_inputs(view: &SplitView, i: usize, opts: &EmbedOptions) -> Result<(Option<RgbImage>, Option<UtoniaInput>)> {
-    let modalities = Modalities { camera: opts.drop != Some(Drop::Camera), lidar: opts.drop != Some(Drop::Lidar) };
-    // The camera is also read when only the LiDAR is used, to colour the points.
-    let want_colour = opts.colour_points && modalities.lidar && view.calib.is_some();
-    let obs = view
-        .load_query(i, Modalities { camera: modalities.camera || want_colour, lidar: modalities.lidar })
-        .map_err(data_err)?;
+/// One ground sample as read from disk, before the LiDAR preprocessing: the
+/// (concatenated) camera image and the scan with its per-point colours.
+#[derive(Debug, Clone)]
+pub struct GroundRaw {
+    /// None when the camera is dropped.
+    pub image: Option<RgbImage>,
+    /// `[N][3]` velodyne-frame points; None when the LiDAR is dropped.
+    pub xyz: Option<Vec<[f32; 3]>>,
+    /// `[N][3]` colours in [0, 1] from the camera, when calibration allows it.
+    pub colours: Option<Vec<[f32; 3]>>,
+}
+
+/// Reads query `i` of `view` without the `drop`ped sensor; points are coloured from the
+/// ground camera (perspective or fisheye pair) when `colour`, the camera and the
+/// calibration allow.
+pub fn load_ground_raw(view: &SplitView, i: usize, drop: Option<Drop>, colour: bool) -> Result<GroundRaw> {
+    let modalities = Modalities { camera: drop != Some(Drop::Camera), lidar: drop != Some(Drop::Lidar) };
+    // A failed camera gives no point colours either (the RGB channels are zeros).
+    let want_colour = colour && modalities.lidar && modalities.camera && view.calib.is_some();
+    let obs = view.load_query(i, modalities).map_err(data_err)?;
     let image = if obs.images.is_empty() {
         None
     } else {
         Some(if obs.images.len() == 1 { obs.images[0].clone() } else { hconcat(&obs.images) })
     };
-    let cloud = match &obs.points {
-        None => None,
-        Some(p) => {
-            let colours = match (&view.calib, &image) {
-                (Some(calib), Some(img)) if want_colour && view.kind == DatasetKind::Kitti360Ag => {
-                    let fisheye =
-                        view.queries[i].images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
-                    let c = if fisheye {
-                        let (left, right) = split_fisheye_pair(img);
-                        colour_points(&p.xyz, ColourSource::FisheyePair { left: &left, right: &right }, calib)
-                    } else {
-                        colour_points(&p.xyz, ColourSource::Perspective(img), calib)
-                    };
-                    Some(c.map_err(data_err)?)
-                }
-                _ => None,
+    let colours = match (&view.calib, &image, &obs.points) {
+        (Some(calib), Some(img), Some(p)) if want_colour && view.kind == DatasetKind::Kitti360Ag => {
+            let fisheye = view.queries[i].images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
+            let c = if fisheye {
+                let (left, right) = split_fisheye_pair(img);
+                colour_points(&p.xyz, ColourSource::FisheyePair { left: &left, right: &right }, calib)
+            } else {
+                colour_points(&p.xyz, ColourSource::Perspective(img), calib)
             };
-            Some(utonia_input(&p.xyz, colours.as_deref(), &opts.lidar).map_err(data_err)?)
+            Some(c.map_err(data_err)?)
         }
+        _ => None,
     };
-    Ok((if modalities.camera { image } else { None }, cloud))
+    Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours })
+}
+
+/// The Utonia input of a raw sample (None without LiDAR).
+pub fn cloud_of(raw: &GroundRaw, cfg: &UtoniaInputConfig) -> Result<Option<UtoniaInput>> {
+    raw.xyz.as_ref().map(|xyz| utonia_input(xyz, raw.colours.as_deref(), cfg).map_err(data_err)).transpose()
 }
 
 /// Embeds every query (ground) or tile (aerial) of `view`. `progress(done, total)` is
@@ -113,6 +123,28 @@ pub fn embed_split(
     device: &Device,
     progress: &dyn Fn(usize, usize),
 ) -> Result<Embeddings> {
+    let n = match side {
+        Side::Ground => view.queries.len(),
+        Side::Aerial => view.tiles.len(),
+    };
+    let rows: Vec<usize> = (0..n).collect();
+    embed_rows(model, cfg, view, side, &rows, opts, None, device, progress)
+}
+
+/// Embeds the given query (ground) or tile (aerial) rows of `view`, in that order, the
+/// frozen DINOv2 blocks served from `caches` when given.
+#[allow(clippy::too_many_arguments)]
+pub fn embed_rows(
+    model: &MagVlaq,
+    cfg: &ModelConfig,
+    view: &SplitView,
+    side: Side,
+    rows: &[usize],
+    opts: &EmbedOptions,
+    mut caches: Option<&mut BranchCaches>,
+    device: &Device,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Embeddings> {
     if opts.batch == 0 {
         return Err(ModelError::Config("batch must be >= 1".into()));
     }
@@ -120,6 +152,9 @@ pub fn embed_split(
         Side::Ground => (view.queries.len(), Preprocess::square(cfg.image.input_size)),
         Side::Aerial => (view.tiles.len(), Preprocess::square(cfg.aerial.input_size)),
     };
+    if let Some(&bad) = rows.iter().find(|&&r| r >= n) {
+        return Err(ModelError::Config(format!("row {bad} out of range: the split has {n}")));
+    }
     if side == Side::Aerial && view.maps.types().len() != cfg.head.map_types {
         return Err(ModelError::Config(format!(
             "the model fuses {} map types, the split was opened with {} ({:?})",
@@ -129,61 +164,61 @@ pub fn embed_split(
         )));
     }
     let mut out = Embeddings {
-        data: Vec::new(),
+        data: Vec::with_capacity(rows.len() * cfg.head.descriptor_dim),
         dim: cfg.head.descriptor_dim,
         ids: Vec::new(),
         utm: Vec::new(),
         zones: Vec::new(),
     };
-    let mut start = 0;
-    while start < n {
-        let end = (start + opts.batch).min(n);
+    for (chunk_no, chunk) in rows.chunks(opts.batch).enumerate() {
         let desc = match side {
             Side::Ground => {
                 let mut images = Vec::new();
                 let mut clouds = Vec::new();
-                for i in start..end {
-                    let (img, cloud) = ground_inputs(view, i, opts)?;
-                    images.extend(img);
-                    clouds.extend(cloud);
+                for &i in chunk {
+                    let raw = load_ground_raw(view, i, opts.drop, opts.colour_points)?;
+                    clouds.extend(cloud_of(&raw, &opts.lidar)?);
+                    images.extend(raw.image);
                 }
                 let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
                 let clouds = if clouds.is_empty() { None } else { Some(clouds) };
-                model.ground(images, clouds.as_deref(), device)?.descriptor
+                model.ground_forward(images, clouds.as_deref(), caches.as_deref_mut(), false, device)?.output.descriptor
             }
             Side::Aerial => {
-                let types = view.maps.types().len();
-                let mut per_type: Vec<Vec<RgbImage>> = vec![Vec::new(); types];
-                for i in start..end {
-                    let tile = view.load_tile(i).map_err(data_err)?;
-                    for (k, (_, img)) in tile.images.into_iter().enumerate() {
-                        per_type[k].push(img);
-                    }
-                }
-                let tensors: Vec<Tensor<4>> =
-                    per_type.iter().map(|imgs| pre.batch(imgs, device)).collect::<Result<_>>()?;
-                model.aerial(&tensors)?
+                let tensors = tile_batch(view, chunk, &pre, device)?;
+                model.aerial_cached(&tensors, caches.as_deref_mut().map(|c| &mut c.aerial))?
             }
         };
         out.data.extend(to_rows(desc)?);
-        for i in start..end {
-            match side {
+        for &i in chunk {
+            let (id, utm, zone) = match side {
                 Side::Ground => {
                     let q = &view.queries[i];
-                    out.ids.push(format!("{}/{}", q.sequence, q.frame));
-                    out.utm.push(q.utm);
-                    out.zones.push(q.zone);
+                    (format!("{}/{}", q.sequence, q.frame), q.utm, q.zone)
                 }
                 Side::Aerial => {
                     let t = &view.tiles[i];
-                    out.ids.push(format!("{}/{}", t.sequence, t.name));
-                    out.utm.push(t.utm);
-                    out.zones.push(t.zone);
+                    (format!("{}/{}", t.sequence, t.name), t.utm, t.zone)
                 }
-            }
+            };
+            out.ids.push(id);
+            out.utm.push(utm);
+            out.zones.push(zone);
         }
-        progress(end, n);
-        start = end;
+        progress(((chunk_no + 1) * opts.batch).min(rows.len()), rows.len());
     }
     Ok(out)
+}
+
+/// Tiles `rows` of `view` as one `[B, 3, H, W]` tensor per map type.
+pub fn tile_batch(view: &SplitView, rows: &[usize], pre: &Preprocess, device: &Device) -> Result<Vec<Tensor<4>>> {
+    let types = view.maps.types().len();
+    let mut per_type: Vec<Vec<RgbImage>> = vec![Vec::new(); types];
+    for &i in rows {
+        let tile = view.load_tile(i).map_err(data_err)?;
+        for (k, (_, img)) in tile.images.into_iter().enumerate() {
+            per_type[k].push(img);
+        }
+    }
+    per_type.iter().map(|imgs| pre.batch(imgs, device)).collect()
 }

@@ -10,6 +10,8 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::UtoniaInput;
 
+use crate::cache::PrefixCache;
+use crate::lidar_cache::LidarCache;
 use crate::config::{ImageBranchConfig, ModelConfig};
 use crate::encoders::dinov2::{Dinov2, Dinov2Config};
 use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, UtoniaEncoder};
@@ -20,6 +22,52 @@ use crate::weights::{load_dinov2, read_state_dict};
 
 /// Where named weights live: a resolver maps a config's `weights` entry to a file.
 pub type WeightsResolver<'a> = &'a dyn Fn(&str) -> Result<PathBuf>;
+
+/// Frozen-prefix caches of the two DINOv2 branches (see [`PrefixCache`]); one per branch
+/// because their weights differ. Shared by training, mining and evaluation; clones share
+/// the stored entries.
+#[derive(Debug, Clone)]
+pub struct BranchCaches {
+    pub image: PrefixCache,
+    pub aerial: PrefixCache,
+    /// Tokens of a frozen Utonia (unused when it trains).
+    pub lidar: LidarCache,
+    /// Input sizes (ground, aerial) the image caches were made for.
+    sizes: (usize, usize),
+}
+
+impl BranchCaches {
+    /// In-memory caches for the model's two preprocessings.
+    pub fn in_memory(cfg: &ModelConfig) -> Self {
+        use crate::preprocess::Preprocess;
+        Self {
+            image: PrefixCache::for_preprocess(&Preprocess::square(cfg.image.input_size)),
+            aerial: PrefixCache::for_preprocess(&Preprocess::square(cfg.aerial.input_size)),
+            lidar: LidarCache::new(),
+            sizes: (cfg.image.input_size, cfg.aerial.input_size),
+        }
+    }
+
+    /// `previous` when it was made for the same preprocessing as `cfg` (entries are keyed
+    /// by weights, so other weights simply miss), else fresh caches.
+    pub fn reuse_or_new(previous: Option<Self>, cfg: &ModelConfig) -> Self {
+        match previous {
+            Some(p) if p.sizes == (cfg.image.input_size, cfg.aerial.input_size) => p,
+            _ => Self::in_memory(cfg),
+        }
+    }
+}
+
+/// The ground side of one training step: the fused descriptor, the query shift and the
+/// modality-only descriptors of the distance-consistency loss.
+#[derive(Debug, Clone)]
+pub struct GroundForward {
+    pub output: GroundOutput,
+    /// `[B, out]`, present when the camera was.
+    pub image_only: Option<Tensor<2>>,
+    /// `[B, out]`, present when the LiDAR was.
+    pub lidar_only: Option<Tensor<2>>,
+}
 
 /// The model.
 #[derive(Module, Debug)]
@@ -71,11 +119,19 @@ impl MagVlaq {
         Ok(Self { image, aerial, lidar, head })
     }
 
-    fn lidar_tokens(&self, clouds: &[UtoniaInput], device: &Device) -> Result<Vec<PointTokens>> {
+    fn lidar_tokens(
+        &self,
+        clouds: &[UtoniaInput],
+        cache: Option<&mut LidarCache>,
+        device: &Device,
+    ) -> Result<Vec<PointTokens>> {
         if clouds.iter().any(|c| c.is_empty()) {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
-        point_tokens(self.lidar.tokens(clouds, device)?)
+        point_tokens(match cache {
+            Some(c) => c.tokens(&self.lidar, clouds, device)?,
+            None => self.lidar.tokens(clouds, device)?,
+        })
     }
 
     /// The ground descriptor. images: [B, 3, H, W]; clouds: B Utonia inputs -> [B, out]
@@ -85,26 +141,65 @@ impl MagVlaq {
         clouds: Option<&[UtoniaInput]>,
         device: &Device,
     ) -> Result<GroundOutput> {
-        let img = images.map(|x| self.image.tokens(x)).transpose()?;
-        let pts = clouds.map(|c| self.lidar_tokens(c, device)).transpose()?;
-        if let (Some(i), Some(c)) = (&img, clouds) {
-            if i[0].dims()[0] != c.len() {
-                return Err(ModelError::shape(
-                    format!("{} clouds for {} images", i[0].dims()[0], i[0].dims()[0]),
-                    c.len(),
-                ));
-            }
-        }
-        self.head.ground(img.as_deref(), pts.as_deref())
+        Ok(self.ground_forward(images, clouds, None, false, device)?.output)
     }
 
     /// The aerial descriptor. tiles: one [B, 3, H, W] per map type -> [B, out]
     pub fn aerial(&self, tiles: &[Tensor<4>]) -> Result<Tensor<2>> {
-        let tokens: Vec<Tensor<3>> = tiles
-            .iter()
-            .map(|t| self.aerial.tokens(t.clone()).map(|mut v| v.remove(v.len() - 1)))
-            .collect::<Result<_>>()?;
+        self.aerial_cached(tiles, None)
+    }
+
+    /// As [`aerial`](Self::aerial), the frozen DINOv2 blocks served from `cache`.
+    /// tiles: one [B, 3, H, W] per map type -> [B, out]
+    pub fn aerial_cached(&self, tiles: &[Tensor<4>], mut cache: Option<&mut PrefixCache>) -> Result<Tensor<2>> {
+        let mut tokens = Vec::with_capacity(tiles.len());
+        for t in tiles {
+            let mut v = match cache.as_deref_mut() {
+                Some(c) => self.aerial.tokens_cached(t.clone(), c)?,
+                None => self.aerial.tokens(t.clone())?,
+            };
+            tokens.push(v.remove(v.len() - 1));
+        }
         self.head.aerial(&tokens)
+    }
+
+    /// The ground side with everything training needs, each encoder run once; the frozen
+    /// image blocks (and a frozen Utonia's tokens) come from `caches` when given.
+    /// images: [B, 3, H, W] (None: camera failed), clouds: B inputs (None: LiDAR failed)
+    /// -> descriptors [B, out]
+    pub fn ground_forward(
+        &self,
+        images: Option<Tensor<4>>,
+        clouds: Option<&[UtoniaInput]>,
+        caches: Option<&mut BranchCaches>,
+        modality_only: bool,
+        device: &Device,
+    ) -> Result<GroundForward> {
+        let (image_cache, lidar_cache) = match caches {
+            Some(c) => (Some(&mut c.image), Some(&mut c.lidar)),
+            None => (None, None),
+        };
+        let img = match (images, image_cache) {
+            (Some(x), Some(c)) => Some(self.image.tokens_cached(x, c)?),
+            (Some(x), None) => Some(self.image.tokens(x)?),
+            (None, _) => None,
+        };
+        let pts = clouds.map(|c| self.lidar_tokens(c, lidar_cache, device)).transpose()?;
+        if let (Some(i), Some(c)) = (&img, clouds) {
+            if i[0].dims()[0] != c.len() {
+                return Err(ModelError::shape(format!("{} clouds", i[0].dims()[0]), c.len()));
+            }
+        }
+        let output = self.head.ground(img.as_deref(), pts.as_deref())?;
+        let (image_only, lidar_only) = if modality_only {
+            (
+                img.as_ref().and_then(|t| t.last()).map(|t| self.head.image_only(t.clone())),
+                pts.as_ref().and_then(|t| t.last()).map(|t| self.head.lidar_only(t)),
+            )
+        } else {
+            (None, None)
+        };
+        Ok(GroundForward { output, image_only, lidar_only })
     }
 
     /// Image-only and LiDAR-only ground descriptors (for the distance-consistency loss).
@@ -117,7 +212,7 @@ impl MagVlaq {
 
     /// clouds: B Utonia inputs -> [B, out]
     pub fn lidar_only(&self, clouds: &[UtoniaInput], device: &Device) -> Result<Tensor<2>> {
-        let mut t = self.lidar_tokens(clouds, device)?;
+        let mut t = self.lidar_tokens(clouds, None, device)?;
         let last = t.remove(t.len() - 1);
         Ok(self.head.lidar_only(&last))
     }

@@ -58,7 +58,7 @@ fn ground_and_aerial_descriptors_end_to_end() {
     let model = MagVlaq::new(&cfg, None, &dev).unwrap();
     let clouds = [cloud(0.0), cloud(0.5)];
     let both = model.ground(Some(images(2, 1, &dev)), Some(&clouds), &dev).unwrap();
-    assert_eq!(both.descriptor.dims(), [2, 24]);
+    assert_eq!(both.descriptor.dims(), [2, 64]);
     assert!(both.query_shift.is_some());
     unit_rows(both.descriptor.clone());
     let cam = model.ground(Some(images(2, 1, &dev)), None, &dev).unwrap().descriptor;
@@ -69,7 +69,7 @@ fn ground_and_aerial_descriptors_end_to_end() {
     assert_ne!(b, cam.into_data().try_to_vec::<f32>().unwrap());
     assert_ne!(b, lid.into_data().try_to_vec::<f32>().unwrap());
     let a = model.aerial(&[images(3, 2, &dev)]).unwrap();
-    assert_eq!(a.dims(), [3, 24]);
+    assert_eq!(a.dims(), [3, 64]);
     unit_rows(a);
     unit_rows(model.image_only(images(2, 3, &dev)).unwrap());
     unit_rows(model.lidar_only(&clouds, &dev).unwrap());

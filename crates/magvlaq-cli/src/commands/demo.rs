@@ -1,21 +1,377 @@
-//! `magvlaq demo`: the README's first command.
+//! `magvlaq demo`: the README's first command. Generates the synthetic world, gets
+//! DINOv2-S, trains the demo preset and its ablations over several seeds (two runs at a
+//! time, sharing the frozen-encoder caches), evaluates satellite and road map and both
+//! sensor failures, and prints one Recall@K table (mean and spread over the seeds).
 
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
 use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use magvlaq_data::{MapSelection, Split};
+use magvlaq_model::burn::tensor::Device;
+use magvlaq_model::embed::Drop;
+use magvlaq_model::magvlaq::BranchCaches;
+use magvlaq_synth::{generate, Preset, SynthConfig};
+use magvlaq_train::eval::{chance_recall, evaluate, EvalSetting};
+use magvlaq_train::trainer::build_model;
+use magvlaq_train::{DataSpec, Hooks, RunConfig, RunDir};
+use serde::Serialize;
+
+use super::embed::resolve_weights;
+
+const DEMO_TOML: &str = include_str!("../../../../configs/demo.toml");
+const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
+/// The K reported in the table.
+const TABLE_KS: [usize; 3] = [1, 5, 10];
+/// The seed of the synthetic world.
+const WORLD_SEED: u64 = 0;
 
 /// Options of the demo.
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// World size: tiny (about a minute) or small (the full demo).
+    /// small (the full demo, about 15 minutes on 2 cores) or tiny (about a minute: the
+    /// tiny world and a tiny random model, for CI).
     #[arg(long, default_value = "small")]
     pub preset: String,
+    /// Output folder: the world, one run per ablation and seed, demo.md and demo.json.
+    #[arg(long, default_value = "magvlaq-demo")]
+    pub out: PathBuf,
+    /// Seeds per ablation (the table gives mean and spread); default 3 for small, 1 for tiny.
+    #[arg(long)]
+    pub seeds: Option<u64>,
+    /// Trainings run at the same time (they share the caches).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
 }
 
-/// The demo needs the model and training crates, which come with their issues.
-pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
-    println!(
-        "magvlaq demo (preset {}): not built yet. The model and training stages are still being \
-         written; `magvlaq inspect` works today.",
-        args.preset
+/// One trained configuration of the table.
+struct Ablation {
+    key: &'static str,
+    label: &'static str,
+    overrides: Vec<String>,
+    maps: MapSelection,
+    /// Also evaluate with the camera and with the LiDAR dropped.
+    sensor_failures: bool,
+}
+
+fn ablations() -> Vec<Ablation> {
+    let a = |key, label, o: &[&str], maps, sensor_failures| Ablation {
+        key,
+        label,
+        overrides: o.iter().map(|s| s.to_string()).collect(),
+        maps,
+        sensor_failures,
+    };
+    vec![
+        a("gem", "pooling (GeM)", &["head.aggregator=\"gem\""], MapSelection::Satellite, false),
+        a("boq", "BoQ", &["head.aggregator=\"boq\""], MapSelection::Satellite, false),
+        a("vlaq", "static VLAQ", &["head.aggregator=\"vlaq\""], MapSelection::Satellite, false),
+        a("odec", "ODE-C VLAQ (default)", &[], MapSelection::Satellite, true),
+        a(
+            "odec-frozen",
+            "ODE-C VLAQ, frozen encoders",
+            &["image.adapt=\"Frozen\"", "aerial.adapt=\"Frozen\""],
+            MapSelection::Satellite,
+            false,
+        ),
+        a("odec-roadmap", "ODE-C VLAQ (default), road map", &[], MapSelection::Roadmap, false),
+    ]
+}
+
+/// The preset text and its overrides for the world size.
+fn preset(name: &str) -> Result<(Preset, &'static str, &'static str, Vec<String>)> {
+    match name {
+        "small" => Ok((Preset::Small, DEMO_TOML, "configs/demo.toml", Vec::new())),
+        "tiny" => Ok((
+            Preset::Tiny,
+            TINY_TOML,
+            "configs/tiny.toml",
+            [
+                "train.epochs=2",
+                "train.batch=2",
+                "train.negs_per_query=3",
+                "train.neg_samples=12",
+                "train.lr.head=2e-3",
+                "train.early_stop=0",
+                "train.augment.yaw=false",
+                "train.augment.max_tilt=0.0",
+                "train.augment.scale_jitter=0.0",
+                "train.augment.drop_rgb=0.0",
+                "train.augment.drop_normals=0.0",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
+        )),
+        other => anyhow::bail!("--preset {other:?}: small or tiny"),
+    }
+}
+
+/// Generates the world unless a complete one is there.
+fn world(preset: Preset, dir: &Path) -> Result<()> {
+    if dir.join("synth.json").is_file() {
+        println!("world: reusing {}", dir.display());
+        return Ok(());
+    }
+    let t = Instant::now();
+    let bar = ProgressBar::new_spinner();
+    bar.set_message(format!("generating the {preset:?} world in {}", dir.display()));
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let summary = generate(&SynthConfig::preset(preset, WORLD_SEED), dir, &|_| {}).context("generating the world")?;
+    bar.finish_and_clear();
+    println!("world: {} sequences in {:.0} s -> {}", summary.sequences.len(), t.elapsed().as_secs_f64(), dir.display());
+    Ok(())
+}
+
+/// Mean and sample standard deviation.
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n.max(1.0);
+    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (mean, var.sqrt())
+}
+
+/// One row of the table: recall per K, one value per seed.
+#[derive(Debug, Clone, Serialize)]
+struct Row {
+    setting: String,
+    /// K -> one value per seed.
+    recall_at: Vec<(usize, Vec<f64>)>,
+    runs: Vec<String>,
+}
+
+impl Row {
+    fn new(setting: &str) -> Self {
+        Self { setting: setting.into(), recall_at: TABLE_KS.iter().map(|&k| (k, Vec::new())).collect(), runs: Vec::new() }
+    }
+
+    fn add(&mut self, report: &magvlaq_retrieval::RecallReport, run: Option<&Path>) {
+        for (k, v) in &mut self.recall_at {
+            v.push(report.recall_at.get(&k.to_string()).unwrap_or(f64::NAN));
+        }
+        if let Some(r) = run {
+            self.runs.push(r.display().to_string());
+        }
+    }
+
+    fn cells(&self) -> Vec<String> {
+        self.recall_at
+            .iter()
+            .map(|(_, v)| {
+                let (m, s) = mean_std(v);
+                if v.len() > 1 {
+                    format!("{m:.1} ± {s:.1}")
+                } else {
+                    format!("{m:.1}")
+                }
+            })
+            .collect()
+    }
+}
+
+fn table(rows: &[Row], seeds: u64) -> String {
+    let mut out = format!("| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 |\n|---|---:|---:|---:|\n");
+    for r in rows {
+        out.push_str(&format!("| {} | {} |\n", r.setting, r.cells().join(" | ")));
+    }
+    out
+}
+
+struct JobOut {
+    ablation: usize,
+    seed: u64,
+    run: PathBuf,
+    test: magvlaq_retrieval::RecallReport,
+    failures: Vec<(Drop, magvlaq_retrieval::RecallReport)>,
+    seconds: f64,
+}
+
+/// Trains and evaluates one (ablation, seed).
+fn job(
+    base: (&str, &str, &[String]),
+    ab: &Ablation,
+    seed: u64,
+    world: &Path,
+    runs: &Path,
+    caches: BranchCaches,
+) -> Result<(JobOut, BranchCaches)> {
+    let t = Instant::now();
+    let mut overrides = base.2.to_vec();
+    overrides.extend(ab.overrides.iter().cloned());
+    overrides.push(format!("train.seed={seed}"));
+    overrides.push(format!("head.seed={seed}"));
+    let cfg = RunConfig::from_toml(base.0, base.1, &overrides)?;
+    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: world.to_path_buf(), maps: ab.maps };
+    let dir = runs.join(format!("{}-seed{seed}", ab.key));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    let run = RunDir::new(&dir);
+    let out = magvlaq_train::train(&run, Some((cfg.clone(), spec.clone())), false, Some(&resolve_weights), Some(caches), &Hooks::silent())
+        .with_context(|| format!("training {}", dir.display()))?;
+    let mut caches = out.caches;
+    let test = out.test.context("the run gave no test evaluation")?.report;
+    let mut failures = Vec::new();
+    if ab.sensor_failures {
+        let device = Device::flex();
+        let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
+        let view = spec.open(Split::Test)?;
+        for drop in [Drop::Camera, Drop::Lidar] {
+            let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
+            let t = &cfg.train;
+            let e = evaluate(&model, &cfg.model, &view, setting, &t.recall_at, t.negative_radius, t.eval_batch, Some(&mut caches), &device, &|_, _| {})?;
+            magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
+            failures.push((drop, e.report));
+        }
+    }
+    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, seconds: t.elapsed().as_secs_f64() }, caches))
+}
+
+#[derive(Serialize)]
+struct DemoJson<'a> {
+    preset: &'a str,
+    seeds: u64,
+    seconds: f64,
+    rows: &'a [Row],
+}
+
+/// Runs the demo.
+pub fn run(args: &DemoArgs) -> Result<()> {
+    let started = Instant::now();
+    let (size, text, origin, base_overrides) = preset(&args.preset)?;
+    let seeds = args.seeds.unwrap_or(if size == Preset::Tiny { 1 } else { 3 });
+    if seeds == 0 || args.jobs == 0 {
+        anyhow::bail!("--seeds and --jobs must be >= 1");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let world_dir = args.out.join(format!("world-{}", args.preset));
+    world(size, &world_dir)?;
+    let base_cfg = RunConfig::from_toml(text, origin, &base_overrides)?;
+    for name in [&base_cfg.model.image.weights, &base_cfg.model.aerial.weights].into_iter().flatten() {
+        resolve_weights(name).with_context(|| format!("getting the {name} weights"))?;
+    }
+    let runs = args.out.join("runs");
+    std::fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
+
+    // Chance and the untrained model (this also fills the caches with the test split).
+    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: world_dir.clone(), maps: MapSelection::Satellite };
+    let test_view = spec.open(Split::Test)?;
+    let ks = &base_cfg.train.recall_at;
+    let radius = base_cfg.train.negative_radius;
+    let mut chance = Row::new("chance (random ranking)");
+    let c = chance_recall(&test_view, &TABLE_KS, radius)?;
+    for (k, v) in &mut chance.recall_at {
+        v.push(c.iter().find(|(kk, _)| kk == k).map_or(f64::NAN, |x| x.1));
+    }
+    let device = Device::flex();
+    let mut caches = BranchCaches::in_memory(&base_cfg.model);
+    let mut untrained = Row::new("untrained head (pretrained encoders)");
+    let bar = ProgressBar::new(seeds);
+    bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));
+    bar.set_message("untrained baseline");
+    for seed in 0..seeds {
+        let cfg = RunConfig::from_toml(text, origin, &[base_overrides.clone(), vec![format!("train.seed={seed}"), format!("head.seed={seed}")]].concat())?;
+        let model = build_model(&cfg, Some(&resolve_weights), None, &device)?;
+        let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
+        let e = evaluate(&model, &cfg.model, &test_view, setting, ks, radius, cfg.train.eval_batch, Some(&mut caches), &device, &|_, _| {})?;
+        untrained.add(&e.report, None);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    // The trainings, `jobs` at a time.
+    let abl = ablations();
+    let jobs: Vec<(usize, u64)> = (0..abl.len()).flat_map(|a| (0..seeds).map(move |s| (a, s))).collect();
+    let bar = ProgressBar::new(jobs.len() as u64);
+    bar.set_style(ProgressStyle::with_template("training [{bar:30}] {pos}/{len} runs {msg} elapsed {elapsed} eta {eta}")?.progress_chars("=> "));
+    bar.enable_steady_tick(std::time::Duration::from_millis(500));
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<JobOut>> = Mutex::new(Vec::new());
+    let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..args.jobs.min(jobs.len()) {
+            let mut caches = caches.clone();
+            let (next, results, first_error, bar, jobs, abl) = (&next, &results, &first_error, &bar, &jobs, &abl);
+            let (world_dir, runs, base_overrides) = (&world_dir, &runs, &base_overrides);
+            s.spawn(move || loop {
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                    return;
+                }
+                let (a, seed) = jobs[i];
+                match job((text, origin, base_overrides), &abl[a], seed, world_dir, runs, caches.clone()) {
+                    Ok((mut out, c)) => {
+                        caches = c;
+                        out.ablation = a;
+                        bar.set_message(format!("(last: {} seed {seed}, {:.0} s)", abl[a].key, out.seconds));
+                        bar.inc(1);
+                        if let Ok(mut r) = results.lock() {
+                            r.push(out);
+                        }
+                    }
+                    Err(e) => {
+                        if let Ok(mut slot) = first_error.lock() {
+                            slot.get_or_insert(e);
+                        }
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let mut results = results.into_inner().map_err(|_| anyhow::anyhow!("a training thread panicked"))?;
+    results.sort_by_key(|r| (r.ablation, r.seed));
+
+    // The table.
+    let mut rows = vec![chance, untrained];
+    let mut failure_rows = [Row::new("ODE-C VLAQ (default), camera fails"), Row::new("ODE-C VLAQ (default), LiDAR fails")];
+    for (a, ab) in abl.iter().enumerate() {
+        let mut row = Row::new(ab.label);
+        for r in results.iter().filter(|r| r.ablation == a) {
+            row.add(&r.test, Some(&r.run));
+            for (drop, rep) in &r.failures {
+                let slot = if *drop == Drop::Camera { 0 } else { 1 };
+                failure_rows[slot].add(rep, Some(&r.run));
+            }
+        }
+        rows.push(row);
+    }
+    // Sensor failures after the default row, the road map last.
+    let roadmap = rows.pop();
+    rows.extend(failure_rows);
+    rows.extend(roadmap);
+    let seconds = started.elapsed().as_secs_f64();
+    let md = format!(
+        "{}\nSynthetic `{}` world ({} test queries, {} test tiles, positives within {radius} m); {} runs in {:.0} s.\n",
+        table(&rows, seeds),
+        args.preset,
+        test_view.queries.len(),
+        test_view.tiles.len(),
+        results.len(),
+        seconds
     );
+    magvlaq_data::atomic::write_atomic(&args.out.join("demo.md"), md.as_bytes())?;
+    let json = serde_json::to_vec_pretty(&DemoJson { preset: &args.preset, seeds: seeds, seconds, rows: &rows })?;
+    magvlaq_data::atomic::write_atomic(&args.out.join("demo.json"), &json)?;
+
+    // Pictures of the default run with seed 0.
+    if let Some(r) = results.iter().find(|r| abl[r.ablation].key == "odec" && r.seed == 0) {
+        let run = RunDir::new(&r.run);
+        super::train::plot_run(&run)?;
+        let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
+        let out = r.run.join("eval").join(setting.slug());
+        super::eval::eval_run(&run, setting, None, &out, None)?;
+        println!("plots, retrieval strips and attention heatmaps: {} and {}", run.root.join("plots").display(), out.display());
+    }
+    println!("{md}");
+    println!("-> {} and {}", args.out.join("demo.md").display(), args.out.join("demo.json").display());
     Ok(())
 }

@@ -2,6 +2,8 @@
 
 pub mod demo;
 pub mod embed;
+pub mod eval;
 pub mod inspect;
 pub mod synth;
+pub mod train;
 pub mod weights;

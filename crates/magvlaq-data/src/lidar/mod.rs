@@ -6,6 +6,7 @@
 //! - [`features`]: the 9 input channels (scaled xyz, RGB, normals); a missing channel
 //!   group is zeros, as in the reference.
 
+pub mod augment;
 pub mod colour;
 pub mod eigen;
 pub mod features;

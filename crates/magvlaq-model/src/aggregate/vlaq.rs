@@ -77,14 +77,16 @@ impl Vlaq {
         self.q_k.val()
     }
 
-    /// The per-query residuals before the output projection.
-    /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D] -> [B, S, D]
-    pub fn residuals(
+    /// The projected tokens, the (shifted) queries and the assignment weights the
+    /// aggregation uses: z [B, N, D], q [B, S, D], alpha [B, N, S] (softmax over the
+    /// tokens n, so each query's weights sum to 1 over the real tokens).
+    /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D]
+    fn assign(
         &self,
         tokens: Tensor<3>,
         mask: Option<Tensor<2>>,
         q_bias: Option<Tensor<3>>,
-    ) -> Result<Tensor<3>> {
+    ) -> Result<(Tensor<3>, Tensor<3>, Tensor<3>)> {
         let [b, n, c] = tokens.dims();
         if c != self.token_dim {
             return Err(ModelError::shape([b, n, self.token_dim], [b, n, c]));
@@ -112,6 +114,31 @@ impl Vlaq {
         // scores [B, N, S] = z q^T / sqrt(D); softmax over tokens.
         let scores = z.clone().matmul(q.clone().swap_dims(1, 2)).div_scalar((d as f64).sqrt());
         let alpha = masked_softmax_tokens(scores, mask);
+        Ok((z, q, alpha))
+    }
+
+    /// The assignment weights alpha[n, s] = softmax_n(z_n . q_s / sqrt(D)) that
+    /// [`residuals`](Self::residuals) and [`forward`](Self::forward) use (padding tokens
+    /// get weight 0).
+    /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D] -> [B, N, S]
+    pub fn attention(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+    ) -> Result<Tensor<3>> {
+        Ok(self.assign(tokens, mask, q_bias)?.2)
+    }
+
+    /// The per-query residuals before the output projection.
+    /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding), q_bias: [B, S, D] -> [B, S, D]
+    pub fn residuals(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+    ) -> Result<Tensor<3>> {
+        let (z, q, alpha) = self.assign(tokens, mask, q_bias)?;
         // sum_n alpha[n, s] (z_n - q_s) = alpha^T z - (sum_n alpha[n, s]) q_s
         let weight = alpha.clone().sum_dim(1).swap_dims(1, 2); // [B, S, 1]
         let residual = alpha.swap_dims(1, 2).matmul(z) - q * weight;

@@ -74,28 +74,20 @@ impl ImageEncoder {
             entries.push(hit);
             keys.push(key);
         }
-        if !missing.is_empty() {
-            let idx = Tensor::<1, burn::tensor::Int>::from_data(
-                TensorData::new(missing.iter().map(|&i| i as i64).collect::<Vec<_>>(), [missing.len()]),
-                &device,
-            );
-            let batch = images.select(0, idx);
-            let (x, _) = self.vit.embed(batch)?;
+        // One image at a time: an entry's values must not depend on which other images
+        // happened to miss with it (a resumed run fills the cache in other batches).
+        for &i in &missing {
+            let one = images.clone().narrow(0, i, 1);
+            let (x, _) = self.vit.embed(one)?;
             let mut kept = Vec::new();
             let x = self.vit.run_blocks(x, grid, 0..prefix, &self.out_blocks, &mut kept);
-            let x = to_f32(x)?;
-            let kept: Vec<(usize, Vec<f32>)> =
-                kept.into_iter().map(|(k, t)| Ok((k, to_f32(t)?))).collect::<Result<_>>()?;
-            let per = grid.tokens() * self.vit.config.dim;
-            for (j, &i) in missing.iter().enumerate() {
-                let entry = CachedPrefix {
-                    grid,
-                    hidden: x[j * per..(j + 1) * per].to_vec(),
-                    kept: kept.iter().map(|(k, v)| (*k, v[j * per..(j + 1) * per].to_vec())).collect(),
-                };
-                cache.insert(&keys[i], entry.clone())?;
-                entries[i] = Some(entry);
-            }
+            let entry = CachedPrefix {
+                grid,
+                hidden: to_f32(x)?,
+                kept: kept.into_iter().map(|(k, t)| Ok((k, to_f32(t)?))).collect::<Result<_>>()?,
+            };
+            cache.insert(&keys[i], entry.clone())?;
+            entries[i] = Some(entry);
         }
         let entries: Vec<CachedPrefix> = entries.into_iter().flatten().collect();
         self.finish(entries, grid, prefix, &device)

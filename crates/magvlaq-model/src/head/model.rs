@@ -32,6 +32,22 @@ pub struct GroundOutput {
     pub query_shift: Option<Tensor<3>>,
 }
 
+/// The ground tokens exactly as the aggregator sees them (for explanations).
+#[derive(Debug, Clone)]
+pub struct GroundTokens {
+    /// LN(image tokens of the last scale) ++ LN(LiDAR tokens of the last stage), the
+    /// LiDAR part padded to the batch's largest cloud: `[B, N_img + N_pts, C]`.
+    pub tokens: Tensor<3>,
+    /// `[B, N_img + N_pts]`, 1 for real tokens, 0 for padding.
+    pub mask: Tensor<2>,
+    /// The query shift `[B, S, D]` (ODE-C VLAQ only).
+    pub query_shift: Option<Tensor<3>>,
+    /// Image tokens at the front of the token axis (0 without a camera).
+    pub n_image: usize,
+    /// Padded LiDAR token slots after the image tokens (0 without a LiDAR).
+    pub n_lidar: usize,
+}
+
 /// Projectors, fusion and aggregation of MAG-VLAQ.
 #[derive(Module, Debug)]
 pub struct MagVlaqHead {
@@ -152,6 +168,17 @@ impl MagVlaqHead {
     /// image: L x [B, N_l, C_img] (shallow first), lidar: L stages of [N_s, C_s] with
     /// offsets -> [B, out]
     pub fn ground(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundOutput> {
+        let t = self.ground_tokens(image, lidar)?;
+        let descriptor = self.aggregate(t.tokens, Some(t.mask), t.query_shift.clone())?;
+        Ok(GroundOutput { descriptor, query_shift: t.query_shift })
+    }
+
+    /// The aggregator's input on the ground side: projected, normalised last-scale tokens
+    /// of the available modalities (image first, then LiDAR), their mask and the query
+    /// shift; [`ground`](Self::ground) aggregates exactly these.
+    /// image: L x [B, N_l, C_img] (shallow first), lidar: L stages of [N_s, C_s] with
+    /// offsets -> tokens [B, N, C], mask [B, N], shift [B, S, D]
+    pub fn ground_tokens(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundTokens> {
         let l = self.scales();
         if image.is_none() && lidar.is_none() {
             return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into()));
@@ -206,22 +233,19 @@ impl MagVlaqHead {
             parts.push(Self::norm3(&self.lidar_norm, t));
             masks.push(m);
         }
+        let n_image = z_img.as_ref().map_or(0, |z| z[l - 1].dims()[1]);
         let tokens = Tensor::cat(parts, 1);
         let mask = Tensor::cat(masks, 1);
-        let descriptor = self.aggregate(tokens, Some(mask), query_shift.clone())?;
-        Ok(GroundOutput { descriptor, query_shift })
+        let n_lidar = tokens.dims()[1] - n_image;
+        Ok(GroundTokens { tokens, mask, query_shift, n_image, n_lidar })
     }
 
     /// The aerial descriptor: one token set per map type, each projected by its own
     /// layer, aggregated with the shared queries, averaged, L2-normalised.
     /// tiles: T x [B, N, C_aer] -> [B, out]
     pub fn aerial(&self, tiles: &[Tensor<3>]) -> Result<Tensor<2>> {
-        if tiles.len() != self.aerial_proj.len() {
-            return Err(ModelError::shape(format!("{} map types", self.aerial_proj.len()), tiles.len()));
-        }
         let mut sum: Option<Tensor<2>> = None;
-        for (t, proj) in tiles.iter().zip(&self.aerial_proj) {
-            let z = Self::norm3(&self.aerial_norm, proj.forward(t.clone()));
+        for z in self.aerial_tokens(tiles)? {
             let d = self.aggregate(z, None, None)?;
             sum = Some(match sum {
                 Some(s) => s + d,
@@ -230,6 +254,20 @@ impl MagVlaqHead {
         }
         let sum = sum.ok_or_else(|| ModelError::Config("no aerial map type".into()))?;
         Ok(l2_normalize(sum.div_scalar(tiles.len() as f64)))
+    }
+
+    /// The aggregator's input on the aerial side, one token set per map type (its own
+    /// projection, then the norm); [`aerial`](Self::aerial) aggregates exactly these.
+    /// tiles: T x [B, N, C_aer] -> T x [B, N, C]
+    pub fn aerial_tokens(&self, tiles: &[Tensor<3>]) -> Result<Vec<Tensor<3>>> {
+        if tiles.len() != self.aerial_proj.len() {
+            return Err(ModelError::shape(format!("{} map types", self.aerial_proj.len()), tiles.len()));
+        }
+        Ok(tiles
+            .iter()
+            .zip(&self.aerial_proj)
+            .map(|(t, proj)| Self::norm3(&self.aerial_norm, proj.forward(t.clone())))
+            .collect())
     }
 
     /// Image-only ground descriptor (GeM over the last scale's raw tokens).

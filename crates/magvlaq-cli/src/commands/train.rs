@@ -1,0 +1,171 @@
+//! `magvlaq train`: trains a preset on a dataset into a run directory (resolved config,
+//! metrics.jsonl, per-epoch checkpoints, the best model, results of the test split once,
+//! plots), or continues one with `--resume`.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use magvlaq_data::{DatasetKind, MapSelection};
+use magvlaq_train::{DataSpec, Event, Hooks, RunConfig, RunDir, TrainOutcome};
+
+use super::embed::resolve_weights;
+
+/// Options of `magvlaq train`.
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Preset (TOML: the model tables and [train]), e.g. configs/demo.toml. Not needed with --resume.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override config keys: --set train.epochs=10 --set head.vlaq.dropout=0.1 (repeatable).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    #[arg(long)]
+    pub dataset: Option<DatasetKind>,
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// Aerial maps trained against.
+    #[arg(long, default_value = "satellite")]
+    pub maps: MapSelection,
+    /// Run directory (created; must not hold a run unless --resume).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Continue the run in --run after its last finished epoch.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// Progress bars for the loop's events.
+pub struct Bars {
+    multi: MultiProgress,
+    epoch: Mutex<Option<ProgressBar>>,
+    phase: Mutex<Option<(String, ProgressBar)>>,
+    quiet: bool,
+}
+
+impl Bars {
+    pub fn new(quiet: bool) -> Self {
+        Self { multi: MultiProgress::new(), epoch: Mutex::new(None), phase: Mutex::new(None), quiet }
+    }
+
+    fn style(template: &str) -> ProgressStyle {
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ")
+    }
+
+    /// Renders one event.
+    pub fn on(&self, e: &Event) {
+        match e {
+            Event::Phase { name, done, total } => {
+                if self.quiet {
+                    return;
+                }
+                let Ok(mut slot) = self.phase.lock() else { return };
+                let fresh = !matches!(&*slot, Some((n, _)) if n == name);
+                if fresh {
+                    if let Some((_, b)) = slot.take() {
+                        b.finish_and_clear();
+                    }
+                    let b = self.multi.add(ProgressBar::new(*total as u64));
+                    b.set_style(Self::style("{msg:>10} [{bar:30}] {pos}/{len} eta {eta}"));
+                    b.set_message(name.clone());
+                    *slot = Some((name.clone(), b));
+                }
+                if let Some((_, b)) = slot.as_ref() {
+                    b.set_length(*total as u64);
+                    b.set_position(*done as u64);
+                    if done >= total {
+                        b.finish_and_clear();
+                        *slot = None;
+                    }
+                }
+            }
+            Event::Step { epoch, step_in_epoch, steps_in_epoch, loss, samples_per_s } => {
+                if self.quiet {
+                    return;
+                }
+                let Ok(mut slot) = self.epoch.lock() else { return };
+                if *step_in_epoch == 0 || slot.is_none() {
+                    if let Some(b) = slot.take() {
+                        b.finish_and_clear();
+                    }
+                    let b = self.multi.add(ProgressBar::new(*steps_in_epoch as u64));
+                    b.set_style(Self::style("epoch {prefix:>3} [{bar:30}] {pos}/{len} {msg} eta {eta}"));
+                    b.set_prefix(epoch.to_string());
+                    *slot = Some(b);
+                }
+                if let Some(b) = slot.as_ref() {
+                    b.set_position(*step_in_epoch as u64 + 1);
+                    b.set_message(format!("loss {loss:.4} {samples_per_s:.1} samples/s"));
+                }
+            }
+            Event::Epoch(r) => {
+                if let Ok(mut slot) = self.epoch.lock() {
+                    if let Some(b) = slot.take() {
+                        b.finish_and_clear();
+                    }
+                }
+                if self.quiet {
+                    return;
+                }
+                let val = r.val.as_ref().map_or("no validation split".to_string(), |v| {
+                    v.iter().map(|(k, x)| format!("R@{k} {x:.1}")).collect::<Vec<_>>().join(" ")
+                });
+                let _ = self.multi.println(format!("epoch {}: train loss {:.4}; val {val}", r.epoch, r.train_loss));
+            }
+            Event::Note(n) => tracing::info!("{n}"),
+        }
+    }
+}
+
+/// Writes the loss and validation plots of a run.
+pub fn plot_run(run: &RunDir) -> Result<()> {
+    let metrics_path = run.path(magvlaq_train::run::METRICS_FILE);
+    let m = crate::report::curves::read_metrics(&metrics_path)?;
+    let dir = run.path("plots");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    crate::report::curves::plot_losses(&m, &dir.join("losses.png"))?;
+    crate::report::curves::plot_val_recall(&m, &dir.join("val_recall.png"))?;
+    Ok(())
+}
+
+/// Prints what a finished run gave.
+pub fn summary(run: &RunDir, out: &TrainOutcome) {
+    if let Some(t) = &out.test {
+        let recall: Vec<String> = t.report.recall_at.iter().map(|(k, v)| format!("R@{k} {v:.1}")).collect();
+        println!(
+            "test ({}): {} (best epoch {:?}, {} queries, {} tiles) -> {}",
+            t.setting.label(),
+            recall.join(" "),
+            out.state.best_epoch,
+            t.report.queries,
+            t.report.database,
+            run.root.join(magvlaq_train::report::RESULTS_JSON).display()
+        );
+    }
+}
+
+/// Runs `magvlaq train`.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    let run = RunDir::new(&args.run);
+    let setup = if args.resume {
+        if args.config.is_some() || !args.set.is_empty() {
+            anyhow::bail!("--resume continues the run with its own config.toml; drop --config/--set");
+        }
+        None
+    } else {
+        let config = args.config.as_ref().context("--config is required for a new run")?;
+        let cfg = RunConfig::load(config, &args.set).with_context(|| format!("reading {}", config.display()))?;
+        let kind = args.dataset.context("--dataset is required for a new run")?;
+        let root = args.root.clone().context("--root is required for a new run")?;
+        Some((cfg, DataSpec { kind, root, maps: args.maps }))
+    };
+    let bars = Bars::new(false);
+    let hooks = Hooks { event: &|e| bars.on(e), interrupt: &|_, _| false };
+    let out = magvlaq_train::train(&run, setup, args.resume, Some(&resolve_weights), None, &hooks)
+        .with_context(|| format!("training in {}", run.root.display()))?;
+    plot_run(&run)?;
+    summary(&run, &out);
+    Ok(())
+}

@@ -1,0 +1,264 @@
+//! The run configuration: the model (`magvlaq_model::config::ModelConfig`, every table but
+//! `[train]`) plus the training settings (`[train]`), from one TOML preset. Overrides
+//! (`key.path=value`, the CLI's `--set`) address either part; unknown keys are errors.
+
+use std::path::Path;
+
+use magvlaq_data::lidar::augment::LidarAugment;
+pub use magvlaq_model::config::TRAIN_TABLE;
+use magvlaq_model::config::{set_key, ModelConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// Loss weights: `L = triplet * L_tri + aux * sum(L_aux terms) + query_shift * L_q`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossWeights {
+    pub triplet: f32,
+    /// Weight of each of the four distance-consistency terms (reference: 0.01).
+    pub aux: f32,
+    /// lambda_q of the query-shift penalty. The paper gives no value; 0.01 is our choice.
+    pub query_shift: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self { triplet: 1.0, aux: 0.01, query_shift: 0.01 }
+    }
+}
+
+/// Learning rate per parameter group.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GroupLrs {
+    /// The ground DINOv2 (trainable blocks, LoRA, adapters).
+    pub image: f64,
+    /// The aerial DINOv2.
+    pub aerial: f64,
+    /// Utonia.
+    pub lidar: f64,
+    /// Projectors, fusion, aggregation, DeltaQ (everything in the head).
+    pub head: f64,
+}
+
+impl Default for GroupLrs {
+    /// MAG-VLAQ: 1e-6 for the trainable DINOv2 blocks and Utonia; 1e-5 for the rest (AGPlace's `lr`).
+    fn default() -> Self {
+        Self { image: 1e-6, aerial: 1e-6, lidar: 1e-6, head: 1e-5 }
+    }
+}
+
+/// ReduceLROnPlateau on the validation score (R@1 + R@5 + R@10).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlateauConfig {
+    pub factor: f64,
+    pub patience: usize,
+}
+
+impl Default for PlateauConfig {
+    fn default() -> Self {
+        Self { factor: 0.5, patience: 3 }
+    }
+}
+
+/// Everything about training that is not the architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub epochs: usize,
+    /// Queries per optimisation step.
+    pub batch: usize,
+    /// Queries drawn per epoch (capped at the training queries).
+    pub queries_per_epoch: usize,
+    /// Mining cache refreshed every this many queries.
+    pub cache_refresh: usize,
+    /// Random tiles sampled as negative candidates at each refresh.
+    pub neg_samples: usize,
+    /// Hardest negatives kept per query.
+    pub negs_per_query: usize,
+    /// Train positives within this radius (metres).
+    pub positive_radius: f64,
+    /// Train negatives beyond this radius (metres); also the validation/test radius.
+    pub negative_radius: f64,
+    pub margin: f32,
+    pub weights: LossWeights,
+    pub lr: GroupLrs,
+    /// Clip the global gradient norm to this (0: no clipping, the reference default).
+    pub grad_clip: f64,
+    pub plateau: PlateauConfig,
+    /// Stop after this many epochs without a better validation score (0: never).
+    pub early_stop: usize,
+    /// LiDAR augmentation of training scans.
+    pub augment: LidarAugment,
+    /// Probability that a training sample loses its camera (half of it) or its LiDAR
+    /// (the other half): sensor-failure robustness. 0 = off (the reference).
+    pub modality_dropout: f32,
+    /// Serve the frozen DINOv2 blocks from the prefix cache.
+    pub prefix_cache: bool,
+    /// Batch size of descriptor computation (mining, validation, test).
+    pub eval_batch: usize,
+    /// Recall@K values reported.
+    pub recall_at: Vec<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            epochs: 40,
+            batch: 3,
+            queries_per_epoch: 16000,
+            cache_refresh: 4000,
+            neg_samples: 1000,
+            negs_per_query: 10,
+            positive_radius: 10.0,
+            negative_radius: 25.0,
+            margin: 0.1,
+            weights: LossWeights::default(),
+            lr: GroupLrs::default(),
+            grad_clip: 0.0,
+            plateau: PlateauConfig::default(),
+            early_stop: 10,
+            augment: LidarAugment::default(),
+            modality_dropout: 0.0,
+            prefix_cache: true,
+            eval_batch: 8,
+            recall_at: vec![1, 5, 10, 20],
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The numbers must make sense together.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.batch == 0 || self.cache_refresh == 0 || self.eval_batch == 0 || self.queries_per_epoch == 0 {
+            return bad("train.batch, cache_refresh, eval_batch and queries_per_epoch must be >= 1".into());
+        }
+        if self.negs_per_query == 0 || self.neg_samples < self.negs_per_query {
+            return bad(format!(
+                "train.negs_per_query ({}) must be >= 1 and <= train.neg_samples ({})",
+                self.negs_per_query, self.neg_samples
+            ));
+        }
+        if !(self.positive_radius > 0.0 && self.negative_radius >= self.positive_radius) {
+            return bad(format!(
+                "train.positive_radius {} must be > 0 and <= negative_radius {}",
+                self.positive_radius, self.negative_radius
+            ));
+        }
+        if self.grad_clip < 0.0 || !self.grad_clip.is_finite() {
+            return bad(format!("train.grad_clip {} must be >= 0", self.grad_clip));
+        }
+        if !(0.0..=1.0).contains(&self.modality_dropout) {
+            return bad(format!("train.modality_dropout {} must be in [0, 1]", self.modality_dropout));
+        }
+        if self.recall_at.is_empty() || self.recall_at.contains(&0) {
+            return bad("train.recall_at must list K values >= 1".into());
+        }
+        if !(self.plateau.factor > 0.0 && self.plateau.factor < 1.0) {
+            return bad(format!("train.plateau.factor {} must be in (0, 1)", self.plateau.factor));
+        }
+        Ok(())
+    }
+}
+
+/// Model + training, as one preset file holds them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+impl RunConfig {
+    /// Parses a preset: `[train]` (defaults for missing keys) and the model tables.
+    /// `origin` names the source in errors.
+    pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self> {
+        let mut table: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| TrainError::format(origin, e.to_string()))?;
+        let mut train = match table.remove(TRAIN_TABLE) {
+            None => toml::Table::new(),
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => return Err(TrainError::format(origin, "[train] must be a table")),
+        };
+        // Fill the defaults so that every key can be overridden.
+        let defaults = toml::Table::try_from(TrainConfig::default()).map_err(|e| TrainError::Config(e.to_string()))?;
+        merge_missing(&mut train, &defaults);
+        let mut model_overrides = Vec::new();
+        for o in overrides {
+            match o.trim_start().strip_prefix("train.") {
+                Some(rest) => {
+                    let mut wrapper = toml::Table::new();
+                    wrapper.insert(TRAIN_TABLE.into(), toml::Value::Table(std::mem::take(&mut train)));
+                    let r = set_key(&mut wrapper, &format!("{TRAIN_TABLE}.{rest}"));
+                    if let Some(toml::Value::Table(t)) = wrapper.remove(TRAIN_TABLE) {
+                        train = t;
+                    }
+                    r?;
+                }
+                None => model_overrides.push(o.clone()),
+            }
+        }
+        let model_text = toml::to_string(&table).map_err(|e| TrainError::Config(e.to_string()))?;
+        let model = ModelConfig::from_toml(&model_text, origin, &model_overrides)?;
+        let train: TrainConfig = toml::Value::Table(train)
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainError::format(origin, format!("[train]: {e}")))?;
+        train.validate()?;
+        Ok(Self { model, train })
+    }
+
+    /// Reads a preset file.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        Self::from_toml(&text, &path.display().to_string(), overrides)
+    }
+
+    /// The resolved config as one TOML document (model tables and `[train]`).
+    pub fn to_toml(&self) -> Result<String> {
+        let mut table = toml::Table::try_from(&self.model).map_err(|e| TrainError::Config(e.to_string()))?;
+        let train = toml::Table::try_from(&self.train).map_err(|e| TrainError::Config(e.to_string()))?;
+        table.insert(TRAIN_TABLE.into(), toml::Value::Table(train));
+        toml::to_string_pretty(&table).map_err(|e| TrainError::Config(e.to_string()))
+    }
+}
+
+fn merge_missing(dst: &mut toml::Table, defaults: &toml::Table) {
+    for (k, v) in defaults {
+        match (dst.get_mut(k), v) {
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge_missing(d, s),
+            (Some(_), _) => {}
+            (None, _) => {
+                dst.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: &str = include_str!("../../../configs/tiny.toml");
+
+    #[test]
+    fn train_table_defaults_overrides_and_round_trip() {
+        let cfg = RunConfig::from_toml(TINY, "tiny.toml", &["train.epochs=2".into(), "head.margin_free=1".into()]);
+        assert!(cfg.is_err(), "unknown model key must be refused");
+        let cfg = RunConfig::from_toml(TINY, "tiny.toml", &["train.epochs=2".into(), "train.lr.head=0.5".into()])
+            .expect("config");
+        assert_eq!(cfg.train.epochs, 2);
+        assert_eq!(cfg.train.lr.head, 0.5);
+        assert_eq!(cfg.train.batch, TrainConfig::default().batch);
+        let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.nope=1".into()]).expect_err("unknown");
+        assert!(err.to_string().contains("nope"), "{err}");
+        let text = cfg.to_toml().expect("toml");
+        let back = RunConfig::from_toml(&text, "resolved", &[]).expect("reparse");
+        assert_eq!(back, cfg);
+        let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.batch=0".into()]).expect_err("batch 0");
+        assert!(err.to_string().contains("batch"), "{err}");
+    }
+}

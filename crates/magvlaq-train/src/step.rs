@@ -1,0 +1,180 @@
+//! One optimisation step: a batch of mined triplets through both branches, the losses,
+//! backward, clipping, the grouped Adam update.
+
+use std::collections::BTreeMap;
+
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use magvlaq_data::lidar::augment::LidarAugment;
+use magvlaq_data::lidar::UtoniaInputConfig;
+use magvlaq_data::SplitView;
+use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
+use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
+use magvlaq_model::preprocess::Preprocess;
+
+use crate::config::RunConfig;
+use crate::error::{Result, TrainError};
+use crate::losses::{multi_domain_consistency, query_shift_penalty, triplet_loss, AuxInputs};
+use crate::mining::Triplet;
+use crate::optim::{clip_grad_norm, GroupedAdam};
+use crate::rng::Rng;
+
+/// Stream tags of [`Rng::derive`].
+pub const STREAM_AUGMENT: u64 = 1;
+pub const STREAM_MODALITY: u64 = 2;
+pub const STREAM_DEVICE: u64 = 3;
+
+/// The scalar terms of one step (for the log).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StepTerms {
+    pub loss: f64,
+    /// triplet, aux_aerial, aux_ground, aux_image, aux_lidar, query_shift (present ones).
+    pub terms: BTreeMap<String, f64>,
+    pub grad_norm: Option<f64>,
+    pub dropped: Option<Drop>,
+}
+
+fn scalar(t: &Tensor<1>) -> Result<f64> {
+    let v = t.clone().into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| TrainError::Invalid(format!("{e:?}")))?;
+    v.first().map(|&x| x as f64).ok_or_else(|| TrainError::Invalid("empty loss".into()))
+}
+
+/// Whole-modality dropout of a step: the batch loses its camera or its LiDAR.
+pub fn modality_drop(p: f32, seed: u64, epoch: usize, step: u64) -> Option<Drop> {
+    if p <= 0.0 {
+        return None;
+    }
+    let mut r = Rng::derive(seed, &[STREAM_MODALITY, epoch as u64, step]);
+    let u = r.uniform();
+    if u < p as f64 / 2.0 {
+        Some(Drop::Camera)
+    } else if u < p as f64 {
+        Some(Drop::Lidar)
+    } else {
+        None
+    }
+}
+
+/// Everything a step reads that stays fixed over a run.
+pub struct StepContext<'a> {
+    pub cfg: &'a RunConfig,
+    pub view: &'a SplitView,
+    pub device: &'a Device,
+    pub ground_pre: Preprocess,
+    pub aerial_pre: Preprocess,
+    pub lidar: UtoniaInputConfig,
+}
+
+/// Runs one step on `batch` and returns the updated model.
+#[allow(clippy::too_many_arguments)]
+pub fn train_step(
+    ctx: &StepContext<'_>,
+    model: MagVlaq,
+    adam: &mut GroupedAdam,
+    caches: &mut BranchCaches,
+    batch: &[Triplet],
+    epoch: usize,
+    step: u64,
+) -> Result<(MagVlaq, StepTerms)> {
+    let t = &ctx.cfg.train;
+    let seed = t.seed;
+    let drop = modality_drop(t.modality_dropout, seed, epoch, step);
+    // Dropout layers draw from the device RNG: seed it per step, so a resumed run draws the same.
+    ctx.device.seed(Rng::derive(seed, &[STREAM_DEVICE, epoch as u64, step]).next_u64());
+
+    // Ground inputs, augmented.
+    let mut images = Vec::with_capacity(batch.len());
+    let mut clouds = Vec::with_capacity(batch.len());
+    for (i, tr) in batch.iter().enumerate() {
+        let mut raw = load_ground_raw(ctx.view, tr.query, drop, true)?;
+        let draw = t.augment.draw(Rng::derive(seed, &[STREAM_AUGMENT, epoch as u64, step, i as u64]).next_u64());
+        let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
+        if let Some(xyz) = raw.xyz.as_mut() {
+            *xyz = LidarAugment::apply(&draw, xyz);
+        }
+        clouds.extend(cloud_of(&raw, &lidar_cfg)?);
+        images.extend(raw.image);
+    }
+    let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
+    let clouds = if clouds.is_empty() { None } else { Some(clouds) };
+    let want_aux = t.weights.aux > 0.0;
+    // Augmented scans are new at every step: keep them out of the LiDAR token cache.
+    let augmented = t.augment != LidarAugment::none();
+    let kept_lidar = augmented.then(|| std::mem::take(&mut caches.lidar));
+    let ground = model.ground_forward(images, clouds.as_deref(), Some(&mut *caches), want_aux, ctx.device);
+    if let Some(l) = kept_lidar {
+        caches.lidar = l;
+    }
+    let ground = ground?;
+
+    // Aerial side: each distinct tile once, then gathered per query as the reference lays
+    // them out (positive, then the negatives).
+    let k = t.negs_per_query;
+    let mut rows: Vec<usize> = batch.iter().flat_map(|tr| std::iter::once(tr.positive).chain(tr.negatives.iter().copied())).collect();
+    let layout = rows.clone();
+    rows.sort_unstable();
+    rows.dedup();
+    let tiles = tile_batch(ctx.view, &rows, &ctx.aerial_pre, ctx.device)?;
+    let aerial_unique = model.aerial_cached(&tiles, Some(&mut caches.aerial))?;
+    let gather: Vec<i64> = layout.iter().map(|r| rows.binary_search(r).unwrap_or(0) as i64).collect();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(gather, [layout.len()]), ctx.device);
+    let aerial = aerial_unique.select(0, idx); // [B * (1 + K), D]
+    let b = batch.len();
+    let d = aerial.dims()[1];
+    let per_query = aerial.clone().reshape([b, 1 + k, d]);
+    let pos = per_query.clone().narrow(1, 0, 1).reshape([b, d]);
+    let neg = per_query.narrow(1, 1, k);
+
+    let q = ground.output.descriptor.clone();
+    let l_tri = triplet_loss(q, pos, neg, t.margin)?;
+    let mut out = StepTerms { dropped: drop, ..StepTerms::default() };
+    out.terms.insert("triplet".into(), scalar(&l_tri)?);
+    let mut total = l_tri.mul_scalar(t.weights.triplet);
+
+    if want_aux {
+        let radii = magvlaq_geo::MiningRadii::new(t.positive_radius, t.negative_radius)
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+        let ground_pos: Vec<[f64; 2]> = batch.iter().map(|tr| ctx.view.queries[tr.query].utm).collect();
+        let aerial_pos: Vec<[f64; 2]> = layout.iter().map(|&r| ctx.view.tiles[r].utm).collect();
+        let aux = multi_domain_consistency(
+            AuxInputs {
+                ground: ground.output.descriptor.clone(),
+                image_only: ground.image_only.clone(),
+                lidar_only: ground.lidar_only.clone(),
+                aerial,
+                ground_pos: &ground_pos,
+                aerial_pos: &aerial_pos,
+            },
+            radii,
+        )?;
+        for (name, term) in [
+            ("aux_aerial", &aux.aerial_aerial),
+            ("aux_ground", &aux.ground),
+            ("aux_image", &aux.image),
+            ("aux_lidar", &aux.lidar),
+        ] {
+            if let Some(v) = term {
+                out.terms.insert(name.into(), scalar(v)?);
+            }
+        }
+        if let Some(a) = aux.total(t.weights.aux) {
+            total = total + a;
+        }
+    }
+    if let (Some(dq), true) = (&ground.output.query_shift, t.weights.query_shift > 0.0) {
+        let l_q = query_shift_penalty(dq.clone());
+        out.terms.insert("query_shift".into(), scalar(&l_q)?);
+        total = total + l_q.mul_scalar(t.weights.query_shift);
+    }
+    out.loss = scalar(&total)?;
+    if !out.loss.is_finite() {
+        return Err(TrainError::Invalid(format!("epoch {epoch} step {step}: the loss is {} (diverged)", out.loss)));
+    }
+    let grads = total.backward();
+    let mut grads = GradientsParams::from_grads(grads, &model);
+    if t.grad_clip > 0.0 {
+        out.grad_norm = Some(clip_grad_norm(&model, &mut grads, t.grad_clip)?);
+    }
+    let model = adam.step(model, grads)?;
+    Ok((model, out))
+}

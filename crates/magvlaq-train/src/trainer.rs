@@ -1,0 +1,366 @@
+//! The training loop: epochs of mined triplets, validation Recall@K each epoch for model
+//! selection (never the test split), ReduceLROnPlateau, early stopping, an atomic
+//! checkpoint per epoch, bit-for-bit `--resume`, and the final test evaluation once.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use magvlaq_data::lidar::UtoniaInputConfig;
+use magvlaq_data::Split;
+use magvlaq_geo::MiningRadii;
+use magvlaq_model::checkpoint;
+use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
+use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
+use magvlaq_model::preprocess::Preprocess;
+use serde_json::json;
+
+use crate::config::RunConfig;
+use crate::data::{DataSpec, TrainData};
+use crate::error::{Result, TrainError};
+use crate::eval::{evaluate, selection_score, EvalSetting, Evaluation};
+use crate::mining::{select_triplets, tiles_to_embed, MiningPlan, Rows, Triplet};
+use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau};
+use crate::rng::Rng;
+use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
+use crate::step::{train_step, StepContext};
+
+/// Serialises model construction (see [`build_model`]).
+static BUILD_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+const STREAM_ORDER: u64 = 10;
+const STREAM_NEGATIVES: u64 = 11;
+
+/// What the loop reports while it runs.
+#[derive(Debug, Clone)]
+pub enum Event {
+    /// A phase with a known amount of work (mining, validation, test).
+    Phase { name: String, done: usize, total: usize },
+    /// After each optimisation step.
+    Step { epoch: usize, step_in_epoch: usize, steps_in_epoch: usize, loss: f64, samples_per_s: f64 },
+    /// After each epoch.
+    Epoch(EpochRecord),
+    /// Something worth a log line.
+    Note(String),
+}
+
+/// Callbacks of a training run.
+pub struct Hooks<'a> {
+    pub event: &'a dyn Fn(&Event),
+    /// Asked before each step (epoch, step in epoch): `true` stops the run as a kill
+    /// would, leaving the last finished epoch's checkpoint (tests use it).
+    pub interrupt: &'a dyn Fn(usize, usize) -> bool,
+}
+
+impl Hooks<'_> {
+    pub fn silent() -> Hooks<'static> {
+        Hooks { event: &|_| {}, interrupt: &|_, _| false }
+    }
+}
+
+/// How a call to [`train`] ended.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    pub state: RunState,
+    /// The test evaluation (once, at the end, with the best model).
+    pub test: Option<Evaluation>,
+    /// True when the interrupt hook stopped the run.
+    pub interrupted: bool,
+    /// The caches, for the next run of the same preprocessing.
+    pub caches: BranchCaches,
+}
+
+/// The parameter groups of MAG-VLAQ, by module path.
+pub fn param_groups(cfg: &RunConfig) -> Vec<ParamGroup> {
+    let lr = &cfg.train.lr;
+    let g = |name: &str, prefix: &str, lr: f64| ParamGroup::new(name, [prefix], lr);
+    vec![g("image", "image.", lr.image), g("aerial", "aerial.", lr.aerial), g("lidar", "lidar.", lr.lidar), g("head", "", lr.head)]
+}
+
+fn lr_json(adam: &GroupedAdam) -> serde_json::Value {
+    json!(adam.lrs().into_iter().collect::<std::collections::BTreeMap<String, f64>>())
+}
+
+/// Builds the model, from a checkpoint when given (weights of every branch).
+pub fn build_model(
+    cfg: &RunConfig,
+    resolve: Option<WeightsResolver<'_>>,
+    weights: Option<&std::path::Path>,
+    device: &Device,
+) -> Result<MagVlaq> {
+    // Random parts (a random-weight encoder) draw from the process-wide device RNG: seed
+    // and build under a lock, so that runs in parallel threads get their own draws.
+    let _guard = BUILD_LOCK.lock().unwrap_or_else(|p| p.into_inner());
+    device.seed(cfg.train.seed);
+    let mut model = MagVlaq::new(&cfg.model, if weights.is_some() { None } else { resolve }, device)?;
+    if let Some(w) = weights {
+        checkpoint::load(&mut model, &cfg.model, w)?;
+    }
+    Ok(model)
+}
+
+struct Loop<'a> {
+    cfg: &'a RunConfig,
+    data: TrainData,
+    plan: MiningPlan,
+    plain: Device,
+    caches: BranchCaches,
+    hooks: &'a Hooks<'a>,
+}
+
+impl Loop<'_> {
+    fn embed_opts(&self) -> EmbedOptions {
+        EmbedOptions { batch: self.cfg.train.eval_batch, ..EmbedOptions::default() }
+    }
+
+    /// Mines the triplets of one chunk of kept queries with the current model.
+    fn mine(&mut self, model: &MagVlaq, chunk: &[usize], epoch: usize, chunk_no: usize) -> Result<Vec<Triplet>> {
+        let t = &self.cfg.train;
+        let view = &self.data.train;
+        let mut rng = Rng::derive(t.seed, &[STREAM_NEGATIVES, epoch as u64, chunk_no as u64]);
+        let mut sampled = rng.sample(view.tiles.len(), t.neg_samples);
+        sampled.sort_unstable();
+        let tile_rows = tiles_to_embed(&self.plan, chunk, &sampled);
+        let query_rows: Vec<usize> = chunk.iter().map(|&k| self.plan.queries[k]).collect();
+        let valid = model.valid();
+        let total = tile_rows.len() + query_rows.len();
+        let ev = self.hooks.event;
+        let opts = self.embed_opts();
+        let mut caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
+        let tiles = embed_rows(&valid, &self.cfg.model, view, Side::Aerial, &tile_rows, &opts, caches.as_deref_mut(), &self.plain, &|d, _| {
+            ev(&Event::Phase { name: "mining".into(), done: d, total })
+        })?;
+        let queries = embed_rows(&valid, &self.cfg.model, view, Side::Ground, &query_rows, &opts, caches, &self.plain, &|d, _| {
+            ev(&Event::Phase { name: "mining".into(), done: tile_rows.len() + d, total })
+        })?;
+        let (triplets, skipped) = select_triplets(
+            &self.plan,
+            chunk,
+            Rows { data: &queries.data, dim: queries.dim },
+            &tile_rows,
+            Rows { data: &tiles.data, dim: tiles.dim },
+            &sampled,
+            t.negs_per_query,
+        )?;
+        if !skipped.is_empty() {
+            ev(&Event::Note(format!("{} queries had no negative among the sampled tiles and were skipped", skipped.len())));
+        }
+        Ok(triplets)
+    }
+
+    fn validate(&mut self, model: &MagVlaq) -> Result<Option<Evaluation>> {
+        let Some(val) = self.data.val.as_ref() else { return Ok(None) };
+        let t = &self.cfg.train;
+        let setting = EvalSetting { split: Split::Val, maps: val.maps, drop: None };
+        let ev = self.hooks.event;
+        let caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
+        let e = evaluate(&model.valid(), &self.cfg.model, val, setting, &t.recall_at, t.negative_radius, t.eval_batch, caches, &self.plain, &|d, n| {
+            ev(&Event::Phase { name: "validation".into(), done: d, total: n })
+        })?;
+        Ok(Some(e))
+    }
+}
+
+/// Trains (or resumes) the run in `run`. A new run needs `setup`; a resumed one reads
+/// its own. `resolve` finds pretrained weights by name. `caches` from an earlier run
+/// (see [`TrainOutcome::caches`]) save recomputing the frozen encoder parts.
+pub fn train(
+    run: &RunDir,
+    setup: Option<(RunConfig, DataSpec)>,
+    resume: bool,
+    resolve: Option<WeightsResolver<'_>>,
+    caches: Option<BranchCaches>,
+    hooks: &Hooks<'_>,
+) -> Result<TrainOutcome> {
+    let (cfg, spec) = match (resume, setup) {
+        (true, _) => run.load_setup()?,
+        (false, Some((cfg, spec))) => {
+            run.create(&cfg, &spec)?;
+            (cfg, spec)
+        }
+        (false, None) => return Err(TrainError::Invalid("a new run needs a config and a dataset".into())),
+    };
+    let plain = Device::flex();
+    let device = plain.clone().autodiff();
+    let state = if resume { run.load_state()? } else { None };
+    let data = TrainData::open(&spec)?;
+    let t = &cfg.train;
+    let radii = MiningRadii::new(t.positive_radius, t.negative_radius).map_err(|e| TrainError::Config(e.to_string()))?;
+    let view = &data.train;
+    let q_utm: Vec<[f64; 2]> = view.queries.iter().map(|q| q.utm).collect();
+    let q_zones: Vec<_> = view.queries.iter().map(|q| q.zone).collect();
+    let t_utm: Vec<[f64; 2]> = view.tiles.iter().map(|q| q.utm).collect();
+    let t_zones: Vec<_> = view.tiles.iter().map(|q| q.zone).collect();
+    let plan = MiningPlan::new(&q_utm, Some(&q_zones), &t_utm, Some(&t_zones), radii)?;
+    if plan.queries.is_empty() {
+        return Err(TrainError::Invalid(format!(
+            "{}: no training query has a tile within {} m",
+            spec.root.display(),
+            t.positive_radius
+        )));
+    }
+    (hooks.event)(&Event::Note(format!(
+        "{} training queries ({} dropped: no tile within {} m), {} tiles; validation: {}",
+        plan.queries.len(),
+        plan.dropped.len(),
+        t.positive_radius,
+        view.tiles.len(),
+        data.val.as_ref().map_or("none".to_string(), |v| format!("{} queries, {} tiles", v.queries.len(), v.tiles.len()))
+    )));
+
+    // Model, optimiser, state: fresh or from the last finished epoch.
+    let (mut model, mut adam, mut state) = match state {
+        Some(s) if s.epochs_done > 0 => {
+            let dir = run.epoch_dir(s.epochs_done - 1);
+            let model = build_model(&cfg, None, Some(&dir.join(MODEL_FILE)), &device)?;
+            let adam = GroupedAdam::load(&dir.join(OPTIM_FILE), &param_groups(&cfg))?;
+            run.truncate_metrics(s.epochs_done)?;
+            (hooks.event)(&Event::Note(format!("resuming after epoch {} ({} steps)", s.epochs_done, s.steps_done)));
+            (model, adam, s)
+        }
+        _ => {
+            run.truncate_metrics(0)?;
+            let model = build_model(&cfg, resolve, None, &device)?;
+            let adam = GroupedAdam::new(param_groups(&cfg), Default::default())?;
+            let state = RunState {
+                epochs_done: 0,
+                steps_done: 0,
+                best_score: None,
+                best_epoch: None,
+                epochs_since_best: 0,
+                plateau: ReduceLrOnPlateau::new(t.plateau.factor, t.plateau.patience)?,
+                history: Vec::new(),
+                finished: false,
+                stop_reason: None,
+            };
+            (model, adam, state)
+        }
+    };
+    let mut metrics = MetricsLog::open(run.path(METRICS_FILE))?;
+    let caches = BranchCaches::reuse_or_new(caches, &cfg.model);
+    let mut lp = Loop { cfg: &cfg, data, plan, plain, caches, hooks };
+    let ctx_view = lp.data.train.clone();
+    let ctx = StepContext {
+        cfg: &cfg,
+        view: &ctx_view,
+        device: &device,
+        ground_pre: Preprocess::square(cfg.model.image.input_size),
+        aerial_pre: Preprocess::square(cfg.model.aerial.input_size),
+        lidar: UtoniaInputConfig::default(),
+    };
+
+    while !state.finished && state.epochs_done < t.epochs {
+        let epoch = state.epochs_done;
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..lp.plan.queries.len()).collect();
+        Rng::derive(t.seed, &[STREAM_ORDER, epoch as u64]).shuffle(&mut order);
+        order.truncate(t.queries_per_epoch);
+        let steps_in_epoch: usize = order.chunks(t.cache_refresh).map(|c| c.len().div_ceil(t.batch)).sum();
+        let mut step_in_epoch = 0;
+        let mut loss_sum = 0.0;
+        let mut steps = 0usize;
+        let (mut mining_s, mut steps_s) = (0.0, 0.0);
+        for (chunk_no, chunk) in order.chunks(t.cache_refresh).enumerate() {
+            let t_mine = Instant::now();
+            let triplets = lp.mine(&model, chunk, epoch, chunk_no)?;
+            mining_s += t_mine.elapsed().as_secs_f64();
+            for batch in triplets.chunks(t.batch) {
+                if (hooks.interrupt)(epoch, step_in_epoch) {
+                    return Ok(TrainOutcome { state, test: None, interrupted: true, caches: lp.caches });
+                }
+                let t0 = Instant::now();
+                let (m, terms) = train_step(&ctx, model, &mut adam, &mut lp.caches, batch, epoch, state.steps_done)?;
+                model = m;
+                state.steps_done += 1;
+                let dt = t0.elapsed().as_secs_f64();
+                steps_s += dt;
+                let sps = batch.len() as f64 / dt.max(1e-9);
+                loss_sum += terms.loss;
+                steps += 1;
+                metrics.write(&json!({
+                    "kind": "step", "epoch": epoch, "step": state.steps_done, "loss": terms.loss,
+                    "terms": terms.terms, "lr": lr_json(&adam), "samples_per_s": sps,
+                    "grad_norm": terms.grad_norm,
+                    "dropped": terms.dropped,
+                }))?;
+                (hooks.event)(&Event::Step { epoch, step_in_epoch, steps_in_epoch, loss: terms.loss, samples_per_s: sps });
+                step_in_epoch += 1;
+            }
+        }
+        let train_loss = if steps > 0 { loss_sum / steps as f64 } else { f64::NAN };
+        // Validation, selection, plateau, early stopping.
+        let t_val = Instant::now();
+        let val = lp.validate(&model)?;
+        let val_s = t_val.elapsed().as_secs_f64();
+        let score = val.as_ref().map(|e| selection_score(&e.report));
+        let improved = match (score, state.best_score) {
+            (Some(s), Some(b)) => s > b,
+            (Some(_), None) => true,
+            (None, _) => true, // no validation split: the last epoch is the best
+        };
+        if improved {
+            state.best_score = score;
+            state.best_epoch = Some(epoch);
+            state.epochs_since_best = 0;
+        } else {
+            state.epochs_since_best += 1;
+        }
+        if let Some(s) = score {
+            if state.plateau.step_adam(s, &mut adam)? {
+                (hooks.event)(&Event::Note(format!("validation plateau: learning rates x{}", t.plateau.factor)));
+            }
+        }
+        let record = EpochRecord {
+            epoch,
+            train_loss,
+            val: val.as_ref().map(|e| e.report.recall_at.iter().map(|(k, v)| (k.to_string(), v)).collect()),
+            score,
+        };
+        metrics.write(&json!({
+            "kind": "epoch", "epoch": epoch, "train_loss": train_loss, "val": record.val, "score": score,
+            "lr": lr_json(&adam), "seconds": started.elapsed().as_secs_f64(),
+            "mining_s": mining_s, "steps_s": steps_s, "validation_s": val_s,
+        }))?;
+        state.history.push(record.clone());
+        state.epochs_done = epoch + 1;
+        if t.early_stop > 0 && state.epochs_since_best >= t.early_stop {
+            state.finished = true;
+            state.stop_reason = Some(format!("early stop: {} epochs without a better validation score", t.early_stop));
+        } else if state.epochs_done >= t.epochs {
+            state.finished = true;
+            state.stop_reason = Some(format!("{} epochs", t.epochs));
+        }
+        // Checkpoint: files of this epoch first, the state naming them last.
+        let dir = run.epoch_dir(epoch);
+        std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+        checkpoint::save(&model, &cfg.model, &dir.join(MODEL_FILE))?;
+        adam.save(&dir.join(OPTIM_FILE))?;
+        if improved {
+            let best = run.best_model();
+            if let Some(parent) = best.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
+            }
+            checkpoint::save(&model, &cfg.model, &best)?;
+        }
+        run.save_state(&state)?;
+        run.prune_checkpoints(epoch)?;
+        (hooks.event)(&Event::Epoch(record));
+    }
+    if !state.finished {
+        state.finished = true;
+        state.stop_reason.get_or_insert_with(|| format!("{} epochs", t.epochs));
+        run.save_state(&state)?;
+    }
+
+    // The test split, once, with the best model.
+    let best = build_model(&cfg, None, Some(&run.best_model()), &lp.plain)?;
+    let test_view = spec.open(Split::Test)?;
+    let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: None };
+    let ev = hooks.event;
+    let caches = if t.prefix_cache { Some(&mut lp.caches) } else { None };
+    let test = evaluate(&best, &cfg.model, &test_view, setting, &t.recall_at, t.negative_radius, t.eval_batch, caches, &lp.plain, &|d, n| {
+        ev(&Event::Phase { name: "test".into(), done: d, total: n })
+    })?;
+    crate::report::write_results(&run.root, &[&test], state.best_epoch)?;
+    Ok(TrainOutcome { state, test: Some(test), interrupted: false, caches: lp.caches })
+}
