@@ -179,7 +179,8 @@ impl ModelConfig {
     }
 }
 
-fn merge_missing(dst: &mut toml::Table, defaults: &toml::Table) {
+/// Inserts the keys of `defaults` that `dst` lacks, recursively into tables.
+pub fn merge_missing(dst: &mut toml::Table, defaults: &toml::Table) {
     for (k, v) in defaults {
         match (dst.get_mut(k), v) {
             (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge_missing(d, s),

@@ -30,7 +30,10 @@ pub struct LidarCache {
 }
 
 fn floats(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
 }
 
 impl LidarCache {
@@ -85,7 +88,12 @@ impl LidarCache {
     /// The encoder's output stages for `clouds`, each cloud computed once. Falls back to
     /// the plain forward when the encoder trains a stage it outputs.
     /// clouds: B inputs -> one `[N_s, C_s]` per output stage, with B cumulative offsets
-    pub fn tokens(&mut self, encoder: &UtoniaEncoder, clouds: &[UtoniaInput], device: &Device) -> Result<Vec<StageOutput>> {
+    pub fn tokens(
+        &mut self,
+        encoder: &UtoniaEncoder,
+        clouds: &[UtoniaInput],
+        device: &Device,
+    ) -> Result<Vec<StageOutput>> {
         if !Self::applies(encoder) {
             return encoder.tokens(clouds, device);
         }
@@ -112,7 +120,8 @@ impl LidarCache {
             let mut channels = 0;
             let mut rows = 0;
             for e in &entries {
-                let (s, v) = e.stages.get(k).ok_or_else(|| ModelError::Config("LiDAR cache entry lacks a stage".into()))?;
+                let (s, v) =
+                    e.stages.get(k).ok_or_else(|| ModelError::Config("LiDAR cache entry lacks a stage".into()))?;
                 if *s != stage {
                     return Err(ModelError::Config(format!("LiDAR cache entry holds stage {s}, not {stage}")));
                 }

@@ -11,13 +11,13 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::UtoniaInput;
 
 use crate::cache::PrefixCache;
-use crate::lidar_cache::LidarCache;
 use crate::config::{ImageBranchConfig, ModelConfig};
 use crate::encoders::dinov2::{Dinov2, Dinov2Config};
 use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, UtoniaEncoder};
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::{GroundOutput, MagVlaqHead, PointTokens};
+use crate::lidar_cache::LidarCache;
 use crate::weights::{load_dinov2, read_state_dict};
 
 /// Where named weights live: a resolver maps a config's `weights` entry to a file.

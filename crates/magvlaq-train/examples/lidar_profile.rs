@@ -10,7 +10,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let cfg = RunConfig::load(args[1].as_ref(), &[])?;
     let reps: usize = args.get(3).map_or(Ok(10), |s| s.parse())?;
-    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: args[2].clone().into(), maps: magvlaq_data::MapSelection::Satellite };
+    let spec = DataSpec {
+        kind: magvlaq_data::DatasetKind::Kitti360Ag,
+        root: args[2].clone().into(),
+        maps: magvlaq_data::MapSelection::Satellite,
+    };
     let view = spec.open(Split::Train)?;
     let device = Device::flex();
     let model = magvlaq_train::trainer::build_model(&cfg, None, None, &device)?;
@@ -20,7 +24,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for _ in 0..reps {
         let t = Instant::now();
         let out = model.lidar.tokens(std::slice::from_ref(&cloud), &device)?;
-        println!("{:.3}s stages {:?}", t.elapsed().as_secs_f64(), out.iter().map(|s| s.feat.dims()[0]).collect::<Vec<_>>());
+        println!(
+            "{:.3}s stages {:?}",
+            t.elapsed().as_secs_f64(),
+            out.iter().map(|s| s.feat.dims()[0]).collect::<Vec<_>>()
+        );
     }
     Ok(())
 }

@@ -17,7 +17,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         return Err("usage: step_profile CONFIG ROOT [key=value ...]".into());
     }
     let cfg = RunConfig::load(args[1].as_ref(), &args[3..])?;
-    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: args[2].clone().into(), maps: magvlaq_data::MapSelection::Satellite };
+    let spec = DataSpec {
+        kind: magvlaq_data::DatasetKind::Kitti360Ag,
+        root: args[2].clone().into(),
+        maps: magvlaq_data::MapSelection::Satellite,
+    };
     let view = spec.open(Split::Train)?;
     let device = Device::flex().autodiff();
     let resolve = |n: &str| get_weights(n, &mut |_| {});
@@ -63,7 +67,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let a = model.aerial_cached(&tb, Some(&mut caches.aerial))?;
         let aerial_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let loss: Tensor<1> = g.output.descriptor.sum() + a.sum() + g.image_only.map(|t| t.sum()).unwrap() + g.lidar_only.map(|t| t.sum()).unwrap();
+        let loss: Tensor<1> = g.output.descriptor.sum()
+            + a.sum()
+            + g.image_only.map(|t| t.sum()).unwrap()
+            + g.lidar_only.map(|t| t.sum()).unwrap();
         let _grads = loss.backward();
         let back_s = t.elapsed().as_secs_f64();
         println!(

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use magvlaq_data::lidar::augment::LidarAugment;
 pub use magvlaq_model::config::TRAIN_TABLE;
-use magvlaq_model::config::{set_key, ModelConfig};
+use magvlaq_model::config::{merge_missing, set_key, ModelConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -223,18 +223,6 @@ impl RunConfig {
         let train = toml::Table::try_from(&self.train).map_err(|e| TrainError::Config(e.to_string()))?;
         table.insert(TRAIN_TABLE.into(), toml::Value::Table(train));
         toml::to_string_pretty(&table).map_err(|e| TrainError::Config(e.to_string()))
-    }
-}
-
-fn merge_missing(dst: &mut toml::Table, defaults: &toml::Table) {
-    for (k, v) in defaults {
-        match (dst.get_mut(k), v) {
-            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge_missing(d, s),
-            (Some(_), _) => {}
-            (None, _) => {
-                dst.insert(k.clone(), v.clone());
-            }
-        }
     }
 }
 

@@ -3,9 +3,9 @@
 
 use burn::tensor::Device;
 use magvlaq_data::{MapSelection, Split, SplitView};
+use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Embeddings, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
-use magvlaq_model::config::ModelConfig;
 use magvlaq_retrieval::{recall_from_positions, DescriptorStore, KnnConfig, KnnResult, RecallOptions, RecallReport};
 use serde::{Deserialize, Serialize};
 
@@ -86,15 +86,21 @@ pub fn evaluate(
     let tiles = embed_rows(model, cfg, view, Side::Aerial, &t_rows, &opts, caches.as_deref_mut(), device, &|d, _| {
         progress(d, total)
     })?;
-    let queries = embed_rows(model, cfg, view, Side::Ground, &q_rows, &opts, caches, device, &|d, _| {
-        progress(nt + d, total)
-    })?;
-    let store = DescriptorStore::with_zones(tiles.dim, tiles.data.clone(), tiles.ids.clone(), tiles.utm.clone(), tiles.zones.clone())?;
+    let queries =
+        embed_rows(model, cfg, view, Side::Ground, &q_rows, &opts, caches, device, &|d, _| progress(nt + d, total))?;
+    let store = DescriptorStore::with_zones(
+        tiles.dim,
+        tiles.data.clone(),
+        tiles.ids.clone(),
+        tiles.utm.clone(),
+        tiles.zones.clone(),
+    )?;
     let k = ks.iter().copied().max().unwrap_or(1);
     let descriptors = magvlaq_retrieval::Descriptors::new(&queries.data, queries.dim)?;
     let ranked = store.search(descriptors, k, &KnnConfig::default())?;
     let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
-    let report = recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
+    let report =
+        recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
     Ok(Evaluation { setting, report, queries, tiles, ranked })
 }
 

@@ -3,38 +3,37 @@
 //! (seed, purpose, epoch, step) so a resumed run draws exactly what an uninterrupted one
 //! would have.
 
-/// SplitMix64 (Steele, Lea, Flood 2014).
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
+use magvlaq_model::init::SeededRng;
 
+/// The model crate's SplitMix64 stream, with derivation and sampling on top.
+#[derive(Debug, Clone)]
+pub struct Rng(SeededRng);
+
+/// Odd constant mixing the derivation parts.
 const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self(seed)
+        Self(SeededRng::new(seed))
     }
 
-    /// A generator for one purpose at one point of the run.
+    /// A generator for one purpose at one point of the run: each part re-seeds the
+    /// stream from its previous output.
     pub fn derive(seed: u64, parts: &[u64]) -> Self {
-        let mut r = Self(seed ^ 0x5851_F42D_4C95_7F2D);
+        let mut r = SeededRng::new(seed);
         for &p in parts {
-            r.0 ^= p.wrapping_mul(GOLDEN);
-            r.next_u64();
+            r = SeededRng::new(r.next_u64() ^ p.wrapping_mul(GOLDEN));
         }
-        r
+        Self(r)
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(GOLDEN);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.uniform()
     }
 
     /// Uniform in 0..n (n >= 1), by rejection (no modulo bias).

@@ -157,7 +157,8 @@ pub struct MetricsLog {
 
 impl MetricsLog {
     pub fn open(path: PathBuf) -> Result<Self> {
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
+        let file =
+            std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
         Ok(Self { file, path })
     }
 

@@ -35,7 +35,12 @@ pub struct StepTerms {
 }
 
 fn scalar(t: &Tensor<1>) -> Result<f64> {
-    let v = t.clone().into_data().convert::<f32>().try_to_vec::<f32>().map_err(|e| TrainError::Invalid(format!("{e:?}")))?;
+    let v = t
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| TrainError::Invalid(format!("{e:?}")))?;
     v.first().map(|&x| x as f64).ok_or_else(|| TrainError::Invalid("empty loss".into()))
 }
 
@@ -110,7 +115,8 @@ pub fn train_step(
     // Aerial side: each distinct tile once, then gathered per query as the reference lays
     // them out (positive, then the negatives).
     let k = t.negs_per_query;
-    let mut rows: Vec<usize> = batch.iter().flat_map(|tr| std::iter::once(tr.positive).chain(tr.negatives.iter().copied())).collect();
+    let mut rows: Vec<usize> =
+        batch.iter().flat_map(|tr| std::iter::once(tr.positive).chain(tr.negatives.iter().copied())).collect();
     let layout = rows.clone();
     rows.sort_unstable();
     rows.dedup();

@@ -74,7 +74,12 @@ pub struct TrainOutcome {
 pub fn param_groups(cfg: &RunConfig) -> Vec<ParamGroup> {
     let lr = &cfg.train.lr;
     let g = |name: &str, prefix: &str, lr: f64| ParamGroup::new(name, [prefix], lr);
-    vec![g("image", "image.", lr.image), g("aerial", "aerial.", lr.aerial), g("lidar", "lidar.", lr.lidar), g("head", "", lr.head)]
+    vec![
+        g("image", "image.", lr.image),
+        g("aerial", "aerial.", lr.aerial),
+        g("lidar", "lidar.", lr.lidar),
+        g("head", "", lr.head),
+    ]
 }
 
 fn lr_json(adam: &GroupedAdam) -> serde_json::Value {
@@ -127,12 +132,28 @@ impl Loop<'_> {
         let ev = self.hooks.event;
         let opts = self.embed_opts();
         let mut caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
-        let tiles = embed_rows(&valid, &self.cfg.model, view, Side::Aerial, &tile_rows, &opts, caches.as_deref_mut(), &self.plain, &|d, _| {
-            ev(&Event::Phase { name: "mining".into(), done: d, total })
-        })?;
-        let queries = embed_rows(&valid, &self.cfg.model, view, Side::Ground, &query_rows, &opts, caches, &self.plain, &|d, _| {
-            ev(&Event::Phase { name: "mining".into(), done: tile_rows.len() + d, total })
-        })?;
+        let tiles = embed_rows(
+            &valid,
+            &self.cfg.model,
+            view,
+            Side::Aerial,
+            &tile_rows,
+            &opts,
+            caches.as_deref_mut(),
+            &self.plain,
+            &|d, _| ev(&Event::Phase { name: "mining".into(), done: d, total }),
+        )?;
+        let queries = embed_rows(
+            &valid,
+            &self.cfg.model,
+            view,
+            Side::Ground,
+            &query_rows,
+            &opts,
+            caches,
+            &self.plain,
+            &|d, _| ev(&Event::Phase { name: "mining".into(), done: tile_rows.len() + d, total }),
+        )?;
         let (triplets, skipped) = select_triplets(
             &self.plan,
             chunk,
@@ -143,7 +164,10 @@ impl Loop<'_> {
             t.negs_per_query,
         )?;
         if !skipped.is_empty() {
-            ev(&Event::Note(format!("{} queries had no negative among the sampled tiles and were skipped", skipped.len())));
+            ev(&Event::Note(format!(
+                "{} queries had no negative among the sampled tiles and were skipped",
+                skipped.len()
+            )));
         }
         Ok(triplets)
     }
@@ -154,9 +178,18 @@ impl Loop<'_> {
         let setting = EvalSetting { split: Split::Val, maps: val.maps, drop: None };
         let ev = self.hooks.event;
         let caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
-        let e = evaluate(&model.valid(), &self.cfg.model, val, setting, &t.recall_at, t.negative_radius, t.eval_batch, caches, &self.plain, &|d, n| {
-            ev(&Event::Phase { name: "validation".into(), done: d, total: n })
-        })?;
+        let e = evaluate(
+            &model.valid(),
+            &self.cfg.model,
+            val,
+            setting,
+            &t.recall_at,
+            t.negative_radius,
+            t.eval_batch,
+            caches,
+            &self.plain,
+            &|d, n| ev(&Event::Phase { name: "validation".into(), done: d, total: n }),
+        )?;
         Ok(Some(e))
     }
 }
@@ -185,7 +218,8 @@ pub fn train(
     let state = if resume { run.load_state()? } else { None };
     let data = TrainData::open(&spec)?;
     let t = &cfg.train;
-    let radii = MiningRadii::new(t.positive_radius, t.negative_radius).map_err(|e| TrainError::Config(e.to_string()))?;
+    let radii =
+        MiningRadii::new(t.positive_radius, t.negative_radius).map_err(|e| TrainError::Config(e.to_string()))?;
     let view = &data.train;
     let q_utm: Vec<[f64; 2]> = view.queries.iter().map(|q| q.utm).collect();
     let q_zones: Vec<_> = view.queries.iter().map(|q| q.zone).collect();
@@ -205,7 +239,11 @@ pub fn train(
         plan.dropped.len(),
         t.positive_radius,
         view.tiles.len(),
-        data.val.as_ref().map_or("none".to_string(), |v| format!("{} queries, {} tiles", v.queries.len(), v.tiles.len()))
+        data.val.as_ref().map_or("none".to_string(), |v| format!(
+            "{} queries, {} tiles",
+            v.queries.len(),
+            v.tiles.len()
+        ))
     )));
 
     // Model, optimiser, state: fresh or from the last finished epoch.
@@ -283,7 +321,13 @@ pub fn train(
                     "grad_norm": terms.grad_norm,
                     "dropped": terms.dropped,
                 }))?;
-                (hooks.event)(&Event::Step { epoch, step_in_epoch, steps_in_epoch, loss: terms.loss, samples_per_s: sps });
+                (hooks.event)(&Event::Step {
+                    epoch,
+                    step_in_epoch,
+                    steps_in_epoch,
+                    loss: terms.loss,
+                    samples_per_s: sps,
+                });
                 step_in_epoch += 1;
             }
         }
@@ -358,9 +402,18 @@ pub fn train(
     let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: None };
     let ev = hooks.event;
     let caches = if t.prefix_cache { Some(&mut lp.caches) } else { None };
-    let test = evaluate(&best, &cfg.model, &test_view, setting, &t.recall_at, t.negative_radius, t.eval_batch, caches, &lp.plain, &|d, n| {
-        ev(&Event::Phase { name: "test".into(), done: d, total: n })
-    })?;
+    let test = evaluate(
+        &best,
+        &cfg.model,
+        &test_view,
+        setting,
+        &t.recall_at,
+        t.negative_radius,
+        t.eval_batch,
+        caches,
+        &lp.plain,
+        &|d, n| ev(&Event::Phase { name: "test".into(), done: d, total: n }),
+    )?;
     crate::report::write_results(&run.root, &[&test], state.best_epoch)?;
     Ok(TrainOutcome { state, test: Some(test), interrupted: false, caches: lp.caches })
 }

@@ -68,7 +68,8 @@ fn step_lines(run: &Path) -> Vec<String> {
 fn trains_resumes_bit_for_bit_and_evaluates() {
     let world = tempfile::tempdir().expect("tmp");
     generate(&SynthConfig::preset(Preset::Tiny, 3), world.path(), &|_| {}).expect("world");
-    let spec = DataSpec { kind: DatasetKind::Kitti360Ag, root: world.path().to_path_buf(), maps: MapSelection::Satellite };
+    let spec =
+        DataSpec { kind: DatasetKind::Kitti360Ag, root: world.path().to_path_buf(), maps: MapSelection::Satellite };
     let cfg = RunConfig::from_toml(TINY, "tiny.toml", &overrides()).expect("config");
     let runs = tempfile::tempdir().expect("tmp");
     let run_a: PathBuf = runs.path().join("a");
@@ -81,7 +82,9 @@ fn trains_resumes_bit_for_bit_and_evaluates() {
     assert_eq!(a.state.epochs_done, EPOCHS);
     let test = a.test.as_ref().expect("test evaluation");
     assert!(test.report.queries > 0 && test.report.database > 0);
-    for f in ["config.toml", "data.json", METRICS_FILE, STATE_FILE, "results.json", "results.md", "best/model.safetensors"] {
+    for f in
+        ["config.toml", "data.json", METRICS_FILE, STATE_FILE, "results.json", "results.md", "best/model.safetensors"]
+    {
         assert!(run_a.join(f).is_file(), "{f} missing");
     }
     let results: serde_json::Value =
@@ -93,7 +96,11 @@ fn trains_resumes_bit_for_bit_and_evaluates() {
     assert_eq!(results["split"], "test");
     // Loss went down: the last epoch's mean below the first's.
     let h = &a.state.history;
-    assert!(h[EPOCHS - 1].train_loss < h[0].train_loss, "losses {:?}", h.iter().map(|e| e.train_loss).collect::<Vec<_>>());
+    assert!(
+        h[EPOCHS - 1].train_loss < h[0].train_loss,
+        "losses {:?}",
+        h.iter().map(|e| e.train_loss).collect::<Vec<_>>()
+    );
     assert!(h.iter().all(|e| e.val.is_some()), "validation every epoch");
 
     // B: killed in the middle of epoch 1, then resumed.

@@ -146,7 +146,11 @@ struct Row {
 
 impl Row {
     fn new(setting: &str) -> Self {
-        Self { setting: setting.into(), recall_at: TABLE_KS.iter().map(|&k| (k, Vec::new())).collect(), runs: Vec::new() }
+        Self {
+            setting: setting.into(),
+            recall_at: TABLE_KS.iter().map(|&k| (k, Vec::new())).collect(),
+            runs: Vec::new(),
+        }
     }
 
     fn add(&mut self, report: &magvlaq_retrieval::RecallReport, run: Option<&Path>) {
@@ -174,7 +178,8 @@ impl Row {
 }
 
 fn table(rows: &[Row], seeds: u64) -> String {
-    let mut out = format!("| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 |\n|---|---:|---:|---:|\n");
+    let mut out =
+        format!("| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 |\n|---|---:|---:|---:|\n");
     for r in rows {
         out.push_str(&format!("| {} | {} |\n", r.setting, r.cells().join(" | ")));
     }
@@ -211,8 +216,15 @@ fn job(
         std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
     }
     let run = RunDir::new(&dir);
-    let out = magvlaq_train::train(&run, Some((cfg.clone(), spec.clone())), false, Some(&resolve_weights), Some(caches), &Hooks::silent())
-        .with_context(|| format!("training {}", dir.display()))?;
+    let out = magvlaq_train::train(
+        &run,
+        Some((cfg.clone(), spec.clone())),
+        false,
+        Some(&resolve_weights),
+        Some(caches),
+        &Hooks::silent(),
+    )
+    .with_context(|| format!("training {}", dir.display()))?;
     let mut caches = out.caches;
     let test = out.test.context("the run gave no test evaluation")?.report;
     let mut failures = Vec::new();
@@ -223,7 +235,18 @@ fn job(
         for drop in [Drop::Camera, Drop::Lidar] {
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
             let t = &cfg.train;
-            let e = evaluate(&model, &cfg.model, &view, setting, &t.recall_at, t.negative_radius, t.eval_batch, Some(&mut caches), &device, &|_, _| {})?;
+            let e = evaluate(
+                &model,
+                &cfg.model,
+                &view,
+                setting,
+                &t.recall_at,
+                t.negative_radius,
+                t.eval_batch,
+                Some(&mut caches),
+                &device,
+                &|_, _| {},
+            )?;
             magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
             failures.push((drop, e.report));
         }
@@ -258,7 +281,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     std::fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
 
     // Chance and the untrained model (this also fills the caches with the test split).
-    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: world_dir.clone(), maps: MapSelection::Satellite };
+    let spec = DataSpec {
+        kind: magvlaq_data::DatasetKind::Kitti360Ag,
+        root: world_dir.clone(),
+        maps: MapSelection::Satellite,
+    };
     let test_view = spec.open(Split::Test)?;
     let ks = &base_cfg.train.recall_at;
     let radius = base_cfg.train.negative_radius;
@@ -274,10 +301,25 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));
     bar.set_message("untrained baseline");
     for seed in 0..seeds {
-        let cfg = RunConfig::from_toml(text, origin, &[base_overrides.clone(), vec![format!("train.seed={seed}"), format!("head.seed={seed}")]].concat())?;
+        let cfg = RunConfig::from_toml(
+            text,
+            origin,
+            &[base_overrides.clone(), vec![format!("train.seed={seed}"), format!("head.seed={seed}")]].concat(),
+        )?;
         let model = build_model(&cfg, Some(&resolve_weights), None, &device)?;
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
-        let e = evaluate(&model, &cfg.model, &test_view, setting, ks, radius, cfg.train.eval_batch, Some(&mut caches), &device, &|_, _| {})?;
+        let e = evaluate(
+            &model,
+            &cfg.model,
+            &test_view,
+            setting,
+            ks,
+            radius,
+            cfg.train.eval_batch,
+            Some(&mut caches),
+            &device,
+            &|_, _| {},
+        )?;
         untrained.add(&e.report, None);
         bar.inc(1);
     }
@@ -287,7 +329,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let abl = ablations();
     let jobs: Vec<(usize, u64)> = (0..abl.len()).flat_map(|a| (0..seeds).map(move |s| (a, s))).collect();
     let bar = ProgressBar::new(jobs.len() as u64);
-    bar.set_style(ProgressStyle::with_template("training [{bar:30}] {pos}/{len} runs {msg} elapsed {elapsed} eta {eta}")?.progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("training [{bar:30}] {pos}/{len} runs {msg} elapsed {elapsed} eta {eta}")?
+            .progress_chars("=> "),
+    );
     bar.enable_steady_tick(std::time::Duration::from_millis(500));
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<JobOut>> = Mutex::new(Vec::new());
@@ -332,7 +377,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     // The table.
     let mut rows = vec![chance, untrained];
-    let mut failure_rows = [Row::new("ODE-C VLAQ (default), camera fails"), Row::new("ODE-C VLAQ (default), LiDAR fails")];
+    let mut failure_rows =
+        [Row::new("ODE-C VLAQ (default), camera fails"), Row::new("ODE-C VLAQ (default), LiDAR fails")];
     for (a, ab) in abl.iter().enumerate() {
         let mut row = Row::new(ab.label);
         for r in results.iter().filter(|r| r.ablation == a) {
@@ -359,7 +405,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         seconds
     );
     magvlaq_data::atomic::write_atomic(&args.out.join("demo.md"), md.as_bytes())?;
-    let json = serde_json::to_vec_pretty(&DemoJson { preset: &args.preset, seeds: seeds, seconds, rows: &rows })?;
+    let json = serde_json::to_vec_pretty(&DemoJson { preset: &args.preset, seeds, seconds, rows: &rows })?;
     magvlaq_data::atomic::write_atomic(&args.out.join("demo.json"), &json)?;
 
     // Pictures of the default run with seed 0.
@@ -369,7 +415,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
         let out = r.run.join("eval").join(setting.slug());
         super::eval::eval_run(&run, setting, None, &out, None)?;
-        println!("plots, retrieval strips and attention heatmaps: {} and {}", run.root.join("plots").display(), out.display());
+        println!(
+            "plots, retrieval strips and attention heatmaps: {} and {}",
+            run.root.join("plots").display(),
+            out.display()
+        );
     }
     println!("{md}");
     println!("-> {} and {}", args.out.join("demo.md").display(), args.out.join("demo.json").display());

@@ -83,7 +83,8 @@ pub fn strips(view: &SplitView, e: &Evaluation, n: usize, k: usize, radius: f64,
     for q in pick(view.queries.len(), n) {
         let raw = load_ground_raw(view, q, e.setting.drop, false)?;
         let qpos = view.queries[q].utm;
-        let target = (0..view.tiles.len()).min_by(|&a, &b| dist(qpos, view.tiles[a].utm).total_cmp(&dist(qpos, view.tiles[b].utm)));
+        let target = (0..view.tiles.len())
+            .min_by(|&a, &b| dist(qpos, view.tiles[a].utm).total_cmp(&dist(qpos, view.tiles[b].utm)));
         let target_tile = target.map(|t| tile_image(view, t)).transpose()?;
         let mut top = Vec::new();
         for &t in e.ranked.indices[q].iter().take(k) {
@@ -115,8 +116,8 @@ pub fn heatmaps(
         let cloud = magvlaq_model::embed::cloud_of(&raw, &Default::default())?;
         let att = ground_attention(model, image, cloud.as_ref(), device)?;
         let qpos = view.queries[q].utm;
-        let Some(t) =
-            (0..view.tiles.len()).min_by(|&a, &b| dist(qpos, view.tiles[a].utm).total_cmp(&dist(qpos, view.tiles[b].utm)))
+        let Some(t) = (0..view.tiles.len())
+            .min_by(|&a, &b| dist(qpos, view.tiles[a].utm).total_cmp(&dist(qpos, view.tiles[b].utm)))
         else {
             continue;
         };
@@ -125,19 +126,36 @@ pub fn heatmaps(
         let side = cfg.model.aerial.input_size / 14;
         let heat = GroundHeat { image: att.image, grid: att.grid, lidar: att.lidar };
         let path = dir.join(format!("heatmap-{q:04}.png"));
-        write_heatmaps(raw.image.as_ref(), &heat, raw.xyz.as_deref(), &tile_image(view, t)?, &tile_att, (side, side), &path)?;
+        write_heatmaps(
+            raw.image.as_ref(),
+            &heat,
+            raw.xyz.as_deref(),
+            &tile_image(view, t)?,
+            &tile_att,
+            (side, side),
+            &path,
+        )?;
         written.push(path);
     }
     Ok(written)
 }
 
 /// Evaluates a run in one setting and writes everything; returns the evaluation.
-pub fn eval_run(run: &RunDir, setting: EvalSetting, checkpoint: Option<&Path>, out: &Path, args: Option<&EvalArgs>) -> Result<Evaluation> {
+pub fn eval_run(
+    run: &RunDir,
+    setting: EvalSetting,
+    checkpoint: Option<&Path>,
+    out: &Path,
+    args: Option<&EvalArgs>,
+) -> Result<Evaluation> {
     let (cfg, spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
-    let view = spec.open_with_maps(setting.split, setting.maps).with_context(|| format!("opening the {} split", setting.split))?;
+    let view = spec
+        .open_with_maps(setting.split, setting.maps)
+        .with_context(|| format!("opening the {} split", setting.split))?;
     let device = Device::flex();
     let weights = checkpoint.map(Path::to_path_buf).unwrap_or_else(|| run.best_model());
-    let model = build_model(&cfg, None, Some(&weights), &device).with_context(|| format!("loading {}", weights.display()))?;
+    let model =
+        build_model(&cfg, None, Some(&weights), &device).with_context(|| format!("loading {}", weights.display()))?;
     let mut caches = BranchCaches::in_memory(&cfg.model);
     let t = &cfg.train;
     let bar = indicatif::ProgressBar::new(0);
@@ -145,10 +163,21 @@ pub fn eval_run(run: &RunDir, setting: EvalSetting, checkpoint: Option<&Path>, o
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "),
     );
     bar.set_message(format!("eval {}", setting.label()));
-    let e = evaluate(&model, &cfg.model, &view, setting, &t.recall_at, t.negative_radius, t.eval_batch, Some(&mut caches), &device, &|d, n| {
-        bar.set_length(n as u64);
-        bar.set_position(d as u64);
-    })?;
+    let e = evaluate(
+        &model,
+        &cfg.model,
+        &view,
+        setting,
+        &t.recall_at,
+        t.negative_radius,
+        t.eval_batch,
+        Some(&mut caches),
+        &device,
+        &|d, n| {
+            bar.set_length(n as u64);
+            bar.set_position(d as u64);
+        },
+    )?;
     bar.finish_and_clear();
     magvlaq_train::report::write_results(out, &[&e], None)?;
     let curve: Vec<(usize, f64)> =
@@ -171,10 +200,21 @@ pub fn eval_run(run: &RunDir, setting: EvalSetting, checkpoint: Option<&Path>, o
 pub fn run(args: &EvalArgs) -> Result<()> {
     let run = RunDir::new(&args.run);
     let (_, spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
-    let setting = EvalSetting { split: args.split, maps: args.maps.unwrap_or(spec.maps), drop: parse_drop(args.drop.as_deref())? };
+    let setting = EvalSetting {
+        split: args.split,
+        maps: args.maps.unwrap_or(spec.maps),
+        drop: parse_drop(args.drop.as_deref())?,
+    };
     let out = args.out.clone().unwrap_or_else(|| run.root.join("eval").join(setting.slug()));
     let e = eval_run(&run, setting, args.checkpoint.as_deref(), &out, Some(args))?;
     let recall: Vec<String> = e.report.recall_at.iter().map(|(k, v)| format!("R@{k} {v:.1}")).collect();
-    println!("{}: {} ({} queries, {} tiles) -> {}", setting.label(), recall.join(" "), e.report.queries, e.report.database, out.display());
+    println!(
+        "{}: {} ({} queries, {} tiles) -> {}",
+        setting.label(),
+        recall.join(" "),
+        e.report.queries,
+        e.report.database,
+        out.display()
+    );
     Ok(())
 }

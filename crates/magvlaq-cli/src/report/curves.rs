@@ -95,7 +95,8 @@ pub struct EpochRecord {
 
 fn recall_by_k<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Option<BTreeMap<usize, f64>>, D::Error> {
     let raw: Option<BTreeMap<String, Option<f64>>> = Option::deserialize(d)?;
-    Ok(raw.map(|m| m.into_iter().filter_map(|(k, v)| Some((k.parse::<usize>().ok()?, v.unwrap_or(f64::NAN)))).collect()))
+    Ok(raw
+        .map(|m| m.into_iter().filter_map(|(k, v)| Some((k.parse::<usize>().ok()?, v.unwrap_or(f64::NAN)))).collect()))
 }
 
 /// The records of one `metrics.jsonl`, in file order.

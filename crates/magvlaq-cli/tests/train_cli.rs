@@ -1,0 +1,177 @@
+//! `magvlaq train`, `--resume`, `eval` and `demo --preset tiny` through the binary on the
+//! tiny synthetic world: a run killed (SIGKILL) in the middle of an epoch resumes and ends
+//! exactly where an uninterrupted run ends; evaluation writes its files; bad requests get
+//! clear errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use magvlaq_synth::{generate, Preset, SynthConfig};
+
+const EPOCHS: usize = 4;
+/// Longest wait for the run to reach the second epoch.
+const KILL_DEADLINE: Duration = Duration::from_secs(600);
+
+fn magvlaq() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_magvlaq"))
+}
+
+fn tiny_config() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml")
+}
+
+fn train_cmd(world: &Path, run: &Path) -> Command {
+    let mut c = magvlaq();
+    c.args(["train", "--dataset", "kitti360-ag", "--config"])
+        .arg(tiny_config())
+        .arg("--root")
+        .arg(world)
+        .arg("--run")
+        .arg(run);
+    for s in [
+        format!("train.epochs={EPOCHS}"),
+        "train.batch=2".into(),
+        "train.negs_per_query=3".into(),
+        "train.neg_samples=12".into(),
+        "train.lr.head=2e-3".into(),
+        "train.early_stop=0".into(),
+    ] {
+        c.arg("--set").arg(s);
+    }
+    c
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// Step numbers of the metrics file, in order.
+fn steps(run: &Path) -> Vec<u64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "step")
+        .filter_map(|v| v["step"].as_u64())
+        .collect()
+}
+
+fn has_epoch_step(run: &Path, epoch: u64) -> bool {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .any(|l| serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| v["kind"] == "step" && v["epoch"] == epoch))
+}
+
+fn ok(o: std::process::Output, what: &str) -> String {
+    assert!(o.status.success(), "{what}: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn killed_run_resumes_to_the_same_end_and_evaluates() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let world = dir.path().join("world");
+    generate(&SynthConfig::preset(Preset::Tiny, 5), &world, &|_| {}).expect("world");
+
+    // Uninterrupted reference.
+    let full = dir.path().join("full");
+    ok(train_cmd(&world, &full).output().expect("run"), "full run");
+
+    // Killed in epoch 1, then resumed.
+    let killed = dir.path().join("killed");
+    let mut child = train_cmd(&world, &killed).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("spawn");
+    let t = Instant::now();
+    while !has_epoch_step(&killed, 1) {
+        assert!(t.elapsed() < KILL_DEADLINE, "the run never reached epoch 1");
+        assert!(child.try_wait().expect("wait").is_none(), "the run ended before it could be killed");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().expect("kill");
+    child.wait().expect("reap");
+    let state = read_json(&killed.join("state.json"));
+    let done = state["epochs_done"].as_u64().expect("epochs_done");
+    assert!((1..EPOCHS as u64).contains(&done), "killed after {done} epochs");
+    assert!(!killed.join("results.json").exists(), "a killed run has no results");
+    // A new run may not overwrite it.
+    let o = train_cmd(&world, &killed).output().expect("run");
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resume"));
+    let out = ok(magvlaq().args(["train", "--resume", "--run"]).arg(&killed).output().expect("resume"), "resume");
+    assert!(out.contains("test (test, satellite)"), "{out}");
+
+    // Same end: every step once, the same history and test recall.
+    let s = steps(&killed);
+    assert_eq!(s, steps(&full), "step lines");
+    assert_eq!(s, (1..=s.len() as u64).collect::<Vec<_>>(), "each step exactly once, in order");
+    assert_eq!(read_json(&killed.join("state.json"))["history"], read_json(&full.join("state.json"))["history"]);
+    let (rk, rf) = (read_json(&killed.join("results.json")), read_json(&full.join("results.json")));
+    assert_eq!(rk["recall_at"], rf["recall_at"]);
+    for f in ["plots/losses.png", "plots/val_recall.png", "results.md", "config.toml", "best/model.safetensors"] {
+        assert!(killed.join(f).is_file(), "{f}");
+    }
+    assert_eq!(rk["queries"].as_u64(), rk["evaluated"].as_u64());
+    for k in ["1", "5", "10", "20"] {
+        let v = rk["recall_at"][k].as_f64().expect("recall");
+        assert!((0.0..=100.0).contains(&v), "R@{k} = {v}");
+    }
+
+    // Evaluation with the camera dropped.
+    let out = ok(
+        magvlaq()
+            .args(["eval", "--drop", "camera", "--strips", "3", "--heatmaps", "1", "--run"])
+            .arg(&full)
+            .output()
+            .expect("eval"),
+        "eval",
+    );
+    assert!(out.contains("camera fails"), "{out}");
+    let e = full.join("eval").join("test-satellite-no-camera");
+    for f in ["results.json", "results.md", "recall_at_k.png", "strips.png"] {
+        assert!(e.join(f).is_file(), "{f}");
+    }
+    let r = read_json(&e.join("results.json"));
+    assert_eq!(r["drop"], "camera");
+    assert_eq!(r["split"], "test");
+    assert!(std::fs::read_to_string(e.join("results.md")).expect("md").contains("| test, satellite, camera fails |"));
+
+    // Clear errors.
+    let o = magvlaq().args(["eval", "--run"]).arg(dir.path().join("nope")).output().expect("eval");
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nope"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = magvlaq().args(["train", "--run"]).arg(dir.path().join("x")).output().expect("train");
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--config"));
+}
+
+#[test]
+fn tiny_demo_prints_the_table() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = ok(magvlaq().args(["demo", "--preset", "tiny", "--out"]).arg(dir.path()).output().expect("demo"), "demo");
+    for row in [
+        "chance",
+        "untrained",
+        "pooling (GeM)",
+        "BoQ",
+        "static VLAQ",
+        "ODE-C VLAQ (default)",
+        "frozen encoders",
+        "camera fails",
+        "LiDAR fails",
+        "road map",
+    ] {
+        assert!(out.contains(row), "row {row:?} missing:\n{out}");
+    }
+    let j = read_json(&dir.path().join("demo.json"));
+    let rows = j["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 10);
+    for r in rows {
+        for kv in r["recall_at"].as_array().expect("recall") {
+            let values = kv[1].as_array().expect("values");
+            assert!(!values.is_empty());
+            assert!(values.iter().all(|v| v.as_f64().is_some_and(|x| (0.0..=100.0).contains(&x))), "{r}");
+        }
+    }
+    assert!(dir.path().join("demo.md").is_file());
+    assert!(dir.path().join("runs/odec-seed0/eval/test-satellite/strips.png").is_file());
+}
