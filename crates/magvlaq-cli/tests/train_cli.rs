@@ -152,7 +152,6 @@ fn tiny_demo_prints_the_table() {
         "chance",
         "untrained",
         "pooling (GeM)",
-        "BoQ",
         "static VLAQ",
         "ODE-C VLAQ (default)",
         "frozen encoders",
@@ -164,7 +163,7 @@ fn tiny_demo_prints_the_table() {
     }
     let j = read_json(&dir.path().join("demo.json"));
     let rows = j["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 10);
+    assert_eq!(rows.len(), 9);
     for r in rows {
         for kv in r["recall_at"].as_array().expect("recall") {
             let values = kv[1].as_array().expect("values");

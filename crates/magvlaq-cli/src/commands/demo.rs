@@ -58,6 +58,9 @@ struct Ablation {
     sensor_failures: bool,
 }
 
+/// The trained rows. BoQ is not among them: its self-attention over every LiDAR token
+/// (about 8k per synthetic scan, which Utonia's 5 cm grid barely pools) needs more than
+/// 20 GB at batch 4 (seen here); `--set head.aggregator="boq"` still trains it.
 fn ablations() -> Vec<Ablation> {
     let a = |key, label, o: &[&str], maps, sensor_failures| Ablation {
         key,
@@ -68,7 +71,6 @@ fn ablations() -> Vec<Ablation> {
     };
     vec![
         a("gem", "pooling (GeM)", &["head.aggregator=\"gem\""], MapSelection::Satellite, false),
-        a("boq", "BoQ", &["head.aggregator=\"boq\""], MapSelection::Satellite, false),
         a("vlaq", "static VLAQ", &["head.aggregator=\"vlaq\""], MapSelection::Satellite, false),
         a("odec", "ODE-C VLAQ (default)", &[], MapSelection::Satellite, true),
         a(
