@@ -34,6 +34,13 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Generate a synthetic world, train, evaluate and print the Recall@K table.
     Demo(commands::demo::DemoArgs),
+    /// Build or inspect an aerial index (descriptors embedded once, searched by queries).
+    #[command(subcommand)]
+    Index(commands::index::IndexCommand),
+    /// Localise one ground query (image and/or LiDAR scan) against an index.
+    Localize(commands::localize::LocalizeArgs),
+    /// Serve localisation over HTTP: POST /localize, GET /health.
+    Serve(commands::serve::ServeArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -49,5 +56,8 @@ fn main() -> anyhow::Result<()> {
         Command::Train(a) => commands::train::run(a),
         Command::Eval(a) => commands::eval::run(a),
         Command::Demo(a) => commands::demo::run(a),
+        Command::Index(c) => commands::index::run(c),
+        Command::Localize(a) => commands::localize::run(a),
+        Command::Serve(a) => commands::serve::run(a),
     }
 }

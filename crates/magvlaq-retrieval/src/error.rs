@@ -47,6 +47,12 @@ pub enum RetrievalError {
     /// A radius that is not positive and finite.
     #[error("radius must be positive and finite, got {radius}")]
     BadRadius { radius: f64 },
+    /// The HNSW library failed (`op`: create, reserve, add, search, save).
+    #[error("HNSW {op}: {reason}")]
+    Hnsw { op: &'static str, reason: String },
+    /// A serialised HNSW graph that is truncated, garbage or not the expected graph.
+    #[error("bad HNSW graph bytes: {reason}")]
+    HnswBytes { reason: String },
     /// An error from the geographic layer (radius ground truth).
     #[error(transparent)]
     Geo(#[from] GeoError),
@@ -59,6 +65,24 @@ pub enum RetrievalError {
     /// File system errors, with the path involved.
     #[error("{path}: not a 2-D little-endian float32 .npy file: {reason}")]
     Npy { path: PathBuf, reason: String },
+    /// An index file that is missing, truncated, damaged (checksum) or inconsistent.
+    #[error("index {path}: {reason}")]
+    IndexCorrupt { path: PathBuf, reason: String },
+    /// An index written by another format version, dimension or metric than expected.
+    #[error("index {path}: {reason}")]
+    IndexMismatch { path: PathBuf, reason: String },
+    /// A new index aimed at a folder that already holds one.
+    #[error("index {path} already exists (append to it, or choose another folder)")]
+    IndexExists { path: PathBuf },
+    /// Descriptors from another model than the index's.
+    #[error(
+        "index {path} was built with model {expected}, the checkpoint is model {found}: \
+         rebuild the index with this checkpoint (magvlaq index build) or use the index's checkpoint"
+    )]
+    ModelMismatch { path: PathBuf, expected: String, found: String },
+    /// A tile id already in the index, or twice in one batch.
+    #[error("tile {id:?} is already in the index (row {row})")]
+    DuplicateTile { id: String, row: usize },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
 }

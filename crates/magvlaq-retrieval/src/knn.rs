@@ -14,7 +14,18 @@
 //! [`ParallelStrategy::GemmThreads`] instead runs each block product with gemm's own
 //! threads (measured slower here, kept for comparison).
 //!
-//! Results are deterministic: ties in distance go to the lower database row.
+//! Small batches (at most [`KnnConfig::stream_max_queries`] queries, by default
+//! [`DEFAULT_STREAM_MAX_QUERIES`]) take the streaming path instead (module `stream`): one
+//! pass over the database, each row scored against all the batch's queries while it is
+//! in registers, so that a single query runs at memory speed rather than at the speed of
+//! a matrix product with one row.
+//!
+//! Rows may be stored as f32 or f16 ([`RowData`], [`exact_knn_rows`]); f16 rows are
+//! widened block by block in both paths, never as a whole.
+//!
+//! Results are deterministic: ties in distance go to the lower database row. The two
+//! paths sum products in different orders, so their distances may differ in the last
+//! bits (the neighbours only where two distances are that close).
 
 use gemm::Parallelism;
 use rayon::prelude::*;
@@ -23,7 +34,11 @@ use serde::{Deserialize, Serialize};
 use crate::block::inner_products;
 use crate::error::{Result, RetrievalError};
 use crate::rows::{check_finite, squared_norms, Descriptors};
+pub use crate::rows::{squared_norms_rows, RowData};
 use crate::topk::TopK;
+
+mod kernel;
+mod stream;
 
 /// Default database rows per block.
 pub const DEFAULT_BLOCK_ROWS: usize = 1024;
@@ -33,6 +48,15 @@ pub const DEFAULT_QUERY_CHUNK: usize = 512;
 /// A database shard (used when queries are too few to keep every thread busy) has at
 /// least this many rows.
 const MIN_SHARD_ROWS: usize = 4096;
+/// Default [`KnnConfig::stream_max_queries`]: batches up to this size stream the database
+/// once; larger ones use the blocked matrix products. Measured with `benches/index.rs`
+/// (`MAGVLAQ_BENCH_SWEEP=1`, 1M x 512, 2 AVX-512 cores): streaming is faster up to
+/// about 128 queries; 64 keeps a margin.
+pub const DEFAULT_STREAM_MAX_QUERIES: usize = 64;
+
+fn default_stream_max_queries() -> usize {
+    DEFAULT_STREAM_MAX_QUERIES
+}
 
 /// How neighbours are ranked.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -70,6 +94,10 @@ pub struct KnnConfig {
     pub threads: Option<usize>,
     /// Thread use.
     pub strategy: ParallelStrategy,
+    /// Batches of at most this many queries take the streaming path (one pass over the
+    /// database, memory bound); `0` always uses the blocked products.
+    #[serde(default = "default_stream_max_queries")]
+    pub stream_max_queries: usize,
 }
 
 impl Default for KnnConfig {
@@ -80,6 +108,7 @@ impl Default for KnnConfig {
             query_chunk: DEFAULT_QUERY_CHUNK,
             threads: None,
             strategy: ParallelStrategy::Tasks,
+            stream_max_queries: DEFAULT_STREAM_MAX_QUERIES,
         }
     }
 }
@@ -155,7 +184,37 @@ pub fn exact_knn(
         Metric::L2 => squared_norms("database descriptors", database.data(), database.dim())?,
         Metric::InnerProduct => Vec::new(),
     };
-    search_checked(database, &norms, queries, k, config)
+    search_checked(RowData::F32(database.data()), database.dim(), &norms, queries, k, config)
+}
+
+/// Exact k-NN over rows stored as f32 or f16.
+///
+/// `data`: `[N, dim]` rows; `norms`: `[N]` squared norms of the stored (for f16, the
+/// f16-rounded) rows, as [`squared_norms_rows`] computes them (ignored for
+/// [`Metric::InnerProduct`]); `queries`: `[q, dim]` -> the `min(k, N)` best rows per query,
+/// as [`exact_knn`]. The results equal a brute force on the stored values widened to f32.
+///
+/// The rows are not checked for finiteness here (that would be a second pass over the
+/// data): check them once when storing them, as [`squared_norms_rows`] does. A
+/// non-finite row is never returned as a neighbour (its key fails every comparison),
+/// unless fewer than k rows are finite.
+pub fn exact_knn_rows(
+    data: RowData<'_>,
+    dim: usize,
+    norms: &[f32],
+    queries: Descriptors<'_>,
+    k: usize,
+    config: &KnnConfig,
+) -> Result<KnnResult> {
+    data.rows(dim)?;
+    if k == 0 {
+        return Err(RetrievalError::ZeroK);
+    }
+    if queries.dim() != dim {
+        return Err(RetrievalError::DimMismatch { what: "queries", expected: dim, found: queries.dim() });
+    }
+    check_finite("queries", queries.data(), queries.dim())?;
+    search_checked(data, dim, norms, queries, k, config)
 }
 
 /// As [`exact_knn`] with the database's squared norms already known (`[N]`; ignored for
@@ -168,36 +227,36 @@ pub(crate) fn knn_with_norms(
     config: &KnnConfig,
 ) -> Result<KnnResult> {
     check_search(&database, &queries, k)?;
-    search_checked(database, norms, queries, k, config)
+    search_checked(RowData::F32(database.data()), database.dim(), norms, queries, k, config)
 }
 
+/// The search on checked inputs: `data` holds whole rows of `dim > 0`, `k >= 1`, the
+/// queries are finite and of dimension `dim`.
 fn search_checked(
-    database: Descriptors<'_>,
+    data: RowData<'_>,
+    dim: usize,
     norms: &[f32],
     queries: Descriptors<'_>,
     k: usize,
     config: &KnnConfig,
 ) -> Result<KnnResult> {
     config.validate()?;
-    if config.metric == Metric::L2 && norms.len() != database.rows() {
-        return Err(RetrievalError::CountMismatch {
-            what: "database norms",
-            expected: database.rows(),
-            found: norms.len(),
-        });
+    let rows = data.len() / dim.max(1);
+    if config.metric == Metric::L2 && norms.len() != rows {
+        return Err(RetrievalError::CountMismatch { what: "database norms", expected: rows, found: norms.len() });
     }
     let query_norms = match config.metric {
         Metric::L2 => squared_norms("queries", queries.data(), queries.dim())?,
         Metric::InnerProduct => Vec::new(),
     };
-    if queries.is_empty() || database.is_empty() {
+    if queries.is_empty() || rows == 0 {
         return Ok(KnnResult {
             indices: vec![Vec::new(); queries.rows()],
             distances: vec![Vec::new(); queries.rows()],
         });
     }
     // No query can have more than N neighbours: bound the buffers by N, not by k.
-    let job = Job { database, norms, queries, k: k.min(database.rows()), config };
+    let job = Job { data, dim, rows, norms, queries, k: k.min(rows), config };
     let run = || finish(job.run(), &query_norms, config.metric);
     match config.threads {
         // A pool of its own (built per call, ~0.1 ms) when asked for another thread count.
@@ -232,9 +291,11 @@ fn finish(tops: Vec<TopK>, query_norms: &[f32], metric: Metric) -> KnnResult {
     KnnResult { indices, distances }
 }
 
-/// One search, inputs checked and non-empty.
+/// One search, inputs checked and non-empty: `data` is `[rows, dim]`.
 struct Job<'a> {
-    database: Descriptors<'a>,
+    data: RowData<'a>,
+    dim: usize,
+    rows: usize,
     norms: &'a [f32],
     queries: Descriptors<'a>,
     k: usize,
@@ -243,6 +304,18 @@ struct Job<'a> {
 
 impl Job<'_> {
     fn run(&self) -> Vec<TopK> {
+        if self.queries.rows() <= self.config.stream_max_queries {
+            let stream = stream::Stream {
+                data: self.data,
+                dim: self.dim,
+                rows: self.rows,
+                norms: self.norms,
+                queries: self.queries.data(),
+                k: self.k,
+                metric: self.config.metric,
+            };
+            return stream.run();
+        }
         match self.config.strategy {
             ParallelStrategy::Tasks => self.run_tasks(),
             ParallelStrategy::GemmThreads => self.run_gemm_threads(),
@@ -252,17 +325,19 @@ impl Job<'_> {
     /// Scores query rows `queries` against database rows `rows`, block by block, into
     /// `tops` (one buffer per query), with the given product parallelism.
     fn scan(&self, queries: std::ops::Range<usize>, rows: std::ops::Range<usize>, tops: &mut [TopK], par: Parallelism) {
-        let dim = self.database.dim();
+        let dim = self.dim;
         let q = &self.queries.data()[queries.start * dim..queries.end * dim];
         let m = queries.len();
         let block = self.config.block_rows.min(rows.len());
         let mut scores = vec![0.0f32; m * block];
+        // f16 rows are widened one block at a time.
+        let mut wide = if self.data.is_f16() { vec![0.0f32; block * dim] } else { Vec::new() };
         let mut start = rows.start;
         while start < rows.end {
             let end = (start + block).min(rows.end);
             let n = end - start;
             let s = &mut scores[..m * n];
-            inner_products(q, &self.database.data()[start * dim..end * dim], dim, s, par);
+            inner_products(q, self.data.rows_f32(start..end, dim, &mut wide), dim, s, par);
             let offer = |(top, row): (&mut TopK, &[f32])| match self.config.metric {
                 Metric::L2 => top.offer_l2(row, &self.norms[start..end], start),
                 Metric::InnerProduct => top.offer_inner_product(row, start),
@@ -277,7 +352,7 @@ impl Job<'_> {
 
     fn run_tasks(&self) -> Vec<TopK> {
         let threads = rayon::current_num_threads().max(1);
-        let (nq, nd) = (self.queries.rows(), self.database.rows());
+        let (nq, nd) = (self.queries.rows(), self.rows);
         let chunk = self.config.query_chunk.min(nq.div_ceil(threads)).max(1);
         let query_chunks = nq.div_ceil(chunk);
         let shards = if query_chunks >= threads {
@@ -315,7 +390,7 @@ impl Job<'_> {
     fn run_gemm_threads(&self) -> Vec<TopK> {
         let threads = rayon::current_num_threads().max(1);
         let par = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
-        let (nq, nd) = (self.queries.rows(), self.database.rows());
+        let (nq, nd) = (self.queries.rows(), self.rows);
         let mut tops = vec![TopK::new(self.k); nq];
         let chunk = self.config.query_chunk.min(nq);
         for (c, t) in tops.chunks_mut(chunk).enumerate() {

@@ -39,6 +39,8 @@ pub mod atomic;
 mod block;
 pub mod brute;
 pub mod error;
+pub mod hnsw;
+pub mod index;
 pub mod knn;
 pub mod markdown;
 pub mod npy;
@@ -54,7 +56,10 @@ mod topk;
 pub use atomic::write_atomic;
 pub use brute::brute_force_knn;
 pub use error::{Result, RetrievalError};
+pub use hnsw::{recall_against, Hnsw, HnswParams};
+pub use index::{Index, IndexSpec, SearchMode};
 pub use knn::{exact_knn, KnnConfig, KnnResult, Metric, ParallelStrategy, DEFAULT_BLOCK_ROWS, DEFAULT_QUERY_CHUNK};
+pub use knn::{exact_knn_rows, DEFAULT_STREAM_MAX_QUERIES};
 pub use markdown::{markdown_table, parse_markdown_table, MarkdownRow};
 pub use positives::{
     positives_in_store, positives_within_radius, positives_within_radius_zoned, DEFAULT_TEST_RADIUS_M,
@@ -65,5 +70,5 @@ pub use recall::{
 pub use report::{
     report_to_json, reports_from_json, reports_to_json, write_json_report, write_markdown_report, NamedReport,
 };
-pub use rows::{l2_normalise_rows, Descriptors};
+pub use rows::{l2_normalise_rows, squared_norms_rows, Descriptors, RowData};
 pub use store::DescriptorStore;

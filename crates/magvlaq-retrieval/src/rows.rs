@@ -1,4 +1,5 @@
-//! Checks and helpers on flat row-major f32 matrices (`[rows, dim]` in a `&[f32]`).
+//! Checks and helpers on flat row-major matrices (`[rows, dim]` in a `&[f32]`, or f16 rows
+//! as [`RowData`]).
 
 use crate::error::{Result, RetrievalError};
 
@@ -60,6 +61,105 @@ pub fn row_count(what: &'static str, data: &[f32], dim: usize) -> Result<usize> 
         return Err(RetrievalError::RaggedBuffer { what, len: data.len(), dim });
     }
     Ok(data.len() / dim)
+}
+
+/// Database rows in one of the supported storage types, `[N, dim]` row-major either way.
+/// f16 rows are widened to f32 block by block when searched (exactly: every f16 is an f32).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RowData<'a> {
+    /// f32 rows.
+    F32(&'a [f32]),
+    /// IEEE half-precision rows.
+    F16(&'a [half::f16]),
+}
+
+impl RowData<'_> {
+    /// Number of scalars (`N * dim`).
+    pub fn len(&self) -> usize {
+        match self {
+            Self::F32(d) => d.len(),
+            Self::F16(d) => d.len(),
+        }
+    }
+
+    /// Whether there are no scalars.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Number of rows of dimension `dim`, checking `dim > 0` and whole rows.
+    pub fn rows(&self, dim: usize) -> Result<usize> {
+        if dim == 0 {
+            return Err(RetrievalError::ZeroDimension);
+        }
+        let len = self.len();
+        if !len.is_multiple_of(dim) {
+            return Err(RetrievalError::RaggedBuffer { what: "database rows", len, dim });
+        }
+        Ok(len / dim)
+    }
+
+    /// Writes rows `rows` (`[rows.len(), dim]`) as f32 into `out[..rows.len() * dim]` and
+    /// returns that prefix. f32 rows are borrowed, not copied (`out` is then untouched).
+    ///
+    /// # Panics
+    /// When `rows` lies outside the data or `out` is too short: internal invariants of
+    /// the callers in this crate, which check the shapes first.
+    pub(crate) fn rows_f32<'s>(&'s self, rows: std::ops::Range<usize>, dim: usize, out: &'s mut [f32]) -> &'s [f32] {
+        let span = rows.start * dim..rows.end * dim;
+        match self {
+            Self::F32(d) => &d[span],
+            Self::F16(h) => {
+                let out = &mut out[..span.len()];
+                half::slice::HalfFloatSliceExt::convert_to_f32_slice(&h[span], out);
+                out
+            }
+        }
+    }
+
+    /// Whether rows are stored as f16 (a conversion buffer is needed to read them).
+    pub(crate) fn is_f16(&self) -> bool {
+        matches!(self, Self::F16(_))
+    }
+}
+
+/// Rows converted per block by [`squared_norms_rows`] (f16 data).
+const NORM_BLOCK_ROWS: usize = 256;
+
+/// Squared L2 norm of every row (`data`: `[N, dim]`) -> `[N]`, of the stored values (for f16,
+/// the f16 values widened to f32), summed as [`squared_norms`] does. Fails on ragged data, a
+/// zero dimension, and non-finite values or norms (such rows would make distances NaN).
+pub fn squared_norms_rows(data: RowData<'_>, dim: usize) -> Result<Vec<f32>> {
+    const WHAT: &str = "database rows";
+    let n = data.rows(dim)?;
+    match data {
+        RowData::F32(d) => {
+            check_finite(WHAT, d, dim)?;
+            squared_norms(WHAT, d, dim)
+        }
+        RowData::F16(_) => {
+            let mut out = Vec::with_capacity(n);
+            let mut buf = vec![0.0f32; NORM_BLOCK_ROWS.min(n) * dim];
+            let mut start = 0;
+            while start < n {
+                let end = (start + NORM_BLOCK_ROWS).min(n);
+                let block = data.rows_f32(start..end, dim, &mut buf);
+                let shift = |e: RetrievalError| match e {
+                    RetrievalError::NotFinite { what, row, col, value } => {
+                        RetrievalError::NotFinite { what, row: row + start, col, value }
+                    }
+                    RetrievalError::NormOverflow { what, row } => {
+                        RetrievalError::NormOverflow { what, row: row + start }
+                    }
+                    other => other,
+                };
+                check_finite(WHAT, block, dim).map_err(shift)?;
+                out.extend(squared_norms(WHAT, block, dim).map_err(shift)?);
+                start = end;
+            }
+            Ok(out)
+        }
+    }
 }
 
 /// Fails on the first NaN or infinite entry of a `[rows, dim]` buffer (`dim > 0`).
@@ -144,6 +244,27 @@ mod tests {
         assert_eq!(dot(&a, &b), naive);
         assert_eq!(squared_norms("q", &[3.0, 4.0, 1.0, 0.0], 2).unwrap(), vec![25.0, 1.0]);
         assert!(matches!(squared_norms("q", &[3e30, 0.0], 2), Err(RetrievalError::NormOverflow { row: 0, .. })));
+    }
+
+    #[test]
+    fn row_data_norms_and_conversion() {
+        use half::f16;
+        let v = [3.0f32, 4.0, 0.5, 0.25, 1.0, 2.0];
+        let h: Vec<f16> = v.iter().map(|&x| f16::from_f32(x)).collect();
+        assert_eq!(squared_norms_rows(RowData::F32(&v), 2).unwrap(), vec![25.0, 0.3125, 5.0]);
+        // Enough rows for several conversion blocks.
+        let many: Vec<f16> = h.iter().cycle().take(6 * 200).copied().collect();
+        let norms = squared_norms_rows(RowData::F16(&many), 2).unwrap();
+        assert_eq!(norms.len(), 600);
+        assert!(norms.chunks(3).all(|c| c == [25.0, 0.3125, 5.0]));
+        let mut buf = vec![0.0f32; 4];
+        assert_eq!(RowData::F16(&h).rows_f32(1..3, 2, &mut buf), &v[2..6]);
+        assert!(matches!(RowData::F16(&h).rows(4), Err(RetrievalError::RaggedBuffer { .. })));
+        assert!(matches!(RowData::F32(&v).rows(0), Err(RetrievalError::ZeroDimension)));
+        let mut bad = many.clone();
+        bad[2 * 300 + 1] = f16::INFINITY;
+        let e = squared_norms_rows(RowData::F16(&bad), 2).unwrap_err();
+        assert!(matches!(e, RetrievalError::NotFinite { row: 300, col: 1, .. }), "{e:?}");
     }
 
     #[test]

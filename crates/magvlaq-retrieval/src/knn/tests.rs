@@ -14,7 +14,8 @@ fn config(
     threads: usize,
     strategy: ParallelStrategy,
 ) -> KnnConfig {
-    KnnConfig { metric, block_rows, query_chunk, threads: Some(threads), strategy }
+    // The blocked products for every batch size; the streaming path has its own tests.
+    KnnConfig { metric, block_rows, query_chunk, threads: Some(threads), strategy, stream_max_queries: 0 }
 }
 
 /// Every combination of sizes, blocks, chunks, threads and strategies on integer data
@@ -156,4 +157,137 @@ fn store_search_uses_cached_norms_and_maps_ids() {
     let names = store.ids_of(&got);
     assert_eq!(names[0][0], format!("tile_{}", got.indices[0][0]));
     assert!(matches!(store.search(view(&qs, 2), 7, &c), Err(RetrievalError::DimMismatch { .. })));
+}
+
+/// Integer data with few distinct values (ties everywhere, duplicate rows): the streaming
+/// kernel equals the brute force bit for bit for batch sizes around its tiles (1, 3, 17,
+/// 33), several shards and blocks, k beyond N, both metrics and thread counts.
+#[test]
+fn streaming_equals_brute_force_exactly() {
+    let mut rng = XorShift::new(21);
+    for &(n, dim) in &[(1, 5), (70, 3), (5000, 33), (9000, 16)] {
+        let db = rng.small_ints(n * dim);
+        for q in [1, 3, 17, 33] {
+            let qs = rng.small_ints(q * dim);
+            for metric in [Metric::L2, Metric::InnerProduct] {
+                for k in [1, 10, n + 5] {
+                    let want = brute_force_knn(view(&db, dim), view(&qs, dim), k, metric).unwrap();
+                    for threads in [1, 3] {
+                        let c = KnnConfig {
+                            threads: Some(threads),
+                            stream_max_queries: 64,
+                            ..KnnConfig::with_metric(metric)
+                        };
+                        let got = exact_knn(view(&db, dim), view(&qs, dim), k, &c).unwrap();
+                        assert_eq!(got, want, "n={n} q={q} dim={dim} k={k} {metric:?} threads={threads}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The default configuration streams small batches: equal results to the blocked path
+/// on float data up to rounding (the summation orders differ).
+#[test]
+fn default_small_batches_stream_and_agree_with_blocked_path() {
+    let mut rng = XorShift::new(22);
+    let (n, dim, k) = (6000, 64, 10);
+    let mut db = rng.floats(n * dim);
+    let mut qs = rng.floats(5 * dim);
+    crate::rows::l2_normalise_rows(&mut db, dim);
+    crate::rows::l2_normalise_rows(&mut qs, dim);
+    assert!(KnnConfig::default().stream_max_queries >= 5);
+    let streamed = exact_knn(view(&db, dim), view(&qs, dim), k, &KnnConfig::default()).unwrap();
+    let blocked =
+        exact_knn(view(&db, dim), view(&qs, dim), k, &KnnConfig { stream_max_queries: 0, ..Default::default() })
+            .unwrap();
+    for (s, b) in streamed.distances.iter().zip(&blocked.distances) {
+        assert!(s.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5), "{s:?} vs {b:?}");
+    }
+    let same = streamed.indices.iter().zip(&blocked.indices).flat_map(|(a, b)| a.iter().zip(b)).filter(|(a, b)| a == b);
+    assert!(same.count() >= 5 * k - 2, "neighbours differ beyond rounding");
+}
+
+fn to_f16(v: &[f32]) -> Vec<half::f16> {
+    v.iter().map(|&x| half::f16::from_f32(x)).collect()
+}
+
+/// f16 rows, both paths: equal to the brute force on the f16 values widened to f32
+/// (integer and quarter values are exact in f16 and in every f32 product and sum).
+#[test]
+fn f16_rows_equal_brute_force_on_rounded_values() {
+    let mut rng = XorShift::new(23);
+    for &(n, dim) in &[(3, 7), (4100, 24), (1500, 65)] {
+        let db: Vec<f32> = rng.small_ints(n * dim).iter().map(|v| v * 0.25).collect();
+        let h = to_f16(&db);
+        let norms = squared_norms_rows(RowData::F16(&h), dim).unwrap();
+        for q in [1, 3, 17, 40] {
+            let qs = rng.small_ints(q * dim);
+            for metric in [Metric::L2, Metric::InnerProduct] {
+                let want = brute_force_knn(view(&db, dim), view(&qs, dim), 10, metric).unwrap();
+                for stream_max_queries in [0, 64] {
+                    let c = KnnConfig {
+                        stream_max_queries,
+                        block_rows: 100,
+                        threads: Some(2),
+                        ..KnnConfig::with_metric(metric)
+                    };
+                    let got = exact_knn_rows(RowData::F16(&h), dim, &norms, view(&qs, dim), 10, &c).unwrap();
+                    assert_eq!(got, want, "n={n} dim={dim} q={q} {metric:?} stream<={stream_max_queries}");
+                }
+            }
+        }
+    }
+}
+
+/// Float data rounded to f16: the f16 search equals the f32 search over the rounded
+/// values (same kernels after widening), and the f32 rows API equals `exact_knn`.
+#[test]
+fn f16_search_equals_f32_search_of_rounded_values() {
+    let mut rng = XorShift::new(24);
+    let (n, dim) = (3000, 48);
+    let h = to_f16(&rng.floats(n * dim));
+    let widened: Vec<f32> = h.iter().map(|v| v.to_f32()).collect();
+    let norms = squared_norms_rows(RowData::F16(&h), dim).unwrap();
+    assert_eq!(norms, squared_norms_rows(RowData::F32(&widened), dim).unwrap());
+    for q in [2, 50] {
+        let qs = rng.floats(q * dim);
+        for metric in [Metric::L2, Metric::InnerProduct] {
+            let c = KnnConfig::with_metric(metric);
+            let want = exact_knn(view(&widened, dim), view(&qs, dim), 7, &c).unwrap();
+            let got = exact_knn_rows(RowData::F16(&h), dim, &norms, view(&qs, dim), 7, &c).unwrap();
+            assert_eq!(got, want);
+            let got = exact_knn_rows(RowData::F32(&widened), dim, &norms, view(&qs, dim), 7, &c).unwrap();
+            assert_eq!(got, want);
+        }
+    }
+}
+
+#[test]
+fn rows_search_checks_its_inputs() {
+    let c = KnnConfig::default();
+    let db = [1.0f32; 6];
+    let norms = [3.0f32; 2];
+    let q = [1.0f32; 3];
+    assert!(matches!(
+        exact_knn_rows(RowData::F32(&db[..5]), 3, &norms, view(&q, 3), 1, &c),
+        Err(RetrievalError::RaggedBuffer { .. })
+    ));
+    assert!(matches!(
+        exact_knn_rows(RowData::F32(&db), 3, &norms[..1], view(&q, 3), 1, &c),
+        Err(RetrievalError::CountMismatch { what: "database norms", expected: 2, found: 1 })
+    ));
+    // Norms are not needed for the inner product.
+    let ip = KnnConfig::with_metric(Metric::InnerProduct);
+    assert_eq!(exact_knn_rows(RowData::F32(&db), 3, &[], view(&q, 3), 1, &ip).unwrap().indices, vec![vec![0]]);
+    assert!(matches!(
+        exact_knn_rows(RowData::F32(&db), 2, &norms, view(&q, 3), 1, &c),
+        Err(RetrievalError::DimMismatch { .. })
+    ));
+    assert!(matches!(exact_knn_rows(RowData::F32(&db), 3, &norms, view(&q, 3), 0, &c), Err(RetrievalError::ZeroK)));
+    let e = exact_knn_rows(RowData::F32(&db), 3, &norms, view(&[0.0, f32::NAN, 0.0], 3), 1, &c).unwrap_err();
+    assert!(matches!(e, RetrievalError::NotFinite { what: "queries", .. }));
+    let empty = exact_knn_rows(RowData::F16(&[]), 3, &[], view(&q, 3), 4, &c).unwrap();
+    assert_eq!(empty.indices, vec![Vec::<usize>::new()]);
 }

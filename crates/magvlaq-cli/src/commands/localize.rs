@@ -1,0 +1,142 @@
+//! `magvlaq localize`: one ground query against an aerial index: the top-k tiles with
+//! coordinates and descriptor distances, and a position estimate.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use magvlaq_data::calib::Kitti360Calib;
+use magvlaq_data::types::PointFormat;
+use magvlaq_retrieval::index::SearchMode;
+use magvlaq_train::localize::{CameraModel, Localization, Localizer, LocalizerOptions, QueryInput};
+
+/// Options shared by `localize` and `serve`: what to load and how to search.
+#[derive(clap::Args, Debug, Clone)]
+pub struct LocalizerArgs {
+    /// Index folder written by `magvlaq index build`.
+    #[arg(long)]
+    pub index: PathBuf,
+    /// The checkpoint the index was built with (run folder or model.safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// KITTI-360 calibration folder, to colour the points from the camera (without it
+    /// the points' RGB channels are zeros).
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    /// The images are the fisheye pair (02 | 03) rather than the perspective camera 00.
+    #[arg(long)]
+    pub fisheye: bool,
+    /// auto (HNSW for large indexes that have one), exact or approx.
+    #[arg(long, default_value = "auto")]
+    pub search: String,
+    /// HNSW search breadth.
+    #[arg(long)]
+    pub ef: Option<usize>,
+    /// Hits within this distance of the top-1 tile refine the position estimate (metres).
+    #[arg(long, default_value_t = magvlaq_train::localize::DEFAULT_CONSENSUS_RADIUS_M)]
+    pub consensus_radius: f64,
+}
+
+impl LocalizerArgs {
+    /// Opens the index and loads the model (refusing a checkpoint of another model).
+    pub fn load(&self) -> Result<Localizer> {
+        let search = match self.search.as_str() {
+            "auto" => SearchMode::Auto,
+            "exact" => SearchMode::Exact,
+            "approx" | "hnsw" => SearchMode::Approx,
+            other => bail!("--search {other:?}: auto, exact or approx"),
+        };
+        let calib = match &self.calib {
+            Some(dir) => Some(Kitti360Calib::read(dir).with_context(|| format!("reading the calibration {}", dir.display()))?),
+            None => None,
+        };
+        let opts = LocalizerOptions {
+            search,
+            ef: self.ef,
+            consensus_radius_m: self.consensus_radius,
+            calib,
+            camera: if self.fisheye { CameraModel::FisheyePair } else { CameraModel::Perspective },
+            ..Default::default()
+        };
+        Localizer::load(&self.index, &self.checkpoint, opts).with_context(|| {
+            format!("opening the index {} with the checkpoint {}", self.index.display(), self.checkpoint.display())
+        })
+    }
+}
+
+/// Options of `magvlaq localize`.
+#[derive(clap::Args, Debug)]
+pub struct LocalizeArgs {
+    #[command(flatten)]
+    pub localizer: LocalizerArgs,
+    /// Ground camera image (PNG/JPEG); repeat for images placed side by side.
+    #[arg(long)]
+    pub image: Vec<PathBuf>,
+    /// LiDAR scan: little-endian float32 records.
+    #[arg(long)]
+    pub points: Option<PathBuf>,
+    /// Record layout of --points: xyz (KITTI360-AG voxel files), xyzi (KITTI velodyne)
+    /// or nuscenes5.
+    #[arg(long, default_value = "xyzi")]
+    pub points_format: String,
+    /// Tiles to return.
+    #[arg(short = 'k', long = "k", default_value_t = 10)]
+    pub k: usize,
+    /// Print the answer as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses a point-record layout name.
+pub fn parse_point_format(s: &str) -> Result<PointFormat> {
+    Ok(match s {
+        "xyz" => PointFormat::Xyz,
+        "xyzi" => PointFormat::Xyzi,
+        "nuscenes5" => PointFormat::NuScenes5,
+        other => bail!("point format {other:?}: xyz, xyzi or nuscenes5"),
+    })
+}
+
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+/// Runs `magvlaq localize`.
+pub fn run(a: &LocalizeArgs) -> Result<()> {
+    if a.image.is_empty() && a.points.is_none() {
+        bail!("give the query: --image X and/or --points Y");
+    }
+    let format = parse_point_format(&a.points_format)?;
+    // Read and decode the query before the (slower) model load, so bad input fails fast.
+    let images: Vec<(String, Vec<u8>)> =
+        a.image.iter().map(|p| Ok((p.display().to_string(), read(p)?))).collect::<Result<_>>()?;
+    let points = a.points.as_ref().map(|p| Ok::<_, anyhow::Error>((p.display().to_string(), read(p)?))).transpose()?;
+    let query = QueryInput::decode(&images, points.as_ref().map(|(n, b)| (n.as_str(), b.as_slice(), format)))?;
+    let localizer = a.localizer.load()?;
+    let answer = localizer.localize(&query, a.k)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&answer)?);
+    } else {
+        print_answer(&answer);
+    }
+    Ok(())
+}
+
+fn print_answer(a: &Localization) {
+    let e = &a.estimate;
+    println!(
+        "estimate  E {:.1} N {:.1} ({}), lat {:.7} lon {:.7}; {} tile(s) voted, spread {:.1} m",
+        e.east, e.north, e.zone, e.lat, e.lon, e.support, e.spread_m
+    );
+    println!(
+        "query     camera {}, lidar {}; {} search; embed {:.0} ms, search {:.2} ms",
+        a.camera, a.lidar, a.search, a.timing.embed_ms, a.timing.search_ms
+    );
+    println!("| rank | tile | east | north | lat | lon | distance |");
+    println!("|---:|---|---:|---:|---:|---:|---:|");
+    for h in &a.hits {
+        println!(
+            "| {} | {} | {:.1} | {:.1} | {:.7} | {:.7} | {:.4} |",
+            h.rank, h.id, h.east, h.north, h.lat, h.lon, h.distance
+        );
+    }
+}

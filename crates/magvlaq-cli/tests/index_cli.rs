@@ -1,0 +1,246 @@
+//! `magvlaq index build|stats`, `localize` and `serve` through the binary on the tiny
+//! synthetic world, with a random-weight tiny model saved as a checkpoint: the localised
+//! hits equal a brute-force search over the descriptors `magvlaq embed` writes; folders
+//! append; another model, a damaged index and bad queries are refused; the HTTP service
+//! answers like the command line.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use magvlaq_data::{DatasetConfig, DatasetKind, Split, SplitView};
+use magvlaq_model::burn::tensor::Device;
+use magvlaq_model::checkpoint;
+use magvlaq_model::config::ModelConfig;
+use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_retrieval::npy::read_npy;
+use magvlaq_retrieval::{brute_force_knn, Descriptors, Metric};
+use magvlaq_synth::{generate, Preset, SynthConfig};
+
+fn magvlaq() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_magvlaq"))
+}
+
+fn tiny_config() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml")
+}
+
+fn ok(o: std::process::Output, what: &str) -> String {
+    assert!(o.status.success(), "{what}: {}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn fails(o: std::process::Output, what: &str) -> String {
+    assert!(!o.status.success(), "{what} should fail: {}", String::from_utf8_lossy(&o.stdout));
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A random tiny model saved as `dir/model.safetensors` (+ model.json), seeded.
+fn save_model(dir: &Path, seed: u64) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let cfg = ModelConfig::load(&tiny_config(), &[]).unwrap();
+    let device = Device::flex();
+    device.seed(seed);
+    let model = MagVlaq::new(&cfg, None, &device).unwrap();
+    let path = dir.join("model.safetensors");
+    checkpoint::save(&model, &cfg, &path).unwrap();
+    path
+}
+
+fn localize_json(index: &Path, ck: &Path, args: &[&str]) -> serde_json::Value {
+    let mut c = magvlaq();
+    c.args(["localize", "--json", "--index"]).arg(index).arg("--checkpoint").arg(ck).args(args);
+    serde_json::from_str(&ok(c.output().unwrap(), "localize")).unwrap()
+}
+
+struct Server(Child);
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn index_localize_and_serve_on_the_tiny_world() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let world = dir.path().join("world");
+    generate(&SynthConfig::preset(Preset::Tiny, 5), &world, &|_| {}).expect("world");
+    let ck = save_model(&dir.path().join("model-a"), 1);
+    let view = SplitView::open(DatasetKind::Kitti360Ag, &world, Split::Test, &DatasetConfig::default()).unwrap();
+
+    // Build from the dataset's test split; stats.
+    let index = dir.path().join("index");
+    let out = magvlaq()
+        .args(["index", "build", "--dataset", "kitti360-ag", "--split", "test", "--checkpoint"])
+        .arg(&ck)
+        .arg("--root")
+        .arg(&world)
+        .arg("--out")
+        .arg(&index)
+        .output()
+        .unwrap();
+    ok(out, "index build");
+    let stats: serde_json::Value = serde_json::from_str(&ok(
+        magvlaq().args(["index", "stats", "--json", "--index"]).arg(&index).output().unwrap(),
+        "index stats",
+    ))
+    .unwrap();
+    assert_eq!(stats["rows"].as_u64().unwrap() as usize, view.tiles.len());
+    assert_eq!(stats["dim"], 64);
+    assert!(stats["approx"].is_null());
+    // Building over it again is refused, naming --append.
+    let mut again = magvlaq();
+    again.args(["index", "build", "--dataset", "kitti360-ag", "--checkpoint"]).arg(&ck);
+    again.arg("--root").arg(&world).arg("--out").arg(&index);
+    assert!(fails(again.output().unwrap(), "second build").contains("--append"));
+
+    // The same descriptors through `embed`, searched by brute force.
+    let ground = dir.path().join("ground.npy");
+    let aerial = dir.path().join("aerial.npy");
+    for (side, path) in [("ground", &ground), ("aerial", &aerial)] {
+        let mut c = magvlaq();
+        c.args(["embed", "--dataset", "kitti360-ag", "--split", "test", "--side", side, "--config"])
+            .arg(tiny_config())
+            .arg("--checkpoint")
+            .arg(&ck)
+            .arg("--root")
+            .arg(&world)
+            .arg("--out")
+            .arg(path);
+        ok(c.output().unwrap(), "embed");
+    }
+    let (g, _, dim) = read_npy(&ground).unwrap();
+    let (a, _, _) = read_npy(&aerial).unwrap();
+    let k = 5.min(view.tiles.len());
+    let brute =
+        brute_force_knn(Descriptors::new(&a, dim).unwrap(), Descriptors::new(&g[..dim], dim).unwrap(), k, Metric::L2)
+            .unwrap();
+
+    // Localise query 0 with camera, LiDAR and calibration, as `embed` does.
+    let q = &view.queries[0];
+    let image = q.images[0].to_string_lossy().into_owned();
+    let points = q.lidar.to_string_lossy().into_owned();
+    let calib = world.join("calibration").to_string_lossy().into_owned();
+    let k_arg = k.to_string();
+    let query_args = ["--image", &image, "--points", &points, "--points-format", "xyz", "--calib", &calib, "-k", &k_arg];
+    let answer = localize_json(&index, &ck, &query_args);
+    let rows: Vec<usize> = answer["hits"].as_array().unwrap().iter().map(|h| h["row"].as_u64().unwrap() as usize).collect();
+    assert_eq!(rows, brute.indices[0], "{answer}");
+    for (h, d) in answer["hits"].as_array().unwrap().iter().zip(&brute.distances[0]) {
+        assert!((h["distance"].as_f64().unwrap() - *d as f64).abs() < 1e-4, "{h} vs {d}");
+    }
+    let top = &view.tiles[rows[0]];
+    assert_eq!(answer["hits"][0]["id"], format!("{}/{}", top.sequence, top.name));
+    assert_eq!(answer["hits"][0]["east"].as_f64().unwrap(), top.utm[0]);
+    let est = &answer["estimate"];
+    assert!((est["east"].as_f64().unwrap() - top.utm[0]).abs() <= 50.0, "{est}");
+    assert_eq!((answer["camera"].as_bool(), answer["lidar"].as_bool()), (Some(true), Some(true)));
+    assert_eq!(answer["search"], "exact");
+    // Camera only.
+    let cam = localize_json(&index, &ck, &["--image", &image, "-k", "3"]);
+    assert_eq!((cam["hits"].as_array().unwrap().len(), cam["lidar"].as_bool()), (3, Some(false)));
+
+    // Another model is refused before it is loaded; so is a bad query.
+    let other = save_model(&dir.path().join("model-b"), 2);
+    let mut c = magvlaq();
+    c.args(["localize", "--image", &image, "--index"]).arg(&index).arg("--checkpoint").arg(&other);
+    assert!(fails(c.output().unwrap(), "other model").contains("was built with model"));
+    let garbage = dir.path().join("garbage.png");
+    std::fs::write(&garbage, b"not an image").unwrap();
+    let mut c = magvlaq();
+    c.args(["localize", "--index"]).arg(&index).arg("--checkpoint").arg(&ck).arg("--image").arg(&garbage);
+    let e = fails(c.output().unwrap(), "garbage image");
+    assert!(e.contains("garbage.png") && e.contains("not a readable"), "{e}");
+    let mut c = magvlaq();
+    c.args(["localize", "--points", &points, "--points-format", "xyzi", "--index"]).arg(&index);
+    c.arg("--checkpoint").arg(&ck);
+    // 12-byte records read as 16-byte ones: refused when the length does not divide.
+    let o = c.output().unwrap();
+    if std::fs::metadata(&points).unwrap().len() % 16 != 0 {
+        assert!(fails(o, "wrong point format").contains("points"));
+    }
+
+    // Tiles from folders: build from one half, append the other, duplicates refused.
+    let half = view.tiles.len() / 2;
+    let (a_dir, b_dir) = (dir.path().join("tiles-a/satellite"), dir.path().join("tiles-b/satellite"));
+    for (i, t) in view.tiles.iter().enumerate() {
+        let d = if i < half { &a_dir } else { &b_dir };
+        std::fs::create_dir_all(d).unwrap();
+        std::fs::copy(&t.images[0].1, d.join(format!("{}.png", t.name))).unwrap();
+    }
+    let folder_index = dir.path().join("folder-index");
+    let build_from = |tiles: &Path, append: bool| {
+        let mut c = magvlaq();
+        c.args(["index", "build", "--f16", "--checkpoint"]).arg(&ck).arg("--tiles").arg(tiles);
+        c.arg("--out").arg(&folder_index);
+        if append {
+            c.arg("--append");
+        }
+        c.output().unwrap()
+    };
+    ok(build_from(&dir.path().join("tiles-a"), false), "build from folder");
+    ok(build_from(&dir.path().join("tiles-b"), true), "append folder");
+    assert!(fails(build_from(&dir.path().join("tiles-b"), true), "append twice").contains("already in the index"));
+    let st: serde_json::Value = serde_json::from_str(&ok(
+        magvlaq().args(["index", "stats", "--json", "--index"]).arg(&folder_index).output().unwrap(),
+        "stats",
+    ))
+    .unwrap();
+    assert_eq!((st["rows"].as_u64().unwrap() as usize, st["generation"].as_u64()), (view.tiles.len(), Some(2)));
+    assert_eq!(st["dtype"], "f16");
+    // f16 rounding keeps the ranking on this query (distances are far apart).
+    let f16_answer = localize_json(&folder_index, &ck, &query_args);
+    assert_eq!(f16_answer["hits"][0]["east"], answer["hits"][0]["east"]);
+
+    // The HTTP service answers as the command line does.
+    let mut child = magvlaq()
+        .args(["serve", "--addr", "127.0.0.1:0", "--index"])
+        .arg(&index)
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--calib")
+        .arg(&calib)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let server = Server(child);
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let addr = line.trim().rsplit(' ').next().unwrap().trim_start_matches("http://").to_string();
+    let client = reqwest::blocking::Client::new();
+    let health: serde_json::Value = client.get(format!("http://{addr}/health")).send().unwrap().json().unwrap();
+    assert_eq!(health["status"], "ok");
+    let form = reqwest::blocking::multipart::Form::new()
+        .part("image", reqwest::blocking::multipart::Part::bytes(std::fs::read(&q.images[0]).unwrap()).file_name("q.png"))
+        .part("points", reqwest::blocking::multipart::Part::bytes(std::fs::read(&q.lidar).unwrap()).file_name("q.bin"))
+        .text("points_format", "xyz")
+        .text("k", k.to_string());
+    let resp = client.post(format!("http://{addr}/localize")).multipart(form).send().unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    let served: serde_json::Value = resp.json().unwrap();
+    assert_eq!(served["hits"], answer["hits"]);
+    assert_eq!(served["estimate"], answer["estimate"]);
+    let bad = reqwest::blocking::multipart::Form::new().text("k", "3");
+    let resp = client.post(format!("http://{addr}/localize")).multipart(bad).send().unwrap();
+    assert_eq!(resp.status().as_u16(), 400);
+    assert_eq!(client.get(format!("http://{addr}/health")).send().unwrap().status().as_u16(), 200);
+    drop(server);
+
+    // A damaged index is refused by name.
+    let desc = std::fs::read_dir(&index)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "f32"))
+        .unwrap();
+    let mut bytes = std::fs::read(&desc).unwrap();
+    bytes[7] ^= 1;
+    std::fs::write(&desc, bytes).unwrap();
+    let e = fails(
+        magvlaq().args(["index", "stats", "--index"]).arg(&index).output().unwrap(),
+        "damaged index",
+    );
+    assert!(e.contains("checksum mismatch"), "{e}");
+}

@@ -1,0 +1,234 @@
+//! Reading and writing the files of one index generation: values as raw little-endian
+//! rows, tile metadata as JSON lines, every file written atomically with its sha256 and
+//! read back against it.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use half::f16;
+use sha2::{Digest, Sha256};
+
+use super::schema::{Dtype, FileEntry};
+use super::tiles::TileMeta;
+use crate::atomic::write_atomic;
+use crate::error::{Result, RetrievalError};
+
+/// Bytes read per chunk when loading (hashed and converted as they arrive).
+const READ_CHUNK: usize = 8 << 20;
+
+/// Stored descriptor values of one index.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Values {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+impl Values {
+    /// Stores `rows` (`[n, dim]` f32) as `dtype`.
+    pub fn from_f32(rows: &[f32], dtype: Dtype) -> Self {
+        match dtype {
+            Dtype::F32 => Self::F32(rows.to_vec()),
+            Dtype::F16 => Self::F16(rows.iter().map(|&v| f16::from_f32(v)).collect()),
+        }
+    }
+
+    pub fn dtype(&self) -> Dtype {
+        match self {
+            Self::F32(_) => Dtype::F32,
+            Self::F16(_) => Dtype::F16,
+        }
+    }
+
+    /// Number of stored values.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::F32(v) => v.len(),
+            Self::F16(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends `rows` (f32), converted to the stored type.
+    pub fn extend_f32(&mut self, rows: &[f32]) {
+        match self {
+            Self::F32(v) => v.extend_from_slice(rows),
+            Self::F16(v) => v.extend(rows.iter().map(|&x| f16::from_f32(x))),
+        }
+    }
+
+    /// Row `r` as f32 (`dim` values).
+    pub fn row_f32(&self, r: usize, dim: usize) -> Vec<f32> {
+        match self {
+            Self::F32(v) => v[r * dim..(r + 1) * dim].to_vec(),
+            Self::F16(v) => v[r * dim..(r + 1) * dim].iter().map(|x| x.to_f32()).collect(),
+        }
+    }
+
+    /// The little-endian bytes of the file.
+    fn to_le_bytes(&self) -> Vec<u8> {
+        match self {
+            Self::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Self::F16(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
+    }
+}
+
+/// Lower-case hex sha256.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(digest: &[u8]) -> String {
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// File name of a generation's file: `descriptors-000003.f32`.
+pub fn generation_name(stem: &str, generation: u64, ext: &str) -> String {
+    format!("{stem}-{generation:06}.{ext}")
+}
+
+/// Writes `bytes` as `dir/name` atomically and returns its entry.
+pub fn write_entry(dir: &Path, name: &str, bytes: &[u8]) -> Result<FileEntry> {
+    write_atomic(dir.join(name), bytes)?;
+    Ok(FileEntry { name: name.to_string(), bytes: bytes.len() as u64, sha256: sha256_hex(bytes) })
+}
+
+/// Writes the descriptor values.
+pub fn write_values(dir: &Path, name: &str, values: &Values) -> Result<FileEntry> {
+    write_entry(dir, name, &values.to_le_bytes())
+}
+
+/// Writes the tile metadata, one JSON object per line.
+pub fn write_tiles(dir: &Path, name: &str, tiles: &[TileMeta]) -> Result<FileEntry> {
+    let mut out = Vec::with_capacity(tiles.len() * 160);
+    for t in tiles {
+        serde_json::to_writer(&mut out, t)?;
+        out.push(b'\n');
+    }
+    write_entry(dir, name, &out)
+}
+
+fn corrupt(path: &Path, reason: impl Into<String>) -> RetrievalError {
+    RetrievalError::IndexCorrupt { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// Opens `dir/entry.name`, checking that its size is the recorded one.
+fn open_checked(dir: &Path, entry: &FileEntry) -> Result<(PathBuf, std::fs::File)> {
+    check_name(dir, &entry.name)?;
+    let path = dir.join(&entry.name);
+    let file = std::fs::File::open(&path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => corrupt(&path, "the file named by schema.json is missing"),
+        _ => RetrievalError::Io { path: path.clone(), source: e },
+    })?;
+    let len = file.metadata().map_err(|e| RetrievalError::Io { path: path.clone(), source: e })?.len();
+    if len != entry.bytes {
+        return Err(corrupt(
+            &path,
+            format!("{len} bytes, schema.json records {} (truncated or replaced)", entry.bytes),
+        ));
+    }
+    Ok((path, file))
+}
+
+/// A schema names files inside its own folder only.
+fn check_name(dir: &Path, name: &str) -> Result<()> {
+    let ok = !name.is_empty() && !name.contains(['/', '\\']) && name != "." && name != "..";
+    if ok {
+        Ok(())
+    } else {
+        Err(corrupt(&dir.join(super::schema::SCHEMA_FILE), format!("file name {name:?} is not a plain name")))
+    }
+}
+
+fn check_digest(path: &Path, entry: &FileEntry, hasher: Sha256) -> Result<()> {
+    let found = hex(&hasher.finalize());
+    if found != entry.sha256 {
+        return Err(corrupt(
+            path,
+            format!("checksum mismatch (sha256 {found}, schema.json records {}): the file is damaged", entry.sha256),
+        ));
+    }
+    Ok(())
+}
+
+/// Reads a whole file, verifying size and sha256.
+pub fn read_entry(dir: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
+    let (path, mut file) = open_checked(dir, entry)?;
+    let mut bytes = Vec::with_capacity(entry.bytes as usize);
+    file.read_to_end(&mut bytes).map_err(|e| RetrievalError::Io { path: path.clone(), source: e })?;
+    let mut h = Sha256::new();
+    h.update(&bytes);
+    check_digest(&path, entry, h)?;
+    Ok(bytes)
+}
+
+/// Reads the descriptor values (`values` of `dtype`), verifying size and sha256 while
+/// streaming, without holding the raw bytes and the values at once.
+pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, values: usize) -> Result<Values> {
+    let (path, mut file) = open_checked(dir, entry)?;
+    let expected = values as u64 * dtype.bytes() as u64;
+    if entry.bytes != expected {
+        return Err(corrupt(&path, format!("{} bytes, rows x dim needs {expected}", entry.bytes)));
+    }
+    let mut h = Sha256::new();
+    let mut out = match dtype {
+        Dtype::F32 => Values::F32(Vec::with_capacity(values)),
+        Dtype::F16 => Values::F16(Vec::with_capacity(values)),
+    };
+    let mut buf = vec![0u8; READ_CHUNK];
+    loop {
+        let n = read_full(&mut file, &mut buf).map_err(|e| RetrievalError::Io { path: path.clone(), source: e })?;
+        if n == 0 {
+            break;
+        }
+        let chunk = &buf[..n];
+        h.update(chunk);
+        // READ_CHUNK is a multiple of both element sizes and read_full fills whole
+        // chunks, so only the last chunk may be short, and the size was checked above.
+        match &mut out {
+            Values::F32(v) => {
+                v.extend(chunk.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+            }
+            Values::F16(v) => v.extend(chunk.chunks_exact(2).map(|b| f16::from_le_bytes([b[0], b[1]]))),
+        }
+    }
+    check_digest(&path, entry, h)?;
+    if out.len() != values {
+        return Err(corrupt(&path, format!("read {} values, expected {values}", out.len())));
+    }
+    Ok(out)
+}
+
+/// Reads until `buf` is full or the file ends; returns the bytes read.
+fn read_full(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match file.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(m) => n += m,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
+/// Reads and parses the tile metadata.
+pub fn read_tiles(dir: &Path, entry: &FileEntry, rows: usize) -> Result<Vec<TileMeta>> {
+    let bytes = read_entry(dir, entry)?;
+    let path = dir.join(&entry.name);
+    let text = std::str::from_utf8(&bytes).map_err(|e| corrupt(&path, format!("not UTF-8: {e}")))?;
+    let mut tiles = Vec::with_capacity(rows);
+    for (i, line) in text.lines().enumerate() {
+        let t: TileMeta =
+            serde_json::from_str(line).map_err(|e| corrupt(&path, format!("line {}: {e}", i + 1)))?;
+        tiles.push(t);
+    }
+    if tiles.len() != rows {
+        return Err(corrupt(&path, format!("{} tiles, schema.json records {rows} rows", tiles.len())));
+    }
+    Ok(tiles)
+}

@@ -1,0 +1,275 @@
+//! The HTTP service over loopback with a real client: valid queries, malformed requests,
+//! backend failures and a bounded burst.
+
+mod common;
+
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Barrier};
+use std::time::{Duration, Instant};
+
+use common::{client, error_json, file_part, fixed_localization, png, points, valid_form, Fake, Mode, TestServer};
+use magvlaq_serve::{Localization, ServeConfig};
+use reqwest::blocking::multipart::{Form, Part};
+
+/// A configuration on a free loopback port.
+fn cfg() -> ServeConfig {
+    ServeConfig::new(std::net::SocketAddr::from(([127, 0, 0, 1], 0)))
+}
+
+fn fast_server(mode: Mode) -> (Arc<Fake>, TestServer) {
+    let fake = Fake::new(mode, Duration::ZERO);
+    let server = TestServer::start(fake.clone(), cfg());
+    (fake, server)
+}
+
+#[test]
+fn valid_query_round_trips_and_reaches_the_backend() {
+    let (fake, server) = fast_server(Mode::Ok);
+    let http = client();
+    let form = Form::new()
+        .part("image", file_part(png(8, 4), "left.png"))
+        .part("image", file_part(png(6, 4), "right.png"))
+        .part("points", file_part(points(10, 4), "scan.bin"))
+        .text("k", "3");
+    let response = http.post(server.url("/localize")).multipart(form).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    let got: Localization = response.json().expect("Localization JSON");
+    assert_eq!(got, fixed_localization(3, true, true));
+
+    // Points in another format, no image, default k.
+    let form = Form::new().part("points", file_part(points(7, 5), "scan.pcd.bin")).text("points_format", "nuscenes5");
+    let response = http.post(server.url("/localize")).multipart(form).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    let got: Localization = response.json().expect("Localization JSON");
+    assert_eq!(got.hits.len(), magvlaq_serve::DEFAULT_K);
+    assert!(!got.camera && got.lidar);
+
+    // Image only.
+    let form = Form::new().part("image", Part::bytes(png(5, 3)));
+    let response = http.post(server.url("/localize")).multipart(form).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+
+    let seen = fake.seen();
+    assert_eq!(seen.len(), 3);
+    assert_eq!(seen[0], common::Seen { images: vec![(8, 4), (6, 4)], points: Some(10), k: 3 });
+    assert_eq!(seen[1], common::Seen { images: vec![], points: Some(7), k: magvlaq_serve::DEFAULT_K });
+    assert_eq!(seen[2], common::Seen { images: vec![(5, 3)], points: None, k: magvlaq_serve::DEFAULT_K });
+    assert_eq!(server.stop(), Ok(()), "graceful shutdown");
+}
+
+#[test]
+fn health_reports_counters_and_backend() {
+    let (_fake, server) = fast_server(Mode::Ok);
+    let response = client().get(server.url("/health")).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    let v: serde_json::Value = response.json().expect("JSON");
+    assert_eq!(v["status"], "ok");
+    assert_eq!(v["in_flight"], 0);
+    assert_eq!(v["queued"], 0);
+    assert_eq!(v["backend"], "fake");
+    assert_eq!(v["index_rows"], 1234);
+    assert_eq!(v["max_k"], common::FAKE_MAX_K);
+}
+
+/// Sends a raw body with a content type.
+fn post_raw(server: &TestServer, content_type: &str, body: Vec<u8>) -> reqwest::blocking::Response {
+    client()
+        .post(server.url("/localize"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .expect("request")
+}
+
+#[test]
+fn malformed_requests_get_json_errors() {
+    let (fake, server) = fast_server(Mode::Ok);
+    let http = client();
+    let send = |form: Form| http.post(server.url("/localize")).multipart(form).send().expect("request");
+
+    // Garbage with a multipart content type.
+    error_json(post_raw(&server, "multipart/form-data; boundary=XYZ", b"this is not multipart".to_vec()), 400);
+    // Missing boundary.
+    error_json(post_raw(&server, "multipart/form-data", b"--XYZ\r\n\r\n--XYZ--\r\n".to_vec()), 400);
+    // Truncated multipart (no closing boundary).
+    let truncated = b"--XYZ\r\ncontent-disposition: form-data; name=\"k\"\r\n\r\n3".to_vec();
+    error_json(post_raw(&server, "multipart/form-data; boundary=XYZ", truncated), 400);
+    // No fields at all.
+    let msg = error_json(post_raw(&server, "multipart/form-data; boundary=XYZ", b"--XYZ--\r\n".to_vec()), 400);
+    assert!(msg.contains("neither"), "{msg}");
+    // Not multipart.
+    error_json(post_raw(&server, "application/json", b"{}".to_vec()), 415);
+    // Only a k.
+    error_json(send(Form::new().text("k", "3")), 400);
+    // Undecodable image.
+    let msg = error_json(send(Form::new().part("image", file_part(b"GIF89a nope".to_vec(), "x.gif"))), 400);
+    assert!(msg.contains("x.gif"), "{msg}");
+    // Points length not a multiple of the record (xyzi: 16 bytes).
+    let msg = error_json(send(Form::new().part("points", file_part(points(3, 4)[..47].to_vec(), "s.bin"))), 400);
+    assert!(msg.contains("47"), "{msg}");
+    // Right length for xyzi, wrong for xyz.
+    error_json(send(Form::new().part("points", Part::bytes(points(2, 4))).text("points_format", "xyz")), 400);
+    // Unknown points format.
+    error_json(send(Form::new().part("points", Part::bytes(points(2, 4))).text("points_format", "las")), 400);
+    // Empty scan.
+    error_json(send(Form::new().part("points", Part::bytes(Vec::new()))), 400);
+    // Bad k values.
+    for k in ["0", "21", "abc", "-3", "1.5", ""] {
+        let msg = error_json(send(valid_form().text("k", k)), 400);
+        assert!(msg.contains("`k`"), "k={k}: {msg}");
+    }
+    // Repeated single-valued field.
+    error_json(send(valid_form().text("k", "2").text("k", "3")), 400);
+    // Unknown field.
+    let msg = error_json(send(valid_form().text("colour", "blue")), 400);
+    assert!(msg.contains("colour"), "{msg}");
+    // Wrong method, unknown route.
+    error_json(http.get(server.url("/localize")).send().expect("request"), 405);
+    error_json(http.post(server.url("/health")).send().expect("request"), 405);
+    error_json(http.get(server.url("/nope")).send().expect("request"), 404);
+
+    // None of them reached the backend.
+    assert_eq!(fake.calls.load(Ordering::SeqCst), 0);
+    assert_eq!(client().get(server.url("/health")).send().expect("request").status().as_u16(), 200);
+}
+
+#[test]
+fn oversized_body_gets_413_not_a_reset() {
+    let fake = Fake::new(Mode::Ok, Duration::ZERO);
+    let limit = 16 * 1024;
+    let server = TestServer::start(fake.clone(), ServeConfig { max_body_bytes: limit, ..cfg() });
+    let http = client();
+    // Just over the limit, well over it, and announced far over it (answered without draining).
+    for size in [limit + 1, 3 * limit / 2, 200 * limit] {
+        let form = Form::new().part("image", file_part(vec![0u8; size], "big.png"));
+        let result = http.post(server.url("/localize")).multipart(form).send();
+        match result {
+            Ok(response) => {
+                error_json(response, 413);
+            }
+            // Far over the limit the server may close before the client finished sending.
+            Err(e) => assert!(size > 2 * limit, "size {size}: {e}"),
+        }
+    }
+    // A body under the limit still works.
+    let response = http.post(server.url("/localize")).multipart(valid_form()).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    assert_eq!(fake.calls.load(Ordering::SeqCst), 1);
+}
+
+#[test]
+fn backend_errors_and_panics_become_json() {
+    let (_fake, server) = fast_server(Mode::Internal);
+    let msg = error_json(client().post(server.url("/localize")).multipart(valid_form()).send().expect("request"), 500);
+    assert!(msg.contains("on fire"), "{msg}");
+
+    let (_fake, server) = fast_server(Mode::BadInput);
+    let msg = error_json(client().post(server.url("/localize")).multipart(valid_form()).send().expect("request"), 400);
+    assert!(msg.contains("too dark"), "{msg}");
+
+    let (fake, server) = fast_server(Mode::Panic);
+    for _ in 0..3 {
+        let msg =
+            error_json(client().post(server.url("/localize")).multipart(valid_form()).send().expect("request"), 500);
+        assert!(msg.contains("panicked"), "{msg}");
+    }
+    assert_eq!(fake.calls.load(Ordering::SeqCst), 3);
+    let response = client().get(server.url("/health")).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    let v: serde_json::Value = response.json().expect("JSON");
+    assert_eq!(v["in_flight"], 0, "a panicking job released its worker");
+}
+
+#[test]
+fn slow_localisation_times_out_with_504() {
+    let fake = Fake::new(Mode::Ok, Duration::from_millis(800));
+    let cfg = ServeConfig { request_timeout: Duration::from_millis(200), max_concurrent: 1, max_queued: 4, ..cfg() };
+    let server = TestServer::start(fake.clone(), cfg);
+    let start = Instant::now();
+    error_json(client().post(server.url("/localize")).multipart(valid_form()).send().expect("request"), 504);
+    assert!(start.elapsed() < Duration::from_millis(700), "answered at the deadline, not when the job ended");
+    // The only worker is still busy with the orphaned job: the next request waits for it
+    // and gives up with 503 + Retry-After.
+    let response = client().post(server.url("/localize")).multipart(valid_form()).send().expect("request");
+    assert!(response.headers().contains_key("retry-after"));
+    error_json(response, 503);
+    let v: serde_json::Value = client().get(server.url("/health")).send().expect("request").json().expect("JSON");
+    assert_eq!(v["in_flight"], 1, "the orphaned job still holds its worker");
+    assert_eq!(fake.max_running.load(Ordering::SeqCst), 1);
+}
+
+#[test]
+fn burst_is_bounded_and_every_request_is_answered() {
+    const REQUESTS: usize = 48;
+    const MAX_CONCURRENT: usize = 2;
+    const MAX_QUEUED: usize = 4;
+    let fake = Fake::new(Mode::Ok, Duration::from_millis(100));
+    let cfg = ServeConfig { max_concurrent: MAX_CONCURRENT, max_queued: MAX_QUEUED, ..cfg() };
+    let server = TestServer::start(fake.clone(), cfg);
+    let url = server.url("/localize");
+    let barrier = Arc::new(Barrier::new(REQUESTS));
+    let start = Instant::now();
+    let threads: Vec<_> = (0..REQUESTS)
+        .map(|i| {
+            let url = url.clone();
+            let barrier = Arc::clone(&barrier);
+            std::thread::spawn(move || {
+                let http = client();
+                let request = match i % 4 {
+                    // Malformed: bad k.
+                    1 => http.post(&url).multipart(valid_form().text("k", "0")),
+                    // Malformed: garbage multipart.
+                    3 => http.post(&url).header("content-type", "multipart/form-data; boundary=B").body("junk"),
+                    _ => http.post(&url).multipart(valid_form()),
+                };
+                barrier.wait();
+                let response = request.send().map_err(|e| format!("request {i}: {e}"))?;
+                let status = response.status().as_u16();
+                let retry_after = response.headers().contains_key("retry-after");
+                let body: serde_json::Value =
+                    response.json().map_err(|e| format!("request {i}: body is not JSON: {e}"))?;
+                Ok::<_, String>((i, status, retry_after, body))
+            })
+        })
+        .collect();
+    let mut counts = std::collections::BTreeMap::<u16, usize>::new();
+    let mut retry_after_503 = 0;
+    for t in threads {
+        let (i, status, retry_after, body) = t.join().expect("client thread").expect("every request is answered");
+        *counts.entry(status).or_default() += 1;
+        let valid = i % 4 == 0 || i % 4 == 2;
+        match status {
+            200 => assert!(valid, "request {i} is malformed but got 200"),
+            400 => assert!(!valid, "request {i} is valid but got 400: {body}"),
+            503 => {
+                assert_eq!(body["status"], 503);
+                retry_after_503 += usize::from(retry_after);
+            }
+            other => panic!("request {i}: unexpected status {other}: {body}"),
+        }
+    }
+    let elapsed = start.elapsed();
+    assert!(counts.get(&200).copied().unwrap_or(0) >= MAX_CONCURRENT, "{counts:?}");
+    assert!(retry_after_503 > 0, "some 503s carry Retry-After: {counts:?}");
+    assert!(fake.max_running.load(Ordering::SeqCst) <= MAX_CONCURRENT, "backend concurrency bound");
+    assert!(elapsed < Duration::from_secs(8), "burst took {elapsed:?}");
+    let v: serde_json::Value = client().get(server.url("/health")).send().expect("request").json().expect("JSON");
+    assert_eq!((v["status"].as_str(), v["in_flight"].as_u64(), v["queued"].as_u64()), (Some("ok"), Some(0), Some(0)));
+    // Still serving after the burst.
+    let response = client().post(server.url("/localize")).multipart(valid_form()).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+}
+
+#[test]
+fn bind_refuses_bad_config_and_busy_port() {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+    runtime.block_on(async {
+        let fake: Arc<dyn magvlaq_serve::Backend> = Fake::new(Mode::Ok, Duration::ZERO);
+        let zero = ServeConfig { max_concurrent: 0, ..cfg() };
+        assert!(matches!(magvlaq_serve::bind(fake.clone(), zero).await, Err(magvlaq_serve::ServeError::Config(_))));
+        let first = magvlaq_serve::bind(fake.clone(), cfg()).await.expect("binds a free port");
+        assert_ne!(first.local_addr().port(), 0);
+        let same = ServeConfig::new(first.local_addr());
+        assert!(matches!(magvlaq_serve::bind(fake, same).await, Err(magvlaq_serve::ServeError::Bind { .. })));
+    });
+}

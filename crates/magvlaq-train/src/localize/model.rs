@@ -1,0 +1,75 @@
+//! A trained model as the index and the localiser need it: the weights, the config they
+//! were saved with (read from the checkpoint itself) and the hash that stamps an index.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use magvlaq_model::checkpoint::{self, CheckpointMeta};
+use magvlaq_model::config::ModelConfig;
+use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_retrieval::index::ModelStamp;
+
+use crate::error::{Result, TrainError};
+use crate::run::RunDir;
+
+/// The weights file inside a folder given as a checkpoint.
+const MODEL_FILE: &str = "model.safetensors";
+
+/// A checkpoint path as users give it: a weights file (`model.safetensors` with its
+/// `model.json`), a run directory (its `best/` model) or a folder holding the file.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if path.is_dir() {
+        let best = RunDir::new(path).best_model();
+        let direct = path.join(MODEL_FILE);
+        for candidate in [best, direct] {
+            if candidate.is_file() {
+                return Ok(candidate);
+            }
+        }
+        return Err(TrainError::Invalid(format!(
+            "{}: no {MODEL_FILE} in it or in its best/ folder (is the run finished?)",
+            path.display()
+        )));
+    }
+    Err(TrainError::Invalid(format!("checkpoint {} does not exist", path.display())))
+}
+
+/// A checkpoint's metadata and the stamp an index built with it carries.
+pub fn checkpoint_stamp(path: &Path) -> Result<(CheckpointMeta, ModelStamp)> {
+    let weights = resolve_checkpoint(path)?;
+    let meta = checkpoint::read_meta(&weights)?;
+    let stamp = ModelStamp {
+        hash: meta.weights_sha256.clone(),
+        config_hash: meta.config_hash.clone(),
+        source: weights.display().to_string(),
+    };
+    Ok((meta, stamp))
+}
+
+/// A model loaded from a checkpoint, with its config and stamp.
+pub struct TrainedModel {
+    pub model: MagVlaq,
+    pub config: ModelConfig,
+    pub meta: CheckpointMeta,
+    pub stamp: ModelStamp,
+    pub device: Device,
+}
+
+impl TrainedModel {
+    /// Loads `path` (see [`resolve_checkpoint`]); the config comes from the checkpoint,
+    /// so no preset is needed, and the checkpoint's sha256 is verified.
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let weights = resolve_checkpoint(path)?;
+        let (meta, stamp) = checkpoint_stamp(&weights)?;
+        let config: ModelConfig = serde_json::from_value(meta.config.clone()).map_err(|e| {
+            TrainError::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
+        })?;
+        // Every tensor comes from the checkpoint: no pretrained weights are fetched.
+        let mut model = MagVlaq::new(&config, None, device)?;
+        checkpoint::load(&mut model, &config, &weights)?;
+        Ok(Self { model, config, meta, stamp, device: device.clone() })
+    }
+}
