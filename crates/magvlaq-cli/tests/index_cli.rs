@@ -141,6 +141,20 @@ fn index_localize_and_serve_on_the_tiny_world() {
     let cam = localize_json(&index, &ck, &["--image", &image, "-k", "3"]);
     assert_eq!((cam["hits"].as_array().unwrap().len(), cam["lidar"].as_bool()), (3, Some(false)));
 
+    // The whole split: query 0 answers as above; errors are distances to the truth.
+    let report_path = dir.path().join("split.json");
+    let mut c = magvlaq();
+    c.args(["localize", "--dataset", "kitti360-ag", "--split", "test", "-k", &k_arg, "--index"]).arg(&index);
+    c.arg("--checkpoint").arg(&ck).arg("--root").arg(&world).arg("--out").arg(&report_path);
+    let table = ok(c.output().unwrap(), "localize split");
+    assert!(table.contains("median error"), "{table}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    assert_eq!(report["queries"].as_u64().unwrap() as usize, view.queries.len());
+    let first = &report["outcomes"][0];
+    assert_eq!(first["answer"]["hits"], answer["hits"]);
+    let top1_err = (top.utm[0] - q.utm[0]).hypot(top.utm[1] - q.utm[1]);
+    assert!((first["top1_error_m"].as_f64().unwrap() - top1_err).abs() < 1e-6);
+
     // Another model is refused before it is loaded; so is a bad query.
     let other = save_model(&dir.path().join("model-b"), 2);
     let mut c = magvlaq();

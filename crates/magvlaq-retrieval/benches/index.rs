@@ -13,6 +13,7 @@
 //! batch 1000 and single-thread latency at batch 1, for ef in `MAGVLAQ_BENCH_EFS`
 //! (default `16,32,64,128,256,512`).
 //!
+//! `MAGVLAQ_BENCH_HNSW_KINDS=uniform,clustered` picks the HNSW data kinds;
 //! `MAGVLAQ_BENCH_PART=exact|hnsw|all` (default all); `MAGVLAQ_BENCH_REPEATS` timed runs
 //! after a warm-up (best kept, default 3); `MAGVLAQ_BENCH_NPY_DIR=DIR` writes the data as
 //! `.npy` for `tools/bench_faiss.py`; `MAGVLAQ_BENCH_SWEEP=1` also times both exact paths
@@ -307,7 +308,8 @@ fn bench_hnsw(repeats: usize) {
         Err(e) => panic!("1-thread pool: {e}"),
     };
     let centres = uniform_rows(CENTRES, 100);
-    for kind in ["uniform", "clustered"] {
+    let kinds = std::env::var("MAGVLAQ_BENCH_HNSW_KINDS").unwrap_or_else(|_| "uniform,clustered".into());
+    for kind in kinds.split(',').map(str::trim).filter(|k| matches!(*k, "uniform" | "clustered")) {
         let (db, qs) = match kind {
             "uniform" => (uniform_rows(n, 11), uniform_rows(QUERIES, 12)),
             _ => (clustered_rows(n, &centres, 21), clustered_rows(QUERIES, &centres, 22)),

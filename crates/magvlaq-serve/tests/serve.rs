@@ -273,3 +273,37 @@ fn bind_refuses_bad_config_and_busy_port() {
         assert!(matches!(magvlaq_serve::bind(fake, same).await, Err(magvlaq_serve::ServeError::Bind { .. })));
     });
 }
+
+#[test]
+fn raw_socket_abuse_does_not_kill_the_server() {
+    use std::io::{Read, Write};
+    let (fake, server) = fast_server(Mode::Ok);
+    let connect = || {
+        let stream = std::net::TcpStream::connect(server.addr).expect("connect");
+        stream.set_read_timeout(Some(common::CLIENT_TIMEOUT)).expect("read timeout");
+        stream
+    };
+    // Not HTTP at all: hyper answers 400 (or just closes).
+    let mut s = connect();
+    s.write_all(b"\x00\x01GARBAGE \xff\r\n\r\n").expect("write");
+    let mut answer = Vec::new();
+    let _ = s.read_to_end(&mut answer);
+    assert!(answer.is_empty() || answer.starts_with(b"HTTP/1.1 400"), "{:?}", String::from_utf8_lossy(&answer));
+    // A body announced longer than what is sent, then a hang-up.
+    let mut s = connect();
+    let head = format!(
+        "POST /localize HTTP/1.1\r\nhost: {}\r\ncontent-type: multipart/form-data; boundary=B\r\ncontent-length: 5000\r\n\r\n",
+        server.addr
+    );
+    s.write_all(head.as_bytes()).expect("write");
+    s.write_all(b"--B\r\ncontent-disposition: form-data; name=\"image\"\r\n\r\nabc").expect("write");
+    drop(s);
+    // Connect and leave.
+    drop(connect());
+    std::thread::sleep(Duration::from_millis(50));
+    let response = client().get(server.url("/health")).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+    assert_eq!(fake.calls.load(Ordering::SeqCst), 0);
+    let response = client().post(server.url("/localize")).multipart(valid_form()).send().expect("request");
+    assert_eq!(response.status().as_u16(), 200);
+}

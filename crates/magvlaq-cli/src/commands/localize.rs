@@ -5,7 +5,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use magvlaq_data::calib::Kitti360Calib;
+use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::types::PointFormat;
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_model::embed::Drop;
+use magvlaq_train::localize::evaluate::localize_split;
 use magvlaq_retrieval::index::SearchMode;
 use magvlaq_train::localize::{CameraModel, Localization, Localizer, LocalizerOptions, QueryInput};
 
@@ -84,6 +88,20 @@ pub struct LocalizeArgs {
     /// Print the answer as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Instead of one query: localise every query of a dataset split (with --root) and
+    /// report the position errors.
+    #[arg(long, requires = "root", conflicts_with_all = ["image", "points"])]
+    pub dataset: Option<DatasetKind>,
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    /// With --dataset: drop a sensor (camera or lidar).
+    #[arg(long)]
+    pub drop: Option<String>,
+    /// With --dataset: write every answer and the summary to this JSON file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// Parses a point-record layout name.
@@ -102,6 +120,9 @@ fn read(path: &Path) -> Result<Vec<u8>> {
 
 /// Runs `magvlaq localize`.
 pub fn run(a: &LocalizeArgs) -> Result<()> {
+    if let (Some(kind), Some(root)) = (a.dataset, &a.root) {
+        return run_split(a, kind, root);
+    }
     if a.image.is_empty() && a.points.is_none() {
         bail!("give the query: --image X and/or --points Y");
     }
@@ -118,6 +139,54 @@ pub fn run(a: &LocalizeArgs) -> Result<()> {
     } else {
         print_answer(&answer);
     }
+    Ok(())
+}
+
+fn run_split(a: &LocalizeArgs, kind: DatasetKind, root: &Path) -> Result<()> {
+    let drop = match a.drop.as_deref() {
+        None => None,
+        Some("camera") => Some(Drop::Camera),
+        Some("lidar") => Some(Drop::Lidar),
+        Some(other) => bail!("--drop {other:?}: camera or lidar"),
+    };
+    let mut localizer = a.localizer.load()?;
+    let maps = localizer.index().schema().map_types.clone();
+    let maps = match maps.iter().map(String::as_str).collect::<Vec<_>>().as_slice() {
+        ["roadmap"] => MapSelection::Roadmap,
+        ["satellite", "roadmap"] => MapSelection::Both,
+        _ => MapSelection::Satellite,
+    };
+    let view = SplitView::open_allow_empty(kind, root, a.split, &DatasetConfig { maps, ..Default::default() })
+        .with_context(|| format!("opening the {} split of {}", a.split, root.display()))?;
+    let bar = ProgressBar::new(view.queries.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("localize [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let report = localize_split(&mut localizer, &view, drop, a.k, &|done, _| bar.set_position(done as u64))
+        .context("localising the split")?;
+    bar.finish_and_clear();
+    if let Some(out) = &a.out {
+        magvlaq_data::atomic::write_atomic(out, &serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!("| queries | median error (estimate) | median error (top-1) | estimate <= 25 m | top-1 <= 25 m | embed ms | search ms |");
+    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    println!(
+        "| {} | {:.1} m | {:.1} m | {:.1}% | {:.1}% | {:.1} | {:.3} |",
+        report.queries,
+        report.median_estimate_error_m,
+        report.median_top1_error_m,
+        report.estimate_within_25m,
+        report.top1_within_25m,
+        report.mean_embed_ms,
+        report.mean_search_ms
+    );
     Ok(())
 }
 

@@ -90,7 +90,7 @@ impl Index {
     /// Probe queries: `n` rows drawn with replacement, each plus Gaussian noise, re-normalised.
     pub fn probe_queries(&self, n: usize, noise: f32, seed: u64) -> Vec<f32> {
         let dim = self.dim();
-        let mut d = Draws(seed ^ 0x5EED_0F_1DE7);
+        let mut d = Draws(seed ^ 0x5EED_F1DE);
         let mut out = Vec::with_capacity(n * dim);
         if self.is_empty() {
             return out;

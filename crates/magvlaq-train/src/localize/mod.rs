@@ -13,6 +13,7 @@
 //! ```
 
 pub mod build;
+pub mod evaluate;
 mod estimate;
 mod model;
 mod types;
