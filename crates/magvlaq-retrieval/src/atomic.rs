@@ -14,6 +14,15 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RetrievalError + '_ {
 /// synced so that the rename itself survives a crash. On failure the temporary file is
 /// removed and `path` is untouched.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
+    write_atomic_with(path, &mut |w: &mut dyn Write| w.write_all(bytes))
+}
+
+/// As [`write_atomic`], the content produced by `write` (through a buffer), so that large
+/// files need not be held in memory.
+pub fn write_atomic_with(
+    path: impl AsRef<Path>,
+    write: &mut dyn FnMut(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<()> {
     let path = path.as_ref();
     let dir: PathBuf = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -22,7 +31,10 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let mut tmp =
         tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".tmp").tempfile_in(&dir).map_err(io_err(&dir))?;
-    tmp.write_all(bytes).map_err(io_err(tmp.path()))?;
+    {
+        let mut buffered = std::io::BufWriter::new(tmp.as_file_mut());
+        write(&mut buffered).and_then(|()| buffered.flush()).map_err(io_err(path))?;
+    }
     tmp.as_file().sync_all().map_err(io_err(path))?;
     tmp.persist(path).map_err(|e| RetrievalError::Io { path: path.to_path_buf(), source: e.error })?;
     #[cfg(unix)]

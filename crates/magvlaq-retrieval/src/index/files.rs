@@ -2,7 +2,7 @@
 //! rows, tile metadata as JSON lines, every file written atomically with its sha256 and
 //! read back against it.
 
-use std::io::Read;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 use half::f16;
@@ -10,9 +10,11 @@ use sha2::{Digest, Sha256};
 
 use super::schema::{Dtype, FileEntry};
 use super::tiles::TileMeta;
-use crate::atomic::write_atomic;
+use crate::atomic::{write_atomic, write_atomic_with};
 use crate::error::{Result, RetrievalError};
 
+/// Values converted per write.
+const WRITE_CHUNK_VALUES: usize = 1 << 20;
 /// Bytes read per chunk when loading (hashed and converted as they arrive).
 const READ_CHUNK: usize = 8 << 20;
 
@@ -59,6 +61,24 @@ impl Values {
         }
     }
 
+    /// Appends values of the same type (converting otherwise).
+    pub fn extend_values(&mut self, other: &Values) {
+        match (self, other) {
+            (Self::F32(a), Self::F32(b)) => a.extend_from_slice(b),
+            (Self::F16(a), Self::F16(b)) => a.extend_from_slice(b),
+            (Self::F32(a), Self::F16(b)) => a.extend(b.iter().map(|x| x.to_f32())),
+            (Self::F16(a), Self::F32(b)) => a.extend(b.iter().map(|&x| f16::from_f32(x))),
+        }
+    }
+
+    /// Keeps the first `n` values.
+    pub fn truncate(&mut self, n: usize) {
+        match self {
+            Self::F32(v) => v.truncate(n),
+            Self::F16(v) => v.truncate(n),
+        }
+    }
+
     /// Row `r` as f32 (`dim` values).
     pub fn row_f32(&self, r: usize, dim: usize) -> Vec<f32> {
         match self {
@@ -67,12 +87,26 @@ impl Values {
         }
     }
 
-    /// The little-endian bytes of the file.
-    fn to_le_bytes(&self) -> Vec<u8> {
+    /// Writes the little-endian bytes of the file, chunk by chunk.
+    fn write_le(&self, out: &mut dyn Write) -> std::io::Result<()> {
+        let mut buf = Vec::with_capacity(WRITE_CHUNK_VALUES * 4);
         match self {
-            Self::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            Self::F16(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Self::F32(v) => {
+                for chunk in v.chunks(WRITE_CHUNK_VALUES) {
+                    buf.clear();
+                    buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+                    out.write_all(&buf)?;
+                }
+            }
+            Self::F16(v) => {
+                for chunk in v.chunks(WRITE_CHUNK_VALUES) {
+                    buf.clear();
+                    buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+                    out.write_all(&buf)?;
+                }
+            }
         }
+        Ok(())
     }
 }
 
@@ -96,9 +130,33 @@ pub fn write_entry(dir: &Path, name: &str, bytes: &[u8]) -> Result<FileEntry> {
     Ok(FileEntry { name: name.to_string(), bytes: bytes.len() as u64, sha256: sha256_hex(bytes) })
 }
 
-/// Writes the descriptor values.
+/// Writes the descriptor values, streamed (hashed as written, no copy of the matrix).
 pub fn write_values(dir: &Path, name: &str, values: &Values) -> Result<FileEntry> {
-    write_entry(dir, name, &values.to_le_bytes())
+    let mut hasher = Sha256::new();
+    let mut bytes = 0u64;
+    write_atomic_with(dir.join(name), &mut |file: &mut dyn Write| {
+        values.write_le(&mut HashingWriter { inner: file, hasher: &mut hasher, bytes: &mut bytes })
+    })?;
+    Ok(FileEntry { name: name.to_string(), bytes, sha256: hex(&hasher.finalize()) })
+}
+
+/// Passes bytes through to `inner`, hashing and counting them.
+struct HashingWriter<'a, 'b> {
+    inner: &'a mut dyn Write,
+    hasher: &'b mut Sha256,
+    bytes: &'b mut u64,
+}
+
+impl Write for HashingWriter<'_, '_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        *self.bytes += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
 }
 
 /// Writes the tile metadata, one JSON object per line.

@@ -298,31 +298,52 @@ impl Index {
                 });
             }
         }
+        // The rows join the in-memory index first (the writers stream from it, with no
+        // second copy) and leave it again if the new generation cannot be committed.
         let old_rows = self.schema.rows;
-        let mut values = self.values.clone();
-        values.extend_f32(rows);
-        let total = old_rows + d.rows();
-        let mut all_tiles = self.tiles.clone();
-        all_tiles.extend(tiles);
+        let old_values = self.values.len();
+        let new_part = Values::from_f32(rows, self.schema.dtype);
+        let new_norms = norms_of(&new_part, dim)?;
+        self.values.extend_values(&new_part);
+        self.tiles.extend(tiles);
+        if let Err(e) = self.commit_generation(&new_part, progress) {
+            self.values.truncate(old_values);
+            self.tiles.truncate(old_rows);
+            return Err(e);
+        }
+        self.norms.extend(new_norms);
+        for (i, t) in self.tiles[old_rows..].iter().enumerate() {
+            self.ids.insert(t.id.clone(), old_rows + i);
+        }
+        let total = self.schema.rows;
+        progress(total, total);
+        Ok(())
+    }
+
+    /// Writes the next generation from `self.values` / `self.tiles` (which already hold
+    /// `new_part`), commits it by replacing `schema.json`, and removes the previous one.
+    fn commit_generation(&mut self, new_part: &Values, progress: Progress<'_>) -> Result<()> {
+        let dim = self.schema.dim;
+        let total = self.tiles.len();
         let want_graph = match self.policy {
             HnswPolicy::Always => true,
             HnswPolicy::Never => false,
             HnswPolicy::Auto => self.hnsw.is_some() || total >= APPROX_MIN_ROWS,
         };
-        let new_part = Values::from_f32(rows, self.schema.dtype);
         let graph = match (want_graph, self.hnsw.take()) {
             (false, _) => None,
             (true, Some(mut g)) if g.params() == &self.hnsw_params => {
-                g.add(row_data(&new_part), dim, progress)?;
+                g.add(row_data(new_part), dim, progress)?;
                 Some(g)
             }
-            (true, _) => Some(Hnsw::build(row_data(&values), dim, &self.hnsw_params, progress)?),
+            (true, _) => Some(Hnsw::build(row_data(&self.values), dim, &self.hnsw_params, progress)?),
         };
         let generation = self.schema.generation + 1;
         let ext = self.schema.dtype.extension();
-        let desc = files::write_values(&self.dir, &files::generation_name("descriptors", generation, ext), &values)?;
+        let desc =
+            files::write_values(&self.dir, &files::generation_name("descriptors", generation, ext), &self.values)?;
         let tiles_entry =
-            files::write_tiles(&self.dir, &files::generation_name("tiles", generation, "jsonl"), &all_tiles)?;
+            files::write_tiles(&self.dir, &files::generation_name("tiles", generation, "jsonl"), &self.tiles)?;
         let hnsw_entry = match &graph {
             Some(g) => Some(HnswEntry {
                 file: files::write_entry(
@@ -351,15 +372,7 @@ impl Index {
                 }
             }
         }
-        let new_norms = norms_of(&new_part, dim)?;
-        self.norms.extend(new_norms);
-        for (i, t) in all_tiles[old_rows..].iter().enumerate() {
-            self.ids.insert(t.id.clone(), old_rows + i);
-        }
-        self.values = values;
-        self.tiles = all_tiles;
         self.hnsw = graph;
-        progress(total, total);
         Ok(())
     }
 
