@@ -77,7 +77,7 @@ def bench_exact(args):
 
 
 def bench_hnsw(args):
-    for kind in ("uniform", "clustered"):
+    for kind in args.kinds:
         db = load(args.dir, f"hnsw_{kind}_db.npy")
         qs = load(args.dir, f"hnsw_{kind}_queries.npy")
         n, d = db.shape
@@ -133,11 +133,13 @@ def main():
     p.add_argument("--batches", default="1,10,1000")
     p.add_argument("--efs", default="16,32,64,128,256,512")
     p.add_argument("--sq-max-batch", type=int, default=10, help="largest batch timed for the fp16 index")
+    p.add_argument("--kinds", default="uniform,clustered", help="HNSW data kinds")
     p.add_argument("--m", type=int, default=32)
     p.add_argument("--ef-construction", type=int, default=200)
     args = p.parse_args()
     args.batches = [int(v) for v in args.batches.split(",")]
     args.efs = [int(v) for v in args.efs.split(",")]
+    args.kinds = [v.strip() for v in args.kinds.split(",") if v.strip()]
     faiss.omp_set_num_threads(args.threads)
     print(f"faiss {faiss.__version__}")
     if args.part in ("exact", "all"):

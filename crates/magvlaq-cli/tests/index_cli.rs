@@ -123,9 +123,11 @@ fn index_localize_and_serve_on_the_tiny_world() {
     let points = q.lidar.to_string_lossy().into_owned();
     let calib = world.join("calibration").to_string_lossy().into_owned();
     let k_arg = k.to_string();
-    let query_args = ["--image", &image, "--points", &points, "--points-format", "xyz", "--calib", &calib, "-k", &k_arg];
+    let query_args =
+        ["--image", &image, "--points", &points, "--points-format", "xyz", "--calib", &calib, "-k", &k_arg];
     let answer = localize_json(&index, &ck, &query_args);
-    let rows: Vec<usize> = answer["hits"].as_array().unwrap().iter().map(|h| h["row"].as_u64().unwrap() as usize).collect();
+    let rows: Vec<usize> =
+        answer["hits"].as_array().unwrap().iter().map(|h| h["row"].as_u64().unwrap() as usize).collect();
     assert_eq!(rows, brute.indices[0], "{answer}");
     for (h, d) in answer["hits"].as_array().unwrap().iter().zip(&brute.distances[0]) {
         assert!((h["distance"].as_f64().unwrap() - *d as f64).abs() < 1e-4, "{h} vs {d}");
@@ -166,14 +168,14 @@ fn index_localize_and_serve_on_the_tiny_world() {
     c.args(["localize", "--index"]).arg(&index).arg("--checkpoint").arg(&ck).arg("--image").arg(&garbage);
     let e = fails(c.output().unwrap(), "garbage image");
     assert!(e.contains("garbage.png") && e.contains("not a readable"), "{e}");
+    // A scan whose length is not a whole number of records.
+    let ragged = dir.path().join("ragged.bin");
+    std::fs::write(&ragged, [0u8; 13]).unwrap();
     let mut c = magvlaq();
-    c.args(["localize", "--points", &points, "--points-format", "xyzi", "--index"]).arg(&index);
-    c.arg("--checkpoint").arg(&ck);
-    // 12-byte records read as 16-byte ones: refused when the length does not divide.
-    let o = c.output().unwrap();
-    if std::fs::metadata(&points).unwrap().len() % 16 != 0 {
-        assert!(fails(o, "wrong point format").contains("points"));
-    }
+    c.args(["localize", "--points-format", "xyz", "--index"]).arg(&index).arg("--checkpoint").arg(&ck);
+    c.arg("--points").arg(&ragged);
+    let e = fails(c.output().unwrap(), "ragged scan");
+    assert!(e.contains("ragged.bin"), "{e}");
 
     // Tiles from folders: build from one half, append the other, duplicates refused.
     let half = view.tiles.len() / 2;
@@ -228,7 +230,10 @@ fn index_localize_and_serve_on_the_tiny_world() {
     let health: serde_json::Value = client.get(format!("http://{addr}/health")).send().unwrap().json().unwrap();
     assert_eq!(health["status"], "ok");
     let form = reqwest::blocking::multipart::Form::new()
-        .part("image", reqwest::blocking::multipart::Part::bytes(std::fs::read(&q.images[0]).unwrap()).file_name("q.png"))
+        .part(
+            "image",
+            reqwest::blocking::multipart::Part::bytes(std::fs::read(&q.images[0]).unwrap()).file_name("q.png"),
+        )
         .part("points", reqwest::blocking::multipart::Part::bytes(std::fs::read(&q.lidar).unwrap()).file_name("q.bin"))
         .text("points_format", "xyz")
         .text("k", k.to_string());
@@ -252,9 +257,6 @@ fn index_localize_and_serve_on_the_tiny_world() {
     let mut bytes = std::fs::read(&desc).unwrap();
     bytes[7] ^= 1;
     std::fs::write(&desc, bytes).unwrap();
-    let e = fails(
-        magvlaq().args(["index", "stats", "--index"]).arg(&index).output().unwrap(),
-        "damaged index",
-    );
+    let e = fails(magvlaq().args(["index", "stats", "--index"]).arg(&index).output().unwrap(), "damaged index");
     assert!(e.contains("checksum mismatch"), "{e}");
 }

@@ -151,8 +151,8 @@ fn creating_over_an_index_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let rows = Rng(5).unit_rows(10);
     build(dir.path(), &rows, Dtype::F32, HnswPolicy::Never);
-    let e = Index::create(dir.path(), spec(Dtype::F32, HnswPolicy::Never), &rows, tiles(0..10), &no_progress)
-        .unwrap_err();
+    let e =
+        Index::create(dir.path(), spec(Dtype::F32, HnswPolicy::Never), &rows, tiles(0..10), &no_progress).unwrap_err();
     assert!(matches!(e, RetrievalError::IndexExists { .. }), "{e}");
 }
 

@@ -9,7 +9,7 @@ use axum::http::{header, request::Parts, HeaderMap, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use magvlaq_train::localize::{LocalizeError, Localization, QueryInput};
+use magvlaq_train::localize::{Localization, LocalizeError, QueryInput};
 use tokio::time::Instant;
 
 use crate::api_error::ApiError;
@@ -130,10 +130,23 @@ pub(crate) async fn localize(State(app): Shared, request: Request) -> Response {
     }
 }
 
-/// Refuses a request whose body was not read, after draining what is cheap to drain.
-async fn refuse(app: &AppState, body: &mut Body, deadline: Instant, error: ApiError) -> ApiError {
-    let drain_deadline = deadline.min(Instant::now() + REFUSED_DRAIN_TIMEOUT);
-    body::drain(body, app.max_body_bytes, drain_deadline).await;
+/// Whether the client waits for `100 Continue` before sending its body (curl does for
+/// large uploads): such a body need not be drained, it was never sent.
+fn expects_continue(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::EXPECT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.trim().eq_ignore_ascii_case("100-continue"))
+}
+
+/// Refuses a request whose body was not read, after draining up to `max_body_bytes` of it
+/// (for at most [`REFUSED_DRAIN_TIMEOUT`]) so the client gets to read the answer; a client
+/// waiting for `100 Continue` is answered at once.
+async fn refuse(app: &AppState, parts: &Parts, body: &mut Body, deadline: Instant, error: ApiError) -> ApiError {
+    if !expects_continue(&parts.headers) {
+        let drain_deadline = deadline.min(Instant::now() + REFUSED_DRAIN_TIMEOUT);
+        body::drain(body, app.max_body_bytes, drain_deadline).await;
+    }
     error
 }
 
@@ -145,7 +158,7 @@ async fn localize_inner(app: &AppState, request: Request) -> Result<Localization
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             format!("the body must be {MULTIPART_FORM_DATA} (fields: image, points, points_format, k)"),
         );
-        return Err(refuse(app, &mut body, deadline, error).await);
+        return Err(refuse(app, &parts, &mut body, deadline, error).await);
     }
     let expected = content_length(&parts.headers);
     let too_large = || {
@@ -162,13 +175,15 @@ async fn localize_inner(app: &AppState, request: Request) -> Result<Localization
             app.gate.in_flight(),
             app.gate.queued()
         ));
-        return Err(refuse(app, &mut body, deadline, error).await);
+        return Err(refuse(app, &parts, &mut body, deadline, error).await);
     };
     let bytes = match body::read_limited(&mut body, app.max_body_bytes, expected, deadline).await {
         Ok(bytes) => bytes,
         Err(BodyError::TooLarge) => {
+            // The body is flowing already (any `100 Continue` was sent): drain the rest.
             drop(admitted);
-            return Err(refuse(app, &mut body, deadline, too_large()).await);
+            body::drain(&mut body, app.max_body_bytes, deadline.min(Instant::now() + REFUSED_DRAIN_TIMEOUT)).await;
+            return Err(too_large());
         }
         Err(BodyError::Timeout) => {
             return Err(ApiError::new(StatusCode::REQUEST_TIMEOUT, "timed out receiving the request body"))

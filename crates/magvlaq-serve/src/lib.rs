@@ -44,7 +44,7 @@ use axum::routing::{get, post};
 use axum::serve::ListenerExt;
 use axum::Router;
 pub use magvlaq_data::types::PointFormat;
-pub use magvlaq_train::localize::{LocalizeError, Localization, QueryInput};
+pub use magvlaq_train::localize::{Localization, LocalizeError, QueryInput};
 
 /// Default [`ServeConfig::max_body_bytes`]: 64 MiB.
 pub const DEFAULT_MAX_BODY_BYTES: usize = 64 * 1024 * 1024;
@@ -208,9 +208,8 @@ impl Server {
 /// Validates `cfg` and binds `cfg.addr` (port 0 allowed).
 pub async fn bind(backend: Arc<dyn Backend>, cfg: ServeConfig) -> Result<Server, ServeError> {
     cfg.validate()?;
-    let listener = tokio::net::TcpListener::bind(cfg.addr)
-        .await
-        .map_err(|source| ServeError::Bind { addr: cfg.addr, source })?;
+    let listener =
+        tokio::net::TcpListener::bind(cfg.addr).await.map_err(|source| ServeError::Bind { addr: cfg.addr, source })?;
     let addr = listener.local_addr().map_err(|source| ServeError::Bind { addr: cfg.addr, source })?;
     let router = router(backend, &cfg);
     Ok(Server { listener, addr, router })

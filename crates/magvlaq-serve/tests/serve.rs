@@ -73,12 +73,7 @@ fn health_reports_counters_and_backend() {
 
 /// Sends a raw body with a content type.
 fn post_raw(server: &TestServer, content_type: &str, body: Vec<u8>) -> reqwest::blocking::Response {
-    client()
-        .post(server.url("/localize"))
-        .header("content-type", content_type)
-        .body(body)
-        .send()
-        .expect("request")
+    client().post(server.url("/localize")).header("content-type", content_type).body(body).send().expect("request")
 }
 
 #[test]
@@ -249,6 +244,7 @@ fn burst_is_bounded_and_every_request_is_answered() {
         }
     }
     let elapsed = start.elapsed();
+    eprintln!("burst: {counts:?}, {retry_after_503} with Retry-After, max running {:?}, {elapsed:?}", fake.max_running);
     assert!(counts.get(&200).copied().unwrap_or(0) >= MAX_CONCURRENT, "{counts:?}");
     assert!(retry_after_503 > 0, "some 503s carry Retry-After: {counts:?}");
     assert!(fake.max_running.load(Ordering::SeqCst) <= MAX_CONCURRENT, "backend concurrency bound");
@@ -306,4 +302,47 @@ fn raw_socket_abuse_does_not_kill_the_server() {
     assert_eq!(fake.calls.load(Ordering::SeqCst), 0);
     let response = client().post(server.url("/localize")).multipart(valid_form()).send().expect("request");
     assert_eq!(response.status().as_u16(), 200);
+}
+
+/// Reads what the server sends until it closes (or the read timeout), as text.
+fn read_all(stream: &mut std::net::TcpStream) -> String {
+    use std::io::Read;
+    let mut answer = Vec::new();
+    let _ = stream.read_to_end(&mut answer);
+    String::from_utf8_lossy(&answer).into_owned()
+}
+
+#[test]
+fn slow_upload_gets_408_and_expect_continue_is_answered_early() {
+    use std::io::Write;
+    let fake = Fake::new(Mode::Ok, Duration::ZERO);
+    let server = TestServer::start(fake.clone(), ServeConfig { request_timeout: Duration::from_millis(300), ..cfg() });
+    let connect = || {
+        let stream = std::net::TcpStream::connect(server.addr).expect("connect");
+        stream.set_read_timeout(Some(Duration::from_secs(3))).expect("read timeout");
+        stream
+    };
+    let head = |ctype: &str, extra: &str| {
+        format!(
+            "POST /localize HTTP/1.1\r\nhost: {}\r\ncontent-type: {ctype}\r\ncontent-length: 5000\r\n{extra}connection: close\r\n\r\n",
+            server.addr
+        )
+    };
+    // Half a body, then silence: 408 at the deadline.
+    let mut s = connect();
+    let start = Instant::now();
+    s.write_all(head("multipart/form-data; boundary=B", "").as_bytes()).expect("write");
+    s.write_all(b"--B\r\ncontent-disposition: form-data; name=\"image\"\r\n\r\nabc").expect("write");
+    let answer = read_all(&mut s);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("\"status\":408"), "{answer}");
+    assert!(start.elapsed() < Duration::from_secs(2), "{:?}", start.elapsed());
+    // A client waiting for 100 Continue gets the refusal without sending its body.
+    let mut s = connect();
+    s.write_all(head("application/json", "expect: 100-continue\r\n").as_bytes()).expect("write");
+    let answer = read_all(&mut s);
+    assert!(answer.starts_with("HTTP/1.1 415"), "{answer}");
+    assert!(!answer.contains("100 Continue"), "{answer}");
+    assert_eq!(client().get(server.url("/health")).send().expect("request").status().as_u16(), 200);
+    assert_eq!(fake.calls.load(Ordering::SeqCst), 0);
 }

@@ -121,7 +121,9 @@ fn build(a: &BuildArgs) -> Result<()> {
         append: a.append,
     };
     let tiles = match (&a.tiles, a.dataset, &a.root) {
-        (Some(dir), _, _) => tiles_of_folder(dir, a.maps).with_context(|| format!("reading tiles from {}", dir.display()))?,
+        (Some(dir), _, _) => {
+            tiles_of_folder(dir, a.maps).with_context(|| format!("reading tiles from {}", dir.display()))?
+        }
         (None, Some(kind), Some(root)) => {
             let cfg = DatasetConfig { maps: a.maps, ..Default::default() };
             let view = SplitView::open_allow_empty(kind, root, a.split, &cfg)
@@ -181,7 +183,15 @@ fn stats(a: &StatsArgs) -> Result<()> {
     println!("model        {}", st.model_hash);
     println!("on disk      {:.1} MiB", st.bytes_on_disk as f64 / (1 << 20) as f64);
     if let Some(e) = st.extent {
-        println!("extent       E {:.1}..{:.1}, N {:.1}..{:.1} ({:.0} x {:.0} m)", e[0], e[2], e[1], e[3], e[2] - e[0], e[3] - e[1]);
+        println!(
+            "extent       E {:.1}..{:.1}, N {:.1}..{:.1} ({:.0} x {:.0} m)",
+            e[0],
+            e[2],
+            e[1],
+            e[3],
+            e[2] - e[0],
+            e[3] - e[1]
+        );
     }
     match &st.approx {
         Some(ap) => {
@@ -192,7 +202,10 @@ fn stats(a: &StatsArgs) -> Result<()> {
                 ap.ef.unwrap_or(ap.params.expansion_search)
             );
             println!("recall@10    {:.4} against exact ({} probe queries)", ap.recall_at_10, ap.queries);
-            println!("latency      exact {:.3} ms/query, hnsw {:.3} ms/query", ap.exact_ms_per_query, ap.hnsw_ms_per_query);
+            println!(
+                "latency      exact {:.3} ms/query, hnsw {:.3} ms/query",
+                ap.exact_ms_per_query, ap.hnsw_ms_per_query
+            );
         }
         None => println!("hnsw         none (exact search)"),
     }

@@ -4,13 +4,13 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use magvlaq_data::calib::Kitti360Calib;
 use indicatif::{ProgressBar, ProgressStyle};
+use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
 use magvlaq_model::embed::Drop;
-use magvlaq_train::localize::evaluate::localize_split;
 use magvlaq_retrieval::index::SearchMode;
+use magvlaq_train::localize::evaluate::localize_split;
 use magvlaq_train::localize::{CameraModel, Localization, Localizer, LocalizerOptions, QueryInput};
 
 /// Options shared by `localize` and `serve`: what to load and how to search.
@@ -50,7 +50,9 @@ impl LocalizerArgs {
             other => bail!("--search {other:?}: auto, exact or approx"),
         };
         let calib = match &self.calib {
-            Some(dir) => Some(Kitti360Calib::read(dir).with_context(|| format!("reading the calibration {}", dir.display()))?),
+            Some(dir) => {
+                Some(Kitti360Calib::read(dir).with_context(|| format!("reading the calibration {}", dir.display()))?)
+            }
             None => None,
         };
         let opts = LocalizerOptions {

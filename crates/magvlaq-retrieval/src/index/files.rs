@@ -281,8 +281,7 @@ pub fn read_tiles(dir: &Path, entry: &FileEntry, rows: usize) -> Result<Vec<Tile
     let text = std::str::from_utf8(&bytes).map_err(|e| corrupt(&path, format!("not UTF-8: {e}")))?;
     let mut tiles = Vec::with_capacity(rows);
     for (i, line) in text.lines().enumerate() {
-        let t: TileMeta =
-            serde_json::from_str(line).map_err(|e| corrupt(&path, format!("line {}: {e}", i + 1)))?;
+        let t: TileMeta = serde_json::from_str(line).map_err(|e| corrupt(&path, format!("line {}: {e}", i + 1)))?;
         tiles.push(t);
     }
     if tiles.len() != rows {

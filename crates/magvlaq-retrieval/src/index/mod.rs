@@ -26,7 +26,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub use files::{sha256_hex, Values};
-pub use schema::{Dtype, FileEntry, HnswEntry, IndexFiles, ModelStamp, Schema, INDEX_FORMAT, INDEX_VERSION, SCHEMA_FILE};
+pub use schema::{
+    Dtype, FileEntry, HnswEntry, IndexFiles, ModelStamp, Schema, INDEX_FORMAT, INDEX_VERSION, SCHEMA_FILE,
+};
 use serde::{Deserialize, Serialize};
 pub use stats::{IndexStats, StatsOptions};
 pub use tiles::{zone_label, TileMeta};
@@ -35,8 +37,8 @@ use crate::atomic::write_atomic;
 use crate::error::{Result, RetrievalError};
 use crate::hnsw::{Hnsw, HnswParams};
 use crate::knn::{exact_knn_rows, KnnConfig, KnnResult, Metric};
-use crate::rows::{squared_norms_rows, RowData};
 use crate::rows::{check_finite, Descriptors};
+use crate::rows::{squared_norms_rows, RowData};
 
 /// With [`HnswPolicy::Auto`], indexes of at least this many rows get an HNSW graph, and
 /// [`SearchMode::Auto`] searches them approximately.
@@ -213,10 +215,8 @@ impl Index {
                 reason: format!("metric {:?}; indexes are searched by squared L2", schema.metric),
             });
         }
-        let n_values = schema
-            .rows
-            .checked_mul(schema.dim)
-            .ok_or_else(|| corrupt(&schema_path, "rows x dim overflows"))?;
+        let n_values =
+            schema.rows.checked_mul(schema.dim).ok_or_else(|| corrupt(&schema_path, "rows x dim overflows"))?;
         let values = files::read_values(dir, &schema.files.descriptors, schema.dtype, n_values)?;
         let tiles = files::read_tiles(dir, &schema.files.tiles, schema.rows)?;
         let desc_path = dir.join(&schema.files.descriptors.name);
@@ -425,7 +425,8 @@ impl Index {
             check_finite("queries", queries.data(), queries.dim())?;
             return Ok((g.search(queries, k, ef)?, SearchKind::Hnsw));
         }
-        let r = exact_knn_rows(row_data(&self.values), self.schema.dim, &self.norms, queries, k, &KnnConfig::default())?;
+        let r =
+            exact_knn_rows(row_data(&self.values), self.schema.dim, &self.norms, queries, k, &KnnConfig::default())?;
         Ok((r, SearchKind::Exact))
     }
 

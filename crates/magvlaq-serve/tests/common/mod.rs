@@ -8,7 +8,7 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use magvlaq_serve::{Backend, LocalizeError, Localization, QueryInput, ServeConfig};
+use magvlaq_serve::{Backend, Localization, LocalizeError, QueryInput, ServeConfig};
 use magvlaq_train::localize::{Hit, PositionEstimate, Timing};
 use reqwest::blocking::multipart::{Form, Part};
 

@@ -153,7 +153,12 @@ impl Default for BuildOptions {
 pub type BuildProgress<'a> = &'a (dyn Fn(&str, usize, usize) + Sync);
 
 /// Aerial descriptors `[n, D]` of `tiles`, in order.
-pub fn embed_tiles(model: &TrainedModel, tiles: &[TileInput], batch: usize, progress: BuildProgress<'_>) -> Result<Vec<f32>> {
+pub fn embed_tiles(
+    model: &TrainedModel,
+    tiles: &[TileInput],
+    batch: usize,
+    progress: BuildProgress<'_>,
+) -> Result<Vec<f32>> {
     if batch == 0 {
         return Err(TrainError::Invalid("batch must be at least 1".into()));
     }

@@ -26,7 +26,8 @@ pub fn estimate_position(hits: &[Hit], consensus_radius_m: f64, temperature: f64
     let total: f64 = voters.iter().map(|(_, w)| w).sum();
     let east = voters.iter().map(|(h, w)| h.east * w).sum::<f64>() / total;
     let north = voters.iter().map(|(h, w)| h.north * w).sum::<f64>() / total;
-    let var = voters.iter().map(|(h, w)| w * ((h.east - east).powi(2) + (h.north - north).powi(2))).sum::<f64>() / total;
+    let var =
+        voters.iter().map(|(h, w)| w * ((h.east - east).powi(2) + (h.north - north).powi(2))).sum::<f64>() / total;
     Some((east, north, voters.len(), var.sqrt()))
 }
 
@@ -35,17 +36,7 @@ mod tests {
     use super::*;
 
     fn hit(rank: usize, east: f64, north: f64, distance: f32) -> Hit {
-        Hit {
-            rank,
-            row: rank,
-            id: format!("t{rank}"),
-            east,
-            north,
-            zone: "32N".into(),
-            lat: 0.0,
-            lon: 0.0,
-            distance,
-        }
+        Hit { rank, row: rank, id: format!("t{rank}"), east, north, zone: "32N".into(), lat: 0.0, lon: 0.0, distance }
     }
 
     #[test]

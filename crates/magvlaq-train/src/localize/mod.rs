@@ -13,8 +13,8 @@
 //! ```
 
 pub mod build;
-pub mod evaluate;
 mod estimate;
+pub mod evaluate;
 mod model;
 mod types;
 
@@ -33,7 +33,7 @@ use magvlaq_retrieval::Descriptors;
 
 pub use estimate::{estimate_position, DEFAULT_CONSENSUS_RADIUS_M, DEFAULT_WEIGHT_TEMPERATURE};
 pub use model::{checkpoint_stamp, resolve_checkpoint, TrainedModel};
-pub use types::{Hit, LocalizeError, Localization, PositionEstimate, QueryInput, Timing};
+pub use types::{Hit, Localization, LocalizeError, PositionEstimate, QueryInput, Timing};
 
 use crate::error::{Result, TrainError};
 
