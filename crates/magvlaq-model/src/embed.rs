@@ -2,6 +2,7 @@
 //! library call behind `magvlaq embed` (and the evaluation that follows it).
 
 use burn::tensor::{Device, Tensor};
+use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::{hconcat, RgbImage};
 use magvlaq_data::kitti360::FISHEYE_SUBDIR;
 use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSource};
@@ -94,17 +95,28 @@ pub fn load_ground_raw(view: &SplitView, i: usize, drop: Option<Drop>, colour: b
     let colours = match (&view.calib, &image, &obs.points) {
         (Some(calib), Some(img), Some(p)) if want_colour && view.kind == DatasetKind::Kitti360Ag => {
             let fisheye = view.queries[i].images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
-            let c = if fisheye {
-                let (left, right) = split_fisheye_pair(img);
-                colour_points(&p.xyz, ColourSource::FisheyePair { left: &left, right: &right }, calib)
-            } else {
-                colour_points(&p.xyz, ColourSource::Perspective(img), calib)
-            };
-            Some(c.map_err(data_err)?)
+            Some(colour_from_camera(&p.xyz, img, calib, fisheye)?)
         }
         _ => None,
     };
     Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours })
+}
+
+/// Per-point colours `[N][3]` from the ground camera image: the perspective camera 00,
+/// or the side-by-side fisheye pair 02 | 03 when `fisheye`.
+pub fn colour_from_camera(
+    xyz: &[[f32; 3]],
+    image: &RgbImage,
+    calib: &Kitti360Calib,
+    fisheye: bool,
+) -> Result<Vec<[f32; 3]>> {
+    let c = if fisheye {
+        let (left, right) = split_fisheye_pair(image);
+        colour_points(xyz, ColourSource::FisheyePair { left: &left, right: &right }, calib)
+    } else {
+        colour_points(xyz, ColourSource::Perspective(image), calib)
+    };
+    c.map_err(data_err)
 }
 
 /// The Utonia input of a raw sample (None without LiDAR).

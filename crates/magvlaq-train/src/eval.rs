@@ -62,6 +62,21 @@ pub struct Evaluation {
     pub ranked: KnnResult,
 }
 
+/// [`evaluate`] with a run's settings: `cfg.train`'s Recall@K list, negative radius
+/// (ground truth) and evaluation batch.
+pub fn evaluate_run(
+    model: &MagVlaq,
+    cfg: &crate::config::RunConfig,
+    view: &SplitView,
+    setting: EvalSetting,
+    caches: Option<&mut BranchCaches>,
+    device: &Device,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Evaluation> {
+    let t = &cfg.train;
+    evaluate(model, &cfg.model, view, setting, &t.recall_at, t.negative_radius, t.eval_batch, caches, device, progress)
+}
+
 /// Evaluates `model` on `view` (opened with the setting's maps).
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(

@@ -18,7 +18,7 @@ use serde_json::json;
 use crate::config::RunConfig;
 use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
-use crate::eval::{evaluate, selection_score, EvalSetting, Evaluation};
+use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
 use crate::mining::{select_triplets, tiles_to_embed, MiningPlan, Rows, Triplet};
 use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau};
 use crate::rng::Rng;
@@ -178,18 +178,9 @@ impl Loop<'_> {
         let setting = EvalSetting { split: Split::Val, maps: val.maps, drop: None };
         let ev = self.hooks.event;
         let caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
-        let e = evaluate(
-            &model.valid(),
-            &self.cfg.model,
-            val,
-            setting,
-            &t.recall_at,
-            t.negative_radius,
-            t.eval_batch,
-            caches,
-            &self.plain,
-            &|d, n| ev(&Event::Phase { name: "validation".into(), done: d, total: n }),
-        )?;
+        let e = evaluate_run(&model.valid(), self.cfg, val, setting, caches, &self.plain, &|d, n| {
+            ev(&Event::Phase { name: "validation".into(), done: d, total: n })
+        })?;
         Ok(Some(e))
     }
 }
@@ -402,18 +393,9 @@ pub fn train(
     let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: None };
     let ev = hooks.event;
     let caches = if t.prefix_cache { Some(&mut lp.caches) } else { None };
-    let test = evaluate(
-        &best,
-        &cfg.model,
-        &test_view,
-        setting,
-        &t.recall_at,
-        t.negative_radius,
-        t.eval_batch,
-        caches,
-        &lp.plain,
-        &|d, n| ev(&Event::Phase { name: "test".into(), done: d, total: n }),
-    )?;
+    let test = evaluate_run(&best, &cfg, &test_view, setting, caches, &lp.plain, &|d, n| {
+        ev(&Event::Phase { name: "test".into(), done: d, total: n })
+    })?;
     crate::report::write_results(&run.root, &[&test], state.best_epoch)?;
     Ok(TrainOutcome { state, test: Some(test), interrupted: false, caches: lp.caches })
 }

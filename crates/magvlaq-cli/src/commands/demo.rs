@@ -16,7 +16,7 @@ use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::Drop;
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::eval::{chance_recall, evaluate, EvalSetting};
+use magvlaq_train::eval::{chance_recall, evaluate, evaluate_run, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, Hooks, RunConfig, RunDir};
 use serde::Serialize;
@@ -236,19 +236,7 @@ fn job(
         let view = spec.open(Split::Test)?;
         for drop in [Drop::Camera, Drop::Lidar] {
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
-            let t = &cfg.train;
-            let e = evaluate(
-                &model,
-                &cfg.model,
-                &view,
-                setting,
-                &t.recall_at,
-                t.negative_radius,
-                t.eval_batch,
-                Some(&mut caches),
-                &device,
-                &|_, _| {},
-            )?;
+            let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|_, _| {})?;
             magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
             failures.push((drop, e.report));
         }

@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::config::ModelConfig;
-use magvlaq_model::embed::{embed_split, Drop, EmbedOptions, Side};
+use magvlaq_model::embed::{embed_split, EmbedOptions, Side};
 use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_model::weights::fetch::get_weights;
 use serde::Serialize;
@@ -94,12 +94,7 @@ pub fn run(args: &EmbedArgs) -> Result<()> {
         "aerial" => Side::Aerial,
         other => anyhow::bail!("--side {other:?}: ground or aerial"),
     };
-    let drop = match args.drop.as_deref() {
-        None => None,
-        Some("camera") => Some(Drop::Camera),
-        Some("lidar") => Some(Drop::Lidar),
-        Some(other) => anyhow::bail!("--drop {other:?}: camera or lidar"),
-    };
+    let drop = super::eval::parse_drop(args.drop.as_deref())?;
     let data_cfg = DatasetConfig { maps: args.maps, ..Default::default() };
     let view = SplitView::open(args.dataset, &args.root, args.split, &data_cfg)
         .with_context(|| format!("opening the {} split of {}", args.split, args.root.display()))?;

@@ -13,7 +13,7 @@ use magvlaq_model::embed::{load_ground_raw, tile_batch, Drop};
 use magvlaq_model::explain::{aerial_attention, ground_attention};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
-use magvlaq_train::eval::{evaluate, EvalSetting, Evaluation};
+use magvlaq_train::eval::{evaluate_run, EvalSetting, Evaluation};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{RunConfig, RunDir};
 
@@ -163,21 +163,10 @@ pub fn eval_run(
         indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "),
     );
     bar.set_message(format!("eval {}", setting.label()));
-    let e = evaluate(
-        &model,
-        &cfg.model,
-        &view,
-        setting,
-        &t.recall_at,
-        t.negative_radius,
-        t.eval_batch,
-        Some(&mut caches),
-        &device,
-        &|d, n| {
-            bar.set_length(n as u64);
-            bar.set_position(d as u64);
-        },
-    )?;
+    let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|d, n| {
+        bar.set_length(n as u64);
+        bar.set_position(d as u64);
+    })?;
     bar.finish_and_clear();
     magvlaq_train::report::write_results(out, &[&e], None)?;
     let curve: Vec<(usize, f64)> =

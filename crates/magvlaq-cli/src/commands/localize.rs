@@ -8,7 +8,6 @@ use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
-use magvlaq_model::embed::Drop;
 use magvlaq_retrieval::index::SearchMode;
 use magvlaq_train::localize::evaluate::localize_split;
 use magvlaq_train::localize::{CameraModel, Localization, Localizer, LocalizerOptions, QueryInput};
@@ -145,12 +144,7 @@ pub fn run(a: &LocalizeArgs) -> Result<()> {
 }
 
 fn run_split(a: &LocalizeArgs, kind: DatasetKind, root: &Path) -> Result<()> {
-    let drop = match a.drop.as_deref() {
-        None => None,
-        Some("camera") => Some(Drop::Camera),
-        Some("lidar") => Some(Drop::Lidar),
-        Some(other) => bail!("--drop {other:?}: camera or lidar"),
-    };
+    let drop = super::eval::parse_drop(a.drop.as_deref())?;
     let mut localizer = a.localizer.load()?;
     let maps = localizer.index().schema().map_types.clone();
     let maps = match maps.iter().map(String::as_str).collect::<Vec<_>>().as_slice() {

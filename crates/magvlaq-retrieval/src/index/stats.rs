@@ -5,12 +5,10 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::{row_data, Index, SearchMode};
+use super::{Index, SearchMode};
 use crate::error::Result;
 use crate::hnsw::{recall_against, HnswParams};
-use crate::knn::exact_knn_rows;
 use crate::rows::{l2_normalise_rows, Descriptors};
-use crate::KnnConfig;
 
 /// Default number of probe queries.
 pub const DEFAULT_STATS_QUERIES: usize = 200;
@@ -124,14 +122,7 @@ impl Index {
                 let q = self.probe_queries(opts.queries, opts.noise, opts.seed);
                 let queries = Descriptors::new(&q, self.dim())?;
                 let t0 = Instant::now();
-                let exact = exact_knn_rows(
-                    row_data(self.values()),
-                    self.dim(),
-                    &self.norms,
-                    queries,
-                    STATS_K,
-                    &KnnConfig::default(),
-                )?;
+                let (exact, _) = self.search_with(queries, STATS_K, SearchMode::Exact, None)?;
                 let exact_s = t0.elapsed().as_secs_f64();
                 let t1 = Instant::now();
                 let (approx, _) = self.search_with(queries, STATS_K, SearchMode::Approx, opts.ef)?;

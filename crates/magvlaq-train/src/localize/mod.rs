@@ -24,9 +24,9 @@ use std::time::Instant;
 use burn::tensor::Device;
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::hconcat;
-use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSource};
 use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
 use magvlaq_geo::{utm_to_latlon, Utm};
+use magvlaq_model::embed::colour_from_camera;
 use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
@@ -137,16 +137,10 @@ impl Localizer {
             None => None,
             Some(xyz) => {
                 let colours = match (&self.opts.calib, &image) {
-                    (Some(calib), Some(img)) => {
-                        let c = match self.opts.camera {
-                            CameraModel::Perspective => colour_points(xyz, ColourSource::Perspective(img), calib),
-                            CameraModel::FisheyePair => {
-                                let (left, right) = split_fisheye_pair(img);
-                                colour_points(xyz, ColourSource::FisheyePair { left: &left, right: &right }, calib)
-                            }
-                        };
-                        Some(c.map_err(|e| LocalizeError::bad("points", e.to_string()))?)
-                    }
+                    (Some(calib), Some(img)) => Some(
+                        colour_from_camera(xyz, img, calib, self.opts.camera == CameraModel::FisheyePair)
+                            .map_err(|e| LocalizeError::bad("points", e.to_string()))?,
+                    ),
                     _ => None,
                 };
                 let input = utonia_input(xyz, colours.as_deref(), &self.opts.lidar)
