@@ -15,6 +15,7 @@ pub mod explain;
 pub mod fusion;
 pub mod head;
 pub mod init;
+pub mod kernels;
 pub mod lidar_cache;
 pub mod magvlaq;
 pub mod ops;

@@ -181,16 +181,19 @@ fn pooling_clusters_merge_by_half_grid_per_cloud() {
 fn fused_patch_attention_matches_burn_attention() {
     use magvlaq_model::burn::tensor::module::attention;
     use magvlaq_model::burn::tensor::ops::AttentionModuleOptions;
-    use magvlaq_model::encoders::utonia::fused_attention::patch_attention;
     use magvlaq_model::encoders::utonia::patches::PatchGroup;
+    use magvlaq_model::kernels::{patch_attention, patch_attention_with, Kernel};
     let device = Device::flex();
-    for (heads, d) in [(2usize, 18usize), (3, 12)] {
+    // Head dims of Utonia (18), DINOv2 (64) and odd chunkings (12 = 8 + 4, 6, 36 = 16 + 16 + 4).
+    for (heads, d) in [(2usize, 18usize), (3, 12), (2, 64), (1, 6), (2, 36)] {
         let c = heads * d;
-        // Patch lengths that are not multiples of the kernel's 8-row and 16-lane blocks.
-        let groups = [PatchGroup { len: 37, count: 2 }, PatchGroup { len: 5, count: 1 }];
+        // Patch lengths that are not multiples of the kernels' 8/16-row and 8-key blocks.
+        let groups =
+            [PatchGroup { len: 37, count: 2 }, PatchGroup { len: 5, count: 1 }, PatchGroup { len: 16, count: 1 }];
         let p: usize = groups.iter().map(|g| g.len * g.count).sum();
         let qkv = Tensor::<2>::random([p, 3 * c], Distribution::Normal(0.0, 2.0), &device);
         let fused = patch_attention(&values(qkv.clone()), heads, d, &groups);
+        let portable = patch_attention_with(Kernel::Portable, &values(qkv.clone()), heads, d, &groups);
         let mut start = 0;
         let mut reference = Vec::new();
         for g in groups {
@@ -206,5 +209,7 @@ fn fused_patch_attention_matches_burn_attention() {
         }
         let err = max_abs_diff(&fused, &reference);
         assert!(err < 1e-5, "heads {heads} dim {d}: {err}");
+        let err = max_abs_diff(&portable, &reference);
+        assert!(err < 1e-5, "portable kernel, heads {heads} dim {d}: {err}");
     }
 }

@@ -4,6 +4,7 @@ pub mod bicubic;
 pub mod block;
 pub mod config;
 pub mod embed;
+pub mod fast;
 pub mod model;
 
 pub use config::{Dinov2Config, Dinov2Preset, FfnKind, PosInterpolation};

@@ -2,13 +2,16 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use super::block::Block;
 use super::config::Dinov2Config;
 use super::embed::Embeddings;
+use super::fast::{FastBlock, Workspace};
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
+use crate::kernels::dense::tensor_values;
+use crate::kernels::needs_grad;
 
 /// DINOv2 ViT: embeddings, `depth` blocks, final LayerNorm.
 #[derive(Module, Debug)]
@@ -57,13 +60,47 @@ impl Dinov2 {
         keep: &[usize],
         kept: &mut Vec<(usize, Tensor<3>)>,
     ) -> Tensor<3> {
+        // Runs of blocks with nothing to differentiate take the fused path on a plain
+        // buffer, converted once per run (and for each kept output). While `buffer` is
+        // Some it holds the current activations and `x` is stale.
+        let [b, t, c] = x.dims();
+        let device = x.device();
+        let to_tensor = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [b, t, c]), &device);
+        let mut buffer: Option<Vec<f32>> = None;
+        let mut workspace = Workspace::default();
         for i in range {
-            x = self.blocks[i].forward(x, grid);
+            let block = &self.blocks[i];
+            let untracked = buffer.is_some() || !x.is_tracked();
+            let fast = match untracked && !needs_grad(block) {
+                true => FastBlock::new(block, self.config.layer_norm_eps).ok().flatten(),
+                false => None,
+            };
+            if let Some(fast) = fast {
+                let values = match buffer.take() {
+                    Some(v) => Ok(v),
+                    None => tensor_values(x.clone()),
+                };
+                if let Ok(mut values) = values {
+                    fast.forward(&mut values, b, t, &mut workspace);
+                    if keep.contains(&i) {
+                        kept.push((i, to_tensor(values.clone())));
+                    }
+                    buffer = Some(values);
+                    continue;
+                }
+            }
+            if let Some(v) = buffer.take() {
+                x = to_tensor(v);
+            }
+            x = block.forward(x, grid);
             if keep.contains(&i) {
                 kept.push((i, x.clone()));
             }
         }
-        x
+        match buffer {
+            Some(v) => to_tensor(v),
+            None => x,
+        }
     }
 
     /// Final norm, then drop CLS and registers.

@@ -1,7 +1,7 @@
 //! Serialised patch attention: qkv projection, 3D RoPE on q and k, softmax attention inside
 //! each patch of a serialisation (padded patches copy points of their predecessor, and
 //! the copies' outputs are dropped), output projection. Without a gradient to track the
-//! patches run through [`patch_attention`](super::fused_attention::patch_attention);
+//! patches run through [`patch_attention`](crate::kernels::patch_attention);
 //! otherwise through burn's differentiable `attention`.
 
 use burn::module::Module;
@@ -10,9 +10,9 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::fused_attention::patch_attention;
 use super::geometry::LayoutTensors;
 use super::rope::Rope;
+use crate::kernels::patch_attention;
 
 /// Query, key and value.
 const QKV: usize = 3;

@@ -13,7 +13,7 @@ pub mod block;
 pub mod clusters;
 pub mod config;
 pub mod encoder;
-pub mod fused_attention;
+pub mod fast;
 pub mod geometry;
 pub mod model;
 pub mod neighbours;

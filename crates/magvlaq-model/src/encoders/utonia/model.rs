@@ -4,13 +4,16 @@
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::gelu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use super::block::Block;
 use super::config::UtoniaConfig;
+use super::fast::{FastBlock, RopeTable, Workspace};
 use super::geometry::{StageGeometry, UtoniaBatch};
 use super::pooling::GridPooling;
 use crate::error::{ModelError, Result};
+use crate::kernels::dense::tensor_values;
+use crate::kernels::needs_grad;
 
 /// The stem: `Linear(9 -> C0) -> LN -> GELU` (state-dict `embedding.stem.{linear,norm}`).
 #[derive(Module, Debug)]
@@ -117,10 +120,27 @@ impl Utonia {
         if n != geo.len() || c != self.config.channels[s] {
             return Err(ModelError::shape([geo.len(), self.config.channels[s]], [n, c]));
         }
-        for block in &stage.blocks {
-            x = block.forward(x, geo);
+        if x.is_tracked() || needs_grad(&stage.blocks) {
+            for block in &stage.blocks {
+                x = block.forward(x, geo);
+            }
+            return Ok(x);
         }
-        Ok(x)
+        // Nothing to differentiate: the fused path on plain buffers.
+        let device = x.device();
+        let mut values = tensor_values(x)?;
+        let mut rope: Option<(Vec<f32>, RopeTable)> = None;
+        let mut workspace = Workspace::default();
+        for block in &stage.blocks {
+            let inv_freq = tensor_values(block.attn.rope.inv_freq.val())?;
+            if rope.as_ref().is_none_or(|(f, _)| *f != inv_freq) {
+                rope = Some((inv_freq.clone(), RopeTable::new(&geo.coord, &inv_freq)));
+            }
+            if let Some((_, table)) = &rope {
+                FastBlock::new(block, self.config.layer_norm_eps)?.forward(&mut values, geo, table, &mut workspace);
+            }
+        }
+        Ok(Tensor::from_data(TensorData::new(values, [n, c]), &device))
     }
 
     /// Stage outputs of `out_stages` (in that order) for a batch whose geometry covers

@@ -1,33 +1,29 @@
-//! A fused patch-attention kernel for the inference path (no gradient): per patch and
-//! head, `softmax(q k^T / sqrt(d)) v` row by row with K and V transposed so every inner
-//! loop runs over the patch length, a vectorisable exp, and (patch, head) jobs spread
-//! over the rayon pool. Head dims of 18 make general GEMM kernels inefficient here.
-
-use rayon::prelude::*;
-
-use super::patches::PatchGroup;
+//! The portable attention kernel (any CPU; compiled for AVX2 + FMA too): per patch and
+//! head, `softmax(q k^T / sqrt(d)) v` in blocks of 8 query rows with K transposed and V
+//! padded so the inner loops run over whole 16-lane chunks, written for the
+//! auto-vectoriser. The AVX-512 kernel ([`super::avx512`]) replaces it where available.
 
 /// Lanes of the hand-unrolled accumulators (one AVX-512 register, two AVX2 ones).
 const LANES: usize = 16;
 /// ln 2 split in a high and a low part (Cephes `expf`).
-const LN2_HI: f32 = 0.693_359_4;
-const LN2_LO: f32 = -2.121_944_4e-4;
-const LOG2E: f32 = std::f32::consts::LOG2_E;
+pub(super) const LN2_HI: f32 = 0.693_359_4;
+pub(super) const LN2_LO: f32 = -2.121_944_4e-4;
+pub(super) const LOG2E: f32 = std::f32::consts::LOG2_E;
 /// Below this, exp underflows to 0 in f32.
-const EXP_MIN: f32 = -87.0;
+pub(super) const EXP_MIN: f32 = -87.0;
 /// Cephes `expf` polynomial for e^r - 1 - r on [-ln2/2, ln2/2] (highest degree first).
-const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
+pub(super) const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
 /// f32 exponent bias.
-const EXP_BIAS: u32 = 127;
+pub(super) const EXP_BIAS: u32 = 127;
 /// 1.5 * 2^23: adding it rounds an f32 of magnitude < 2^22 to an integer held in the
 /// low mantissa bits.
-const ROUND_MAGIC: f32 = 12_582_912.0;
-const MANTISSA_BITS: u32 = 23;
+pub(super) const ROUND_MAGIC: f32 = 12_582_912.0;
+pub(super) const MANTISSA_BITS: u32 = 23;
 
 /// e^x for x <= 0 (relative error ~1e-7), branch-free and cast-free (round-to-nearest by
 /// the 1.5 * 2^23 trick, 2^n by integer bit arithmetic) so that loops over it vectorise.
 #[inline(always)]
-fn exp_neg(x: f32) -> f32 {
+pub(super) fn exp_neg(x: f32) -> f32 {
     let x = x.max(EXP_MIN);
     let t = x.mul_add(LOG2E, ROUND_MAGIC);
     let n = t - ROUND_MAGIC;
@@ -45,7 +41,7 @@ fn exp_neg(x: f32) -> f32 {
 const ROWS: usize = 8;
 
 /// Scratch of one (patch, head) job.
-struct Scratch {
+pub(super) struct Scratch {
     /// `[d, padded]` keys, transposed.
     kt: Vec<f32>,
     /// `[padded, dp]` values, rows padded to whole lanes.
@@ -57,7 +53,7 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new() -> Self {
+    pub(super) fn new() -> Self {
         Self { kt: Vec::new(), vp: Vec::new(), scores: Vec::new(), qs: Vec::new() }
     }
 }
@@ -69,13 +65,13 @@ fn reset(v: &mut Vec<f32>, n: usize, value: f32) {
 
 /// One head of one patch: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
 #[derive(Debug, Clone, Copy)]
-struct Job<'a> {
-    qkv: &'a [f32],
-    start: usize,
-    len: usize,
-    head: usize,
-    heads: usize,
-    d: usize,
+pub(super) struct Job<'a> {
+    pub(super) qkv: &'a [f32],
+    pub(super) start: usize,
+    pub(super) len: usize,
+    pub(super) head: usize,
+    pub(super) heads: usize,
+    pub(super) d: usize,
 }
 
 impl Job<'_> {
@@ -131,7 +127,7 @@ fn softmax_rows(scores: &mut [f32], len: usize, padded: usize) -> [f32; ROWS] {
 
 /// Attention of one job, written into `out` `[len, d]`.
 #[inline(always)]
-fn head_job(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+pub(super) fn head_job(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
     let (len, d) = (job.len, job.d);
     let padded = len.div_ceil(LANES) * LANES;
     let dp = d.div_ceil(LANES) * LANES;
@@ -179,81 +175,8 @@ fn head_job(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
     }
 }
 
-/// Instruction sets the kernel is compiled for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    Baseline,
-}
-
-fn detect() -> Isa {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let fma = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-        if fma && is_x86_feature_detected!("avx512f") {
-            return Isa::Avx512;
-        }
-        if fma {
-            return Isa::Avx2;
-        }
-    }
-    Isa::Baseline
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-fn head_job_avx512(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
-    head_job(job, out, s);
-}
-
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn head_job_avx2(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
+pub(super) fn head_job_avx2(job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
     head_job(job, out, s);
-}
-
-fn dispatch(isa: Isa, job: Job<'_>, out: &mut [f32], s: &mut Scratch) {
-    match isa {
-        // SAFETY: `detect` found every feature these functions are compiled with.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { head_job_avx512(job, out, s) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { head_job_avx2(job, out, s) },
-        Isa::Baseline => head_job(job, out, s),
-    }
-}
-
-/// Patch attention of a padded sequence: `qkv` is `[P, 3, H, d]` row-major (q and k
-/// already rotated), `groups` partition the P slots into equal-length patches; returns
-/// `[P, H * d]`.
-pub fn patch_attention(qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup]) -> Vec<f32> {
-    let c = heads * d;
-    let mut jobs = Vec::new();
-    let mut start = 0;
-    for g in groups {
-        for _ in 0..g.count {
-            for h in 0..heads {
-                jobs.push((start, g.len, h));
-            }
-            start += g.len;
-        }
-    }
-    let mut outs = vec![Vec::new(); jobs.len()];
-    let isa = detect();
-    outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(Scratch::new, |scratch, (out, &(start, len, head))| {
-        out.resize(len * d, 0.0);
-        dispatch(isa, Job { qkv, start, len, head, heads, d }, out, scratch);
-    });
-    let mut out = vec![0f32; start * c];
-    for (&(slot, len, h), o) in jobs.iter().zip(&outs) {
-        for i in 0..len {
-            let dst = (slot + i) * c + h * d;
-            out[dst..dst + d].copy_from_slice(&o[i * d..(i + 1) * d]);
-        }
-    }
-    out
 }

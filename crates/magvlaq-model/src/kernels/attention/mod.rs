@@ -1,0 +1,138 @@
+//! Fused multi-head attention over equal-length groups of rows, for the inference path
+//! (no gradient): Utonia's serialised patches and DINOv2's images. `qkv` is the fused
+//! projection output `[P, 3, H, d]` row-major (q and k already rotated where a model
+//! rotates them); the result is `softmax(q k^T / sqrt(d)) v` per group and head,
+//! `[P, H * d]`. (group, head) jobs run on the rayon pool; the AVX-512 kernel is used
+//! where the CPU has it, else the portable one.
+
+mod avx512;
+mod portable;
+
+use rayon::prelude::*;
+
+use crate::encoders::utonia::patches::PatchGroup;
+
+/// Which kernel runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// Picked from the CPU at run time.
+    Auto,
+    /// The auto-vectorised kernel (compiled for AVX2 + FMA where available).
+    Portable,
+}
+
+/// A raw output pointer shared by jobs that write disjoint blocks.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: every job writes only its own (rows, head) block of the buffer.
+unsafe impl Send for OutPtr {}
+// SAFETY: as above.
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// (first slot, length, head) of every job.
+fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, usize)>, usize) {
+    let mut jobs = Vec::new();
+    let mut start = 0;
+    for g in groups {
+        for _ in 0..g.count {
+            for h in 0..heads {
+                jobs.push((start, g.len, h));
+            }
+            start += g.len;
+        }
+    }
+    (jobs, start)
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Attention of a padded sequence: `qkv` `[P, 3, H, d]`, `groups` partition the P slots
+/// into equal-length groups; returns `[P, H * d]`.
+pub fn patch_attention(qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup]) -> Vec<f32> {
+    patch_attention_with(Kernel::Auto, qkv, heads, d, groups)
+}
+
+/// [`patch_attention`] with a chosen kernel (the portable one is tested against the
+/// AVX-512 one and a reference).
+pub fn patch_attention_with(kernel: Kernel, qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup]) -> Vec<f32> {
+    let mut out = Vec::new();
+    patch_attention_into(kernel, qkv, heads, d, groups, &mut out);
+    out
+}
+
+/// As [`patch_attention_with`], into `out` (resized, every value overwritten).
+pub fn patch_attention_into(
+    kernel: Kernel,
+    qkv: &[f32],
+    heads: usize,
+    d: usize,
+    groups: &[PatchGroup],
+    out: &mut Vec<f32>,
+) {
+    let c = heads * d;
+    let (jobs, slots) = jobs(groups, heads);
+    assert!(qkv.len() >= slots * 3 * c, "qkv has {} values for {slots} slots of 3 x {c}", qkv.len());
+    crate::kernels::dense::sized(out, slots * c);
+    if kernel == Kernel::Auto && has_avx512() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let ptr = OutPtr(out.as_mut_ptr());
+            jobs.par_iter().for_each_init(avx512::Scratch::new, |scratch, &(start, len, head)| {
+                let job = avx512::Job { qkv, start, len, head, heads, d };
+                // SAFETY: AVX-512F was detected; `out` is [slots, C] and jobs write
+                // disjoint (rows, head) blocks.
+                unsafe { avx512::head_job(job, ptr.get(), scratch) };
+            });
+            return;
+        }
+    }
+    let avx2 = {
+        #[cfg(target_arch = "x86_64")]
+        {
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    };
+    let mut outs = vec![Vec::new(); jobs.len()];
+    outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(
+        portable::Scratch::new,
+        |scratch, (o, &(start, len, head))| {
+            o.resize(len * d, 0.0);
+            let job = portable::Job { qkv, start, len, head, heads, d };
+            if avx2 {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: AVX2 and FMA were detected.
+                unsafe {
+                    portable::head_job_avx2(job, o, scratch)
+                };
+            } else {
+                portable::head_job(job, o, scratch);
+            }
+        },
+    );
+    for (&(slot, len, h), o) in jobs.iter().zip(&outs) {
+        for i in 0..len {
+            let dst = (slot + i) * c + h * d;
+            out[dst..dst + d].copy_from_slice(&o[i * d..(i + 1) * d]);
+        }
+    }
+}

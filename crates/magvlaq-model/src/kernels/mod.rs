@@ -1,0 +1,59 @@
+//! Fused CPU kernels for the inference path (no gradient to track): attention, dense
+//! layers through `gemm` with their bias folded in, row-parallel LayerNorm and GELU. The
+//! encoders use them when neither the input nor the parameters of a block need a
+//! gradient; training runs through burn's differentiable operations.
+
+pub mod attention;
+pub mod dense;
+
+pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel};
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::Tensor;
+
+/// Finds whether any float parameter keeps a gradient.
+struct GradProbe(bool);
+
+impl ModuleVisitor for GradProbe {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0 |= param.val().is_require_grad();
+    }
+}
+
+/// Whether a module has a parameter that keeps its gradient (so its forward must build
+/// the autodiff graph). False for every module on a device without autodiff.
+pub fn needs_grad<M: Module>(module: &M) -> bool {
+    let mut probe = GradProbe(false);
+    module.visit(&mut probe);
+    probe.0
+}
+
+/// `dst[i] += src[i]`, parallel.
+pub fn add_assign(dst: &mut [f32], src: &[f32]) {
+    use rayon::prelude::*;
+    const TASK: usize = 16 * 1024;
+    dst.par_chunks_mut(TASK).zip(src.par_chunks(TASK)).for_each(|(d, s)| {
+        for (a, b) in d.iter_mut().zip(s) {
+            *a += b;
+        }
+    });
+}
+
+/// Rows `index` of `x` (rows of `c` values), in that order. x: [N, C] -> [len(index), C]
+pub fn gather_rows(x: &[f32], c: usize, index: &[usize]) -> Vec<f32> {
+    let mut out = Vec::new();
+    gather_rows_into(x, c, index, &mut out);
+    out
+}
+
+/// As [`gather_rows`], into `out` (resized, every value overwritten).
+pub fn gather_rows_into(x: &[f32], c: usize, index: &[usize], out: &mut Vec<f32>) {
+    use rayon::prelude::*;
+    const TASK_ROWS: usize = 256;
+    dense::sized(out, index.len() * c);
+    out.par_chunks_mut(TASK_ROWS * c).zip(index.par_chunks(TASK_ROWS)).for_each(|(o, idx)| {
+        for (row, &i) in o.chunks_exact_mut(c).zip(idx) {
+            row.copy_from_slice(&x[i * c..(i + 1) * c]);
+        }
+    });
+}
