@@ -8,6 +8,7 @@
 use std::time::Instant;
 
 use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
+use magvlaq_model::burn::module::{Module, ModuleVisitor, Param};
 use magvlaq_model::burn::tensor::activation::gelu;
 use magvlaq_model::burn::tensor::{Device, Tensor};
 use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
@@ -85,6 +86,28 @@ fn peak_rss_mib() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
+/// CPU seconds (user + system) this process has used, from /proc/self/stat.
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_SECOND: f64 = 100.0;
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name, from `state`: utime and stime are the
+    // 12th and 13th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    (field(11) + field(12)) / TICKS_PER_SECOND
+}
+
+/// Materialises every parameter (burn initialises random parameters lazily, on first
+/// use), so that the timed runs do not include drawing 137M random weights.
+struct Materialise;
+
+impl ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
 fn sync(t: &Tensor<2>) -> f64 {
     let s: f32 = t.clone().sum().into_scalar();
     f64::from(s)
@@ -148,6 +171,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let model = Utonia::new(&config, &device)?;
     let mode = if backward { UtoniaAdapt::LastStages(1) } else { UtoniaAdapt::Frozen };
     let encoder = UtoniaEncoder::new(model, mode, Some(vec![stages - 1]))?;
+    encoder.visit(&mut Materialise);
     println!("{preset:?}: model built in {:.2} s", t.elapsed().as_secs_f64());
     let t = Instant::now();
     let batch = UtoniaBatch::new(std::slice::from_ref(&input), &config, stages, &device)?;
@@ -156,12 +180,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if args.iter().any(|a| a == "--profile") {
         profile(&encoder.model, &batch);
     }
-    for run in 0..2 {
-        let t = Instant::now();
+    for run in 0..3 {
+        let (t, cpu) = (Instant::now(), cpu_seconds());
         let out = encoder.encode(&batch)?;
         let feat = out[0].feat.clone();
         let sum: f32 = feat.clone().sum().into_scalar();
-        println!("forward {run}: {:.2} s (checksum {sum:.3})", t.elapsed().as_secs_f64());
+        let wall = t.elapsed().as_secs_f64();
+        println!("forward {run}: {wall:.2} s, {:.2} cores busy (checksum {sum:.3})", (cpu_seconds() - cpu) / wall);
         if backward {
             let t = Instant::now();
             let grads = feat.sum().backward();
