@@ -8,62 +8,6 @@ use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
 
-/// Defines `$name($args)` calling `$inner($args)` compiled for AVX-512 or AVX2 + FMA when
-/// the CPU has them (the inner loops are written for the auto-vectoriser), else for the
-/// baseline target.
-macro_rules! multiversion {
-    ($name:ident => $inner:ident($($arg:ident: $ty:ty),*)) => {
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx2,fma")]
-                fn avx512($($arg: $ty),*) {
-                    $inner($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                fn avx2($($arg: $ty),*) {
-                    $inner($($arg),*)
-                }
-                match isa() {
-                    // SAFETY: `isa` detected these features on this CPU.
-                    Isa::Avx512 => return unsafe { avx512($($arg),*) },
-                    // SAFETY: as above.
-                    Isa::Avx2 => return unsafe { avx2($($arg),*) },
-                    Isa::Baseline => {}
-                }
-            }
-            $inner($($arg),*)
-        }
-    };
-}
-
-/// The widest vector extension the row loops are compiled for on this CPU.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    Avx512,
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    Avx2,
-    Baseline,
-}
-
-fn isa() -> Isa {
-    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-    *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let fma = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-            if fma && is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
-            if fma {
-                return Isa::Avx2;
-            }
-        }
-        Isa::Baseline
-    })
-}
-
 multiversion!(layer_norm_rows_v => layer_norm_rows(yo: &mut [f32], xi: &[f32], gamma: &[f32], beta: Option<&[f32]>, eps: f64));
 multiversion!(gelu_slice_v => gelu_slice(chunk: &mut [f32]));
 multiversion!(fill_rows_v => fill_rows(chunk: &mut [f32], bias: &[f32]));
@@ -213,6 +157,34 @@ impl DenseLinear {
         assert_eq!(dst.len(), rows * self.d_out, "output is not [{rows}, {}]", self.d_out);
         matmul_acc(x, &self.weight, dst, rows, self.d_in, self.d_out);
     }
+}
+
+/// `x W + b`: x [rows, d_in], weight [d_in, d_out] row-major, bias [d_out] -> [rows, d_out].
+pub fn linear_bias(x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
+    let d_out = bias.len();
+    let d_in = weight.len() / d_out.max(1);
+    let rows = x.len() / d_in.max(1);
+    let mut y = vec![0f32; rows * d_out];
+    y.par_chunks_mut(rows_per_task(d_out) * d_out).for_each(|chunk| fill_rows_v(chunk, bias));
+    matmul_acc(x, weight, &mut y, rows, d_in, d_out);
+    y
+}
+
+/// `x + y * scale` row by row: x, y [rows, C], scale [C] -> [rows, C].
+pub fn add_scaled_cols(x: &[f32], y: &[f32], scale: &[f32]) -> Vec<f32> {
+    let c = scale.len();
+    let mut out = vec![0f32; x.len()];
+    out.par_chunks_mut(rows_per_task(c) * c)
+        .zip(x.par_chunks(rows_per_task(c) * c))
+        .zip(y.par_chunks(rows_per_task(c) * c))
+        .for_each(|((o, xi), yi)| {
+            for ((or, xr), yr) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)).zip(yi.chunks_exact(c)) {
+                for (((v, &a), &b), &s) in or.iter_mut().zip(xr).zip(yr).zip(scale) {
+                    *v = a + b * s;
+                }
+            }
+        });
+    out
 }
 
 /// dst [m, n] += a [m, k] b [k, n], all row-major.
@@ -369,6 +341,22 @@ pub fn erf(x: f32) -> f32 {
         den = den * x2 + *c;
     }
     x * num / den
+}
+
+/// Exact GELU of every value. x: [...] -> [...]
+pub fn gelu(x: &[f32]) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    y.par_chunks_mut(TASK_ELEMS).zip(x.par_chunks(TASK_ELEMS)).for_each(|(o, i)| gelu_copy_v(o, i));
+    y
+}
+
+multiversion!(gelu_copy_v => gelu_copy(o: &mut [f32], x: &[f32]));
+
+#[inline(always)]
+fn gelu_copy(o: &mut [f32], x: &[f32]) {
+    for (o, &v) in o.iter_mut().zip(x) {
+        *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+    }
 }
 
 /// Exact GELU, `0.5 x (1 + erf(x / sqrt 2))`, in place.

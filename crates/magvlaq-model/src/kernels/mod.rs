@@ -3,13 +3,36 @@
 //! encoders use them when neither the input nor the parameters of a block need a
 //! gradient; training runs through burn's differentiable operations.
 
+#[macro_use]
+mod simd;
 pub mod attention;
 pub mod dense;
+pub mod grad;
 
 pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
+
+/// A raw output pointer shared by parallel tasks that write disjoint parts of one buffer
+/// (each kernel using it states why its parts are disjoint).
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut(*mut f32);
+// SAFETY: users write disjoint elements only (see each use).
+unsafe impl Send for SharedMut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    pub(crate) fn new(buffer: &mut [f32]) -> Self {
+        Self(buffer.as_mut_ptr())
+    }
+
+    /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
+    pub(crate) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
 
 /// Finds whether any float parameter keeps a gradient.
 struct GradProbe(bool);

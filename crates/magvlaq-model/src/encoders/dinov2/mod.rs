@@ -6,6 +6,7 @@ pub mod config;
 pub mod embed;
 pub mod fast;
 pub mod model;
+pub mod train_op;
 
 pub use config::{Dinov2Config, Dinov2Preset, FfnKind, PosInterpolation};
 pub use model::Dinov2;

@@ -8,6 +8,7 @@ use super::block::Block;
 use super::config::Dinov2Config;
 use super::embed::Embeddings;
 use super::fast::{FastBlock, Workspace};
+use super::train_op;
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
 use crate::kernels::dense::tensor_values;
@@ -92,7 +93,12 @@ impl Dinov2 {
             if let Some(v) = buffer.take() {
                 x = to_tensor(v);
             }
-            x = block.forward(x, grid);
+            // Training: the block as one autodiff operation on the fused kernels where it
+            // can be, else burn's composed operations.
+            x = match train_op::forward_fused(block, x.clone(), self.config.layer_norm_eps) {
+                Some(y) => y,
+                None => block.forward(x, grid),
+            };
             if keep.contains(&i) {
                 kept.push((i, x.clone()));
             }

@@ -10,7 +10,7 @@ use super::geometry::StageGeometry;
 use super::neighbours::{NeighbourMap, CENTRE};
 use crate::error::Result;
 use crate::kernels::dense::{gelu_inplace, matmul_into, sized, tensor_values, DenseLinear, DenseNorm as Norm};
-use crate::kernels::{add_assign, gather_rows_into, patch_attention_into, Kernel};
+use crate::kernels::{add_assign, gather_rows_into, patch_attention_into, Kernel, SharedMut};
 
 /// Axes of the 3D RoPE.
 const AXES: usize = 3;
@@ -182,7 +182,7 @@ fn sparse_conv_into(
         matmul_into(gathered, w(k), product, pairs.input.len(), c_in, c_out);
         // Within one offset every output row appears at most once, so rows can be added
         // in parallel without two tasks touching the same row.
-        let ptr = RowPtr(y.as_mut_ptr());
+        let ptr = SharedMut::new(y);
         product.par_chunks(c_out * 64).zip(pairs.output.par_chunks(64)).for_each(|(rows, outs)| {
             for (src, &o) in rows.chunks_exact(c_out).zip(outs) {
                 assert!(o < n, "neighbour row {o} out of {n}");
@@ -194,20 +194,5 @@ fn sparse_conv_into(
                 }
             }
         });
-    }
-}
-
-/// The output pointer of the scatter-add, shared by tasks writing distinct rows.
-#[derive(Clone, Copy)]
-struct RowPtr(*mut f32);
-// SAFETY: tasks write disjoint rows (see `sparse_conv`).
-unsafe impl Send for RowPtr {}
-// SAFETY: as above.
-unsafe impl Sync for RowPtr {}
-
-impl RowPtr {
-    /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
     }
 }

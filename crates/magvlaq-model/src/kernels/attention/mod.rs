@@ -8,9 +8,12 @@
 mod avx512;
 mod portable;
 
+pub(crate) use portable::exp_neg;
+
 use rayon::prelude::*;
 
 use crate::encoders::utonia::patches::PatchGroup;
+use crate::kernels::SharedMut;
 
 /// Which kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,21 +22,6 @@ pub enum Kernel {
     Auto,
     /// The auto-vectorised kernel (compiled for AVX2 + FMA where available).
     Portable,
-}
-
-/// A raw output pointer shared by jobs that write disjoint blocks.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: every job writes only its own (rows, head) block of the buffer.
-unsafe impl Send for OutPtr {}
-// SAFETY: as above.
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
-    fn get(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// (first slot, length, head) of every job.
@@ -92,7 +80,7 @@ pub fn patch_attention_into(
     if kernel == Kernel::Auto && has_avx512() {
         #[cfg(target_arch = "x86_64")]
         {
-            let ptr = OutPtr(out.as_mut_ptr());
+            let ptr = SharedMut::new(out);
             jobs.par_iter().for_each_init(avx512::Scratch::new, |scratch, &(start, len, head)| {
                 let job = avx512::Job { qkv, start, len, head, heads, d };
                 // SAFETY: AVX-512F was detected; `out` is [slots, C] and jobs write

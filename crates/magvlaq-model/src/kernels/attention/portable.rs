@@ -23,7 +23,7 @@ pub(super) const MANTISSA_BITS: u32 = 23;
 /// e^x for x <= 0 (relative error ~1e-7), branch-free and cast-free (round-to-nearest by
 /// the 1.5 * 2^23 trick, 2^n by integer bit arithmetic) so that loops over it vectorise.
 #[inline(always)]
-pub(super) fn exp_neg(x: f32) -> f32 {
+pub(crate) fn exp_neg(x: f32) -> f32 {
     let x = x.max(EXP_MIN);
     let t = x.mul_add(LOG2E, ROUND_MAGIC);
     let n = t - ROUND_MAGIC;

@@ -1,0 +1,268 @@
+//! A DINOv2 block as one differentiable operation for training on the CPU (flex) backend:
+//! the forward runs on the fused kernels and keeps its activations (LayerNorm statistics,
+//! qkv, attention probabilities, pre-GELU values, ...); the backward computes the gradient
+//! of the input and of all 14 parameters with `gemm` products and row-parallel kernels.
+//! burn's autodiff graph sees a single node with 15 parents, so a training step no longer
+//! pays for dozens of single-threaded elementwise nodes per block.
+//!
+//! Plain blocks only (MLP feed-forward with biases, no LoRA, no adapter); other blocks
+//! take burn's composed operations. Tested against burn's own gradients of the same block
+//! (`tests/dinov2_train_op.rs`) and by the finite-difference checks of `tests/adapt_cache.rs`.
+
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{
+    Autodiff, BackendTensor, DispatchAutodiffContext, DispatchTensor, DispatchTensorKind, Flex,
+    GradientCheckpointingStrategy,
+};
+use burn::tensor::{Tensor, TensorData};
+
+use super::block::Block;
+use crate::encoders::utonia::patches::PatchGroup;
+use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias};
+use crate::kernels::grad::{
+    attention_backward, attention_with_probs, col_sums, col_sums_prod, gelu_backward, layer_norm_backward,
+    layer_norm_stats, matmul_nt, matmul_tn,
+};
+
+/// Input + 14 parameters.
+const PARENTS: usize = 15;
+
+/// An autodiff tensor of the flex backend.
+type AdTensor = FloatTensor<Autodiff<Flex>>;
+
+/// Parameter order (after the input at index 0).
+const N1G: usize = 1;
+const N1B: usize = 2;
+const QKV_W: usize = 3;
+const QKV_B: usize = 4;
+const PROJ_W: usize = 5;
+const PROJ_B: usize = 6;
+const LS1: usize = 7;
+const N2G: usize = 8;
+const N2B: usize = 9;
+const FC1_W: usize = 10;
+const FC1_B: usize = 11;
+const FC2_W: usize = 12;
+const FC2_B: usize = 13;
+const LS2: usize = 14;
+
+/// What the backward pass needs.
+#[derive(Debug)]
+struct Saved {
+    /// Values and shapes of the 15 inputs.
+    inputs: Vec<(Vec<f32>, Vec<usize>)>,
+    xhat1: Vec<f32>,
+    rstd1: Vec<f32>,
+    h1: Vec<f32>,
+    qkv: Vec<f32>,
+    probs: Vec<f32>,
+    attended: Vec<f32>,
+    proj_raw: Vec<f32>,
+    xhat2: Vec<f32>,
+    rstd2: Vec<f32>,
+    h2: Vec<f32>,
+    u: Vec<f32>,
+    gl: Vec<f32>,
+    f: Vec<f32>,
+    batch: usize,
+    tokens: usize,
+}
+
+/// The backward step of the operation.
+#[derive(Debug)]
+struct FusedBlock {
+    heads: usize,
+}
+
+fn flex(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
+}
+
+fn flex_values(t: FlexTensor) -> Option<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
+}
+
+/// The forward pass, keeping what the backward needs. Returns (output, saved).
+fn forward(inputs: Vec<(Vec<f32>, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<f32>, Saved) {
+    let v = |i: usize| inputs[i].0.as_slice();
+    let [batch, tokens, c] = [inputs[0].1[0], inputs[0].1[1], inputs[0].1[2]];
+    let x = v(0);
+    let (xhat1, rstd1, h1) = layer_norm_stats(x, v(N1G), v(N1B), eps);
+    let qkv = linear_bias(&h1, v(QKV_W), v(QKV_B));
+    let groups = [PatchGroup { len: tokens, count: batch }];
+    let (attended, probs) = attention_with_probs(&qkv, heads, c / heads, &groups);
+    let proj_raw = linear_bias(&attended, v(PROJ_W), v(PROJ_B));
+    let x_mid = add_scaled_cols(x, &proj_raw, v(LS1));
+    let (xhat2, rstd2, h2) = layer_norm_stats(&x_mid, v(N2G), v(N2B), eps);
+    let u = linear_bias(&h2, v(FC1_W), v(FC1_B));
+    let gl = gelu(&u);
+    let f = linear_bias(&gl, v(FC2_W), v(FC2_B));
+    let out = add_scaled_cols(&x_mid, &f, v(LS2));
+    let saved =
+        Saved { inputs, xhat1, rstd1, h1, qkv, probs, attended, proj_raw, xhat2, rstd2, h2, u, gl, f, batch, tokens };
+    (out, saved)
+}
+
+/// Gradients of the 15 inputs from the output gradient `dy` [B, T, C].
+fn backward(s: &Saved, dy: &[f32], heads: usize) -> Vec<Vec<f32>> {
+    let v = |i: usize| s.inputs[i].0.as_slice();
+    let c = s.inputs[0].1[2];
+    let hidden = v(FC1_B).len();
+    let rows = s.batch * s.tokens;
+    // FFN branch: out = x_mid + ls2 * (gelu(h2 W1 + b1) W2 + b2).
+    let d_ls2 = col_sums_prod(dy, &s.f, c);
+    let df = scale_cols(dy, v(LS2));
+    let mut d_fc2_w = vec![0f32; hidden * c];
+    matmul_tn(&s.gl, &df, &mut d_fc2_w, rows, hidden, c, false);
+    let d_fc2_b = col_sums(&df, c);
+    let mut dgl = vec![0f32; rows * hidden];
+    matmul_nt(&df, v(FC2_W), &mut dgl, rows, c, hidden);
+    let du = gelu_backward(&s.u, &dgl);
+    let mut d_fc1_w = vec![0f32; c * hidden];
+    matmul_tn(&s.h2, &du, &mut d_fc1_w, rows, c, hidden, false);
+    let d_fc1_b = col_sums(&du, hidden);
+    let mut dh2 = vec![0f32; rows * c];
+    matmul_nt(&du, v(FC1_W), &mut dh2, rows, hidden, c);
+    let (dx_ln2, d_n2g, d_n2b) = layer_norm_backward(&dh2, &s.xhat2, &s.rstd2, v(N2G));
+    let dxm = add(dy, &dx_ln2);
+    // Attention branch: x_mid = x + ls1 * (attn(h1) Wp + bp).
+    let d_ls1 = col_sums_prod(&dxm, &s.proj_raw, c);
+    let dpr = scale_cols(&dxm, v(LS1));
+    let mut d_proj_w = vec![0f32; c * c];
+    matmul_tn(&s.attended, &dpr, &mut d_proj_w, rows, c, c, false);
+    let d_proj_b = col_sums(&dpr, c);
+    let mut d_att = vec![0f32; rows * c];
+    matmul_nt(&dpr, v(PROJ_W), &mut d_att, rows, c, c);
+    let groups = [PatchGroup { len: s.tokens, count: s.batch }];
+    let dqkv = attention_backward(&s.qkv, &s.probs, &d_att, heads, c / heads, &groups);
+    let mut d_qkv_w = vec![0f32; c * 3 * c];
+    matmul_tn(&s.h1, &dqkv, &mut d_qkv_w, rows, c, 3 * c, false);
+    let d_qkv_b = col_sums(&dqkv, 3 * c);
+    let mut dh1 = vec![0f32; rows * c];
+    matmul_nt(&dqkv, v(QKV_W), &mut dh1, rows, 3 * c, c);
+    let (dx_ln1, d_n1g, d_n1b) = layer_norm_backward(&dh1, &s.xhat1, &s.rstd1, v(N1G));
+    let dx = add(&dxm, &dx_ln1);
+    vec![
+        dx, d_n1g, d_n1b, d_qkv_w, d_qkv_b, d_proj_w, d_proj_b, d_ls1, d_n2g, d_n2b, d_fc1_w, d_fc1_b, d_fc2_w,
+        d_fc2_b, d_ls2,
+    ]
+}
+
+/// `x * scale` row by row (scale [C]).
+fn scale_cols(x: &[f32], scale: &[f32]) -> Vec<f32> {
+    let mut out = x.to_vec();
+    for row in out.chunks_exact_mut(scale.len()) {
+        for (v, s) in row.iter_mut().zip(scale) {
+            *v *= s;
+        }
+    }
+    out
+}
+
+/// `a + b`.
+fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut out = a.to_vec();
+    crate::kernels::add_assign(&mut out, b);
+    out
+}
+
+impl Backward<Flex, PARENTS> for FusedBlock {
+    type State = Arc<Saved>;
+
+    fn backward(self, ops: Ops<Self::State, PARENTS>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let dy = grads.consume::<Flex>(&ops.node);
+        let Some(dy) = flex_values(dy) else {
+            return;
+        };
+        let all = backward(&ops.state, &dy, self.heads);
+        for ((parent, grad), (_, shape)) in ops.parents.iter().zip(all).zip(&ops.state.inputs) {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, flex(grad, shape));
+            }
+        }
+    }
+}
+
+fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) -> Option<AdTensor> {
+    let nodes: [_; PARENTS] = std::array::from_fn(|i| tensors[i].node());
+    let inputs: Option<Vec<(Vec<f32>, Vec<usize>)>> = tensors
+        .iter()
+        .map(|t| {
+            let p = t.primitive().clone();
+            let shape = p.layout().shape().to_vec();
+            flex_values(p).map(|v| (v, shape))
+        })
+        .collect();
+    let inputs = inputs?;
+    let shape = inputs[0].1.clone();
+    Some(match (FusedBlock { heads }).prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let (out, saved) = forward(inputs, heads, eps);
+            prep.finish(Arc::new(saved), flex(out, &shape))
+        }
+        OpsKind::UnTracked(prep) => prep.finish(flex(forward(inputs, heads, eps).0, &shape)),
+    })
+}
+
+/// The autodiff flex tensor inside a dispatch tensor, or None on another backend.
+fn autodiff_flex(t: DispatchTensor) -> Option<AdTensor> {
+    match t.kind {
+        DispatchTensorKind::Autodiff(inner) => match *inner {
+            DispatchTensorKind::Flex(BackendTensor::Autodiff(t)) => Some(t),
+            _ => None,
+        },
+        _ => None,
+    }
+}
+
+/// The block as one differentiable operation, when it is a plain block on the flex
+/// backend with autodiff; None otherwise (the caller runs the composed burn path).
+/// x: [B, T, C] -> [B, T, C]
+pub fn forward_fused(block: &Block, x: Tensor<3>, eps: f64) -> Option<Tensor<3>> {
+    let plain = block.mlp_adapter.is_none()
+        && block.conv_adapter.is_none()
+        && !block.mlp.swiglu
+        && [&block.attn.qkv, &block.attn.proj, &block.mlp.fc1, &block.mlp.fc2].iter().all(|p| p.lora.is_none());
+    if !plain {
+        return None;
+    }
+    let bias = |p: &crate::adapt::lora::Projection| p.base.bias.as_ref().map(|b| b.val().into_dispatch());
+    let beta = |n: &burn::nn::LayerNorm| n.beta.as_ref().map(|b| b.val().into_dispatch());
+    let dispatch: Vec<Option<DispatchTensor>> = vec![
+        Some(x.into_dispatch()),
+        Some(block.norm1.gamma.val().into_dispatch()),
+        beta(&block.norm1),
+        Some(block.attn.qkv.base.weight.val().into_dispatch()),
+        bias(&block.attn.qkv),
+        Some(block.attn.proj.base.weight.val().into_dispatch()),
+        bias(&block.attn.proj),
+        Some(block.ls1.val().into_dispatch()),
+        Some(block.norm2.gamma.val().into_dispatch()),
+        beta(&block.norm2),
+        Some(block.mlp.fc1.base.weight.val().into_dispatch()),
+        bias(&block.mlp.fc1),
+        Some(block.mlp.fc2.base.weight.val().into_dispatch()),
+        bias(&block.mlp.fc2),
+        Some(block.ls2.val().into_dispatch()),
+    ];
+    let dispatch: Vec<DispatchTensor> = dispatch.into_iter().collect::<Option<_>>()?;
+    let strategy = dispatch.iter().find_map(|t| match t.autodiff {
+        DispatchAutodiffContext::Enabled(s) => Some(s),
+        DispatchAutodiffContext::Disabled => None,
+    })?;
+    let tensors: Vec<AdTensor> = dispatch.into_iter().map(autodiff_flex).collect::<Option<_>>()?;
+    let heads = block.attn.heads;
+    let out = match strategy {
+        GradientCheckpointingStrategy::Disabled => run::<NoCheckpointing>(tensors, heads, eps)?,
+        GradientCheckpointingStrategy::Balanced => run::<BalancedCheckpointing>(tensors, heads, eps)?,
+    };
+    let kind = DispatchTensorKind::Autodiff(Box::new(DispatchTensorKind::Flex(BackendTensor::Autodiff(out))));
+    Some(Tensor::from_dispatch(DispatchTensor { kind, autodiff: DispatchAutodiffContext::Enabled(strategy) }))
+}

@@ -1,0 +1,358 @@
+//! Backward building blocks for the fused training path, on row-major f32 buffers:
+//! strided matrix products (`A^T B`, `A B^T`) through `gemm`, column sums, LayerNorm
+//! forward-with-statistics and backward, the exact GELU derivative, and attention that
+//! keeps its probabilities for the backward pass.
+
+use rayon::prelude::*;
+
+use super::attention::exp_neg;
+use super::dense::{erf, sized};
+use super::SharedMut;
+use crate::encoders::utonia::patches::PatchGroup;
+
+/// Below this many multiply-adds a product runs on one thread.
+const PARALLEL_MACS: usize = 1 << 21;
+/// Rows per rayon task of the row-wise operations.
+const TASK_ROWS: usize = 64;
+
+/// A strided matrix view for [`gemm_strided`]: element (i, j) at `ptr + i * rs + j * cs`.
+#[derive(Clone, Copy)]
+struct View {
+    ptr: *const f32,
+    rs: isize,
+    cs: isize,
+}
+
+/// `dst (m x n) = [dst +] scale * lhs (m x k) rhs (k x n)` on strided views.
+///
+/// # Safety
+/// Every element addressed through the views is inside its buffer; `dst` aliases neither
+/// operand.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: (*mut f32, isize, isize),
+    accumulate: bool,
+    lhs: View,
+    rhs: View,
+    scale: f32,
+    parallel: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let parallelism =
+        if parallel && m * n * k >= PARALLEL_MACS { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.0,
+            dst.2,
+            dst.1,
+            accumulate,
+            lhs.ptr,
+            lhs.cs,
+            lhs.rs,
+            rhs.ptr,
+            rhs.cs,
+            rhs.rs,
+            1.0,
+            scale,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+/// dst [m, n] (+)= a^T b with a [k, m], b [k, n] (weight gradients: inputs^T x output grads).
+pub fn matmul_tn(a: &[f32], b: &[f32], dst: &mut [f32], k: usize, m: usize, n: usize, accumulate: bool) {
+    assert!(a.len() >= k * m && b.len() >= k * n && dst.len() >= m * n, "matmul_tn operands too short");
+    let lhs = View { ptr: a.as_ptr(), rs: 1, cs: m as isize };
+    let rhs = View { ptr: b.as_ptr(), rs: n as isize, cs: 1 };
+    // SAFETY: a is [k, m], b [k, n], dst [m, n] (asserted); the views address exactly those.
+    unsafe { gemm_strided(m, n, k, (dst.as_mut_ptr(), n as isize, 1), accumulate, lhs, rhs, 1.0, true) };
+}
+
+/// dst [m, n] = a b^T with a [m, k], b [n, k] (input gradients: output grads x W^T).
+pub fn matmul_nt(a: &[f32], b: &[f32], dst: &mut [f32], m: usize, k: usize, n: usize) {
+    assert!(a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n, "matmul_nt operands too short");
+    let lhs = View { ptr: a.as_ptr(), rs: k as isize, cs: 1 };
+    let rhs = View { ptr: b.as_ptr(), rs: 1, cs: k as isize };
+    // SAFETY: a is [m, k], b [n, k], dst [m, n] (asserted); the views address exactly those.
+    unsafe { gemm_strided(m, n, k, (dst.as_mut_ptr(), n as isize, 1), false, lhs, rhs, 1.0, true) };
+}
+
+/// `a += b`, for folding per-chunk partial sums in chunk order: the chunks are fixed, and
+/// so is the order of the additions, whatever the threads do (a resumed training run must
+/// reproduce the uninterrupted one bit for bit).
+fn add_rows(mut a: Vec<f32>, b: Vec<f32>) -> Vec<f32> {
+    for (x, y) in a.iter_mut().zip(&b) {
+        *x += y;
+    }
+    a
+}
+
+/// Column sums of x [rows, c] -> [c].
+pub fn col_sums(x: &[f32], c: usize) -> Vec<f32> {
+    x.par_chunks(TASK_ROWS * c)
+        .map(|chunk| {
+            let mut acc = vec![0f32; c];
+            for row in chunk.chunks_exact(c) {
+                for (a, v) in acc.iter_mut().zip(row) {
+                    *a += v;
+                }
+            }
+            acc
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold(vec![0f32; c], add_rows)
+}
+
+/// Column sums of the elementwise product a * b, both [rows, c] -> [c].
+pub fn col_sums_prod(a: &[f32], b: &[f32], c: usize) -> Vec<f32> {
+    a.par_chunks(TASK_ROWS * c)
+        .zip(b.par_chunks(TASK_ROWS * c))
+        .map(|(ca, cb)| {
+            let mut acc = vec![0f32; c];
+            for (ra, rb) in ca.chunks_exact(c).zip(cb.chunks_exact(c)) {
+                for ((s, x), y) in acc.iter_mut().zip(ra).zip(rb) {
+                    *s += x * y;
+                }
+            }
+            acc
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .fold(vec![0f32; c], add_rows)
+}
+
+/// LayerNorm that keeps what its backward needs: `xhat` [rows, C] (normalised, before the
+/// affine), `rstd` [rows] (1 / sqrt(var + eps)) and the output `y = xhat * gamma + beta`.
+pub fn layer_norm_stats(x: &[f32], gamma: &[f32], beta: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let c = gamma.len();
+    let rows = x.len() / c;
+    let (mut xhat, mut y, mut rstd) = (vec![0f32; x.len()], vec![0f32; x.len()], vec![0f32; rows]);
+    xhat.par_chunks_mut(TASK_ROWS * c)
+        .zip(y.par_chunks_mut(TASK_ROWS * c))
+        .zip(rstd.par_chunks_mut(TASK_ROWS))
+        .zip(x.par_chunks(TASK_ROWS * c))
+        .for_each(|(((xh, yo), rs), xi)| {
+            for (((xr, hr), yr), r) in
+                xi.chunks_exact(c).zip(xh.chunks_exact_mut(c)).zip(yo.chunks_exact_mut(c)).zip(rs.iter_mut())
+            {
+                let mean = xr.iter().sum::<f32>() / c as f32;
+                let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
+                *r = (1.0 / (f64::from(var) + eps).sqrt()) as f32;
+                for (((h, o), &v), (&g, &b)) in hr.iter_mut().zip(yr.iter_mut()).zip(xr).zip(gamma.iter().zip(beta)) {
+                    *h = (v - mean) * *r;
+                    *o = *h * g + b;
+                }
+            }
+        });
+    (xhat, rstd, y)
+}
+
+/// LayerNorm backward: from dy (grad of the output), returns (dx, dgamma, dbeta).
+pub fn layer_norm_backward(dy: &[f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let c = gamma.len();
+    let mut dx = vec![0f32; dy.len()];
+    dx.par_chunks_mut(TASK_ROWS * c)
+        .zip(dy.par_chunks(TASK_ROWS * c))
+        .zip(xhat.par_chunks(TASK_ROWS * c))
+        .zip(rstd.par_chunks(TASK_ROWS))
+        .for_each(|(((dxo, dyi), xh), rs)| {
+            for (((dxr, dyr), hr), &r) in
+                dxo.chunks_exact_mut(c).zip(dyi.chunks_exact(c)).zip(xh.chunks_exact(c)).zip(rs)
+            {
+                // dxhat = dy * gamma; dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
+                let (mut m1, mut m2) = (0f32, 0f32);
+                for ((&d, &g), &h) in dyr.iter().zip(gamma).zip(hr) {
+                    m1 += d * g;
+                    m2 += d * g * h;
+                }
+                let (m1, m2) = (m1 / c as f32, m2 / c as f32);
+                for (((o, &d), &g), &h) in dxr.iter_mut().zip(dyr).zip(gamma).zip(hr) {
+                    *o = r * (d * g - m1 - h * m2);
+                }
+            }
+        });
+    (dx, col_sums_prod(dy, xhat, c), col_sums(dy, c))
+}
+
+/// Exact GELU and its derivative: `gelu'(u) = Phi(u) + u phi(u)`; du = dy * gelu'(u).
+pub fn gelu_backward(u: &[f32], dy: &[f32]) -> Vec<f32> {
+    const TASK: usize = 16 * 1024;
+    let mut du = vec![0f32; u.len()];
+    du.par_chunks_mut(TASK)
+        .zip(u.par_chunks(TASK))
+        .zip(dy.par_chunks(TASK))
+        .for_each(|((o, ui), di)| gelu_backward_v(o, ui, di));
+    du
+}
+
+multiversion!(gelu_backward_v => gelu_backward_slice(o: &mut [f32], u: &[f32], dy: &[f32]));
+
+#[inline(always)]
+fn gelu_backward_slice(o: &mut [f32], u: &[f32], dy: &[f32]) {
+    /// 1 / sqrt(2 pi).
+    const INV_SQRT_2PI: f32 = 0.398_942_3;
+    for ((o, &x), &d) in o.iter_mut().zip(u).zip(dy) {
+        let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+        let pdf = INV_SQRT_2PI * exp_neg(-0.5 * x * x);
+        *o = d * (cdf + x * pdf);
+    }
+}
+
+multiversion!(softmax_rows_v => softmax_rows(block: &mut [f32], len: usize));
+multiversion!(softmax_grad_rows_v => softmax_grad_rows(ds: &mut [f32], p: &[f32], len: usize, scale: f32));
+
+/// Row-wise softmax in place over rows of `len`.
+#[inline(always)]
+fn softmax_rows(block: &mut [f32], len: usize) {
+    for row in block.chunks_exact_mut(len) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+        let mut sum = 0f32;
+        for x in row.iter_mut() {
+            *x = exp_neg(*x - max);
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+}
+
+/// Softmax backward in place: `ds = scale * p (ds - rowsum(ds p))` over rows of `len`.
+#[inline(always)]
+fn softmax_grad_rows(ds: &mut [f32], p: &[f32], len: usize, scale: f32) {
+    for (dr, pr) in ds.chunks_exact_mut(len).zip(p.chunks_exact(len)) {
+        let mut acc = [0f32; 16];
+        let chunks = dr.chunks_exact(16).zip(pr.chunks_exact(16));
+        for (a, b) in chunks {
+            for ((s, x), y) in acc.iter_mut().zip(a).zip(b) {
+                *s += x * y;
+            }
+        }
+        let tail = len - len % 16;
+        let dot = acc.iter().sum::<f32>() + dr[tail..].iter().zip(&pr[tail..]).map(|(a, b)| a * b).sum::<f32>();
+        for (x, &pv) in dr.iter_mut().zip(pr) {
+            *x = pv * (*x - dot) * scale;
+        }
+    }
+}
+
+/// (first row, length, head) of every (group, head) job.
+fn jobs(groups: &[PatchGroup], heads: usize) -> Vec<(usize, usize, usize)> {
+    let mut jobs = Vec::new();
+    let mut start = 0;
+    for g in groups {
+        for _ in 0..g.count {
+            jobs.extend((0..heads).map(|h| (start, g.len, h)));
+            start += g.len;
+        }
+    }
+    jobs
+}
+
+/// Attention over groups of rows that keeps its probabilities: qkv `[P, 3, H, d]` ->
+/// (out `[P, H d]`, probabilities, one `[len, len]` block per job in job order).
+pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup]) -> (Vec<f32>, Vec<f32>) {
+    let c = heads * d;
+    let jobs = jobs(groups, heads);
+    let rows: usize = groups.iter().map(|g| g.len * g.count).sum();
+    assert!(qkv.len() >= rows * 3 * c, "qkv too short");
+    let offsets: Vec<usize> = jobs
+        .iter()
+        .scan(0, |acc, &(_, len, _)| {
+            let o = *acc;
+            *acc += len * len;
+            Some(o)
+        })
+        .collect();
+    let total = jobs.iter().map(|&(_, len, _)| len * len).sum();
+    let mut probs = vec![0f32; total];
+    let mut out = Vec::new();
+    sized(&mut out, rows * c);
+    let (po, oo) = (SharedMut::new(&mut probs), SharedMut::new(&mut out));
+    let scale = 1.0 / (d as f32).sqrt();
+    jobs.par_iter().zip(&offsets).for_each(|(&(start, len, h), &off)| {
+        let base = qkv.as_ptr();
+        let rs3 = (3 * c) as isize;
+        // SAFETY: rows start..start + len and columns of head h are inside qkv (asserted
+        // length); this job's probability block and output block are its own.
+        unsafe {
+            let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+            let kt = View { ptr: base.add(start * 3 * c + c + h * d), rs: 1, cs: rs3 };
+            let v = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: rs3, cs: 1 };
+            let p = po.get().add(off);
+            gemm_strided(len, len, d, (p, len as isize, 1), false, q, kt, scale, false);
+            softmax_rows_v(std::slice::from_raw_parts_mut(p, len * len), len);
+            let pv = View { ptr: p, rs: len as isize, cs: 1 };
+            gemm_strided(len, d, len, (oo.get().add(start * c + h * d), c as isize, 1), false, pv, v, 1.0, false);
+        }
+    });
+    (out, probs)
+}
+
+/// Backward of [`attention_with_probs`]: from d_out `[P, H d]` -> d_qkv `[P, 3, H, d]`.
+pub fn attention_backward(
+    qkv: &[f32],
+    probs: &[f32],
+    d_out: &[f32],
+    heads: usize,
+    d: usize,
+    groups: &[PatchGroup],
+) -> Vec<f32> {
+    let c = heads * d;
+    let jobs = jobs(groups, heads);
+    let rows: usize = groups.iter().map(|g| g.len * g.count).sum();
+    assert!(qkv.len() >= rows * 3 * c && d_out.len() >= rows * c, "attention backward operands too short");
+    let offsets: Vec<usize> = jobs
+        .iter()
+        .scan(0, |acc, &(_, len, _)| {
+            let o = *acc;
+            *acc += len * len;
+            Some(o)
+        })
+        .collect();
+    let mut dqkv = vec![0f32; rows * 3 * c];
+    let dq = SharedMut::new(&mut dqkv);
+    let scale = 1.0 / (d as f32).sqrt();
+    jobs.par_iter().zip(&offsets).for_each_init(Vec::new, |ds, (&(start, len, h), &off)| {
+        let base = qkv.as_ptr();
+        let rs3 = (3 * c) as isize;
+        ds.clear();
+        ds.resize(len * len, 0.0);
+        let p = &probs[off..off + len * len];
+        // SAFETY: as in `attention_with_probs`; this job's d_qkv blocks are its own.
+        unsafe {
+            let dout = View { ptr: d_out.as_ptr().add(start * c + h * d), rs: c as isize, cs: 1 };
+            let pt = View { ptr: p.as_ptr(), rs: 1, cs: len as isize };
+            let dbase = dq.get().add(start * 3 * c + h * d);
+            // dV = P^T dO
+            gemm_strided(len, d, len, (dbase.add(2 * c), rs3, 1), false, pt, dout, 1.0, false);
+            // dP = dO V^T
+            let vt = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: 1, cs: rs3 };
+            gemm_strided(len, len, d, (ds.as_mut_ptr(), len as isize, 1), false, dout, vt, 1.0, false);
+            // dS = P (dP - rowsum(dP P)), scaled by 1/sqrt(d) for S = scale q k^T.
+            softmax_grad_rows_v(ds, p, len, scale);
+            let dsv = View { ptr: ds.as_ptr(), rs: len as isize, cs: 1 };
+            let dst = View { ptr: ds.as_ptr(), rs: 1, cs: len as isize };
+            let k = View { ptr: base.add(start * 3 * c + c + h * d), rs: rs3, cs: 1 };
+            let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+            // dQ = dS K, dK = dS^T Q
+            gemm_strided(len, d, len, (dbase, rs3, 1), false, dsv, k, 1.0, false);
+            gemm_strided(len, d, len, (dbase.add(c), rs3, 1), false, dst, q, 1.0, false);
+        }
+    });
+    dqkv
+}

@@ -1,0 +1,101 @@
+//! The fused training operation of a DINOv2 block (`dinov2::train_op`) against burn's
+//! gradients of the same block built from composed operations: the output and the gradient
+//! of the input and of every parameter, with LayerScale, norms and biases away from their
+//! initial values and a loss that weighs every output differently.
+
+mod common;
+
+use common::{max_abs_diff, structured_batch, tiny_config, values};
+use magvlaq_model::burn::module::Param;
+use magvlaq_model::burn::tensor::{Device, Distribution, Tensor};
+use magvlaq_model::encoders::dinov2::train_op::forward_fused;
+use magvlaq_model::encoders::dinov2::Dinov2;
+
+fn randomise<const D: usize>(p: &mut Param<Tensor<D>>, std: f64, device: &Device) {
+    let dims = p.val().dims();
+    *p = Param::from_tensor(Tensor::random(dims, Distribution::Normal(0.0, std), device));
+}
+
+/// max |a - b| / max |b|.
+fn rel(a: &[f32], b: &[f32]) -> f32 {
+    let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+    max_abs_diff(a, b) / scale
+}
+
+#[test]
+fn fused_block_gradients_equal_burn_gradients() {
+    let device = Device::flex().autodiff();
+    device.seed(11);
+    let mut vit = Dinov2::new(&tiny_config("mlp"), &device).expect("config");
+    let block = &mut vit.blocks[1];
+    randomise(&mut block.ls1, 0.5, &device);
+    randomise(&mut block.ls2, 0.5, &device);
+    randomise(&mut block.norm1.gamma, 1.0, &device);
+    if let Some(b) = block.norm2.beta.as_mut() {
+        randomise(b, 0.3, &device);
+    }
+    if let Some(b) = block.attn.qkv.base.bias.as_mut() {
+        randomise(b, 0.3, &device);
+    }
+    let (x0, grid) = vit.embed(structured_batch(2, 28, 42, &device)).expect("embed");
+    let x0 = Tensor::<3>::from_data(x0.into_data(), &device);
+    let block = &vit.blocks[1];
+    let dims = x0.dims();
+    let weights = Tensor::<3>::random(dims, Distribution::Normal(0.0, 1.0), &device);
+    let eps = vit.config.layer_norm_eps;
+
+    let x = x0.clone().require_grad();
+    let fused = forward_fused(block, x.clone(), eps).expect("a plain block on flex autodiff takes the fused op");
+    let fused_grads = (fused.clone() * weights.clone()).sum().backward();
+    let xr = x0.require_grad();
+    let reference = block.forward(xr.clone(), grid);
+    let ref_grads = (reference.clone() * weights).sum().backward();
+
+    assert!(rel(&values(fused), &values(reference)) < 1e-5, "forward");
+    let gx = |t: &Tensor<3>, g| values(t.grad(g).expect("input grad"));
+    assert!(rel(&gx(&x, &fused_grads), &gx(&xr, &ref_grads)) < 1e-4, "input gradient");
+    let pairs: Vec<(&str, Vec<f32>, Vec<f32>)> = {
+        let g2 = |p: &Param<Tensor<2>>| {
+            (values(p.val().grad(&fused_grads).expect("fused grad")), values(p.val().grad(&ref_grads).expect("grad")))
+        };
+        let g1 = |p: &Param<Tensor<1>>| {
+            (values(p.val().grad(&fused_grads).expect("fused grad")), values(p.val().grad(&ref_grads).expect("grad")))
+        };
+        let opt = |p: &Option<Param<Tensor<1>>>| g1(p.as_ref().expect("present"));
+        let named = vec![
+            ("norm1.gamma", g1(&block.norm1.gamma)),
+            ("norm1.beta", opt(&block.norm1.beta)),
+            ("qkv.weight", g2(&block.attn.qkv.base.weight)),
+            ("qkv.bias", opt(&block.attn.qkv.base.bias)),
+            ("proj.weight", g2(&block.attn.proj.base.weight)),
+            ("proj.bias", opt(&block.attn.proj.base.bias)),
+            ("ls1", g1(&block.ls1)),
+            ("norm2.gamma", g1(&block.norm2.gamma)),
+            ("norm2.beta", opt(&block.norm2.beta)),
+            ("fc1.weight", g2(&block.mlp.fc1.base.weight)),
+            ("fc1.bias", opt(&block.mlp.fc1.base.bias)),
+            ("fc2.weight", g2(&block.mlp.fc2.base.weight)),
+            ("fc2.bias", opt(&block.mlp.fc2.base.bias)),
+            ("ls2", g1(&block.ls2)),
+        ];
+        named.into_iter().map(|(n, (a, b))| (n, a, b)).collect()
+    };
+    for (name, a, b) in pairs {
+        let err = rel(&a, &b);
+        assert!(err < 1e-4, "{name}: relative {err}");
+    }
+}
+
+#[test]
+fn the_fused_op_declines_what_it_does_not_implement() {
+    // No autodiff: the inference path handles it, the op declines.
+    let device = Device::flex();
+    let vit = Dinov2::new(&tiny_config("mlp"), &device).expect("config");
+    let (x, _) = vit.embed(structured_batch(1, 28, 28, &device)).expect("embed");
+    assert!(forward_fused(&vit.blocks[0], x, vit.config.layer_norm_eps).is_none());
+    // SwiGLU feed-forward: burn's composed operations.
+    let device = Device::flex().autodiff();
+    let vit = Dinov2::new(&tiny_config("swiglu"), &device).expect("config");
+    let (x, _) = vit.embed(structured_batch(1, 28, 28, &device)).expect("embed");
+    assert!(forward_fused(&vit.blocks[0], x, vit.config.layer_norm_eps).is_none());
+}
