@@ -304,9 +304,11 @@ pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[Patch
 }
 
 /// Backward of [`attention_with_probs`]: from d_out `[P, H d]` -> d_qkv `[P, 3, H, d]`.
+/// `probs` are the kept probabilities, or None to recompute them job by job (memory
+/// O(P C) instead of one `[len, len]` block per (group, head)).
 pub fn attention_backward(
     qkv: &[f32],
-    probs: &[f32],
+    probs: Option<&[f32]>,
     d_out: &[f32],
     heads: usize,
     d: usize,
@@ -327,32 +329,48 @@ pub fn attention_backward(
     let mut dqkv = vec![0f32; rows * 3 * c];
     let dq = SharedMut::new(&mut dqkv);
     let scale = 1.0 / (d as f32).sqrt();
-    jobs.par_iter().zip(&offsets).for_each_init(Vec::new, |ds, (&(start, len, h), &off)| {
-        let base = qkv.as_ptr();
-        let rs3 = (3 * c) as isize;
-        ds.clear();
-        ds.resize(len * len, 0.0);
-        let p = &probs[off..off + len * len];
-        // SAFETY: as in `attention_with_probs`; this job's d_qkv blocks are its own.
-        unsafe {
-            let dout = View { ptr: d_out.as_ptr().add(start * c + h * d), rs: c as isize, cs: 1 };
-            let pt = View { ptr: p.as_ptr(), rs: 1, cs: len as isize };
-            let dbase = dq.get().add(start * 3 * c + h * d);
-            // dV = P^T dO
-            gemm_strided(len, d, len, (dbase.add(2 * c), rs3, 1), false, pt, dout, 1.0, false);
-            // dP = dO V^T
-            let vt = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: 1, cs: rs3 };
-            gemm_strided(len, len, d, (ds.as_mut_ptr(), len as isize, 1), false, dout, vt, 1.0, false);
-            // dS = P (dP - rowsum(dP P)), scaled by 1/sqrt(d) for S = scale q k^T.
-            softmax_grad_rows_v(ds, p, len, scale);
-            let dsv = View { ptr: ds.as_ptr(), rs: len as isize, cs: 1 };
-            let dst = View { ptr: ds.as_ptr(), rs: 1, cs: len as isize };
-            let k = View { ptr: base.add(start * 3 * c + c + h * d), rs: rs3, cs: 1 };
-            let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
-            // dQ = dS K, dK = dS^T Q
-            gemm_strided(len, d, len, (dbase, rs3, 1), false, dsv, k, 1.0, false);
-            gemm_strided(len, d, len, (dbase.add(c), rs3, 1), false, dst, q, 1.0, false);
-        }
-    });
+    jobs.par_iter().zip(&offsets).for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(ds, pr), (&(start, len, h), &off)| {
+            let base = qkv.as_ptr();
+            let rs3 = (3 * c) as isize;
+            ds.clear();
+            ds.resize(len * len, 0.0);
+            let p: &[f32] = match probs {
+                Some(all) => &all[off..off + len * len],
+                None => {
+                    sized(pr, len * len);
+                    // SAFETY: as in `attention_with_probs`; `pr` holds [len, len].
+                    unsafe {
+                        let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+                        let kt = View { ptr: base.add(start * 3 * c + c + h * d), rs: 1, cs: rs3 };
+                        gemm_strided(len, len, d, (pr.as_mut_ptr(), len as isize, 1), false, q, kt, scale, false);
+                    }
+                    softmax_rows_v(pr, len);
+                    pr
+                }
+            };
+            // SAFETY: as in `attention_with_probs`; this job's d_qkv blocks are its own.
+            unsafe {
+                let dout = View { ptr: d_out.as_ptr().add(start * c + h * d), rs: c as isize, cs: 1 };
+                let pt = View { ptr: p.as_ptr(), rs: 1, cs: len as isize };
+                let dbase = dq.get().add(start * 3 * c + h * d);
+                // dV = P^T dO
+                gemm_strided(len, d, len, (dbase.add(2 * c), rs3, 1), false, pt, dout, 1.0, false);
+                // dP = dO V^T
+                let vt = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: 1, cs: rs3 };
+                gemm_strided(len, len, d, (ds.as_mut_ptr(), len as isize, 1), false, dout, vt, 1.0, false);
+                // dS = P (dP - rowsum(dP P)), scaled by 1/sqrt(d) for S = scale q k^T.
+                softmax_grad_rows_v(ds, p, len, scale);
+                let dsv = View { ptr: ds.as_ptr(), rs: len as isize, cs: 1 };
+                let dst = View { ptr: ds.as_ptr(), rs: 1, cs: len as isize };
+                let k = View { ptr: base.add(start * 3 * c + c + h * d), rs: rs3, cs: 1 };
+                let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+                // dQ = dS K, dK = dS^T Q
+                gemm_strided(len, d, len, (dbase, rs3, 1), false, dsv, k, 1.0, false);
+                gemm_strided(len, d, len, (dbase.add(c), rs3, 1), false, dst, q, 1.0, false);
+            }
+        },
+    );
     dqkv
 }

@@ -6,6 +6,7 @@
 #[macro_use]
 mod simd;
 pub mod attention;
+pub mod autodiff;
 pub mod dense;
 pub mod grad;
 

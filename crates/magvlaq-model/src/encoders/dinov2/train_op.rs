@@ -15,16 +15,12 @@ use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::flex::FlexTensor;
-use burn::backend::tensor::FloatTensor;
-use burn::backend::{
-    Autodiff, BackendTensor, DispatchAutodiffContext, DispatchTensor, DispatchTensorKind, Flex,
-    GradientCheckpointingStrategy,
-};
-use burn::tensor::{Tensor, TensorData};
+use burn::backend::{DispatchTensor, Flex, GradientCheckpointingStrategy};
+use burn::tensor::Tensor;
 
 use super::block::Block;
 use crate::encoders::utonia::patches::PatchGroup;
+use crate::kernels::autodiff::{autodiff_flex, flex, flex_values, strategy, wrap, AdTensor};
 use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias};
 use crate::kernels::grad::{
     attention_backward, attention_with_probs, col_sums, col_sums_prod, gelu_backward, layer_norm_backward,
@@ -33,9 +29,6 @@ use crate::kernels::grad::{
 
 /// Input + 14 parameters.
 const PARENTS: usize = 15;
-
-/// An autodiff tensor of the flex backend.
-type AdTensor = FloatTensor<Autodiff<Flex>>;
 
 /// Parameter order (after the input at index 0).
 const N1G: usize = 1;
@@ -79,14 +72,6 @@ struct Saved {
 #[derive(Debug)]
 struct FusedBlock {
     heads: usize,
-}
-
-fn flex(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
-}
-
-fn flex_values(t: FlexTensor) -> Option<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
 }
 
 /// The forward pass, keeping what the backward needs. Returns (output, saved).
@@ -141,7 +126,7 @@ fn backward(s: &Saved, dy: &[f32], heads: usize) -> Vec<Vec<f32>> {
     let mut d_att = vec![0f32; rows * c];
     matmul_nt(&dpr, v(PROJ_W), &mut d_att, rows, c, c);
     let groups = [PatchGroup { len: s.tokens, count: s.batch }];
-    let dqkv = attention_backward(&s.qkv, &s.probs, &d_att, heads, c / heads, &groups);
+    let dqkv = attention_backward(&s.qkv, Some(&s.probs), &d_att, heads, c / heads, &groups);
     let mut d_qkv_w = vec![0f32; c * 3 * c];
     matmul_tn(&s.h1, &dqkv, &mut d_qkv_w, rows, c, 3 * c, false);
     let d_qkv_b = col_sums(&dqkv, 3 * c);
@@ -211,17 +196,6 @@ fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) ->
     })
 }
 
-/// The autodiff flex tensor inside a dispatch tensor, or None on another backend.
-fn autodiff_flex(t: DispatchTensor) -> Option<AdTensor> {
-    match t.kind {
-        DispatchTensorKind::Autodiff(inner) => match *inner {
-            DispatchTensorKind::Flex(BackendTensor::Autodiff(t)) => Some(t),
-            _ => None,
-        },
-        _ => None,
-    }
-}
-
 /// The block as one differentiable operation, when it is a plain block on the flex
 /// backend with autodiff; None otherwise (the caller runs the composed burn path).
 /// x: [B, T, C] -> [B, T, C]
@@ -253,16 +227,12 @@ pub fn forward_fused(block: &Block, x: Tensor<3>, eps: f64) -> Option<Tensor<3>>
         Some(block.ls2.val().into_dispatch()),
     ];
     let dispatch: Vec<DispatchTensor> = dispatch.into_iter().collect::<Option<_>>()?;
-    let strategy = dispatch.iter().find_map(|t| match t.autodiff {
-        DispatchAutodiffContext::Enabled(s) => Some(s),
-        DispatchAutodiffContext::Disabled => None,
-    })?;
+    let strategy = strategy(&dispatch)?;
     let tensors: Vec<AdTensor> = dispatch.into_iter().map(autodiff_flex).collect::<Option<_>>()?;
     let heads = block.attn.heads;
     let out = match strategy {
         GradientCheckpointingStrategy::Disabled => run::<NoCheckpointing>(tensors, heads, eps)?,
         GradientCheckpointingStrategy::Balanced => run::<BalancedCheckpointing>(tensors, heads, eps)?,
     };
-    let kind = DispatchTensorKind::Autodiff(Box::new(DispatchTensorKind::Flex(BackendTensor::Autodiff(out))));
-    Some(Tensor::from_dispatch(DispatchTensor { kind, autodiff: DispatchAutodiffContext::Enabled(strategy) }))
+    Some(wrap(out, strategy))
 }

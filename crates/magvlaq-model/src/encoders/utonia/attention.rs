@@ -1,8 +1,10 @@
 //! Serialised patch attention: qkv projection, 3D RoPE on q and k, softmax attention inside
 //! each patch of a serialisation (padded patches copy points of their predecessor, and
 //! the copies' outputs are dropped), output projection. Without a gradient to track the
-//! patches run through [`patch_attention`](crate::kernels::patch_attention);
-//! otherwise through burn's differentiable `attention`.
+//! patches run through [`patch_attention`](crate::kernels::patch_attention); with one,
+//! on the flex backend, through its differentiable wrapper
+//! [`patch_attention_tracked`](crate::kernels::autodiff::patch_attention_tracked);
+//! elsewhere through burn's `attention`.
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
@@ -12,6 +14,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::geometry::LayoutTensors;
 use super::rope::Rope;
+use crate::kernels::autodiff::patch_attention_tracked;
 use crate::kernels::patch_attention;
 
 /// Query, key and value.
@@ -60,6 +63,11 @@ impl SerializedAttention {
                 let out = Tensor::<2>::from_data(TensorData::new(out, [slots, c]), &padded.device());
                 return self.proj.forward(out.select(0, layout.scatter.clone()));
             }
+        }
+        // Training on the CPU backend: the fused kernel with a backward that recomputes
+        // the probabilities (burn's composed attention would keep [patches, H, L, L]).
+        if let Some(out) = patch_attention_tracked(padded.clone(), h, d, &layout.groups) {
+            return self.proj.forward(out.select(0, layout.scatter.clone()));
         }
         let mut outs = Vec::with_capacity(layout.groups.len());
         let mut start = 0;
