@@ -177,10 +177,34 @@ fn pooling_clusters_merge_by_half_grid_per_cloud() {
     assert_eq!(values(h.grad(&grads).expect("grad")), vec![1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0]);
 }
 
-#[test]
-fn fused_patch_attention_matches_burn_attention() {
+/// burn's differentiable attention over each group of a padded sequence, the reference of
+/// the fused kernels. qkv: [P, 3 H d] -> [P, H d]
+fn burn_patch_attention(
+    qkv: Tensor<2>,
+    heads: usize,
+    d: usize,
+    groups: &[magvlaq_model::encoders::utonia::patches::PatchGroup],
+) -> Tensor<2> {
     use magvlaq_model::burn::tensor::module::attention;
     use magvlaq_model::burn::tensor::ops::AttentionModuleOptions;
+    let mut outs = Vec::new();
+    let mut start = 0;
+    for g in groups {
+        let t = qkv
+            .clone()
+            .narrow(0, start, g.len * g.count)
+            .reshape([g.count, g.len, 3, heads, d])
+            .permute([2, 0, 3, 1, 4]);
+        let part = |i: usize| t.clone().narrow(0, i, 1).reshape([g.count, heads, g.len, d]);
+        let o = attention(part(0), part(1), part(2), None, None, AttentionModuleOptions::default());
+        outs.push(o.swap_dims(1, 2).reshape([g.len * g.count, heads * d]));
+        start += g.len * g.count;
+    }
+    Tensor::cat(outs, 0)
+}
+
+#[test]
+fn fused_patch_attention_matches_burn_attention() {
     use magvlaq_model::encoders::utonia::patches::PatchGroup;
     use magvlaq_model::kernels::{patch_attention, patch_attention_with, Kernel};
     let device = Device::flex();
@@ -194,22 +218,36 @@ fn fused_patch_attention_matches_burn_attention() {
         let qkv = Tensor::<2>::random([p, 3 * c], Distribution::Normal(0.0, 2.0), &device);
         let fused = patch_attention(&values(qkv.clone()), heads, d, &groups);
         let portable = patch_attention_with(Kernel::Portable, &values(qkv.clone()), heads, d, &groups);
-        let mut start = 0;
-        let mut reference = Vec::new();
-        for g in groups {
-            let t = qkv
-                .clone()
-                .narrow(0, start, g.len * g.count)
-                .reshape([g.count, g.len, 3, heads, d])
-                .permute([2, 0, 3, 1, 4]);
-            let part = |i: usize| t.clone().narrow(0, i, 1).reshape([g.count, heads, g.len, d]);
-            let o = attention(part(0), part(1), part(2), None, None, AttentionModuleOptions::default());
-            reference.extend(values(o.swap_dims(1, 2).reshape([g.len * g.count, c])));
-            start += g.len * g.count;
-        }
+        let reference = values(burn_patch_attention(qkv, heads, d, &groups));
         let err = max_abs_diff(&fused, &reference);
         assert!(err < 1e-5, "heads {heads} dim {d}: {err}");
         let err = max_abs_diff(&portable, &reference);
         assert!(err < 1e-5, "portable kernel, heads {heads} dim {d}: {err}");
     }
+}
+
+#[test]
+fn tracked_patch_attention_gradient_equals_burn_attention() {
+    use magvlaq_model::encoders::utonia::patches::PatchGroup;
+    use magvlaq_model::kernels::autodiff::patch_attention_tracked;
+    let device = Device::flex().autodiff();
+    device.seed(9);
+    let (heads, d) = (2usize, 18usize);
+    let c = heads * d;
+    let groups = [PatchGroup { len: 40, count: 2 }, PatchGroup { len: 7, count: 1 }];
+    let p: usize = groups.iter().map(|g| g.len * g.count).sum();
+    let qkv0 = Tensor::<2>::random([p, 3 * c], Distribution::Normal(0.0, 1.5), &device);
+    let weights = Tensor::<2>::random([p, c], Distribution::Normal(0.0, 1.0), &device);
+
+    let qkv = qkv0.clone().require_grad();
+    let fused = patch_attention_tracked(qkv.clone(), heads, d, &groups).expect("flex autodiff");
+    let g_fused = (fused.clone() * weights.clone()).sum().backward();
+
+    let qkv_r = qkv0.require_grad();
+    let reference = burn_patch_attention(qkv_r.clone(), heads, d, &groups);
+    let g_ref = (reference.clone() * weights).sum().backward();
+    assert!(max_abs_diff(&values(fused), &values(reference)) < 1e-5);
+    let (a, b) = (values(qkv.grad(&g_fused).expect("grad")), values(qkv_r.grad(&g_ref).expect("grad")));
+    let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+    assert!(max_abs_diff(&a, &b) / scale < 1e-4, "relative {}", max_abs_diff(&a, &b) / scale);
 }

@@ -6,6 +6,7 @@
 use rayon::prelude::*;
 
 use super::attention::exp_neg;
+use super::attention::jobs;
 use super::dense::{erf, sized};
 use super::SharedMut;
 use crate::encoders::utonia::patches::PatchGroup;
@@ -250,35 +251,26 @@ fn softmax_grad_rows(ds: &mut [f32], p: &[f32], len: usize, scale: f32) {
     }
 }
 
-/// (first row, length, head) of every (group, head) job.
-fn jobs(groups: &[PatchGroup], heads: usize) -> Vec<(usize, usize, usize)> {
-    let mut jobs = Vec::new();
-    let mut start = 0;
-    for g in groups {
-        for _ in 0..g.count {
-            jobs.extend((0..heads).map(|h| (start, g.len, h)));
-            start += g.len;
-        }
-    }
-    jobs
+/// Start of each job's `[len, len]` probability block, and their total size.
+fn prob_offsets(jobs: &[(usize, usize, usize)]) -> (Vec<usize>, usize) {
+    let mut total = 0;
+    let offsets = jobs
+        .iter()
+        .map(|&(_, len, _)| {
+            total += len * len;
+            total - len * len
+        })
+        .collect();
+    (offsets, total)
 }
 
 /// Attention over groups of rows that keeps its probabilities: qkv `[P, 3, H, d]` ->
 /// (out `[P, H d]`, probabilities, one `[len, len]` block per job in job order).
 pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[PatchGroup]) -> (Vec<f32>, Vec<f32>) {
     let c = heads * d;
-    let jobs = jobs(groups, heads);
-    let rows: usize = groups.iter().map(|g| g.len * g.count).sum();
+    let (jobs, rows) = jobs(groups, heads);
     assert!(qkv.len() >= rows * 3 * c, "qkv too short");
-    let offsets: Vec<usize> = jobs
-        .iter()
-        .scan(0, |acc, &(_, len, _)| {
-            let o = *acc;
-            *acc += len * len;
-            Some(o)
-        })
-        .collect();
-    let total = jobs.iter().map(|&(_, len, _)| len * len).sum();
+    let (offsets, total) = prob_offsets(&jobs);
     let mut probs = vec![0f32; total];
     let mut out = Vec::new();
     sized(&mut out, rows * c);
@@ -315,17 +307,9 @@ pub fn attention_backward(
     groups: &[PatchGroup],
 ) -> Vec<f32> {
     let c = heads * d;
-    let jobs = jobs(groups, heads);
-    let rows: usize = groups.iter().map(|g| g.len * g.count).sum();
+    let (jobs, rows) = jobs(groups, heads);
     assert!(qkv.len() >= rows * 3 * c && d_out.len() >= rows * c, "attention backward operands too short");
-    let offsets: Vec<usize> = jobs
-        .iter()
-        .scan(0, |acc, &(_, len, _)| {
-            let o = *acc;
-            *acc += len * len;
-            Some(o)
-        })
-        .collect();
+    let (offsets, _) = prob_offsets(&jobs);
     let mut dqkv = vec![0f32; rows * 3 * c];
     let dq = SharedMut::new(&mut dqkv);
     let scale = 1.0 / (d as f32).sqrt();

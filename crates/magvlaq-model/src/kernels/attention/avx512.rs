@@ -19,6 +19,7 @@ use std::arch::x86_64::{
 };
 
 use super::portable::{EXP_BIAS, EXP_MIN, EXP_POLY, LN2_HI, LN2_LO, LOG2E, MANTISSA_BITS, ROUND_MAGIC};
+use super::Job;
 
 /// Query rows per block: one per lane of a 512-bit vector.
 pub(super) const LANES: usize = 16;
@@ -39,17 +40,6 @@ impl Scratch {
     pub(super) fn new() -> Self {
         Self { qt: Vec::new(), st: Vec::new(), ot: Vec::new() }
     }
-}
-
-/// One (patch, head) job: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Job<'a> {
-    pub(super) qkv: &'a [f32],
-    pub(super) start: usize,
-    pub(super) len: usize,
-    pub(super) head: usize,
-    pub(super) heads: usize,
-    pub(super) d: usize,
 }
 
 /// e^x for x <= 0 on 16 lanes (the Cephes polynomial of the portable kernel).

@@ -24,8 +24,19 @@ pub enum Kernel {
     Portable,
 }
 
-/// (first slot, length, head) of every job.
-fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, usize)>, usize) {
+/// One (patch, head) job of a kernel: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
+#[derive(Debug, Clone, Copy)]
+struct Job<'a> {
+    qkv: &'a [f32],
+    start: usize,
+    len: usize,
+    head: usize,
+    heads: usize,
+    d: usize,
+}
+
+/// (first slot, length, head) of every (group, head) job, and the slots in all.
+pub(crate) fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, usize)>, usize) {
     let mut jobs = Vec::new();
     let mut start = 0;
     for g in groups {
@@ -82,7 +93,7 @@ pub fn patch_attention_into(
         {
             let ptr = SharedMut::new(out);
             jobs.par_iter().for_each_init(avx512::Scratch::new, |scratch, &(start, len, head)| {
-                let job = avx512::Job { qkv, start, len, head, heads, d };
+                let job = Job { qkv, start, len, head, heads, d };
                 // SAFETY: AVX-512F was detected; `out` is [slots, C] and jobs write
                 // disjoint (rows, head) blocks.
                 unsafe { avx512::head_job(job, ptr.get(), scratch) };
@@ -105,7 +116,7 @@ pub fn patch_attention_into(
         portable::Scratch::new,
         |scratch, (o, &(start, len, head))| {
             o.resize(len * d, 0.0);
-            let job = portable::Job { qkv, start, len, head, heads, d };
+            let job = Job { qkv, start, len, head, heads, d };
             if avx2 {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: AVX2 and FMA were detected.

@@ -6,6 +6,8 @@
 /// Lanes of the hand-unrolled accumulators (one AVX-512 register, two AVX2 ones).
 const LANES: usize = 16;
 /// ln 2 split in a high and a low part (Cephes `expf`).
+use super::Job;
+
 pub(super) const LN2_HI: f32 = 0.693_359_4;
 pub(super) const LN2_LO: f32 = -2.121_944_4e-4;
 pub(super) const LOG2E: f32 = std::f32::consts::LOG2_E;
@@ -61,17 +63,6 @@ impl Scratch {
 fn reset(v: &mut Vec<f32>, n: usize, value: f32) {
     v.clear();
     v.resize(n, value);
-}
-
-/// One head of one patch: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Job<'a> {
-    pub(super) qkv: &'a [f32],
-    pub(super) start: usize,
-    pub(super) len: usize,
-    pub(super) head: usize,
-    pub(super) heads: usize,
-    pub(super) d: usize,
 }
 
 impl Job<'_> {
