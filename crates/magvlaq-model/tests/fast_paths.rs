@@ -178,3 +178,10 @@ fn utonia_fused_stages_equal_the_burn_blocks() {
         x = fused;
     }
 }
+
+#[test]
+fn the_fused_paths_recognise_the_cpu_backend() {
+    use magvlaq_model::kernels::autodiff::on_flex;
+    assert!(on_flex(&Tensor::<2>::zeros([2, 3], &Device::flex())));
+    assert!(on_flex(&Tensor::<2>::zeros([2, 3], &Device::flex().autodiff()).require_grad()));
+}

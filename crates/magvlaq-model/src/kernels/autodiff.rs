@@ -45,6 +45,17 @@ pub(crate) fn autodiff_flex(t: DispatchTensor) -> Option<AdTensor> {
     }
 }
 
+/// Whether a tensor lives on the flex (CPU) backend, with or without autodiff: the fused
+/// kernels read and write host memory, so on any other backend the burn operations run.
+pub fn on_flex<const D: usize>(t: &Tensor<D>) -> bool {
+    match t.clone().into_dispatch().kind {
+        DispatchTensorKind::Flex(_) => true,
+        DispatchTensorKind::Autodiff(inner) => matches!(*inner, DispatchTensorKind::Flex(_)),
+        #[allow(unreachable_patterns)]
+        _ => false,
+    }
+}
+
 /// The checkpointing strategy of the first autodiff tensor, None when none has autodiff.
 pub(crate) fn strategy(tensors: &[DispatchTensor]) -> Option<GradientCheckpointingStrategy> {
     tensors.iter().find_map(|t| match t.autodiff {

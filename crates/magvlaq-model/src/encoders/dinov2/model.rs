@@ -11,6 +11,7 @@ use super::fast::{FastBlock, Workspace};
 use super::train_op;
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
+use crate::kernels::autodiff::on_flex;
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
 
@@ -71,7 +72,7 @@ impl Dinov2 {
         let mut workspace = Workspace::default();
         for i in range {
             let block = &self.blocks[i];
-            let untracked = buffer.is_some() || !x.is_tracked();
+            let untracked = buffer.is_some() || (!x.is_tracked() && on_flex(&x));
             let fast = match untracked && !needs_grad(block) {
                 true => FastBlock::new(block, self.config.layer_norm_eps).ok().flatten(),
                 false => None,

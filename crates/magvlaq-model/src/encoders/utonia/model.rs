@@ -12,6 +12,7 @@ use super::fast::{FastBlock, RopeTable, Workspace};
 use super::geometry::{StageGeometry, UtoniaBatch};
 use super::pooling::GridPooling;
 use crate::error::{ModelError, Result};
+use crate::kernels::autodiff::on_flex;
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
 
@@ -120,7 +121,7 @@ impl Utonia {
         if n != geo.len() || c != self.config.channels[s] {
             return Err(ModelError::shape([geo.len(), self.config.channels[s]], [n, c]));
         }
-        if x.is_tracked() || needs_grad(&stage.blocks) {
+        if x.is_tracked() || !on_flex(&x) || needs_grad(&stage.blocks) {
             for block in &stage.blocks {
                 x = block.forward(x, geo);
             }
