@@ -1,7 +1,9 @@
-//! Fused CPU kernels for the inference path (no gradient to track): attention, dense
-//! layers through `gemm` with their bias folded in, row-parallel LayerNorm and GELU. The
-//! encoders use them when neither the input nor the parameters of a block need a
-//! gradient; training runs through burn's differentiable operations.
+//! Fused CPU kernels (flex backend). For inference (no gradient to track): attention,
+//! dense layers through `gemm` with their bias folded in, row-parallel LayerNorm and GELU;
+//! the encoders use them when neither the input nor the parameters of a block need a
+//! gradient. For training: backward pieces (`grad`) and the plumbing (`autodiff`) of the
+//! operations with a hand-written backward (a whole DINOv2 block, Utonia's patch
+//! attention); everything else trains through burn's differentiable operations.
 
 #[macro_use]
 mod simd;
