@@ -129,13 +129,10 @@ impl DenseLinear {
     /// As [`forward`](Self::forward), into `out` (resized, every value overwritten).
     pub fn forward_into(&self, x: &[f32], out: &mut Vec<f32>) {
         let rows = x.len() / self.d_in;
-        sized(out, rows * self.d_out);
         match &self.bias {
-            Some(b) => {
-                out.par_chunks_mut(rows_per_task(self.d_out) * self.d_out).for_each(|chunk| fill_rows_v(chunk, b));
-                self.accumulate(x, out);
-            }
+            Some(b) => linear_bias_into(x, &self.weight, b, out),
             None => {
+                sized(out, rows * self.d_out);
                 assert_eq!(x.len(), rows * self.d_in, "input is not [rows, {}]", self.d_in);
                 gemm_into(x, &self.weight, out, rows, self.d_in, self.d_out, false);
             }
@@ -161,13 +158,20 @@ impl DenseLinear {
 
 /// `x W + b`: x [rows, d_in], weight [d_in, d_out] row-major, bias [d_out] -> [rows, d_out].
 pub fn linear_bias(x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
+    let mut y = Vec::new();
+    linear_bias_into(x, weight, bias, &mut y);
+    y
+}
+
+/// As [`linear_bias`], into `out` (resized, every value overwritten).
+pub fn linear_bias_into(x: &[f32], weight: &[f32], bias: &[f32], out: &mut Vec<f32>) {
     let d_out = bias.len();
     let d_in = weight.len() / d_out.max(1);
     let rows = x.len() / d_in.max(1);
-    let mut y = vec![0f32; rows * d_out];
-    y.par_chunks_mut(rows_per_task(d_out) * d_out).for_each(|chunk| fill_rows_v(chunk, bias));
-    matmul_acc(x, weight, &mut y, rows, d_in, d_out);
-    y
+    assert_eq!(x.len(), rows * d_in, "input is not [rows, {d_in}]");
+    sized(out, rows * d_out);
+    out.par_chunks_mut(rows_per_task(d_out) * d_out).for_each(|chunk| fill_rows_v(chunk, bias));
+    matmul_acc(x, weight, out, rows, d_in, d_out);
 }
 
 /// `x + y * scale` row by row: x, y [rows, C], scale [C] -> [rows, C].

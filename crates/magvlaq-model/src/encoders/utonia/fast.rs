@@ -9,7 +9,9 @@ use super::block::Block;
 use super::geometry::StageGeometry;
 use super::neighbours::{NeighbourMap, CENTRE};
 use crate::error::Result;
-use crate::kernels::dense::{gelu_inplace, matmul_into, sized, tensor_values, DenseLinear, DenseNorm as Norm};
+use crate::kernels::dense::{
+    gelu_inplace, linear_bias_into, matmul_into, sized, tensor_values, DenseLinear, DenseNorm as Norm,
+};
 use crate::kernels::{add_assign, gather_rows_into, patch_attention_into, Kernel, SharedMut};
 
 /// Axes of the 3D RoPE.
@@ -169,8 +171,7 @@ fn sparse_conv_into(
     let c_out = bias.len();
     let n = x.len() / c_in;
     let w = |k: usize| &weight[k * c_in * c_out..(k + 1) * c_in * c_out];
-    let centre = DenseLinear { weight: w(CENTRE).to_vec(), bias: Some(bias.to_vec()), d_in: c_in, d_out: c_out };
-    centre.forward_into(x, &mut ws.conv);
+    linear_bias_into(x, w(CENTRE), bias, &mut ws.conv);
     let y = &mut ws.conv;
     let (gathered, product) = (&mut ws.gathered, &mut ws.product);
     for (k, pairs) in neighbours.offsets.iter().enumerate() {
