@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Runs the burn-flex DINOv2 benchmark (crates/magvlaq-model/benches/dinov2.rs) and the
+# Runs the burn-flex DINOv2 benchmark (crates/magvlaq-train/benches/dinov2.rs) and the
 # PyTorch baseline (tools/bench_dinov2_torch.py, needs torch + transformers) on this
 # machine, each ROUNDS times, and prints the best ms/image of each case and the ratio
 # burn / PyTorch. The burn side runs with BURN_GLIBC_TUNABLES (default: large buffers
@@ -14,9 +14,9 @@ REPS=${2:-3}
 BURN_TUNABLES=${BURN_GLIBC_TUNABLES-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}
 FEATURES=${DINOV2_BENCH_FEATURES-x86v4}
 OUT=$(mktemp -d)
-cargo bench -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} --no-run >/dev/null 2>&1
+cargo bench -p magvlaq-train --bench dinov2 ${FEATURES:+--features "$FEATURES"} --no-run >/dev/null 2>&1
 for r in $(seq "$ROUNDS"); do
-  GLIBC_TUNABLES=$BURN_TUNABLES DINOV2_BENCH_REPS=$REPS cargo bench -q -p magvlaq-model --bench dinov2 ${FEATURES:+--features "$FEATURES"} 2>/dev/null \
+  GLIBC_TUNABLES=$BURN_TUNABLES DINOV2_BENCH_REPS=$REPS cargo bench -q -p magvlaq-train --bench dinov2 ${FEATURES:+--features "$FEATURES"} 2>/dev/null \
     | tee -a "$OUT/burn.txt"
   python3 tools/bench_dinov2_torch.py "$REPS" | tee -a "$OUT/torch.txt"
 done

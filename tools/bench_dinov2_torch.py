@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""PyTorch baseline for crates/magvlaq-model/benches/dinov2.rs (same cases, same output).
+"""PyTorch baseline for crates/magvlaq-train/benches/dinov2.rs (same cases, same output).
 
 HF transformers Dinov2Model (SDPA attention) with random weights, 224 x 224, batch 8,
 torch.set_num_threads(2): forward (inference mode) of ViT-S/14 and ViT-B/14, and the

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
-use sha2::{Digest, Sha256};
+use rayon::prelude::*;
 
 use crate::encoders::dinov2::TokenGrid;
 use crate::encoders::ImageEncoder;
@@ -101,7 +101,7 @@ pub struct PrefixCache {
 /// Parameter ids (and, with a hasher, a digest of their values) of visited modules.
 pub(crate) struct Fingerprint {
     pub(crate) ids: Vec<u64>,
-    pub(crate) hasher: Option<Sha256>,
+    pub(crate) hasher: Option<blake3::Hasher>,
 }
 
 impl ModuleVisitor for Fingerprint {
@@ -164,7 +164,7 @@ impl PrefixCache {
     }
 
     fn prefix_params(encoder: &ImageEncoder, prefix: usize, hash: bool) -> Fingerprint {
-        let mut f = Fingerprint { ids: vec![prefix as u64], hasher: hash.then(Sha256::new) };
+        let mut f = Fingerprint { ids: vec![prefix as u64], hasher: hash.then(blake3::Hasher::new) };
         encoder.vit.embeddings.visit(&mut f);
         for block in &encoder.vit.blocks[..prefix] {
             block.visit(&mut f);
@@ -182,7 +182,7 @@ impl PrefixCache {
         let f = Self::prefix_params(encoder, prefix, true);
         let mut h = f.hasher.unwrap_or_default();
         h.update(format!("{:?}|{}", encoder.out_blocks, self.preprocess_hash).as_bytes());
-        self.context = hex(&h.finalize());
+        self.context = h.finalize().to_hex().to_string();
         self.bound_ids = ids;
         self.stats.rebinds += 1;
     }
@@ -190,11 +190,32 @@ impl PrefixCache {
     /// The key of one image `[1, 3, H, W]` under the current context.
     pub fn key(&self, image: TensorData) -> Result<String> {
         let data = image.convert::<f32>();
-        let mut h = Sha256::new();
+        Ok(self.key_of(&data.shape().to_vec(), &data.bytes()[..]))
+    }
+
+    /// The key of each image of a batch `[B, 3, H, W]` under the current context, in
+    /// batch order (equal to [`key`](Self::key) of each image alone), hashed in parallel.
+    pub fn keys(&self, images: TensorData) -> Result<Vec<String>> {
+        let data = images.convert::<f32>();
+        let shape = data.shape().to_vec();
+        let Some((&b, rest)) = shape.split_first() else {
+            return Err(ModelError::Shape { expected: "a batch [B, 3, H, W]".into(), found: format!("{shape:?}") });
+        };
+        let one = [&[1][..], rest].concat();
+        let bytes = &data.bytes()[..];
+        let per = bytes.len() / b.max(1);
+        Ok(bytes.par_chunks(per.max(1)).take(b).map(|image| self.key_of(&one, image)).collect())
+    }
+
+    /// BLAKE3 of (context, shape, values): a cryptographic content key, ~10x faster
+    /// than sha256 on CPUs without SHA extensions (the key of every image is hashed on
+    /// every training step).
+    fn key_of(&self, shape: &[usize], values: &[u8]) -> String {
+        let mut h = blake3::Hasher::new();
         h.update(self.context.as_bytes());
-        h.update(format!("{:?}", data.shape()).as_bytes());
-        h.update(&data.bytes()[..]);
-        Ok(hex(&h.finalize()))
+        h.update(format!("{shape:?}").as_bytes());
+        h.update(values);
+        h.finalize().to_hex().to_string()
     }
 
     fn path(&self, key: &str) -> Option<PathBuf> {
@@ -232,10 +253,6 @@ impl PrefixCache {
     pub fn clear(&mut self) {
         self.memory.clear();
     }
-}
-
-pub(crate) fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn encode_entry(e: &CachedPrefix) -> Result<StateDict> {

@@ -6,10 +6,10 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_data::lidar::features::UTONIA_IN_CHANNELS;
 use magvlaq_data::lidar::UtoniaInput;
-use sha2::{Digest, Sha256};
 
-use crate::cache::{hex, CacheStats, Fingerprint, SharedMap};
+use crate::cache::{CacheStats, Fingerprint, SharedMap};
 use crate::encoders::utonia::{StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
 
@@ -61,28 +61,31 @@ impl LidarCache {
         if f.ids == self.bound_ids && !self.context.is_empty() {
             return;
         }
-        let mut full = Fingerprint { ids: Vec::new(), hasher: Some(Sha256::new()) };
+        let mut full = Fingerprint { ids: Vec::new(), hasher: Some(blake3::Hasher::new()) };
         encoder.model.visit(&mut full);
         let mut h = full.hasher.unwrap_or_default();
         h.update(format!("{:?}", encoder.out_stages).as_bytes());
-        self.context = hex(&h.finalize());
+        self.context = h.finalize().to_hex().to_string();
         self.bound_ids = f.ids;
         self.stats.rebinds += 1;
     }
 
     fn key(&self, cloud: &UtoniaInput) -> String {
-        let mut h = Sha256::new();
-        h.update(self.context.as_bytes());
-        h.update((cloud.len() as u64).to_le_bytes());
+        // One buffer, one update: BLAKE3 pays per call, and a cloud has ~10^5 points.
+        let mut bytes = Vec::with_capacity(8 + cloud.len() * 4 * (3 + 3 + UTONIA_IN_CHANNELS));
+        bytes.extend_from_slice(&(cloud.len() as u64).to_le_bytes());
         for (c, (g, f)) in cloud.coord.iter().zip(cloud.grid.iter().zip(&cloud.feat)) {
             for v in c.iter().chain(f.iter()) {
-                h.update(v.to_le_bytes());
+                bytes.extend_from_slice(&v.to_le_bytes());
             }
             for v in g {
-                h.update(v.to_le_bytes());
+                bytes.extend_from_slice(&v.to_le_bytes());
             }
         }
-        hex(&h.finalize())
+        let mut h = blake3::Hasher::new();
+        h.update(self.context.as_bytes());
+        h.update(&bytes);
+        h.finalize().to_hex().to_string()
     }
 
     /// The encoder's output stages for `clouds`, each cloud computed once. Falls back to

@@ -138,3 +138,25 @@ fn prefix_cache_serves_the_same_tokens_and_invalidates() {
     enc3.tokens_cached(x, &mut fresh).expect("reuse");
     assert_eq!(fresh.stats.hits, 2);
 }
+
+#[test]
+fn batch_keys_equal_single_image_keys() {
+    let device = Device::flex();
+    let x = structured_batch(3, 28, 42, &device);
+    let enc =
+        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), &device).expect("encoder");
+    let mut cache = PrefixCache::in_memory("pre-v1");
+    enc.tokens_cached(x.clone(), &mut cache).expect("bind");
+    let keys = cache.keys(x.clone().into_data()).expect("keys");
+    assert_eq!(keys.len(), 3);
+    for (i, k) in keys.iter().enumerate() {
+        assert_eq!(*k, cache.key(x.clone().narrow(0, i, 1).into_data()).expect("key"), "image {i}");
+        assert_eq!(k.len(), 64, "256-bit hex key");
+    }
+    assert!(keys[0] != keys[1] && keys[1] != keys[2], "distinct images, distinct keys");
+    // Another context (preprocessing) changes every key.
+    let mut other = PrefixCache::in_memory("pre-v2");
+    enc.tokens_cached(x.clone(), &mut other).expect("bind");
+    let other_keys = other.keys(x.into_data()).expect("keys");
+    assert!(keys.iter().zip(&other_keys).all(|(a, b)| a != b));
+}

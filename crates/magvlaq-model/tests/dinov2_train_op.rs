@@ -99,3 +99,36 @@ fn the_fused_op_declines_what_it_does_not_implement() {
     let (x, _) = vit.embed(structured_batch(1, 28, 28, &device)).expect("embed");
     assert!(forward_fused(&vit.blocks[0], x, vit.config.layer_norm_eps).is_none());
 }
+
+#[test]
+fn fused_layer_norm_gradients_equal_burn_gradients() {
+    use magvlaq_model::burn::nn::LayerNormConfig;
+    use magvlaq_model::kernels::autodiff::layer_norm_tracked;
+    let device = Device::flex().autodiff();
+    device.seed(5);
+    let eps = 1e-6;
+    let mut norm = LayerNormConfig::new(24).with_epsilon(eps).init(&device);
+    randomise(&mut norm.gamma, 1.0, &device);
+    if let Some(b) = norm.beta.as_mut() {
+        randomise(b, 0.5, &device);
+    }
+    // Rows with an offset and a spread of their own, as residual streams have.
+    let x0 = Tensor::<3>::random([2, 7, 24], Distribution::Normal(0.0, 1.0), &device) * 3.0 + 1.5;
+    let weights = Tensor::<3>::random([2, 7, 24], Distribution::Normal(0.0, 1.0), &device);
+    let x = x0.clone().require_grad();
+    let fused = layer_norm_tracked(x.clone(), &norm, eps).expect("flex autodiff with a shift takes the fused op");
+    let fg = (fused.clone() * weights.clone()).sum().backward();
+    let xr = x0.require_grad();
+    let reference = norm.forward(xr.clone());
+    let rg = (reference.clone() * weights).sum().backward();
+    assert!(rel(&values(fused), &values(reference)) < 1e-5, "forward");
+    assert!(rel(&values(x.grad(&fg).expect("x")), &values(xr.grad(&rg).expect("x"))) < 1e-4, "input gradient");
+    let g = |p: &Param<Tensor<1>>, grads| values(p.val().grad(grads).expect("param grad"));
+    assert!(rel(&g(&norm.gamma, &fg), &g(&norm.gamma, &rg)) < 1e-4, "gamma gradient");
+    let beta = norm.beta.as_ref().expect("beta");
+    assert!(rel(&g(beta, &fg), &g(beta, &rg)) < 1e-4, "beta gradient");
+    // Without autodiff the op declines (inference runs burn's LayerNorm).
+    let plain = Device::flex();
+    let norm = LayerNormConfig::new(24).init(&plain);
+    assert!(layer_norm_tracked(Tensor::<3>::zeros([1, 2, 24], &plain), &norm, eps).is_none());
+}

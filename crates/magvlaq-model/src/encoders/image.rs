@@ -61,18 +61,15 @@ impl ImageEncoder {
         cache.bind(self, prefix);
         let [b, _, _, _] = images.dims();
         let device = images.device();
-        let mut keys = Vec::with_capacity(b);
+        let keys = cache.keys(images.clone().into_data())?;
         let mut entries: Vec<Option<CachedPrefix>> = Vec::with_capacity(b);
         let mut missing = Vec::new();
-        for i in 0..b {
-            let one = images.clone().narrow(0, i, 1);
-            let key = cache.key(one.into_data())?;
-            let hit = cache.get(&key)?;
+        for (i, key) in keys.iter().enumerate() {
+            let hit = cache.get(key)?;
             if hit.is_none() {
                 missing.push(i);
             }
             entries.push(hit);
-            keys.push(key);
         }
         // One image at a time: an entry's values must not depend on which other images
         // happened to miss with it (a resumed run fills the cache in other batches).

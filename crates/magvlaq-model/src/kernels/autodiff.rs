@@ -1,7 +1,7 @@
 //! Plumbing for operations with a hand-written backward on the flex backend: unwrapping a
 //! burn `Tensor` into its autodiff flex tensor, reading and building flex tensors, and
-//! wrapping a result back. The operations themselves: `dinov2::train_op` (a whole block)
-//! and [`patch_attention_tracked`] (Utonia's patch attention).
+//! wrapping a result back. The operations themselves: `dinov2::train_op` (a whole block),
+//! [`patch_attention_tracked`] (Utonia's patch attention) and [`layer_norm_tracked`].
 
 use std::sync::Arc;
 
@@ -18,7 +18,7 @@ use burn::backend::{
 use burn::tensor::{Tensor, TensorData};
 
 use super::attention::{patch_attention_into, Kernel};
-use super::grad::attention_backward;
+use super::grad::{attention_backward, layer_norm_backward, layer_norm_stats};
 use crate::encoders::utonia::patches::PatchGroup;
 
 /// An autodiff tensor of the flex backend.
@@ -130,6 +130,72 @@ pub fn patch_attention_tracked(qkv: Tensor<2>, heads: usize, d: usize, groups: &
     let out = match strategy {
         GradientCheckpointingStrategy::Disabled => run_attention::<NoCheckpointing>(t, heads, d, groups)?,
         GradientCheckpointingStrategy::Balanced => run_attention::<BalancedCheckpointing>(t, heads, d, groups)?,
+    };
+    Some(wrap(out, strategy))
+}
+
+/// What the LayerNorm backward needs.
+#[derive(Debug)]
+struct SavedNorm {
+    xhat: Vec<f32>,
+    rstd: Vec<f32>,
+    gamma: Vec<f32>,
+    shape: Vec<usize>,
+}
+
+/// Backward step of [`layer_norm_tracked`]: parents (x, gamma, beta).
+#[derive(Debug)]
+struct LayerNormOp;
+
+impl Backward<Flex, 3> for LayerNormOp {
+    type State = Arc<SavedNorm>;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let dy = grads.consume::<Flex>(&ops.node);
+        let Some(dy) = flex_values(dy) else {
+            return;
+        };
+        let s = &ops.state;
+        let (dx, dgamma, dbeta) = layer_norm_backward(&dy, &s.xhat, &s.rstd, &s.gamma);
+        let c = [s.gamma.len()];
+        for (parent, (grad, shape)) in ops.parents.iter().zip([(dx, &s.shape[..]), (dgamma, &c), (dbeta, &c)]) {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, flex(grad, shape));
+            }
+        }
+    }
+}
+
+fn run_layer_norm<C: CheckpointStrategy>(tensors: [AdTensor; 3], eps: f64) -> Option<AdTensor> {
+    let nodes = [tensors[0].node(), tensors[1].node(), tensors[2].node()];
+    let shape = tensors[0].primitive().layout().shape().to_vec();
+    let [x, gamma, beta] = tensors.map(|t| flex_values(t.primitive().clone()));
+    let (x, gamma, beta) = (x?, gamma?, beta?);
+    if gamma.len() != beta.len() || gamma.is_empty() || x.len() % gamma.len() != 0 {
+        return None;
+    }
+    let (xhat, rstd, y) = layer_norm_stats(&x, &gamma, &beta, eps);
+    let out = flex(y, &shape);
+    Some(match LayerNormOp.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(Arc::new(SavedNorm { xhat, rstd, gamma, shape }), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    })
+}
+
+/// A LayerNorm (over the last axis, with a shift) as one differentiable operation on the
+/// flex backend with autodiff: row-parallel forward and backward instead of burn's chain
+/// of single-threaded elementwise nodes. None on other backends or without a shift (the
+/// caller runs burn's `LayerNorm`).
+/// x: [..., C] -> [..., C]
+pub fn layer_norm_tracked<const D: usize>(x: Tensor<D>, norm: &burn::nn::LayerNorm, eps: f64) -> Option<Tensor<D>> {
+    let beta = norm.beta.as_ref()?;
+    let dispatch = [x.into_dispatch(), norm.gamma.val().into_dispatch(), beta.val().into_dispatch()];
+    let strategy = strategy(&dispatch)?;
+    let [x, gamma, beta] = dispatch.map(autodiff_flex);
+    let tensors = [x?, gamma?, beta?];
+    let out = match strategy {
+        GradientCheckpointingStrategy::Disabled => run_layer_norm::<NoCheckpointing>(tensors, eps)?,
+        GradientCheckpointingStrategy::Balanced => run_layer_norm::<BalancedCheckpointing>(tensors, eps)?,
     };
     Some(wrap(out, strategy))
 }

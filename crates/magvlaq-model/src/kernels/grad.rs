@@ -215,17 +215,33 @@ fn gelu_backward_slice(o: &mut [f32], u: &[f32], dy: &[f32]) {
 multiversion!(softmax_rows_v => softmax_rows(block: &mut [f32], len: usize));
 multiversion!(softmax_grad_rows_v => softmax_grad_rows(ds: &mut [f32], p: &[f32], len: usize, scale: f32));
 
-/// Row-wise softmax in place over rows of `len`.
+/// Lanes of the split reductions (one AVX-512 register; the auto-vectoriser keeps one
+/// accumulator per lane, where a single running sum would be a serial chain).
+const LANES: usize = 16;
+
+/// Row-wise softmax in place over rows of `len`: max, exp, sum and scale each over whole
+/// 16-lane chunks plus a scalar tail, so every pass vectorises.
 #[inline(always)]
 fn softmax_rows(block: &mut [f32], len: usize) {
+    let tail = len - len % LANES;
     for row in block.chunks_exact_mut(len) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-        let mut sum = 0f32;
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        for chunk in row[..tail].chunks_exact(LANES) {
+            for (m, &x) in lanes.iter_mut().zip(chunk) {
+                *m = m.max(x);
+            }
+        }
+        let max = row[tail..].iter().chain(&lanes).fold(f32::NEG_INFINITY, |m, &x| m.max(x));
         for x in row.iter_mut() {
             *x = exp_neg(*x - max);
-            sum += *x;
         }
-        let inv = 1.0 / sum;
+        let mut sums = [0f32; LANES];
+        for chunk in row[..tail].chunks_exact(LANES) {
+            for (s, &x) in sums.iter_mut().zip(chunk) {
+                *s += x;
+            }
+        }
+        let inv = 1.0 / (sums.iter().sum::<f32>() + row[tail..].iter().sum::<f32>());
         for x in row.iter_mut() {
             *x *= inv;
         }
@@ -236,14 +252,14 @@ fn softmax_rows(block: &mut [f32], len: usize) {
 #[inline(always)]
 fn softmax_grad_rows(ds: &mut [f32], p: &[f32], len: usize, scale: f32) {
     for (dr, pr) in ds.chunks_exact_mut(len).zip(p.chunks_exact(len)) {
-        let mut acc = [0f32; 16];
-        let chunks = dr.chunks_exact(16).zip(pr.chunks_exact(16));
+        let mut acc = [0f32; LANES];
+        let chunks = dr.chunks_exact(LANES).zip(pr.chunks_exact(LANES));
         for (a, b) in chunks {
             for ((s, x), y) in acc.iter_mut().zip(a).zip(b) {
                 *s += x * y;
             }
         }
-        let tail = len - len % 16;
+        let tail = len - len % LANES;
         let dot = acc.iter().sum::<f32>() + dr[tail..].iter().zip(&pr[tail..]).map(|(a, b)| a * b).sum::<f32>();
         for (x, &pv) in dr.iter_mut().zip(pr) {
             *x = pv * (*x - dot) * scale;

@@ -11,7 +11,7 @@ use super::fast::{FastBlock, Workspace};
 use super::train_op;
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
-use crate::kernels::autodiff::on_flex;
+use crate::kernels::autodiff::{layer_norm_tracked, on_flex};
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
 
@@ -114,7 +114,18 @@ impl Dinov2 {
     /// x: [B, T, C] -> [B, N, C], N = grid.h * grid.w
     pub fn patch_tokens(&self, x: Tensor<3>, grid: TokenGrid) -> Tensor<3> {
         let n = grid.h * grid.w;
-        self.norm.forward(x).narrow(1, grid.prefix, n)
+        self.final_norm(x).narrow(1, grid.prefix, n)
+    }
+
+    /// The final LayerNorm: one fused autodiff operation when training on the CPU (flex)
+    /// backend, burn's `LayerNorm` otherwise.
+    /// x: [B, T, C] -> [B, T, C]
+    fn final_norm(&self, x: Tensor<3>) -> Tensor<3> {
+        let fused = (x.is_tracked() || needs_grad(&self.norm)) && on_flex(&x);
+        match fused.then(|| layer_norm_tracked(x.clone(), &self.norm, self.config.layer_norm_eps)).flatten() {
+            Some(y) => y,
+            None => self.norm.forward(x),
+        }
     }
 
     /// HF `last_hidden_state`: final-normed tokens of all positions.
@@ -123,7 +134,7 @@ impl Dinov2 {
         let (x, grid) = self.embed(images)?;
         let depth = self.blocks.len();
         let x = self.run_blocks(x, grid, 0..depth, &[], &mut Vec::new());
-        Ok(self.norm.forward(x))
+        Ok(self.final_norm(x))
     }
 
     /// Patch tokens (CLS and registers dropped) of each block in `out_blocks`, each passed

@@ -1,7 +1,8 @@
 //! CPU benchmark of the DINOv2 encoder (random weights): ViT-S/14 and ViT-B/14 forward
-//! at 224 x 224, batch 8, and the training step (forward + backward + AdamW step, loss =
-//! mean of the last block's patch tokens) with the last 2 blocks trainable, with and
-//! without the frozen-prefix cache.
+//! at 224 x 224, batch 8, and the training step as `magvlaq train` runs it (encoder
+//! tokens, loss = mean of the last block's final-normed patch tokens, backward, the
+//! project's [`GroupedAdam`] step) with the last 2 blocks trainable, with and without the
+//! frozen-prefix cache. It lives in magvlaq-train because the optimiser does.
 //!
 //! Each case runs in its own child process so that its peak resident memory (VmHWM) is its
 //! own. Output: one line per case, `case=<name> ms_per_image=<best> peak_mb=<VmHWM>`,
@@ -9,20 +10,22 @@
 //! `tools/bench_dinov2.sh`).
 //!
 //! Environment: `DINOV2_BENCH_REPS` (timed repetitions, best kept; default 3),
-//! `DINOV2_BENCH_CASES` (comma list; default all). Run:
-//! `cargo bench -p magvlaq-model --bench dinov2 [--features x86v4]`.
+//! `DINOV2_BENCH_CASES` (comma list; default all), `DINOV2_BENCH_PHASES` (set: the
+//! training cases print each step's forward / backward / optimiser ms on stderr). Run:
+//! `cargo bench -p magvlaq-train --bench dinov2 [--features x86v4]`.
 
 use std::error::Error;
 use std::process::Command;
 use std::time::Instant;
 
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Distribution, Tensor};
 use magvlaq_model::adapt::AdaptMode;
 use magvlaq_model::cache::PrefixCache;
 use magvlaq_model::encoders::dinov2::{Dinov2, Dinov2Config, Dinov2Preset};
 use magvlaq_model::encoders::ImageEncoder;
 use magvlaq_model::preprocess::{Preprocess, DEFAULT_SIZE};
+use magvlaq_train::optim::{GroupedAdam, ParamGroup};
 
 /// Images per batch.
 const BATCH: usize = 8;
@@ -32,12 +35,15 @@ const WARMUP: usize = 1;
 const DEFAULT_REPS: usize = 3;
 /// Trainable blocks at the end of the network.
 const TRAINABLE_BLOCKS: usize = 2;
-/// AdamW learning rate (the value is irrelevant to the timing).
+/// Adam learning rate (the value is irrelevant to the timing).
 const LEARNING_RATE: f64 = 1e-5;
 /// Seed of the random weights and inputs.
 const SEED: u64 = 17;
 /// Environment variable that makes this process run one case.
 const CASE_VAR: &str = "DINOV2_BENCH_CASE";
+/// Environment variable that makes the training cases print their forward / backward /
+/// optimiser split on stderr, per step.
+const PHASES_VAR: &str = "DINOV2_BENCH_PHASES";
 /// All cases, in report order.
 const CASES: [&str; 6] = ["fwd-s", "fwd-b", "train-s", "train-s-cached", "train-b", "train-b-cached"];
 
@@ -102,15 +108,24 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<f64> {
     let last = config.depth - 1;
     let vit = Dinov2::new(&config, &device)?;
     let mut enc = Some(ImageEncoder::new(vit, AdaptMode::LastK(TRAINABLE_BLOCKS), Some(vec![last]), &device)?);
-    let mut optim = AdamWConfig::new().init();
+    let mut optim = GroupedAdam::new(vec![ParamGroup::new("all", [""], LEARNING_RATE)], Default::default())?;
     let mut cache = PrefixCache::for_preprocess(&Preprocess::default());
     let x = images(&device);
+    let phases = std::env::var_os(PHASES_VAR).is_some();
     best_ms(|| {
         let model = enc.take().ok_or("encoder lost")?;
+        let t0 = Instant::now();
         let tokens = if cached { model.tokens_cached(x.clone(), &mut cache)? } else { model.tokens(x.clone())? };
         let loss = tokens.into_iter().next().ok_or("no tokens")?.mean();
+        let t1 = Instant::now();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
-        enc = Some(optim.step(LEARNING_RATE, model, grads));
+        let t2 = Instant::now();
+        enc = Some(optim.step(model, grads)?);
+        if phases {
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+            let t3 = Instant::now();
+            eprintln!("phases ms: forward {:.1} backward {:.1} optimizer {:.1}", ms(t0, t1), ms(t1, t2), ms(t2, t3));
+        }
         Ok(())
     })
 }
