@@ -24,6 +24,17 @@ fn rel(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn fused_block_gradients_equal_burn_gradients() {
+    check_block_gradients(true);
+}
+
+/// The first trainable block's input keeps no gradient: the op takes its shortcut for
+/// norm1 and the qkv weight (no `[rows, C]` input-side product).
+#[test]
+fn fused_block_gradients_with_an_untracked_input_equal_burn_gradients() {
+    check_block_gradients(false);
+}
+
+fn check_block_gradients(input_grad: bool) {
     let device = Device::flex().autodiff();
     device.seed(11);
     let mut vit = Dinov2::new(&tiny_config("mlp"), &device).expect("config");
@@ -31,8 +42,8 @@ fn fused_block_gradients_equal_burn_gradients() {
     randomise(&mut block.ls1, 0.5, &device);
     randomise(&mut block.ls2, 0.5, &device);
     randomise(&mut block.norm1.gamma, 1.0, &device);
-    if let Some(b) = block.norm2.beta.as_mut() {
-        randomise(b, 0.3, &device);
+    for beta in [&mut block.norm1.beta, &mut block.norm2.beta].into_iter().flatten() {
+        randomise(beta, 0.3, &device);
     }
     if let Some(b) = block.attn.qkv.base.bias.as_mut() {
         randomise(b, 0.3, &device);
@@ -44,16 +55,21 @@ fn fused_block_gradients_equal_burn_gradients() {
     let weights = Tensor::<3>::random(dims, Distribution::Normal(0.0, 1.0), &device);
     let eps = vit.config.layer_norm_eps;
 
-    let x = x0.clone().require_grad();
+    let track = |t: Tensor<3>| if input_grad { t.require_grad() } else { t };
+    let x = track(x0.clone());
     let fused = forward_fused(block, x.clone(), eps).expect("a plain block on flex autodiff takes the fused op");
     let fused_grads = (fused.clone() * weights.clone()).sum().backward();
-    let xr = x0.require_grad();
+    let xr = track(x0);
     let reference = block.forward(xr.clone(), grid);
     let ref_grads = (reference.clone() * weights).sum().backward();
 
     assert!(rel(&values(fused), &values(reference)) < 1e-5, "forward");
-    let gx = |t: &Tensor<3>, g| values(t.grad(g).expect("input grad"));
-    assert!(rel(&gx(&x, &fused_grads), &gx(&xr, &ref_grads)) < 1e-4, "input gradient");
+    if input_grad {
+        let gx = |t: &Tensor<3>, g| values(t.grad(g).expect("input grad"));
+        assert!(rel(&gx(&x, &fused_grads), &gx(&xr, &ref_grads)) < 1e-4, "input gradient");
+    } else {
+        assert!(x.grad(&fused_grads).is_none(), "an untracked input gets no gradient");
+    }
     let pairs: Vec<(&str, Vec<f32>, Vec<f32>)> = {
         let g2 = |p: &Param<Tensor<2>>| {
             (values(p.val().grad(&fused_grads).expect("fused grad")), values(p.val().grad(&ref_grads).expect("grad")))

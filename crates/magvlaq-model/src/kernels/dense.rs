@@ -6,6 +6,9 @@ use burn::nn::{LayerNorm, Linear};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
+use super::fresh;
 use crate::error::{ModelError, Result};
 
 multiversion!(layer_norm_rows_v => layer_norm_rows(yo: &mut [f32], xi: &[f32], gamma: &[f32], beta: Option<&[f32]>, eps: f64));
@@ -177,18 +180,21 @@ pub fn linear_bias_into(x: &[f32], weight: &[f32], bias: &[f32], out: &mut Vec<f
 /// `x + y * scale` row by row: x, y [rows, C], scale [C] -> [rows, C].
 pub fn add_scaled_cols(x: &[f32], y: &[f32], scale: &[f32]) -> Vec<f32> {
     let c = scale.len();
-    let mut out = vec![0f32; x.len()];
-    out.par_chunks_mut(rows_per_task(c) * c)
-        .zip(x.par_chunks(rows_per_task(c) * c))
-        .zip(y.par_chunks(rows_per_task(c) * c))
-        .for_each(|((o, xi), yi)| {
-            for ((or, xr), yr) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)).zip(yi.chunks_exact(c)) {
-                for (((v, &a), &b), &s) in or.iter_mut().zip(xr).zip(yr).zip(scale) {
-                    *v = a + b * s;
+    assert!(c > 0 && x.len() == y.len() && x.len() % c == 0, "add_scaled_cols: x, y are not [rows, {c}]");
+    let task = rows_per_task(c) * c;
+    // SAFETY: the chunks of out, x and y pair up one to one and hold whole rows; each
+    // row loop writes its whole output row.
+    unsafe {
+        fresh(x.len(), |out| {
+            out.par_chunks_mut(task).zip(x.par_chunks(task)).zip(y.par_chunks(task)).for_each(|((o, xi), yi)| {
+                for ((or, xr), yr) in o.chunks_exact_mut(c).zip(xi.chunks_exact(c)).zip(yi.chunks_exact(c)) {
+                    for (((v, &a), &b), &s) in or.iter_mut().zip(xr).zip(yr).zip(scale) {
+                        v.write(a + b * s);
+                    }
                 }
-            }
-        });
-    out
+            })
+        })
+    }
 }
 
 /// dst [m, n] += a [m, k] b [k, n], all row-major.
@@ -349,17 +355,21 @@ pub fn erf(x: f32) -> f32 {
 
 /// Exact GELU of every value. x: [...] -> [...]
 pub fn gelu(x: &[f32]) -> Vec<f32> {
-    let mut y = vec![0f32; x.len()];
-    y.par_chunks_mut(TASK_ELEMS).zip(x.par_chunks(TASK_ELEMS)).for_each(|(o, i)| gelu_copy_v(o, i));
-    y
+    // SAFETY: the output and input chunks pair up one to one (equal lengths, equal chunk
+    // size) and `gelu_copy` writes its whole chunk.
+    unsafe {
+        fresh(x.len(), |y| {
+            y.par_chunks_mut(TASK_ELEMS).zip(x.par_chunks(TASK_ELEMS)).for_each(|(o, i)| gelu_copy_v(o, i))
+        })
+    }
 }
 
-multiversion!(gelu_copy_v => gelu_copy(o: &mut [f32], x: &[f32]));
+multiversion!(gelu_copy_v => gelu_copy(o: &mut [MaybeUninit<f32>], x: &[f32]));
 
 #[inline(always)]
-fn gelu_copy(o: &mut [f32], x: &[f32]) {
+fn gelu_copy(o: &mut [MaybeUninit<f32>], x: &[f32]) {
     for (o, &v) in o.iter_mut().zip(x) {
-        *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        o.write(0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2)));
     }
 }
 

@@ -8,8 +8,9 @@ use rayon::prelude::*;
 use super::attention::exp_neg;
 use super::attention::jobs;
 use super::dense::{erf, sized};
-use super::SharedMut;
+use super::{fresh, SharedMut};
 use crate::encoders::utonia::patches::PatchGroup;
+use std::mem::MaybeUninit;
 
 /// Below this many multiply-adds a product runs on one thread.
 const PARALLEL_MACS: usize = 1 << 21;
@@ -72,22 +73,39 @@ unsafe fn gemm_strided(
     }
 }
 
-/// dst [m, n] (+)= a^T b with a [k, m], b [k, n] (weight gradients: inputs^T x output grads).
-pub fn matmul_tn(a: &[f32], b: &[f32], dst: &mut [f32], k: usize, m: usize, n: usize, accumulate: bool) {
-    assert!(a.len() >= k * m && b.len() >= k * n && dst.len() >= m * n, "matmul_tn operands too short");
-    let lhs = View { ptr: a.as_ptr(), rs: 1, cs: m as isize };
-    let rhs = View { ptr: b.as_ptr(), rs: n as isize, cs: 1 };
-    // SAFETY: a is [k, m], b [k, n], dst [m, n] (asserted); the views address exactly those.
-    unsafe { gemm_strided(m, n, k, (dst.as_mut_ptr(), n as isize, 1), accumulate, lhs, rhs, 1.0, true) };
+/// A product's `[m, n]` output, written by `product` (a `gemm` that overwrites, never
+/// reads, its destination) into fresh memory, so no zero-fill precedes the overwrite.
+/// Empty reductions (k = 0) give zeros: `gemm` may then leave the destination untouched.
+fn product_output(m: usize, n: usize, k: usize, product: impl FnOnce(*mut f32)) -> Vec<f32> {
+    if k == 0 {
+        return vec![0f32; m * n];
+    }
+    let mut out = Vec::with_capacity(m * n);
+    product(out.as_mut_ptr());
+    // SAFETY: `product` wrote all m * n values (gemm with accumulate = false and k > 0
+    // stores every destination element; nothing read the memory before).
+    unsafe { out.set_len(m * n) };
+    out
 }
 
-/// dst [m, n] = a b^T with a [m, k], b [n, k] (input gradients: output grads x W^T).
-pub fn matmul_nt(a: &[f32], b: &[f32], dst: &mut [f32], m: usize, k: usize, n: usize) {
-    assert!(a.len() >= m * k && b.len() >= n * k && dst.len() >= m * n, "matmul_nt operands too short");
+/// a^T b with a [k, m], b [k, n] -> [m, n] (weight gradients: inputs^T x output grads).
+pub fn matmul_tn(a: &[f32], b: &[f32], k: usize, m: usize, n: usize) -> Vec<f32> {
+    assert!(a.len() >= k * m && b.len() >= k * n, "matmul_tn operands too short");
+    let lhs = View { ptr: a.as_ptr(), rs: 1, cs: m as isize };
+    let rhs = View { ptr: b.as_ptr(), rs: n as isize, cs: 1 };
+    // SAFETY: a is [k, m], b [k, n] (asserted), dst has room for [m, n]; the views
+    // address exactly those.
+    product_output(m, n, k, |dst| unsafe { gemm_strided(m, n, k, (dst, n as isize, 1), false, lhs, rhs, 1.0, true) })
+}
+
+/// a b^T with a [m, k], b [n, k] -> [m, n] (input gradients: output grads x W^T).
+pub fn matmul_nt(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    assert!(a.len() >= m * k && b.len() >= n * k, "matmul_nt operands too short");
     let lhs = View { ptr: a.as_ptr(), rs: k as isize, cs: 1 };
     let rhs = View { ptr: b.as_ptr(), rs: 1, cs: k as isize };
-    // SAFETY: a is [m, k], b [n, k], dst [m, n] (asserted); the views address exactly those.
-    unsafe { gemm_strided(m, n, k, (dst.as_mut_ptr(), n as isize, 1), false, lhs, rhs, 1.0, true) };
+    // SAFETY: a is [m, k], b [n, k] (asserted), dst has room for [m, n]; the views
+    // address exactly those.
+    product_output(m, n, k, |dst| unsafe { gemm_strided(m, n, k, (dst, n as isize, 1), false, lhs, rhs, 1.0, true) })
 }
 
 /// `a += b`, for folding per-chunk partial sums in chunk order: the chunks are fixed, and
@@ -139,76 +157,107 @@ pub fn col_sums_prod(a: &[f32], b: &[f32], c: usize) -> Vec<f32> {
 /// affine), `rstd` [rows] (1 / sqrt(var + eps)) and the output `y = xhat * gamma + beta`.
 pub fn layer_norm_stats(x: &[f32], gamma: &[f32], beta: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let c = gamma.len();
+    assert!(c > 0 && x.len() % c == 0, "layer_norm_stats: x is not [rows, {c}]");
     let rows = x.len() / c;
-    let (mut xhat, mut y, mut rstd) = (vec![0f32; x.len()], vec![0f32; x.len()], vec![0f32; rows]);
-    xhat.par_chunks_mut(TASK_ROWS * c)
-        .zip(y.par_chunks_mut(TASK_ROWS * c))
-        .zip(rstd.par_chunks_mut(TASK_ROWS))
-        .zip(x.par_chunks(TASK_ROWS * c))
-        .for_each(|(((xh, yo), rs), xi)| {
-            for (((xr, hr), yr), r) in
-                xi.chunks_exact(c).zip(xh.chunks_exact_mut(c)).zip(yo.chunks_exact_mut(c)).zip(rs.iter_mut())
-            {
-                let mean = xr.iter().sum::<f32>() / c as f32;
-                let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
-                *r = (1.0 / (f64::from(var) + eps).sqrt()) as f32;
-                for (((h, o), &v), (&g, &b)) in hr.iter_mut().zip(yr.iter_mut()).zip(xr).zip(gamma.iter().zip(beta)) {
-                    *h = (v - mean) * *r;
-                    *o = *h * g + b;
-                }
-            }
-        });
+    let mut rstd = vec![0f32; rows];
+    let mut y = Vec::new();
+    // SAFETY: xhat, y, rstd and x are chunked by the same whole rows (TASK_ROWS rows, the
+    // rstd chunks TASK_ROWS values), so the chunks pair up one to one; every row writes
+    // its whole xhat and y row. `fresh` for y runs inside the closure of xhat's.
+    let xhat = unsafe {
+        fresh(x.len(), |xhat| {
+            y = fresh(x.len(), |yv| {
+                xhat.par_chunks_mut(TASK_ROWS * c)
+                    .zip(yv.par_chunks_mut(TASK_ROWS * c))
+                    .zip(rstd.par_chunks_mut(TASK_ROWS))
+                    .zip(x.par_chunks(TASK_ROWS * c))
+                    .for_each(|(((xh, yo), rs), xi)| {
+                        for (((xr, hr), yr), r) in xi
+                            .chunks_exact(c)
+                            .zip(xh.chunks_exact_mut(c))
+                            .zip(yo.chunks_exact_mut(c))
+                            .zip(rs.iter_mut())
+                        {
+                            let mean = xr.iter().sum::<f32>() / c as f32;
+                            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
+                            *r = (1.0 / (f64::from(var) + eps).sqrt()) as f32;
+                            for (((h, o), &v), (&g, &b)) in
+                                hr.iter_mut().zip(yr.iter_mut()).zip(xr).zip(gamma.iter().zip(beta))
+                            {
+                                let n = (v - mean) * *r;
+                                h.write(n);
+                                o.write(n * g + b);
+                            }
+                        }
+                    })
+            })
+        })
+    };
     (xhat, rstd, y)
 }
 
 /// LayerNorm backward: from dy (grad of the output), returns (dx, dgamma, dbeta).
 pub fn layer_norm_backward(dy: &[f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let c = gamma.len();
-    let mut dx = vec![0f32; dy.len()];
-    dx.par_chunks_mut(TASK_ROWS * c)
-        .zip(dy.par_chunks(TASK_ROWS * c))
-        .zip(xhat.par_chunks(TASK_ROWS * c))
-        .zip(rstd.par_chunks(TASK_ROWS))
-        .for_each(|(((dxo, dyi), xh), rs)| {
-            for (((dxr, dyr), hr), &r) in
-                dxo.chunks_exact_mut(c).zip(dyi.chunks_exact(c)).zip(xh.chunks_exact(c)).zip(rs)
-            {
-                // dxhat = dy * gamma; dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
-                let (mut m1, mut m2) = (0f32, 0f32);
-                for ((&d, &g), &h) in dyr.iter().zip(gamma).zip(hr) {
-                    m1 += d * g;
-                    m2 += d * g * h;
-                }
-                let (m1, m2) = (m1 / c as f32, m2 / c as f32);
-                for (((o, &d), &g), &h) in dxr.iter_mut().zip(dyr).zip(gamma).zip(hr) {
-                    *o = r * (d * g - m1 - h * m2);
-                }
-            }
-        });
+    assert!(
+        c > 0 && dy.len() % c == 0 && xhat.len() == dy.len() && rstd.len() == dy.len() / c,
+        "layer_norm_backward: shapes"
+    );
+    // SAFETY: dx, dy, xhat and rstd are chunked by the same whole rows, so the chunks pair
+    // up one to one; every row writes its whole dx row.
+    let dx = unsafe {
+        fresh(dy.len(), |dx| {
+            dx.par_chunks_mut(TASK_ROWS * c)
+                .zip(dy.par_chunks(TASK_ROWS * c))
+                .zip(xhat.par_chunks(TASK_ROWS * c))
+                .zip(rstd.par_chunks(TASK_ROWS))
+                .for_each(|(((dxo, dyi), xh), rs)| {
+                    for (((dxr, dyr), hr), &r) in
+                        dxo.chunks_exact_mut(c).zip(dyi.chunks_exact(c)).zip(xh.chunks_exact(c)).zip(rs)
+                    {
+                        // dxhat = dy * gamma; dx = rstd (dxhat - mean(dxhat) - xhat mean(dxhat xhat)).
+                        let (mut m1, mut m2) = (0f32, 0f32);
+                        for ((&d, &g), &h) in dyr.iter().zip(gamma).zip(hr) {
+                            m1 += d * g;
+                            m2 += d * g * h;
+                        }
+                        let (m1, m2) = (m1 / c as f32, m2 / c as f32);
+                        for (((o, &d), &g), &h) in dxr.iter_mut().zip(dyr).zip(gamma).zip(hr) {
+                            o.write(r * (d * g - m1 - h * m2));
+                        }
+                    }
+                })
+        })
+    };
     (dx, col_sums_prod(dy, xhat, c), col_sums(dy, c))
 }
 
 /// Exact GELU and its derivative: `gelu'(u) = Phi(u) + u phi(u)`; du = dy * gelu'(u).
 pub fn gelu_backward(u: &[f32], dy: &[f32]) -> Vec<f32> {
     const TASK: usize = 16 * 1024;
-    let mut du = vec![0f32; u.len()];
-    du.par_chunks_mut(TASK)
-        .zip(u.par_chunks(TASK))
-        .zip(dy.par_chunks(TASK))
-        .for_each(|((o, ui), di)| gelu_backward_v(o, ui, di));
-    du
+    assert_eq!(u.len(), dy.len(), "gelu_backward: operands differ in length");
+    // SAFETY: the chunks of du, u and dy pair up one to one; each slice call writes its
+    // whole chunk.
+    unsafe {
+        fresh(u.len(), |du| {
+            du.par_chunks_mut(TASK)
+                .zip(u.par_chunks(TASK))
+                .zip(dy.par_chunks(TASK))
+                .for_each(|((o, ui), di)| gelu_backward_v(o, ui, di))
+        })
+    }
 }
 
-multiversion!(gelu_backward_v => gelu_backward_slice(o: &mut [f32], u: &[f32], dy: &[f32]));
+multiversion!(gelu_backward_v => gelu_backward_slice(o: &mut [MaybeUninit<f32>], u: &[f32], dy: &[f32]));
 
 #[inline(always)]
-fn gelu_backward_slice(o: &mut [f32], u: &[f32], dy: &[f32]) {
+fn gelu_backward_slice(o: &mut [MaybeUninit<f32>], u: &[f32], dy: &[f32]) {
     /// 1 / sqrt(2 pi).
     const INV_SQRT_2PI: f32 = 0.398_942_3;
     for ((o, &x), &d) in o.iter_mut().zip(u).zip(dy) {
         let cdf = 0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
         let pdf = INV_SQRT_2PI * exp_neg(-0.5 * x * x);
-        *o = d * (cdf + x * pdf);
+        o.write(d * (cdf + x * pdf));
     }
 }
 
@@ -287,10 +336,16 @@ pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[Patch
     let (jobs, rows) = jobs(groups, heads);
     assert!(qkv.len() >= rows * 3 * c, "qkv too short");
     let (offsets, total) = prob_offsets(&jobs);
-    let mut probs = vec![0f32; total];
-    let mut out = Vec::new();
-    sized(&mut out, rows * c);
-    let (po, oo) = (SharedMut::new(&mut probs), SharedMut::new(&mut out));
+    if d == 0 {
+        // Empty heads: q k^T is all zeros, so the probabilities are uniform.
+        let probs = jobs.iter().flat_map(|&(_, len, _)| std::iter::repeat_n(1.0 / len as f32, len * len)).collect();
+        return (vec![0f32; rows * c], probs);
+    }
+    // Fresh memory, no zero-fill: the jobs' gemms overwrite every probability block and,
+    // together, every output value (the jobs cover all rows and heads, d > 0).
+    let mut probs: Vec<f32> = Vec::with_capacity(total);
+    let mut out: Vec<f32> = Vec::with_capacity(rows * c);
+    let (po, oo) = (SharedMut::from_ptr(probs.as_mut_ptr()), SharedMut::from_ptr(out.as_mut_ptr()));
     let scale = 1.0 / (d as f32).sqrt();
     jobs.par_iter().zip(&offsets).for_each(|(&(start, len, h), &off)| {
         let base = qkv.as_ptr();
@@ -308,6 +363,12 @@ pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[Patch
             gemm_strided(len, d, len, (oo.get().add(start * c + h * d), c as isize, 1), false, pv, v, 1.0, false);
         }
     });
+    // SAFETY: every job wrote its [len, len] block and its [len, d] output block; the
+    // blocks tile both buffers (jobs cover every group, row and head).
+    unsafe {
+        probs.set_len(total);
+        out.set_len(rows * c);
+    }
     (out, probs)
 }
 

@@ -31,6 +31,11 @@ impl SharedMut {
         Self(buffer.as_mut_ptr())
     }
 
+    /// From a raw pointer (a buffer's spare capacity that the tasks fill).
+    pub(crate) fn from_ptr(ptr: *mut f32) -> Self {
+        Self(ptr)
+    }
+
     /// The pointer (a method, so closures capture the whole Send + Sync wrapper).
     pub(crate) fn get(self) -> *mut f32 {
         self.0
@@ -63,6 +68,37 @@ pub fn add_assign(dst: &mut [f32], src: &[f32]) {
             *a += b;
         }
     });
+}
+
+/// `n` values written by `fill` into fresh, uninitialised memory: the large outputs of
+/// the training kernels skip the zero-fill pass that `vec![0; n]` would spend on them.
+///
+/// # Safety
+/// `fill` writes every element of the slice it is given.
+pub(crate) unsafe fn fresh(n: usize, fill: impl FnOnce(&mut [std::mem::MaybeUninit<f32>])) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n);
+    fill(&mut out.spare_capacity_mut()[..n]);
+    // SAFETY: the caller's `fill` initialised all n values.
+    unsafe { out.set_len(n) };
+    out
+}
+
+/// `a + b` elementwise, into a fresh buffer.
+pub fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
+    use rayon::prelude::*;
+    const TASK: usize = 16 * 1024;
+    assert_eq!(a.len(), b.len(), "add: operands differ in length");
+    // SAFETY: the chunks of out, a and b pair up one to one (equal lengths, equal chunk
+    // size) and each inner loop writes its whole chunk.
+    unsafe {
+        fresh(a.len(), |out| {
+            out.par_chunks_mut(TASK).zip(a.par_chunks(TASK)).zip(b.par_chunks(TASK)).for_each(|((o, x), y)| {
+                for ((o, &x), &y) in o.iter_mut().zip(x).zip(y) {
+                    o.write(x + y);
+                }
+            })
+        })
+    }
 }
 
 /// Rows `index` of `x` (rows of `c` values), in that order. x: [N, C] -> [len(index), C]

@@ -15,11 +15,13 @@ use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::{BalancedCheckpointing, CheckpointStrategy, NoCheckpointing};
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
 use burn::backend::{DispatchTensor, Flex, GradientCheckpointingStrategy};
 use burn::tensor::Tensor;
 
 use super::block::Block;
 use crate::encoders::utonia::patches::PatchGroup;
+use crate::kernels::add;
 use crate::kernels::autodiff::{autodiff_flex, flex, flex_values, strategy, wrap, AdTensor};
 use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias};
 use crate::kernels::grad::{
@@ -49,8 +51,8 @@ const LS2: usize = 14;
 /// What the backward pass needs.
 #[derive(Debug)]
 struct Saved {
-    /// Values and shapes of the 15 inputs.
-    inputs: Vec<(Vec<f32>, Vec<usize>)>,
+    /// The 15 inputs (shared handles, contiguous f32: no copy) and their shapes.
+    inputs: Vec<(FlexTensor, Vec<usize>)>,
     xhat1: Vec<f32>,
     rstd1: Vec<f32>,
     h1: Vec<f32>,
@@ -75,8 +77,8 @@ struct FusedBlock {
 }
 
 /// The forward pass, keeping what the backward needs. Returns (output, saved).
-fn forward(inputs: Vec<(Vec<f32>, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<f32>, Saved) {
-    let v = |i: usize| inputs[i].0.as_slice();
+fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<f32>, Saved) {
+    let v = |i: usize| values(&inputs[i].0);
     let [batch, tokens, c] = [inputs[0].1[0], inputs[0].1[1], inputs[0].1[2]];
     let x = v(0);
     let (xhat1, rstd1, h1) = layer_norm_stats(x, v(N1G), v(N1B), eps);
@@ -95,67 +97,111 @@ fn forward(inputs: Vec<(Vec<f32>, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<
     (out, saved)
 }
 
-/// Gradients of the 15 inputs from the output gradient `dy` [B, T, C].
-fn backward(s: &Saved, dy: &[f32], heads: usize) -> Vec<Vec<f32>> {
-    let v = |i: usize| s.inputs[i].0.as_slice();
+/// Gradients of the 15 inputs from the output gradient `dy` [B, T, C]. Without
+/// `need_dx` (the block's input keeps no gradient: the first trainable block) the input
+/// gradient is left empty, and norm1's gradients come from `xhat1^T dqkv` instead of the
+/// `[rows, C]` gradient of its output, which saves one of the block's six large products.
+fn backward(s: &Saved, dy: &[f32], heads: usize, need_dx: bool) -> Vec<Vec<f32>> {
+    let v = |i: usize| values(&s.inputs[i].0);
     let c = s.inputs[0].1[2];
     let hidden = v(FC1_B).len();
     let rows = s.batch * s.tokens;
-    // FFN branch: out = x_mid + ls2 * (gelu(h2 W1 + b1) W2 + b2).
+    // FFN branch: out = x_mid + ls2 * (gelu(h2 W1 + b1) W2 + b2). The LayerScale is
+    // applied to the small results (columns of dW, db, and W2 for dgl) instead of
+    // materialising dy * ls2.
     let d_ls2 = col_sums_prod(dy, &s.f, c);
-    let df = scale_cols(dy, v(LS2));
-    let mut d_fc2_w = vec![0f32; hidden * c];
-    matmul_tn(&s.gl, &df, &mut d_fc2_w, rows, hidden, c, false);
-    let d_fc2_b = col_sums(&df, c);
-    let mut dgl = vec![0f32; rows * hidden];
-    matmul_nt(&df, v(FC2_W), &mut dgl, rows, c, hidden);
+    let mut d_fc2_w = matmul_tn(&s.gl, dy, rows, hidden, c);
+    scale_cols_in_place(&mut d_fc2_w, v(LS2));
+    let d_fc2_b = mul(&col_sums(dy, c), v(LS2));
+    let dgl = matmul_nt(dy, &scale_cols(v(FC2_W), v(LS2)), rows, c, hidden);
     let du = gelu_backward(&s.u, &dgl);
-    let mut d_fc1_w = vec![0f32; c * hidden];
-    matmul_tn(&s.h2, &du, &mut d_fc1_w, rows, c, hidden, false);
+    drop(dgl);
+    let d_fc1_w = matmul_tn(&s.h2, &du, rows, c, hidden);
     let d_fc1_b = col_sums(&du, hidden);
-    let mut dh2 = vec![0f32; rows * c];
-    matmul_nt(&du, v(FC1_W), &mut dh2, rows, hidden, c);
+    let dh2 = matmul_nt(&du, v(FC1_W), rows, hidden, c);
+    drop(du);
     let (dx_ln2, d_n2g, d_n2b) = layer_norm_backward(&dh2, &s.xhat2, &s.rstd2, v(N2G));
     let dxm = add(dy, &dx_ln2);
     // Attention branch: x_mid = x + ls1 * (attn(h1) Wp + bp).
     let d_ls1 = col_sums_prod(&dxm, &s.proj_raw, c);
-    let dpr = scale_cols(&dxm, v(LS1));
-    let mut d_proj_w = vec![0f32; c * c];
-    matmul_tn(&s.attended, &dpr, &mut d_proj_w, rows, c, c, false);
-    let d_proj_b = col_sums(&dpr, c);
-    let mut d_att = vec![0f32; rows * c];
-    matmul_nt(&dpr, v(PROJ_W), &mut d_att, rows, c, c);
+    let mut d_proj_w = matmul_tn(&s.attended, &dxm, rows, c, c);
+    scale_cols_in_place(&mut d_proj_w, v(LS1));
+    let d_proj_b = mul(&col_sums(&dxm, c), v(LS1));
+    let d_att = matmul_nt(&dxm, &scale_cols(v(PROJ_W), v(LS1)), rows, c, c);
     let groups = [PatchGroup { len: s.tokens, count: s.batch }];
     let dqkv = attention_backward(&s.qkv, Some(&s.probs), &d_att, heads, c / heads, &groups);
-    let mut d_qkv_w = vec![0f32; c * 3 * c];
-    matmul_tn(&s.h1, &dqkv, &mut d_qkv_w, rows, c, 3 * c, false);
+    drop(d_att);
     let d_qkv_b = col_sums(&dqkv, 3 * c);
-    let mut dh1 = vec![0f32; rows * c];
-    matmul_nt(&dqkv, v(QKV_W), &mut dh1, rows, 3 * c, c);
-    let (dx_ln1, d_n1g, d_n1b) = layer_norm_backward(&dh1, &s.xhat1, &s.rstd1, v(N1G));
-    let dx = add(&dxm, &dx_ln1);
+    let (dx, d_n1g, d_n1b, d_qkv_w) = if need_dx {
+        let d_qkv_w = matmul_tn(&s.h1, &dqkv, rows, c, 3 * c);
+        let dh1 = matmul_nt(&dqkv, v(QKV_W), rows, 3 * c, c);
+        let (dx_ln1, d_n1g, d_n1b) = layer_norm_backward(&dh1, &s.xhat1, &s.rstd1, v(N1G));
+        (add(&dxm, &dx_ln1), d_n1g, d_n1b, d_qkv_w)
+    } else {
+        let (d_n1g, d_n1b, d_qkv_w) = norm_qkv_grads(&s.xhat1, &dqkv, &d_qkv_b, v(N1G), v(N1B), v(QKV_W), rows);
+        (Vec::new(), d_n1g, d_n1b, d_qkv_w)
+    };
     vec![
         dx, d_n1g, d_n1b, d_qkv_w, d_qkv_b, d_proj_w, d_proj_b, d_ls1, d_n2g, d_n2b, d_fc1_w, d_fc1_b, d_fc2_w,
         d_fc2_b, d_ls2,
     ]
 }
 
+/// Gradients of norm1 (gamma, beta) and of the qkv weight from `G = xhat1^T dqkv`
+/// `[C, 3C]` alone, for a block whose input needs no gradient. With h1 = xhat1 gamma +
+/// beta, qkv = h1 W + b and s = colsum(dqkv):
+/// `dW[j, k] = gamma_j G[j, k] + beta_j s_k`, `dgamma_j = sum_k W[j, k] G[j, k]`,
+/// `dbeta_j = sum_k W[j, k] s_k` (the column sums of `dh1 = dqkv W^T` and of `dh1 xhat1`,
+/// without forming dh1).
+fn norm_qkv_grads(
+    xhat1: &[f32],
+    dqkv: &[f32],
+    s: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    w: &[f32],
+    rows: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (c, c3) = (gamma.len(), s.len());
+    let mut g = matmul_tn(xhat1, dqkv, rows, c, c3);
+    let (mut d_gamma, mut d_beta) = (vec![0f32; c], vec![0f32; c]);
+    for (j, (g_row, w_row)) in g.chunks_exact_mut(c3).zip(w.chunks_exact(c3)).enumerate() {
+        let (mut dg, mut db) = (0f32, 0f32);
+        for ((gv, &wv), &sv) in g_row.iter_mut().zip(w_row).zip(s) {
+            dg += wv * *gv;
+            db += wv * sv;
+            *gv = gamma[j] * *gv + beta[j] * sv;
+        }
+        d_gamma[j] = dg;
+        d_beta[j] = db;
+    }
+    (d_gamma, d_beta, g)
+}
+
+/// The values of an input that `run` checked to be contiguous f32.
+fn values(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().unwrap_or_default()
+}
+
 /// `x * scale` row by row (scale [C]).
 fn scale_cols(x: &[f32], scale: &[f32]) -> Vec<f32> {
     let mut out = x.to_vec();
-    for row in out.chunks_exact_mut(scale.len()) {
+    scale_cols_in_place(&mut out, scale);
+    out
+}
+
+/// `x *= scale` row by row (scale [C]).
+fn scale_cols_in_place(x: &mut [f32], scale: &[f32]) {
+    for row in x.chunks_exact_mut(scale.len()) {
         for (v, s) in row.iter_mut().zip(scale) {
             *v *= s;
         }
     }
-    out
 }
 
-/// `a + b`.
-fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
-    let mut out = a.to_vec();
-    crate::kernels::add_assign(&mut out, b);
-    out
+/// `a * b` elementwise.
+fn mul(a: &[f32], b: &[f32]) -> Vec<f32> {
+    a.iter().zip(b).map(|(x, y)| x * y).collect()
 }
 
 impl Backward<Flex, PARENTS> for FusedBlock {
@@ -166,7 +212,8 @@ impl Backward<Flex, PARENTS> for FusedBlock {
         let Some(dy) = flex_values(dy) else {
             return;
         };
-        let all = backward(&ops.state, &dy, self.heads);
+        let need_dx = ops.parents[0].is_some();
+        let all = backward(&ops.state, &dy, self.heads, need_dx);
         for ((parent, grad), (_, shape)) in ops.parents.iter().zip(all).zip(&ops.state.inputs) {
             if let Some(node) = parent {
                 grads.register::<Flex>(node.id, flex(grad, shape));
@@ -177,12 +224,13 @@ impl Backward<Flex, PARENTS> for FusedBlock {
 
 fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) -> Option<AdTensor> {
     let nodes: [_; PARENTS] = std::array::from_fn(|i| tensors[i].node());
-    let inputs: Option<Vec<(Vec<f32>, Vec<usize>)>> = tensors
+    let inputs: Option<Vec<(FlexTensor, Vec<usize>)>> = tensors
         .iter()
         .map(|t| {
             let p = t.primitive().clone();
             let shape = p.layout().shape().to_vec();
-            flex_values(p).map(|v| (v, shape))
+            let p = if p.as_slice::<f32>().is_some() { p } else { p.to_contiguous() };
+            p.as_slice::<f32>().is_some().then_some((p, shape))
         })
         .collect();
     let inputs = inputs?;
