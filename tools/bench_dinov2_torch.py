@@ -104,7 +104,7 @@ def main():
     import torch
     print(f"# PyTorch {torch.__version__} DINOv2 (HF, SDPA), {SIZE}x{SIZE}, batch {BATCH}, "
           f"{THREADS} threads, best of {reps}", flush=True)
-    wanted = os.environ.get("DINOV2_BENCH_CASES", ",".join(CASES))
+    wanted = os.environ.get("DINOV2_BENCH_CASES") or ",".join(CASES)
     for c in [c for c in wanted.split(",") if c]:
         env = dict(os.environ, DINOV2_BENCH_CASE=c)
         subprocess.run([sys.executable, __file__, str(reps)], env=env, check=True)

@@ -180,7 +180,7 @@ pub fn linear_bias_into(x: &[f32], weight: &[f32], bias: &[f32], out: &mut Vec<f
 /// `x + y * scale` row by row: x, y [rows, C], scale [C] -> [rows, C].
 pub fn add_scaled_cols(x: &[f32], y: &[f32], scale: &[f32]) -> Vec<f32> {
     let c = scale.len();
-    assert!(c > 0 && x.len() == y.len() && x.len() % c == 0, "add_scaled_cols: x, y are not [rows, {c}]");
+    assert!(c > 0 && x.len() == y.len() && x.len().is_multiple_of(c), "add_scaled_cols: x, y are not [rows, {c}]");
     let task = rows_per_task(c) * c;
     // SAFETY: the chunks of out, x and y pair up one to one and hold whole rows; each
     // row loop writes its whole output row.

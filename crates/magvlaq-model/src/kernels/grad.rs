@@ -157,7 +157,7 @@ pub fn col_sums_prod(a: &[f32], b: &[f32], c: usize) -> Vec<f32> {
 /// affine), `rstd` [rows] (1 / sqrt(var + eps)) and the output `y = xhat * gamma + beta`.
 pub fn layer_norm_stats(x: &[f32], gamma: &[f32], beta: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let c = gamma.len();
-    assert!(c > 0 && x.len() % c == 0, "layer_norm_stats: x is not [rows, {c}]");
+    assert!(c > 0 && x.len().is_multiple_of(c), "layer_norm_stats: x is not [rows, {c}]");
     let rows = x.len() / c;
     let mut rstd = vec![0f32; rows];
     let mut y = Vec::new();
@@ -200,7 +200,7 @@ pub fn layer_norm_stats(x: &[f32], gamma: &[f32], beta: &[f32], eps: f64) -> (Ve
 pub fn layer_norm_backward(dy: &[f32], xhat: &[f32], rstd: &[f32], gamma: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let c = gamma.len();
     assert!(
-        c > 0 && dy.len() % c == 0 && xhat.len() == dy.len() && rstd.len() == dy.len() / c,
+        c > 0 && dy.len().is_multiple_of(c) && xhat.len() == dy.len() && rstd.len() == dy.len() / c,
         "layer_norm_backward: shapes"
     );
     // SAFETY: dx, dy, xhat and rstd are chunked by the same whole rows, so the chunks pair
