@@ -34,6 +34,18 @@ pub(crate) fn flex_values(t: FlexTensor) -> Option<Vec<f32>> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().ok()
 }
 
+/// A shared handle to `t` whose values are one contiguous f32 slice (`as_slice`), copied
+/// only when `t` is a strided view; None for other element types.
+pub(crate) fn contiguous_f32(t: FlexTensor) -> Option<FlexTensor> {
+    let t = if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() };
+    t.as_slice::<f32>().is_some().then_some(t)
+}
+
+/// The values of a tensor that [`contiguous_f32`] returned (empty otherwise).
+pub(crate) fn f32_slice(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().unwrap_or_default()
+}
+
 /// The autodiff flex tensor inside a dispatch tensor, or None on another backend.
 pub(crate) fn autodiff_flex(t: DispatchTensor) -> Option<AdTensor> {
     match t.kind {
@@ -169,12 +181,13 @@ impl Backward<Flex, 3> for LayerNormOp {
 fn run_layer_norm<C: CheckpointStrategy>(tensors: [AdTensor; 3], eps: f64) -> Option<AdTensor> {
     let nodes = [tensors[0].node(), tensors[1].node(), tensors[2].node()];
     let shape = tensors[0].primitive().layout().shape().to_vec();
-    let [x, gamma, beta] = tensors.map(|t| flex_values(t.primitive().clone()));
+    let [x, gamma, beta] = tensors.map(|t| contiguous_f32(t.primitive().clone()));
     let (x, gamma, beta) = (x?, gamma?, beta?);
-    if gamma.len() != beta.len() || gamma.is_empty() || x.len() % gamma.len() != 0 {
+    let (x, gamma, beta) = (f32_slice(&x), f32_slice(&gamma).to_vec(), f32_slice(&beta));
+    if gamma.len() != beta.len() || gamma.is_empty() || !x.len().is_multiple_of(gamma.len()) {
         return None;
     }
-    let (xhat, rstd, y) = layer_norm_stats(&x, &gamma, &beta, eps);
+    let (xhat, rstd, y) = layer_norm_stats(x, &gamma, beta, eps);
     let out = flex(y, &shape);
     Some(match LayerNormOp.prepare::<C>(nodes).compute_bound().stateful() {
         OpsKind::Tracked(prep) => prep.finish(Arc::new(SavedNorm { xhat, rstd, gamma, shape }), out),

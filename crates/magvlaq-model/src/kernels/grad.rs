@@ -80,12 +80,9 @@ fn product_output(m: usize, n: usize, k: usize, product: impl FnOnce(*mut f32)) 
     if k == 0 {
         return vec![0f32; m * n];
     }
-    let mut out = Vec::with_capacity(m * n);
-    product(out.as_mut_ptr());
-    // SAFETY: `product` wrote all m * n values (gemm with accumulate = false and k > 0
-    // stores every destination element; nothing read the memory before).
-    unsafe { out.set_len(m * n) };
-    out
+    // SAFETY: `product` (gemm with accumulate = false and k > 0) stores every one of the
+    // m * n destination elements and reads none.
+    unsafe { fresh(m * n, |out| product(out.as_mut_ptr().cast())) }
 }
 
 /// a^T b with a [k, m], b [k, n] -> [m, n] (weight gradients: inputs^T x output grads).
@@ -341,17 +338,16 @@ pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[Patch
         let probs = jobs.iter().flat_map(|&(_, len, _)| std::iter::repeat_n(1.0 / len as f32, len * len)).collect();
         return (vec![0f32; rows * c], probs);
     }
-    // Fresh memory, no zero-fill: the jobs' gemms overwrite every probability block and,
-    // together, every output value (the jobs cover all rows and heads, d > 0).
-    let mut probs: Vec<f32> = Vec::with_capacity(total);
-    let mut out: Vec<f32> = Vec::with_capacity(rows * c);
-    let (po, oo) = (SharedMut::from_ptr(probs.as_mut_ptr()), SharedMut::from_ptr(out.as_mut_ptr()));
     let scale = 1.0 / (d as f32).sqrt();
-    jobs.par_iter().zip(&offsets).for_each(|(&(start, len, h), &off)| {
+    let mut out = Vec::new();
+    // SAFETY (both `fresh`): fresh memory, no zero-fill: every job's gemms overwrite its
+    // [len, len] probability block and its [len, d] output block, and these blocks tile
+    // both buffers (the jobs cover every group, row and head; d > 0).
+    let job = |po: SharedMut, oo: SharedMut, (&(start, len, h), &off): (&(usize, usize, usize), &usize)| {
         let base = qkv.as_ptr();
         let rs3 = (3 * c) as isize;
         // SAFETY: rows start..start + len and columns of head h are inside qkv (asserted
-        // length); this job's probability block and output block are its own.
+        // length); this job's probability and output blocks are its own.
         unsafe {
             let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
             let kt = View { ptr: base.add(start * 3 * c + c + h * d), rs: 1, cs: rs3 };
@@ -362,13 +358,16 @@ pub fn attention_with_probs(qkv: &[f32], heads: usize, d: usize, groups: &[Patch
             let pv = View { ptr: p, rs: len as isize, cs: 1 };
             gemm_strided(len, d, len, (oo.get().add(start * c + h * d), c as isize, 1), false, pv, v, 1.0, false);
         }
-    });
-    // SAFETY: every job wrote its [len, len] block and its [len, d] output block; the
-    // blocks tile both buffers (jobs cover every group, row and head).
-    unsafe {
-        probs.set_len(total);
-        out.set_len(rows * c);
-    }
+    };
+    let probs = unsafe {
+        fresh(total, |probs| {
+            out = fresh(rows * c, |o| {
+                let (po, oo) =
+                    (SharedMut::from_ptr(probs.as_mut_ptr().cast()), SharedMut::from_ptr(o.as_mut_ptr().cast()));
+                jobs.par_iter().zip(&offsets).for_each(|j| job(po, oo, j));
+            })
+        })
+    };
     (out, probs)
 }
 

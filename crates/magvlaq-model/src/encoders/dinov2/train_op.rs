@@ -22,7 +22,7 @@ use burn::tensor::Tensor;
 use super::block::Block;
 use crate::encoders::utonia::patches::PatchGroup;
 use crate::kernels::add;
-use crate::kernels::autodiff::{autodiff_flex, flex, flex_values, strategy, wrap, AdTensor};
+use crate::kernels::autodiff::{autodiff_flex, contiguous_f32, f32_slice, flex, flex_values, strategy, wrap, AdTensor};
 use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias};
 use crate::kernels::grad::{
     attention_backward, attention_with_probs, col_sums, col_sums_prod, gelu_backward, layer_norm_backward,
@@ -78,7 +78,7 @@ struct FusedBlock {
 
 /// The forward pass, keeping what the backward needs. Returns (output, saved).
 fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<f32>, Saved) {
-    let v = |i: usize| values(&inputs[i].0);
+    let v = |i: usize| f32_slice(&inputs[i].0);
     let [batch, tokens, c] = [inputs[0].1[0], inputs[0].1[1], inputs[0].1[2]];
     let x = v(0);
     let (xhat1, rstd1, h1) = layer_norm_stats(x, v(N1G), v(N1B), eps);
@@ -102,7 +102,7 @@ fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64) -> (Ve
 /// gradient is left empty, and norm1's gradients come from `xhat1^T dqkv` instead of the
 /// `[rows, C]` gradient of its output, which saves one of the block's six large products.
 fn backward(s: &Saved, dy: &[f32], heads: usize, need_dx: bool) -> Vec<Vec<f32>> {
-    let v = |i: usize| values(&s.inputs[i].0);
+    let v = |i: usize| f32_slice(&s.inputs[i].0);
     let c = s.inputs[0].1[2];
     let hidden = v(FC1_B).len();
     let rows = s.batch * s.tokens;
@@ -178,11 +178,6 @@ fn norm_qkv_grads(
     (d_gamma, d_beta, g)
 }
 
-/// The values of an input that `run` checked to be contiguous f32.
-fn values(t: &FlexTensor) -> &[f32] {
-    t.as_slice::<f32>().unwrap_or_default()
-}
-
 /// `x * scale` row by row (scale [C]).
 fn scale_cols(x: &[f32], scale: &[f32]) -> Vec<f32> {
     let mut out = x.to_vec();
@@ -229,8 +224,7 @@ fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) ->
         .map(|t| {
             let p = t.primitive().clone();
             let shape = p.layout().shape().to_vec();
-            let p = if p.as_slice::<f32>().is_some() { p } else { p.to_contiguous() };
-            p.as_slice::<f32>().is_some().then_some((p, shape))
+            contiguous_f32(p).map(|p| (p, shape))
         })
         .collect();
     let inputs = inputs?;
