@@ -10,6 +10,8 @@ Each case runs in a child process; peak memory is the child's VmHWM.
 
     python3 tools/bench_dinov2_torch.py [reps]
 Prints `case=<name> ms_per_image=<best> peak_mb=<VmHWM>` per case.
+DINOV2_BENCH_SERVE=<case> serves one case step by step on stdin instead (see
+tools/bench_dinov2_paired.py).
 """
 import os
 import subprocess
@@ -40,7 +42,8 @@ def best_ms(fn, reps):
     return best
 
 
-def run_case(case, reps):
+def case_step(case):
+    """The step function of a case (model and inputs built, nothing run yet)."""
     import torch
     from transformers import Dinov2Config, Dinov2Model
 
@@ -91,11 +94,34 @@ def run_case(case, reps):
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-    ms = best_ms(step, reps)
+    return step
+
+
+def run_case(case, reps):
+    ms = best_ms(case_step(case), reps)
     print(f"case={case} ms_per_image={ms / BATCH:.2f} peak_mb={peak_mb():.0f}", flush=True)
 
 
+def serve(case):
+    """Serve mode, for tools/bench_dinov2_paired.py: warm up, print `ready`, then run one
+    step per `step` line on stdin and print `ms=<wall ms per batch>`; at EOF `peak_mb=`."""
+    step = case_step(case)
+    for _ in range(WARMUP):
+        step()
+    print("ready", flush=True)
+    for line in iter(sys.stdin.readline, ""):
+        if line.strip() != "step":
+            raise SystemExit("serve mode reads `step` lines")
+        t = time.perf_counter()
+        step()
+        print(f"ms={(time.perf_counter() - t) * 1e3:.3f}", flush=True)
+    print(f"peak_mb={peak_mb():.0f}", flush=True)
+
+
 def main():
+    if os.environ.get("DINOV2_BENCH_SERVE"):
+        serve(os.environ["DINOV2_BENCH_SERVE"])
+        return
     reps = int(sys.argv[1]) if len(sys.argv) > 1 else 3
     case = os.environ.get("DINOV2_BENCH_CASE")
     if case:

@@ -11,7 +11,9 @@
 //!
 //! Environment: `DINOV2_BENCH_REPS` (timed repetitions, best kept; default 3),
 //! `DINOV2_BENCH_CASES` (comma list; default all), `DINOV2_BENCH_PHASES` (set: the
-//! training cases print each step's forward / backward / optimiser ms on stderr). Run:
+//! training cases print each step's forward / backward / optimiser ms on stderr),
+//! `DINOV2_BENCH_SERVE=<case>` (serve mode: one step per `step` line on stdin, for the
+//! step-by-step paired comparison of `tools/bench_dinov2_paired.py`). Run:
 //! `cargo bench -p magvlaq-train --bench dinov2 [--features x86v4]`.
 
 use std::error::Error;
@@ -41,6 +43,8 @@ const LEARNING_RATE: f64 = 1e-5;
 const SEED: u64 = 17;
 /// Environment variable that makes this process run one case.
 const CASE_VAR: &str = "DINOV2_BENCH_CASE";
+/// Environment variable that makes this process serve one case step by step on stdin.
+const SERVE_VAR: &str = "DINOV2_BENCH_SERVE";
 /// Environment variable that makes the training cases print their forward / backward /
 /// optimiser split on stderr, per step.
 const PHASES_VAR: &str = "DINOV2_BENCH_PHASES";
@@ -64,7 +68,7 @@ fn reps() -> usize {
 }
 
 /// Best wall time in ms of `reps` runs of `f` after the warm-up.
-fn best_ms(mut f: impl FnMut() -> Res<()>) -> Res<f64> {
+fn best_ms(mut f: Step) -> Res<f64> {
     for _ in 0..WARMUP {
         f()?;
     }
@@ -89,19 +93,22 @@ fn images(device: &Device) -> Tensor<4> {
     Tensor::random([BATCH, 3, DEFAULT_SIZE, DEFAULT_SIZE], Distribution::Normal(0.0, 1.0), device)
 }
 
-fn forward(p: Dinov2Preset) -> Res<f64> {
+/// One timed unit of a case: a forward pass or a training step over one batch.
+type Step = Box<dyn FnMut() -> Res<()>>;
+
+fn forward(p: Dinov2Preset) -> Res<Step> {
     let device = Device::flex();
     device.seed(SEED);
     let vit = Dinov2::new(&Dinov2Config::preset(p, false), &device)?;
     let x = images(&device);
-    best_ms(|| {
+    Ok(Box::new(move || {
         let out = vit.last_hidden_state(x.clone())?;
         let _ = out.into_data();
         Ok(())
-    })
+    }))
 }
 
-fn train(p: Dinov2Preset, cached: bool) -> Res<f64> {
+fn train(p: Dinov2Preset, cached: bool) -> Res<Step> {
     let device = Device::flex().autodiff();
     device.seed(SEED);
     let config = Dinov2Config::preset(p, false);
@@ -112,7 +119,7 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<f64> {
     let mut cache = PrefixCache::for_preprocess(&Preprocess::default());
     let x = images(&device);
     let phases = std::env::var_os(PHASES_VAR).is_some();
-    best_ms(|| {
+    Ok(Box::new(move || {
         let model = enc.take().ok_or("encoder lost")?;
         let t0 = Instant::now();
         let tokens = if cached { model.tokens_cached(x.clone(), &mut cache)? } else { model.tokens(x.clone())? };
@@ -127,24 +134,52 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<f64> {
             eprintln!("phases ms: forward {:.1} backward {:.1} optimizer {:.1}", ms(t0, t1), ms(t1, t2), ms(t2, t3));
         }
         Ok(())
-    })
+    }))
 }
 
-fn run_case(case: &str) -> Res<()> {
+/// The step of a case named `<fwd|train>-<s|b>[-cached]`.
+fn case_step(case: &str) -> Res<Step> {
     let mut parts = case.split('-');
     let kind = parts.next().unwrap_or_default();
     let p = preset(parts.next().unwrap_or_default())?;
     let cached = parts.next() == Some("cached");
-    let ms = match kind {
-        "fwd" => forward(p)?,
-        "train" => train(p, cached)?,
-        other => return Err(format!("unknown case kind {other}").into()),
-    };
+    match kind {
+        "fwd" => forward(p),
+        "train" => train(p, cached),
+        other => Err(format!("unknown case kind {other}").into()),
+    }
+}
+
+/// Serve mode, for `tools/bench_dinov2_paired.py`: warm up, print `ready`, then run one
+/// step per `step` line on stdin and print its `ms=<wall ms per batch>`; stop at EOF.
+fn serve(case: &str) -> Res<()> {
+    let mut step = case_step(case)?;
+    for _ in 0..WARMUP {
+        step()?;
+    }
+    println!("ready");
+    for line in std::io::stdin().lines() {
+        if line?.trim() != "step" {
+            return Err("serve mode reads `step` lines".into());
+        }
+        let t = Instant::now();
+        step()?;
+        println!("ms={:.3}", t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("peak_mb={:.0}", peak_mb());
+    Ok(())
+}
+
+fn run_case(case: &str) -> Res<()> {
+    let ms = best_ms(case_step(case)?)?;
     println!("case={case} ms_per_image={:.2} peak_mb={:.0}", ms / BATCH as f64, peak_mb());
     Ok(())
 }
 
 fn main() -> Res<()> {
+    if let Ok(case) = std::env::var(SERVE_VAR) {
+        return serve(&case);
+    }
     if let Ok(case) = std::env::var(CASE_VAR) {
         return run_case(&case);
     }
