@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::fresh;
+use super::gemm::{self, Threads, View, ViewMut};
 use crate::error::{ModelError, Result};
 
 multiversion!(layer_norm_rows_v => layer_norm_rows(yo: &mut [f32], xi: &[f32], gamma: &[f32], beta: Option<&[f32]>, eps: f64));
@@ -16,8 +17,6 @@ multiversion!(gelu_slice_v => gelu_slice(chunk: &mut [f32]));
 multiversion!(fill_rows_v => fill_rows(chunk: &mut [f32], bias: &[f32]));
 multiversion!(add_bias_rows_v => add_bias_rows(chunk: &mut [f32], bias: &[f32]));
 
-/// Below this many multiply-adds a product runs on one thread.
-const PARALLEL_MACS: usize = 1 << 21;
 /// Elements per rayon task of the row-wise operations.
 const TASK_ELEMS: usize = 16 * 1024;
 /// Lanes of the hand-split reductions (the auto-vectoriser keeps one register each).
@@ -219,31 +218,21 @@ fn gemm_into(a: &[f32], b: &[f32], dst: &mut [f32], m: usize, k: usize, n: usize
         }
         return;
     }
-    let parallelism = if m * n * k >= PARALLEL_MACS { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    let dst = ViewMut { ptr: dst.as_mut_ptr(), rs: n as isize, cs: 1 };
     // SAFETY: the three buffers hold at least [m, k], [k, n] and [m, n] values (asserted
     // above) with the row-major strides given; dst does not alias a or b.
     unsafe {
-        gemm::gemm(
+        gemm::product(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
+            dst,
             accumulate,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            1.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            parallelism,
-        );
+            View::rows(a.as_ptr(), k),
+            View::rows(b.as_ptr(), n),
+            1.0,
+            Threads::Pool,
+        )
     }
 }
 

@@ -8,28 +8,19 @@ use rayon::prelude::*;
 use super::attention::exp_neg;
 use super::attention::jobs;
 use super::dense::{erf, sized};
+use super::gemm::{self, Threads, View, ViewMut};
 use super::{fresh, SharedMut};
 use crate::encoders::utonia::patches::PatchGroup;
 use std::mem::MaybeUninit;
 
-/// Below this many multiply-adds a product runs on one thread.
-const PARALLEL_MACS: usize = 1 << 21;
 /// Rows per rayon task of the row-wise operations.
 const TASK_ROWS: usize = 64;
 
-/// A strided matrix view for [`gemm_strided`]: element (i, j) at `ptr + i * rs + j * cs`.
-#[derive(Clone, Copy)]
-struct View {
-    ptr: *const f32,
-    rs: isize,
-    cs: isize,
-}
-
-/// `dst (m x n) = [dst +] scale * lhs (m x k) rhs (k x n)` on strided views.
+/// `dst (m x n) = [dst +] scale * lhs (m x k) rhs (k x n)`, `dst` given as (pointer, row
+/// stride, column stride).
 ///
 /// # Safety
-/// Every element addressed through the views is inside its buffer; `dst` aliases neither
-/// operand.
+/// As [`gemm::product`].
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_strided(
     m: usize,
@@ -42,35 +33,10 @@ unsafe fn gemm_strided(
     scale: f32,
     parallel: bool,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let parallelism =
-        if parallel && m * n * k >= PARALLEL_MACS { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    let dst = ViewMut { ptr: dst.0, rs: dst.1, cs: dst.2 };
+    let threads = if parallel { Threads::Pool } else { Threads::One };
     // SAFETY: forwarded from the caller.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.0,
-            dst.2,
-            dst.1,
-            accumulate,
-            lhs.ptr,
-            lhs.cs,
-            lhs.rs,
-            rhs.ptr,
-            rhs.cs,
-            rhs.rs,
-            1.0,
-            scale,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
+    unsafe { gemm::product(m, n, k, dst, accumulate, lhs, rhs, scale, threads) }
 }
 
 /// A product's `[m, n]` output, written by `product` (a `gemm` that overwrites, never
@@ -88,8 +54,7 @@ fn product_output(m: usize, n: usize, k: usize, product: impl FnOnce(*mut f32)) 
 /// a^T b with a [k, m], b [k, n] -> [m, n] (weight gradients: inputs^T x output grads).
 pub fn matmul_tn(a: &[f32], b: &[f32], k: usize, m: usize, n: usize) -> Vec<f32> {
     assert!(a.len() >= k * m && b.len() >= k * n, "matmul_tn operands too short");
-    let lhs = View { ptr: a.as_ptr(), rs: 1, cs: m as isize };
-    let rhs = View { ptr: b.as_ptr(), rs: n as isize, cs: 1 };
+    let (lhs, rhs) = (View::transposed(a.as_ptr(), m), View::rows(b.as_ptr(), n));
     // SAFETY: a is [k, m], b [k, n] (asserted), dst has room for [m, n]; the views
     // address exactly those.
     product_output(m, n, k, |dst| unsafe { gemm_strided(m, n, k, (dst, n as isize, 1), false, lhs, rhs, 1.0, true) })
@@ -98,8 +63,7 @@ pub fn matmul_tn(a: &[f32], b: &[f32], k: usize, m: usize, n: usize) -> Vec<f32>
 /// a b^T with a [m, k], b [n, k] -> [m, n] (input gradients: output grads x W^T).
 pub fn matmul_nt(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
     assert!(a.len() >= m * k && b.len() >= n * k, "matmul_nt operands too short");
-    let lhs = View { ptr: a.as_ptr(), rs: k as isize, cs: 1 };
-    let rhs = View { ptr: b.as_ptr(), rs: 1, cs: k as isize };
+    let (lhs, rhs) = (View::rows(a.as_ptr(), k), View::transposed(b.as_ptr(), k));
     // SAFETY: a is [m, k], b [n, k] (asserted), dst has room for [m, n]; the views
     // address exactly those.
     product_output(m, n, k, |dst| unsafe { gemm_strided(m, n, k, (dst, n as isize, 1), false, lhs, rhs, 1.0, true) })
@@ -386,51 +350,59 @@ pub fn attention_backward(
     let (jobs, rows) = jobs(groups, heads);
     assert!(qkv.len() >= rows * 3 * c && d_out.len() >= rows * c, "attention backward operands too short");
     let (offsets, _) = prob_offsets(&jobs);
-    let mut dqkv = vec![0f32; rows * 3 * c];
-    let dq = SharedMut::new(&mut dqkv);
+    if d == 0 {
+        return Vec::new();
+    }
     let scale = 1.0 / (d as f32).sqrt();
-    jobs.par_iter().zip(&offsets).for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(ds, pr), (&(start, len, h), &off)| {
-            let base = qkv.as_ptr();
-            let rs3 = (3 * c) as isize;
-            ds.clear();
-            ds.resize(len * len, 0.0);
-            let p: &[f32] = match probs {
-                Some(all) => &all[off..off + len * len],
-                None => {
-                    sized(pr, len * len);
-                    // SAFETY: as in `attention_with_probs`; `pr` holds [len, len].
-                    unsafe {
-                        let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
-                        let kt = View { ptr: base.add(start * 3 * c + c + h * d), rs: 1, cs: rs3 };
-                        gemm_strided(len, len, d, (pr.as_mut_ptr(), len as isize, 1), false, q, kt, scale, false);
-                    }
-                    softmax_rows_v(pr, len);
-                    pr
+    let job = |dq: SharedMut,
+               (ds, pr): &mut (Vec<f32>, Vec<f32>),
+               (&(start, len, h), &off): (&(usize, usize, usize), &usize)| {
+        let base = qkv.as_ptr();
+        let rs3 = (3 * c) as isize;
+        // Overwritten by the dP product before it is read.
+        sized(ds, len * len);
+        let p: &[f32] = match probs {
+            Some(all) => &all[off..off + len * len],
+            None => {
+                sized(pr, len * len);
+                // SAFETY: as in `attention_with_probs`; `pr` holds [len, len].
+                unsafe {
+                    let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+                    let kt = View { ptr: base.add(start * 3 * c + c + h * d), rs: 1, cs: rs3 };
+                    gemm_strided(len, len, d, (pr.as_mut_ptr(), len as isize, 1), false, q, kt, scale, false);
                 }
-            };
-            // SAFETY: as in `attention_with_probs`; this job's d_qkv blocks are its own.
-            unsafe {
-                let dout = View { ptr: d_out.as_ptr().add(start * c + h * d), rs: c as isize, cs: 1 };
-                let pt = View { ptr: p.as_ptr(), rs: 1, cs: len as isize };
-                let dbase = dq.get().add(start * 3 * c + h * d);
-                // dV = P^T dO
-                gemm_strided(len, d, len, (dbase.add(2 * c), rs3, 1), false, pt, dout, 1.0, false);
-                // dP = dO V^T
-                let vt = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: 1, cs: rs3 };
-                gemm_strided(len, len, d, (ds.as_mut_ptr(), len as isize, 1), false, dout, vt, 1.0, false);
-                // dS = P (dP - rowsum(dP P)), scaled by 1/sqrt(d) for S = scale q k^T.
-                softmax_grad_rows_v(ds, p, len, scale);
-                let dsv = View { ptr: ds.as_ptr(), rs: len as isize, cs: 1 };
-                let dst = View { ptr: ds.as_ptr(), rs: 1, cs: len as isize };
-                let k = View { ptr: base.add(start * 3 * c + c + h * d), rs: rs3, cs: 1 };
-                let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
-                // dQ = dS K, dK = dS^T Q
-                gemm_strided(len, d, len, (dbase, rs3, 1), false, dsv, k, 1.0, false);
-                gemm_strided(len, d, len, (dbase.add(c), rs3, 1), false, dst, q, 1.0, false);
+                softmax_rows_v(pr, len);
+                pr
             }
-        },
-    );
-    dqkv
+        };
+        // SAFETY: as in `attention_with_probs`; this job's d_qkv blocks are its own.
+        unsafe {
+            let dout = View { ptr: d_out.as_ptr().add(start * c + h * d), rs: c as isize, cs: 1 };
+            let pt = View { ptr: p.as_ptr(), rs: 1, cs: len as isize };
+            let dbase = dq.get().add(start * 3 * c + h * d);
+            // dV = P^T dO
+            gemm_strided(len, d, len, (dbase.add(2 * c), rs3, 1), false, pt, dout, 1.0, false);
+            // dP = dO V^T
+            let vt = View { ptr: base.add(start * 3 * c + 2 * c + h * d), rs: 1, cs: rs3 };
+            gemm_strided(len, len, d, (ds.as_mut_ptr(), len as isize, 1), false, dout, vt, 1.0, false);
+            // dS = P (dP - rowsum(dP P)), scaled by 1/sqrt(d) for S = scale q k^T.
+            softmax_grad_rows_v(ds, p, len, scale);
+            let dsv = View { ptr: ds.as_ptr(), rs: len as isize, cs: 1 };
+            let dst = View { ptr: ds.as_ptr(), rs: 1, cs: len as isize };
+            let k = View { ptr: base.add(start * 3 * c + c + h * d), rs: rs3, cs: 1 };
+            let q = View { ptr: base.add(start * 3 * c + h * d), rs: rs3, cs: 1 };
+            // dQ = dS K, dK = dS^T Q
+            gemm_strided(len, d, len, (dbase, rs3, 1), false, dsv, k, 1.0, false);
+            gemm_strided(len, d, len, (dbase.add(c), rs3, 1), false, dst, q, 1.0, false);
+        }
+    };
+    // SAFETY: fresh memory, no zero-fill: every job overwrites the dQ, dK and dV blocks
+    // of its rows and head (gemm without accumulation), and the jobs cover every group,
+    // row and head (d > 0), so they tile d_qkv.
+    unsafe {
+        fresh(rows * 3 * c, |out| {
+            let dq = SharedMut::from_ptr(out.as_mut_ptr().cast());
+            jobs.par_iter().zip(&offsets).for_each_init(|| (Vec::new(), Vec::new()), |bufs, j| job(dq, bufs, j));
+        })
+    }
 }

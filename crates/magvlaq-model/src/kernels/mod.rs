@@ -10,6 +10,7 @@ mod simd;
 pub mod attention;
 pub mod autodiff;
 pub mod dense;
+mod gemm;
 pub mod grad;
 
 pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel};
