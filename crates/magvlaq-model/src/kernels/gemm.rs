@@ -39,7 +39,7 @@ impl View {
     ///
     /// # Safety
     /// Column `j` is inside the viewed matrix.
-    unsafe fn from_col(self, j: usize) -> Self {
+    unsafe fn at_col(self, j: usize) -> Self {
         // SAFETY: forwarded from the caller.
         Self { ptr: unsafe { self.ptr.offset(j as isize * self.cs) }, ..self }
     }
@@ -106,7 +106,7 @@ pub(crate) unsafe fn product(
                     // are disjoint, so each dst element has one writer.
                     unsafe {
                         let out = ViewMut { ptr: dst.ptr.offset(j as isize * dst.cs), ..dst };
-                        call(m, cols, k, out, accumulate, lhs, rhs.from_col(j), scale, gemm::Parallelism::None)
+                        call(m, cols, k, out, accumulate, lhs, rhs.at_col(j), scale, gemm::Parallelism::None)
                     }
                 });
             }
