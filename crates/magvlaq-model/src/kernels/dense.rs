@@ -109,15 +109,9 @@ impl DenseLinear {
 
     /// Multiplies output column j (and its bias) by `scale[j]`, folding a LayerScale in.
     pub fn scale_outputs(&mut self, scale: &[f32]) {
-        for row in self.weight.chunks_exact_mut(self.d_out) {
-            for (w, s) in row.iter_mut().zip(scale) {
-                *w *= s;
-            }
-        }
+        scale_cols(&mut self.weight, scale);
         if let Some(b) = &mut self.bias {
-            for (v, s) in b.iter_mut().zip(scale) {
-                *v *= s;
-            }
+            scale_cols(b, scale);
         }
     }
 
@@ -174,6 +168,16 @@ pub fn linear_bias_into(x: &[f32], weight: &[f32], bias: &[f32], out: &mut Vec<f
     sized(out, rows * d_out);
     out.par_chunks_mut(rows_per_task(d_out) * d_out).for_each(|chunk| fill_rows_v(chunk, bias));
     matmul_acc(x, weight, out, rows, d_in, d_out);
+}
+
+/// `x *= scale` row by row: x [rows, C], scale [C] (a LayerScale folded into a weight's
+/// output columns, or applied to a gradient's).
+pub fn scale_cols(x: &mut [f32], scale: &[f32]) {
+    for row in x.chunks_exact_mut(scale.len()) {
+        for (v, s) in row.iter_mut().zip(scale) {
+            *v *= s;
+        }
+    }
 }
 
 /// `x + y * scale` row by row: x, y [rows, C], scale [C] -> [rows, C].

@@ -23,7 +23,7 @@ use super::block::Block;
 use crate::encoders::utonia::patches::PatchGroup;
 use crate::kernels::add;
 use crate::kernels::autodiff::{autodiff_flex, contiguous_f32, f32_slice, flex, flex_values, strategy, wrap, AdTensor};
-use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias};
+use crate::kernels::dense::{add_scaled_cols, gelu, linear_bias, scale_cols};
 use crate::kernels::grad::{
     attention_backward, attention_with_probs, col_sums, col_sums_prod, gelu_backward, layer_norm_backward,
     layer_norm_stats, matmul_nt, matmul_tn,
@@ -111,9 +111,9 @@ fn backward(s: &Saved, dy: &[f32], heads: usize, need_dx: bool) -> Vec<Vec<f32>>
     // materialising dy * ls2.
     let d_ls2 = col_sums_prod(dy, &s.f, c);
     let mut d_fc2_w = matmul_tn(&s.gl, dy, rows, hidden, c);
-    scale_cols_in_place(&mut d_fc2_w, v(LS2));
+    scale_cols(&mut d_fc2_w, v(LS2));
     let d_fc2_b = mul(&col_sums(dy, c), v(LS2));
-    let dgl = matmul_nt(dy, &scale_cols(v(FC2_W), v(LS2)), rows, c, hidden);
+    let dgl = matmul_nt(dy, &scaled_cols(v(FC2_W), v(LS2)), rows, c, hidden);
     let du = gelu_backward(&s.u, &dgl);
     drop(dgl);
     let d_fc1_w = matmul_tn(&s.h2, &du, rows, c, hidden);
@@ -125,9 +125,9 @@ fn backward(s: &Saved, dy: &[f32], heads: usize, need_dx: bool) -> Vec<Vec<f32>>
     // Attention branch: x_mid = x + ls1 * (attn(h1) Wp + bp).
     let d_ls1 = col_sums_prod(&dxm, &s.proj_raw, c);
     let mut d_proj_w = matmul_tn(&s.attended, &dxm, rows, c, c);
-    scale_cols_in_place(&mut d_proj_w, v(LS1));
+    scale_cols(&mut d_proj_w, v(LS1));
     let d_proj_b = mul(&col_sums(&dxm, c), v(LS1));
-    let d_att = matmul_nt(&dxm, &scale_cols(v(PROJ_W), v(LS1)), rows, c, c);
+    let d_att = matmul_nt(&dxm, &scaled_cols(v(PROJ_W), v(LS1)), rows, c, c);
     let groups = [PatchGroup { len: s.tokens, count: s.batch }];
     let dqkv = attention_backward(&s.qkv, Some(&s.probs), &d_att, heads, c / heads, &groups);
     drop(d_att);
@@ -179,19 +179,10 @@ fn norm_qkv_grads(
 }
 
 /// `x * scale` row by row (scale [C]).
-fn scale_cols(x: &[f32], scale: &[f32]) -> Vec<f32> {
+fn scaled_cols(x: &[f32], scale: &[f32]) -> Vec<f32> {
     let mut out = x.to_vec();
-    scale_cols_in_place(&mut out, scale);
+    scale_cols(&mut out, scale);
     out
-}
-
-/// `x *= scale` row by row (scale [C]).
-fn scale_cols_in_place(x: &mut [f32], scale: &[f32]) {
-    for row in x.chunks_exact_mut(scale.len()) {
-        for (v, s) in row.iter_mut().zip(scale) {
-            *v *= s;
-        }
-    }
 }
 
 /// `a * b` elementwise.
