@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 ROUNDS=${1:-2}
 REPS=${2:-3}
 BURN_TUNABLES=${BURN_GLIBC_TUNABLES-glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824}
-FEATURES=${DINOV2_BENCH_FEATURES-x86v4}
+FEATURES=${DINOV2_BENCH_FEATURES-}
 OUT=$(mktemp -d)
 cargo bench -p magvlaq-train --bench dinov2 ${FEATURES:+--features "$FEATURES"} --no-run >/dev/null 2>&1
 for r in $(seq "$ROUNDS"); do

@@ -12,7 +12,7 @@ the median of those ratios is the figure to quote, their spread shows how far to
     tools/bench_dinov2_paired.py [PAIRS=12] [BURN_CASE=train-s-cached] [TORCH_CASE=train-s]
 
 The burn benchmark binary must be built first (tools/bench_dinov2.sh builds it; or
-`cargo bench -p magvlaq-train --bench dinov2 --features x86v4 --no-run`); its path is
+`cargo bench -p magvlaq-train --bench dinov2 --no-run`); its path is
 found from cargo's JSON messages. Needs torch + transformers.
 """
 import json
@@ -29,7 +29,7 @@ BURN_TUNABLES = "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshol
 
 
 def burn_binary():
-    features = os.environ.get("DINOV2_BENCH_FEATURES", "x86v4")
+    features = os.environ.get("DINOV2_BENCH_FEATURES", "")
     cmd = ["cargo", "bench", "-p", "magvlaq-train", "--bench", "dinov2", "--no-run",
            "--message-format=json"] + (["--features", features] if features else [])
     out = subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True).stdout

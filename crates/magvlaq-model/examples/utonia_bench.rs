@@ -1,6 +1,6 @@
 //! Utonia forward (and last-stage backward) on a synthetic 64-beam LiDAR scan.
 //!
-//! `cargo run --release -p magvlaq-model [--features x86v4] --example utonia_bench --
+//! `cargo run --release -p magvlaq-model --example utonia_bench --
 //! [preset] [--backward] [--profile]` with preset `base`, `base-mag-vlaq` (default),
 //! `small` or `tiny`. Prints the voxels after sampling and per stage, the time of each
 //! phase and the peak resident memory; `--profile` times the parts of one block per stage.

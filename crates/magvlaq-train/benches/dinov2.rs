@@ -14,7 +14,8 @@
 //! training cases print each step's forward / backward / optimiser ms on stderr),
 //! `DINOV2_BENCH_SERVE=<case>` (serve mode: one step per `step` line on stdin, for the
 //! step-by-step paired comparison of `tools/bench_dinov2_paired.py`). Run:
-//! `cargo bench -p magvlaq-train --bench dinov2 [--features x86v4]`.
+//! `cargo bench -p magvlaq-train --bench dinov2` (gemm's AVX-512 kernels are in: the
+//! `x86v4` feature is a default of magvlaq-model and magvlaq-retrieval).
 
 use std::error::Error;
 use std::process::Command;
