@@ -6,8 +6,9 @@
 //! into one strip per thread and running each strip single-threaded measured ~8% faster
 //! on average over the seven products of a ViT-S block's forward and backward (best of
 //! 10 interleaved runs each on the 2-core AVX-512 VM, 2026-12-16; 3-25% faster on five,
-//! 2-6% slower on two). The strips only change which thread computes an element, not its
-//! sum: each element is still one `gemm` dot product over the same K blocking.
+//! 2-6% slower on two), and 3-4% faster on whole steps (paired old/new medians: the
+//! cached ViT-S training step 0.968, the ViT-S forward 0.956). The strips depend only on
+//! N and the pool's size, so results stay deterministic for a given thread count.
 
 /// Below this many multiply-adds a product runs on one thread.
 pub(crate) const PARALLEL_MACS: usize = 1 << 21;
@@ -180,18 +181,19 @@ mod tests {
         (0..len).map(|i| (((i * 31 + seed * 17) % 97) as f32 - 48.0) / 48.0).collect()
     }
 
-    /// Large enough for strips on two or more threads (n / threads >= MIN_STRIP_COLS), with
-    /// a ragged last strip; every layout, both with and without accumulation.
+    /// Large enough for strips on two and three threads (n / threads >= MIN_STRIP_COLS),
+    /// with a ragged last strip, and on one thread (`gemm` alone); every layout, with and
+    /// without accumulation.
     #[test]
     fn strip_products_equal_brute_force() {
-        let (m, k, n) = (67, 129, 2 * MIN_STRIP_COLS + 37);
+        let (m, k, n) = (67, 129, 3 * MIN_STRIP_COLS + 37);
         assert!(m * n * k >= PARALLEL_MACS, "test too small to split");
         let a = values(m * k, 1);
         let b = values(k * n, 2);
         let at: Vec<f32> = (0..k * m).map(|idx| a[(idx % m) * k + idx / m]).collect(); // [k, m]
         let bt: Vec<f32> = (0..n * k).map(|idx| b[(idx % k) * n + idx / k]).collect(); // [n, k]
         let init = values(m * n, 3);
-        for threads in [2, 3] {
+        for threads in [1, 2, 3] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
             pool.install(|| check_layouts(&a, &b, &at, &bt, &init, m, k, n));
         }

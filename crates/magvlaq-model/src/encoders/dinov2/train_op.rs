@@ -55,6 +55,8 @@ struct Saved {
     inputs: Vec<(FlexTensor, Vec<usize>)>,
     xhat1: Vec<f32>,
     rstd1: Vec<f32>,
+    /// norm1's output; empty when the block's input keeps no gradient (the backward then
+    /// takes the `norm_qkv_grads` shortcut, which does not read it).
     h1: Vec<f32>,
     qkv: Vec<f32>,
     probs: Vec<f32>,
@@ -76,8 +78,9 @@ struct FusedBlock {
     heads: usize,
 }
 
-/// The forward pass, keeping what the backward needs. Returns (output, saved).
-fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64) -> (Vec<f32>, Saved) {
+/// The forward pass, keeping what the backward needs (norm1's output only when
+/// `input_tracked`). Returns (output, saved).
+fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64, input_tracked: bool) -> (Vec<f32>, Saved) {
     let v = |i: usize| f32_slice(&inputs[i].0);
     let [batch, tokens, c] = [inputs[0].1[0], inputs[0].1[1], inputs[0].1[2]];
     let x = v(0);
@@ -92,6 +95,7 @@ fn forward(inputs: Vec<(FlexTensor, Vec<usize>)>, heads: usize, eps: f64) -> (Ve
     let gl = gelu(&u);
     let f = linear_bias(&gl, v(FC2_W), v(FC2_B));
     let out = add_scaled_cols(&x_mid, &f, v(LS2));
+    let h1 = if input_tracked { h1 } else { Vec::new() };
     let saved =
         Saved { inputs, xhat1, rstd1, h1, qkv, probs, attended, proj_raw, xhat2, rstd2, h2, u, gl, f, batch, tokens };
     (out, saved)
@@ -133,6 +137,7 @@ fn backward(s: &Saved, dy: &[f32], heads: usize, need_dx: bool) -> Vec<Vec<f32>>
     drop(d_att);
     let d_qkv_b = col_sums(&dqkv, 3 * c);
     let (dx, d_n1g, d_n1b, d_qkv_w) = if need_dx {
+        assert!(!s.h1.is_empty() || rows * c == 0, "fused block: input gradient wanted but norm1 output not kept");
         let d_qkv_w = matmul_tn(&s.h1, &dqkv, rows, c, 3 * c);
         let dh1 = matmul_nt(&dqkv, v(QKV_W), rows, 3 * c, c);
         let (dx_ln1, d_n1g, d_n1b) = layer_norm_backward(&dh1, &s.xhat1, &s.rstd1, v(N1G));
@@ -210,6 +215,8 @@ impl Backward<Flex, PARENTS> for FusedBlock {
 
 fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) -> Option<AdTensor> {
     let nodes: [_; PARENTS] = std::array::from_fn(|i| tensors[i].node());
+    // The backward's parent 0 exists exactly when the input requires a gradient.
+    let input_tracked = tensors[0].is_tracked();
     let inputs: Option<Vec<(FlexTensor, Vec<usize>)>> = tensors
         .iter()
         .map(|t| {
@@ -222,10 +229,10 @@ fn run<C: CheckpointStrategy>(tensors: Vec<AdTensor>, heads: usize, eps: f64) ->
     let shape = inputs[0].1.clone();
     Some(match (FusedBlock { heads }).prepare::<C>(nodes).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
-            let (out, saved) = forward(inputs, heads, eps);
+            let (out, saved) = forward(inputs, heads, eps, input_tracked);
             prep.finish(Arc::new(saved), flex(out, &shape))
         }
-        OpsKind::UnTracked(prep) => prep.finish(flex(forward(inputs, heads, eps).0, &shape)),
+        OpsKind::UnTracked(prep) => prep.finish(flex(forward(inputs, heads, eps, false).0, &shape)),
     })
 }
 
