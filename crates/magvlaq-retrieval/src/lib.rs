@@ -38,6 +38,7 @@
 pub mod atomic;
 mod block;
 pub mod brute;
+pub mod collapse;
 pub mod error;
 pub mod hnsw;
 pub mod index;
@@ -55,6 +56,7 @@ mod topk;
 
 pub use atomic::write_atomic;
 pub use brute::brute_force_knn;
+pub use collapse::{collapse_report, CollapseReport};
 pub use error::{Result, RetrievalError};
 pub use hnsw::{recall_against, Hnsw, HnswParams};
 pub use index::{Index, IndexSpec, SearchMode};

@@ -9,6 +9,7 @@ use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_retrieval::{recall_from_positions, DescriptorStore, KnnConfig, KnnResult, RecallOptions, RecallReport};
 use serde::{Deserialize, Serialize};
 
+use crate::diagnostics::{Diagnostics, SENSOR_MASS_QUERIES};
 use crate::error::Result;
 
 /// One evaluation setting, as the paper's tables name them.
@@ -60,6 +61,8 @@ pub struct Evaluation {
     pub tiles: Embeddings,
     /// Top-k tiles per query (k = the largest K), distances are squared L2.
     pub ranked: KnnResult,
+    /// Collapse, hubness and sensor-mass diagnostics of this retrieval.
+    pub diagnostics: Diagnostics,
 }
 
 /// [`evaluate`] with a run's settings: `cfg.train`'s Recall@K list, negative radius
@@ -116,7 +119,11 @@ pub fn evaluate(
     let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
     let report =
         recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
-    Ok(Evaluation { setting, report, queries, tiles, ranked })
+    let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
+    let sensor_mass =
+        crate::diagnostics::sensor_mass(model, view, cfg.image.input_size, setting.drop, SENSOR_MASS_QUERIES, device)?;
+    let diagnostics = Diagnostics { collapse, sensor_mass };
+    Ok(Evaluation { setting, report, queries, tiles, ranked, diagnostics })
 }
 
 /// The validation score used for model selection and the LR plateau: R@1 + R@5 + R@10

@@ -5,6 +5,7 @@
 
 pub mod config;
 pub mod data;
+pub mod diagnostics;
 pub mod error;
 pub mod eval;
 pub mod localize;

@@ -2,13 +2,16 @@
 //!
 //! `results.json`: the report (`{"recall_at": {"1": .., "5": .., "10": .., "20": ..,
 //! "1%": ..}, "queries": N, "database": M, ...}`) plus the setting (`split`, `maps`,
-//! `drop`, `label`) and the epoch of the model. `results.md`: the paper-shaped table.
+//! `drop`, `label`), the epoch of the model and `diagnostics` (distinct top-1 tiles,
+//! hubness, descriptor spread per side, the VLAQ sensor mass; see [`crate::diagnostics`]).
+//! `results.md`: the paper-shaped table and the same diagnostics in words.
 
 use std::path::Path;
 
 use magvlaq_retrieval::{markdown_table, NamedReport, RecallReport};
 use serde::Serialize;
 
+use crate::diagnostics::Diagnostics;
 use crate::error::{Result, TrainError};
 use crate::eval::{EvalSetting, Evaluation};
 
@@ -25,6 +28,8 @@ pub struct ResultsFile<'a> {
     pub setting: EvalSetting,
     /// The epoch whose weights were evaluated (when known).
     pub epoch: Option<usize>,
+    /// Collapse, hubness and sensor-mass diagnostics.
+    pub diagnostics: &'a Diagnostics,
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -37,7 +42,13 @@ pub fn write_results(dir: &Path, evals: &[&Evaluation], epoch: Option<usize>) ->
     std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
     let files: Vec<ResultsFile<'_>> = evals
         .iter()
-        .map(|e| ResultsFile { report: &e.report, label: e.setting.label(), setting: e.setting, epoch })
+        .map(|e| ResultsFile {
+            report: &e.report,
+            label: e.setting.label(),
+            setting: e.setting,
+            epoch,
+            diagnostics: &e.diagnostics,
+        })
         .collect();
     let json = if files.len() == 1 { serde_json::to_vec_pretty(&files[0]) } else { serde_json::to_vec_pretty(&files) }
         .map_err(|e| TrainError::Config(e.to_string()))?;
@@ -54,6 +65,7 @@ pub fn write_results(dir: &Path, evals: &[&Evaluation], epoch: Option<usize>) ->
             e.report.radius_m.unwrap_or(f64::NAN),
             e.report.database
         ));
+        md.push_str(&format!(" {}", crate::diagnostics::markdown(&e.diagnostics)));
     }
     md.push('\n');
     write(&dir.join(RESULTS_MD), md.as_bytes())

@@ -37,6 +37,9 @@ pub struct EpochRecord {
     pub train_loss: f64,
     pub val: Option<BTreeMap<String, f64>>,
     pub score: Option<f64>,
+    /// Collapse diagnostics of the validation retrieval (absent in older runs).
+    #[serde(default)]
+    pub val_diagnostics: Option<crate::diagnostics::Diagnostics>,
 }
 
 /// What `state.json` holds after each finished epoch.

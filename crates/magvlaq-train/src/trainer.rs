@@ -350,9 +350,11 @@ pub fn train(
             train_loss,
             val: val.as_ref().map(|e| e.report.recall_at.iter().map(|(k, v)| (k.to_string(), v)).collect()),
             score,
+            val_diagnostics: val.as_ref().map(|e| e.diagnostics.clone()),
         };
         metrics.write(&json!({
             "kind": "epoch", "epoch": epoch, "train_loss": train_loss, "val": record.val, "score": score,
+            "val_diagnostics": record.val_diagnostics,
             "lr": lr_json(&adam), "seconds": started.elapsed().as_secs_f64(),
             "mining_s": mining_s, "steps_s": steps_s, "validation_s": val_s,
         }))?;

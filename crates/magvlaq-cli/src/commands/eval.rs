@@ -205,5 +205,6 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         e.report.database,
         out.display()
     );
+    println!("{}", magvlaq_train::diagnostics::markdown(&e.diagnostics));
     Ok(())
 }

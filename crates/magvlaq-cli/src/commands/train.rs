@@ -112,7 +112,10 @@ impl Bars {
                 let val = r.val.as_ref().map_or("no validation split".to_string(), |v| {
                     v.iter().map(|(k, x)| format!("R@{k} {x:.1}")).collect::<Vec<_>>().join(" ")
                 });
-                let _ = self.multi.println(format!("epoch {}: train loss {:.4}; val {val}", r.epoch, r.train_loss));
+                let diag =
+                    r.val_diagnostics.as_ref().map_or(String::new(), |d| format!(" ({})", magvlaq_train::diagnostics::summary(d)));
+                let _ =
+                    self.multi.println(format!("epoch {}: train loss {:.4}; val {val}{diag}", r.epoch, r.train_loss));
             }
             Event::Note(n) => tracing::info!("{n}"),
         }
