@@ -103,7 +103,10 @@ pub fn mean_pairwise_cosine(rows: &[f32], dim: usize) -> Result<f64> {
 fn symmetric_eigenvalues(mut a: Vec<f64>, m: usize) -> Vec<f64> {
     let scale: f64 = (0..m).map(|i| a[i * m + i].abs()).sum::<f64>().max(f64::MIN_POSITIVE);
     for _ in 0..JACOBI_MAX_SWEEPS {
-        let off: f64 = (0..m).flat_map(|i| (0..m).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i * m + j].powi(2)).sum();
+        let off: f64 = (0..m)
+            .flat_map(|i| (0..m).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * m + j].powi(2))
+            .sum();
         if off <= JACOBI_TOL * scale * scale {
             break;
         }

@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::aerial::{self, TileSpec};
@@ -192,45 +193,27 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
                 mkdirs(dir)?;
             }
         }
+        // Frames and tiles in chunks rendered in parallel (each item's files depend on its
+        // own seeds only, so the output is the same on any number of threads); progress is
+        // reported after each chunk.
         let mut points_total = 0usize;
-        for (f, (pose, rec)) in seq.world.poses.iter().zip(&seq.records).enumerate() {
-            let paths = frame_paths(out, &seq.name, f);
-            let noise_key = hash_keys(&[seq.seed_for_frame(f)]);
-            let raw = lidar::scan(&seq.world, &cfg.lidar, &rig.velodyne, pose, noise_key);
-            let points = lidar::voxel_subsample(&raw, cfg.lidar.voxel_m);
-            points_total += points.len();
-            write_atomic(&paths.velodyne, &lidar::to_bin(&points))?;
-            write_atomic(&paths.oxts, rec.line().as_bytes())?;
-            let img = camera::render_pinhole(&seq.world, &pinhole, &rig.cam00, pose);
-            write_png(&paths.image00, &img, pinhole.width, pinhole.height)?;
-            let left = camera::render_fisheye(&seq.world, &mei, &rig.cam02, pose);
-            let right = camera::render_fisheye(&seq.world, &mei, &rig.cam03, pose);
-            let side = mei.width as usize;
-            let pair = camera::concat_side_by_side(&left, &right, side, mei.height as usize);
-            write_png(&paths.fisheye, &pair, mei.width * 2, mei.height)?;
-            done += 1;
+        let frames: Vec<usize> = (0..seq.world.poses.len()).collect();
+        for chunk in frames.chunks(PARALLEL_CHUNK) {
+            let counts: Vec<usize> = chunk
+                .par_iter()
+                .map(|&f| write_frame(cfg, out, seq, &rig, &pinhole, &mei, f))
+                .collect::<Result<_, _>>()?;
+            points_total += counts.iter().sum::<usize>();
+            done += chunk.len();
             progress(Progress { stage: Stage::Frames, sequence: k, done, total });
         }
         let sat_dir = out.join(SATELLITE_DIR).join(&seq.name);
         let map_dir = out.join(ROADMAP_DIR).join(&seq.name);
         mkdirs(&sat_dir)?;
         mkdirs(&map_dir)?;
-        for tile in &seq.tiles {
-            let east = seq.origin[0] + tile.x;
-            let north = seq.origin[1] + tile.y;
-            let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm { easting: east, northing: north, zone })?;
-            let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
-            let sat = aerial::render_satellite(
-                &seq.world,
-                &cfg.aerial,
-                tile,
-                gsd,
-                hash_keys(&[seq.seq_seed, tag::SAT_NOISE]),
-            );
-            write_png(&sat_dir.join(&name), &sat, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
-            let map = aerial::render_roadmap(&seq.world, &cfg.aerial, tile, gsd);
-            write_png(&map_dir.join(&name), &map, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
-            done += 1;
+        for chunk in seq.tiles.chunks(PARALLEL_CHUNK) {
+            chunk.par_iter().try_for_each(|tile| write_tile(cfg, seq, tile, gsd, zone, &sat_dir, &map_dir))?;
+            done += chunk.len();
             progress(Progress { stage: Stage::Tiles, sequence: k, done, total });
         }
         summaries.push(SequenceSummary {
@@ -249,6 +232,57 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
     write_summary(out, cfg, "kitti360-ag", gsd, &summaries)?;
     progress(Progress { stage: Stage::Done, sequence: cfg.sequences.saturating_sub(1), done, total });
     Ok(SynthSummary { root: out.to_path_buf(), ground_resolution_m_per_px: gsd, sequences: summaries })
+}
+
+/// Items rendered in parallel between two progress reports.
+const PARALLEL_CHUNK: usize = 16;
+
+/// Renders and writes frame `f` of `seq` (LiDAR, oxts, camera 00, fisheye pair); returns
+/// the number of LiDAR points written.
+fn write_frame(
+    cfg: &SynthConfig,
+    out: &Path,
+    seq: &Prepared,
+    rig: &Rig,
+    pinhole: &Pinhole,
+    mei: &Mei,
+    f: usize,
+) -> Result<usize, SynthError> {
+    let (pose, rec) = (&seq.world.poses[f], &seq.records[f]);
+    let paths = frame_paths(out, &seq.name, f);
+    let noise_key = hash_keys(&[seq.seed_for_frame(f)]);
+    let raw = lidar::scan(&seq.world, &cfg.lidar, &rig.velodyne, pose, noise_key);
+    let points = lidar::voxel_subsample(&raw, cfg.lidar.voxel_m);
+    write_atomic(&paths.velodyne, &lidar::to_bin(&points))?;
+    write_atomic(&paths.oxts, rec.line().as_bytes())?;
+    let img = camera::render_pinhole(&seq.world, pinhole, &rig.cam00, pose);
+    write_png(&paths.image00, &img, pinhole.width, pinhole.height)?;
+    let left = camera::render_fisheye(&seq.world, mei, &rig.cam02, pose);
+    let right = camera::render_fisheye(&seq.world, mei, &rig.cam03, pose);
+    let side = mei.width as usize;
+    let pair = camera::concat_side_by_side(&left, &right, side, mei.height as usize);
+    write_png(&paths.fisheye, &pair, mei.width * 2, mei.height)?;
+    Ok(points.len())
+}
+
+/// Renders and writes one tile's satellite and road-map images.
+fn write_tile(
+    cfg: &SynthConfig,
+    seq: &Prepared,
+    tile: &TileSpec,
+    gsd: f64,
+    zone: magvlaq_geo::UtmZone,
+    sat_dir: &Path,
+    map_dir: &Path,
+) -> Result<(), SynthError> {
+    let east = seq.origin[0] + tile.x;
+    let north = seq.origin[1] + tile.y;
+    let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm { easting: east, northing: north, zone })?;
+    let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
+    let sat = aerial::render_satellite(&seq.world, &cfg.aerial, tile, gsd, hash_keys(&[seq.seq_seed, tag::SAT_NOISE]));
+    write_png(&sat_dir.join(&name), &sat, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
+    let map = aerial::render_roadmap(&seq.world, &cfg.aerial, tile, gsd);
+    write_png(&map_dir.join(&name), &map, cfg.aerial.tile_px, cfg.aerial.tile_px)
 }
 
 impl Prepared {

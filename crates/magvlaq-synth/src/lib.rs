@@ -19,6 +19,7 @@
 //! Same config and seed give byte-identical files.
 
 pub mod aerial;
+pub mod baseline;
 pub mod bvh;
 pub mod calib;
 pub mod camera;

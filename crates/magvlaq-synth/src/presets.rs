@@ -15,6 +15,11 @@ pub enum Preset {
     Tiny,
     /// 2 sequences x 400 frames: a few minutes on 2 cores.
     Small,
+    /// The demo's world: 4 sequences x 700 frames 4.5 m apart (12.6 km of road), so that
+    /// the test split (the last 15% of each drive) holds about 400 tiles (chance R@1
+    /// under 3%) and training with every frame kept (`train_downsample = 1`, the
+    /// equivalent of the reference's every-4th frame of a 1.1 m drive) about 2000 queries.
+    Demo,
     /// 4 sequences x 1200 frames.
     Medium,
 }
@@ -26,7 +31,8 @@ impl std::str::FromStr for Preset {
             "tiny" => Ok(Self::Tiny),
             "small" => Ok(Self::Small),
             "medium" => Ok(Self::Medium),
-            other => Err(format!("unknown preset {other:?} (tiny, small, medium)")),
+            "demo" => Ok(Self::Demo),
+            other => Err(format!("unknown preset {other:?} (tiny, small, demo, medium)")),
         }
     }
 }
@@ -35,6 +41,13 @@ impl std::str::FromStr for Preset {
 pub const KITTI360_RECT_SIZE: (u32, u32) = (1408, 376);
 /// The width of `data_2d_raw_resize320`.
 pub const RESIZED_WIDTH: u32 = 320;
+/// The `demo` preset: sequences, frames each, frame spacing and its jitter (m), and the
+/// fisheye image side (px).
+pub const DEMO_SEQUENCES: usize = 4;
+pub const DEMO_FRAMES: usize = 700;
+pub const DEMO_FRAME_SPACING_M: f64 = 4.5;
+pub const DEMO_FRAME_SPACING_JITTER_M: f64 = 0.5;
+pub const DEMO_FISHEYE_SIZE: u32 = 64;
 /// Samples per trainval drive of the nuScenes-AG `tiny` preset.
 pub const NUSCENES_TINY_FRAMES: usize = 24;
 /// Easting/northing of the default origin (UTM 32U, Karlsruhe).
@@ -61,6 +74,18 @@ impl SynthConfig {
             },
             Preset::Small => Self { frames_per_sequence: 400, ..base },
             Preset::Medium => Self { sequences: 4, frames_per_sequence: 1200, ..base },
+            Preset::Demo => Self {
+                sequences: DEMO_SEQUENCES,
+                frames_per_sequence: DEMO_FRAMES,
+                trajectory: TrajectoryConfig {
+                    frame_spacing_m: DEMO_FRAME_SPACING_M,
+                    frame_spacing_jitter_m: DEMO_FRAME_SPACING_JITTER_M,
+                    ..base.trajectory.clone()
+                },
+                // The demo reads camera 00; the fisheye pair is written small.
+                camera: CameraConfig { fisheye_size: DEMO_FISHEYE_SIZE, ..base.camera.clone() },
+                ..base
+            },
         }
     }
 

@@ -263,5 +263,6 @@ mod tests {
         cfg.trajectory.frame_spacing_m = f64::NAN;
         assert!(cfg.validate().is_err());
         assert!(SynthConfig::preset(Preset::Medium, 0).validate().is_ok());
+        assert!(SynthConfig::preset(Preset::Demo, 0).validate().is_ok());
     }
 }

@@ -4,15 +4,15 @@
 
 mod common;
 
-use magvlaq_synth::color::roadmap;
+use magvlaq_synth::baseline::{bev_query_descriptor, roadmap_tile_descriptor, BEV_GRID};
 use magvlaq_synth::layout_kitti::{frame_paths, ROADMAP_DIR};
 use magvlaq_synth::rng::Rng;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 
-/// Descriptor grid side (cells) and extent (m): the tile's footprint.
-const GRID: usize = 32;
 /// Correct-retrieval radius (m), as in the evaluation protocol.
 const RADIUS_M: f64 = 25.0;
+/// The LiDAR's height above the ground (the rig's).
+const SENSOR_HEIGHT_M: f64 = 1.73;
 
 fn config() -> SynthConfig {
     let mut cfg = SynthConfig::preset(Preset::Tiny, 5);
@@ -27,72 +27,12 @@ fn config() -> SynthConfig {
     cfg
 }
 
-fn blur(v: &[f32]) -> Vec<f32> {
-    let mut out = vec![0.0; v.len()];
-    for j in 0..GRID {
-        for i in 0..GRID {
-            let mut s = 0.0;
-            for dj in -1i32..=1 {
-                for di in -1i32..=1 {
-                    let (x, y) = (i as i32 + di, j as i32 + dj);
-                    if x >= 0 && y >= 0 && (x as usize) < GRID && (y as usize) < GRID {
-                        s += v[y as usize * GRID + x as usize] * if di == 0 && dj == 0 { 2.0 } else { 1.0 };
-                    }
-                }
-            }
-            out[j * GRID + i] = s;
-        }
-    }
-    out
-}
-
 fn normalise(mut v: Vec<f32>) -> Vec<f32> {
     let mean = v.iter().sum::<f32>() / v.len() as f32;
     v.iter_mut().for_each(|x| *x -= mean);
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
     v.iter_mut().for_each(|x| *x /= n);
     v
-}
-
-/// North-up occupancy of above-ground LiDAR returns over the tile footprint.
-fn query_descriptor(points: &[[f32; 3]], yaw: f64, extent_m: f64) -> Vec<f32> {
-    let mut grid = vec![0f32; GRID * GRID];
-    let (s, c) = yaw.sin_cos();
-    let cell = extent_m / GRID as f64;
-    for p in points {
-        let h = f64::from(p[2]) + 1.73;
-        if !(1.0..30.0).contains(&h) {
-            continue;
-        }
-        let (x, y) = (f64::from(p[0]), f64::from(p[1]));
-        let (e, n) = (c * x - s * y, s * x + c * y);
-        let i = ((e + extent_m / 2.0) / cell).floor();
-        let j = ((extent_m / 2.0 - n) / cell).floor();
-        if i >= 0.0 && j >= 0.0 && (i as usize) < GRID && (j as usize) < GRID {
-            grid[j as usize * GRID + i as usize] = 1.0;
-        }
-    }
-    normalise(blur(&grid))
-}
-
-/// Building outline density of a road-map tile.
-fn tile_descriptor(img: &image::RgbImage) -> Vec<f32> {
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let building = |i: usize, j: usize| {
-        let p = img.get_pixel(i as u32, j as u32).0;
-        p == roadmap::BUILDING || p == roadmap::BUILDING_OUTLINE
-    };
-    let mut grid = vec![0f32; GRID * GRID];
-    for j in 1..h - 1 {
-        for i in 1..w - 1 {
-            let b = building(i, j);
-            let edge = b && (!building(i - 1, j) || !building(i + 1, j) || !building(i, j - 1) || !building(i, j + 1));
-            if edge {
-                grid[(j * GRID / h) * GRID + i * GRID / w] += 1.0;
-            }
-        }
-    }
-    normalise(blur(&grid))
 }
 
 fn recall_at_1(queries: &[Vec<f32>], qpos: &[[f64; 2]], db: &[Vec<f32>], dpos: &[[f64; 2]]) -> f64 {
@@ -123,7 +63,7 @@ fn lidar_bev_baseline_beats_chance_random_does_not() {
     let (mut qs, mut qpos) = (Vec::new(), Vec::new());
     for s in &summary.sequences {
         for (name, t) in common::tiles(root, &s.name) {
-            db.push(tile_descriptor(&common::rgb(&root.join(ROADMAP_DIR).join(&s.name).join(name))));
+            db.push(roadmap_tile_descriptor(&common::rgb(&root.join(ROADMAP_DIR).join(&s.name).join(name))));
             dpos.push([t.east, t.north]);
         }
         // Test queries: the last 15% of each sequence and every 3rd frame before it.
@@ -132,7 +72,7 @@ fn lidar_bev_baseline_beats_chance_random_does_not() {
             let (_, _, yaw) = common::oxts(root, &s.name, k);
             let bytes = std::fs::read(frame_paths(root, &s.name, k).velodyne).expect("bin");
             let pts = magvlaq_synth::lidar::from_bin(&bytes).expect("points");
-            qs.push(query_descriptor(&pts, yaw, extent));
+            qs.push(bev_query_descriptor(&pts, SENSOR_HEIGHT_M, yaw, extent));
             qpos.push(common::frame_utm(root, &s.name, k));
         }
     }
@@ -147,7 +87,7 @@ fn lidar_bev_baseline_beats_chance_random_does_not() {
     let baseline = recall_at_1(&qs, &qpos, &db, &dpos);
     let mut rng = Rng::derive(&[99]);
     let mut random = |n: usize| {
-        (0..n).map(|_| normalise((0..GRID * GRID).map(|_| rng.normal() as f32).collect())).collect::<Vec<_>>()
+        (0..n).map(|_| normalise((0..BEV_GRID * BEV_GRID).map(|_| rng.normal() as f32).collect())).collect::<Vec<_>>()
     };
     let rq = random(qs.len());
     let rd = random(db.len());

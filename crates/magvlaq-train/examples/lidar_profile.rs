@@ -10,11 +10,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let cfg = RunConfig::load(args[1].as_ref(), &[])?;
     let reps: usize = args.get(3).map_or(Ok(10), |s| s.parse())?;
-    let spec = DataSpec {
-        kind: magvlaq_data::DatasetKind::Kitti360Ag,
-        root: args[2].clone().into(),
-        maps: magvlaq_data::MapSelection::Satellite,
-    };
+    let spec =
+        DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, args[2].clone(), magvlaq_data::MapSelection::Satellite);
     let view = spec.open(Split::Train)?;
     let device = Device::flex();
     let model = magvlaq_train::trainer::build_model(&cfg, None, None, &device)?;

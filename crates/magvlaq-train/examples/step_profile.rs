@@ -17,11 +17,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         return Err("usage: step_profile CONFIG ROOT [key=value ...]".into());
     }
     let cfg = RunConfig::load(args[1].as_ref(), &args[3..])?;
-    let spec = DataSpec {
-        kind: magvlaq_data::DatasetKind::Kitti360Ag,
-        root: args[2].clone().into(),
-        maps: magvlaq_data::MapSelection::Satellite,
-    };
+    let spec =
+        DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, args[2].clone(), magvlaq_data::MapSelection::Satellite);
     let view = spec.open(Split::Train)?;
     let device = Device::flex().autodiff();
     let resolve = |n: &str| get_weights(n, &mut |_| {});

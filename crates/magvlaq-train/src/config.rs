@@ -7,6 +7,7 @@ use std::path::Path;
 use magvlaq_data::lidar::augment::LidarAugment;
 pub use magvlaq_model::config::TRAIN_TABLE;
 use magvlaq_model::config::{merge_missing, set_key, ModelConfig};
+use magvlaq_model::embed::Drop;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -63,6 +64,30 @@ impl Default for PlateauConfig {
     }
 }
 
+/// Which ground sensors a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sensors {
+    /// Camera and LiDAR (the reference).
+    #[default]
+    Both,
+    /// The camera alone (the LiDAR is dropped everywhere).
+    Camera,
+    /// The LiDAR alone (the camera is dropped everywhere).
+    Lidar,
+}
+
+impl Sensors {
+    /// The sensor dropped at every step and evaluation.
+    pub fn dropped(self) -> Option<Drop> {
+        match self {
+            Sensors::Both => None,
+            Sensors::Camera => Some(Drop::Lidar),
+            Sensors::Lidar => Some(Drop::Camera),
+        }
+    }
+}
+
 /// Everything about training that is not the architecture.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -77,8 +102,10 @@ pub struct TrainConfig {
     pub cache_refresh: usize,
     /// Random tiles sampled as negative candidates at each refresh.
     pub neg_samples: usize,
-    /// Hardest negatives kept per query.
+    /// Negatives kept per query.
     pub negs_per_query: usize,
+    /// Which candidates become the negatives: `"hardest"` (the reference) or `"semi-hard"`.
+    pub negative_mining: crate::mining::NegativeMining,
     /// Train positives within this radius (metres).
     pub positive_radius: f64,
     /// Train negatives beyond this radius (metres); also the validation/test radius.
@@ -96,6 +123,9 @@ pub struct TrainConfig {
     /// Probability that a training sample loses its camera (half of it) or its LiDAR
     /// (the other half): sensor-failure robustness. 0 = off (the reference).
     pub modality_dropout: f32,
+    /// The ground sensors a model trains, mines, validates and tests with: `"both"` (the
+    /// reference), `"camera"` (a camera-only model) or `"lidar"` (a LiDAR-only model).
+    pub sensors: Sensors,
     /// Serve the frozen DINOv2 blocks from the prefix cache.
     pub prefix_cache: bool,
     /// Batch size of descriptor computation (mining, validation, test).
@@ -114,6 +144,7 @@ impl Default for TrainConfig {
             cache_refresh: 4000,
             neg_samples: 1000,
             negs_per_query: 10,
+            negative_mining: crate::mining::NegativeMining::Hardest,
             positive_radius: 10.0,
             negative_radius: 25.0,
             margin: 0.1,
@@ -124,6 +155,7 @@ impl Default for TrainConfig {
             early_stop: 10,
             augment: LidarAugment::default(),
             modality_dropout: 0.0,
+            sensors: Sensors::Both,
             prefix_cache: true,
             eval_batch: 8,
             recall_at: vec![1, 5, 10, 20],
@@ -248,5 +280,22 @@ mod tests {
         assert_eq!(back, cfg);
         let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.batch=0".into()]).expect_err("batch 0");
         assert!(err.to_string().contains("batch"), "{err}");
+    }
+
+    #[test]
+    fn sensors_and_mining_settings() {
+        let cfg = RunConfig::from_toml(
+            TINY,
+            "tiny.toml",
+            &["train.sensors=\"camera\"".into(), "train.negative_mining=\"semi-hard\"".into()],
+        )
+        .expect("config");
+        assert_eq!(cfg.train.sensors.dropped(), Some(Drop::Lidar));
+        assert_eq!(cfg.train.negative_mining, crate::mining::NegativeMining::SemiHard);
+        assert_eq!(Sensors::Lidar.dropped(), Some(Drop::Camera));
+        assert_eq!(TrainConfig::default().sensors.dropped(), None);
+        let back = RunConfig::from_toml(&cfg.to_toml().expect("toml"), "resolved", &[]).expect("reparse");
+        assert_eq!(back, cfg);
+        assert!(RunConfig::from_toml(TINY, "tiny.toml", &["train.sensors=\"radar\"".into()]).is_err());
     }
 }

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitConfig, SplitView};
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
@@ -14,11 +14,20 @@ pub struct DataSpec {
     pub kind: DatasetKind,
     pub root: PathBuf,
     pub maps: MapSelection,
+    /// How sequences split into train / val / test (default: the reference's 85/15 cut,
+    /// every 4th training query, 10% validation).
+    #[serde(default)]
+    pub split: SplitConfig,
 }
 
 impl DataSpec {
+    /// A dataset with the reference split.
+    pub fn new(kind: DatasetKind, root: impl Into<PathBuf>, maps: MapSelection) -> Self {
+        Self { kind, root: root.into(), maps, split: SplitConfig::default() }
+    }
+
     pub fn dataset_config(&self) -> DatasetConfig {
-        DatasetConfig { maps: self.maps, ..DatasetConfig::default() }
+        DatasetConfig { maps: self.maps, split: self.split, ..DatasetConfig::default() }
     }
 
     /// Opens one split with these maps.
@@ -28,7 +37,7 @@ impl DataSpec {
 
     /// Opens one split with other maps (evaluation against road maps, say).
     pub fn open_with_maps(&self, split: Split, maps: MapSelection) -> Result<SplitView> {
-        let cfg = DatasetConfig { maps, ..DatasetConfig::default() };
+        let cfg = DatasetConfig { maps, split: self.split, ..DatasetConfig::default() };
         Ok(SplitView::open(self.kind, &self.root, split, &cfg)?)
     }
 }
@@ -47,5 +56,22 @@ impl TrainData {
         let val = SplitView::open_allow_empty(spec.kind, &spec.root, Split::Val, &spec.dataset_config())?;
         let val = (!val.queries.is_empty() && !val.tiles.is_empty()).then_some(val);
         Ok(Self { train, val })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_spec_without_a_split_reads_as_the_reference_split() {
+        // data.json of runs made before the split was recorded.
+        let old = r#"{"kind": "kitti360-ag", "root": "/w", "maps": "satellite"}"#;
+        let spec: DataSpec = serde_json::from_str(old).expect("old spec");
+        assert_eq!(spec.split, SplitConfig::default());
+        let new = DataSpec { split: SplitConfig { train_downsample: 1, ..SplitConfig::default() }, ..spec };
+        let back: DataSpec = serde_json::from_str(&serde_json::to_string(&new).expect("json")).expect("parse");
+        assert_eq!(back, new);
+        assert_eq!(back.dataset_config().split.train_downsample, 1);
     }
 }

@@ -6,6 +6,7 @@
 //! negative radius (the hardest ones).
 
 use magvlaq_geo::{MiningRadii, PositionMiner, UtmZone};
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
 
@@ -94,11 +95,23 @@ pub fn tiles_to_embed(plan: &MiningPlan, chunk: &[usize], sampled: &[usize]) -> 
     all
 }
 
+/// How the negatives of a query are picked among the sampled candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NegativeMining {
+    /// The nearest candidates in descriptor space (the reference).
+    #[default]
+    Hardest,
+    /// The nearest candidates farther than the positive, then the others (Schroff et al.,
+    /// FaceNet 2015: hardest negatives "can result in a collapsed model" early on).
+    SemiHard,
+}
+
 /// Selects the triplets of a chunk of kept queries (`chunk`: indices into
 /// `plan.queries`). `queries` holds the chunk's descriptors in chunk order; `tiles` the
 /// descriptors of `tile_rows` (the output of [`tiles_to_embed`]), `sampled` the negative
 /// candidates. Ties go to the lower tile row. A query with fewer than `negs` negatives
-/// among the candidates repeats its hardest ones cyclically; one with none is skipped
+/// among the candidates repeats its first ones cyclically; one with none is skipped
 /// (returned in the second list).
 pub fn select_triplets(
     plan: &MiningPlan,
@@ -108,6 +121,7 @@ pub fn select_triplets(
     tiles: Rows<'_>,
     sampled: &[usize],
     negs: usize,
+    mode: NegativeMining,
 ) -> Result<(Vec<Triplet>, Vec<usize>)> {
     if queries.data.len() != chunk.len() * queries.dim || tiles.data.len() != tile_rows.len() * tiles.dim {
         return Err(TrainError::Invalid("mining: descriptor rows do not match the rows listed".into()));
@@ -125,7 +139,7 @@ pub fn select_triplets(
                 best = Some((d, p));
             }
         }
-        let Some((_, positive)) = best else {
+        let Some((best_d, positive)) = best else {
             return Err(TrainError::Invalid(format!("mining: query {} has no positive", plan.queries[k])));
         };
         let mut cands: Vec<(f32, usize)> = sampled
@@ -141,6 +155,13 @@ pub fn select_triplets(
             continue;
         }
         cands.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        if mode == NegativeMining::SemiHard {
+            // FaceNet's semi-hard order: the nearest negatives farther than the positive
+            // first, then the ones inside it, farthest of those first.
+            let split = cands.partition_point(|c| c.0 <= best_d);
+            let (inside, outside) = cands.split_at(split);
+            cands = outside.iter().chain(inside.iter().rev()).copied().collect();
+        }
         let negatives = (0..negs).map(|i| cands[i % cands.len()].1).collect();
         out.push(Triplet { query: plan.queries[k], positive, negatives });
     }
@@ -182,9 +203,17 @@ mod tests {
         assert_eq!(rows, vec![0, 1, 2, 3, 4, 5, 6, 7]);
         let tiles: Vec<f32> = rows.iter().flat_map(|&r| tdesc[r]).collect();
         let q: Vec<f32> = qdesc.iter().flatten().copied().collect();
-        let (tr, skipped) =
-            select_triplets(&p, &chunk, Rows { data: &q, dim }, &rows, Rows { data: &tiles, dim }, &sampled, 3)
-                .expect("triplets");
+        let (tr, skipped) = select_triplets(
+            &p,
+            &chunk,
+            Rows { data: &q, dim },
+            &rows,
+            Rows { data: &tiles, dim },
+            &sampled,
+            3,
+            NegativeMining::Hardest,
+        )
+        .expect("triplets");
         assert!(skipped.is_empty());
         // Query 0 at descriptor (0,0): positive tile 0 (distance 0); negatives beyond 25 m
         // among the sample: 4, 5, 6, 7 at descriptor distance 4, 5, 6, 7 -> 4, 5, 6.
@@ -201,14 +230,43 @@ mod tests {
             Rows { data: &tiles, dim },
             &[7, 4],
             3,
+            NegativeMining::Hardest,
         )
         .expect("cycle");
         assert_eq!(tr[0].negatives, vec![7, 7, 7]);
         // No candidate at all: skipped.
-        let (tr, skipped) =
-            select_triplets(&p, &chunk[1..], Rows { data: &q[2..], dim }, &rows, Rows { data: &tiles, dim }, &[4], 3)
-                .expect("skip");
+        let (tr, skipped) = select_triplets(
+            &p,
+            &chunk[1..],
+            Rows { data: &q[2..], dim },
+            &rows,
+            Rows { data: &tiles, dim },
+            &[4],
+            3,
+            NegativeMining::Hardest,
+        )
+        .expect("skip");
         assert!(tr.is_empty());
         assert_eq!(skipped, vec![1]);
+    }
+
+    #[test]
+    fn semi_hard_takes_negatives_beyond_the_positive_first() {
+        let p = plan();
+        let dim = 1;
+        // Query 0 at 0; its positive tile 0 at 3 (sq dist 9); candidates 4..7 at sq
+        // distances 1, 16, 4, 25: beyond the positive 5 (16) and 7 (25) come first, then the
+        // ones inside it from the farthest: 6 (4), 4 (1).
+        let tdesc = [3.0f32, 3.0, 0.0, 0.0, 1.0, 4.0, 2.0, 5.0];
+        let sampled = vec![4, 5, 6, 7];
+        let chunk = [0usize];
+        let rows = tiles_to_embed(&p, &chunk, &sampled);
+        let tiles: Vec<f32> = rows.iter().map(|&r| tdesc[r]).collect();
+        let q = [0.0f32];
+        let rows_q = Rows { data: &q, dim };
+        let rows_t = Rows { data: &tiles, dim };
+        let pick = |mode| select_triplets(&p, &chunk, rows_q, &rows, rows_t, &sampled, 4, mode).expect("mine").0;
+        assert_eq!(pick(NegativeMining::SemiHard)[0].negatives, vec![5, 7, 6, 4]);
+        assert_eq!(pick(NegativeMining::Hardest)[0].negatives, vec![4, 6, 5, 7]);
     }
 }

@@ -83,7 +83,7 @@ pub fn train_step(
 ) -> Result<(MagVlaq, StepTerms)> {
     let t = &ctx.cfg.train;
     let seed = t.seed;
-    let drop = modality_drop(t.modality_dropout, seed, epoch, step);
+    let drop = t.sensors.dropped().or_else(|| modality_drop(t.modality_dropout, seed, epoch, step));
     // Dropout layers draw from the device RNG: seed it per step, so a resumed run draws the same.
     ctx.device.seed(Rng::derive(seed, &[STREAM_DEVICE, epoch as u64, step]).next_u64());
 

@@ -115,7 +115,11 @@ struct Loop<'a> {
 
 impl Loop<'_> {
     fn embed_opts(&self) -> EmbedOptions {
-        EmbedOptions { batch: self.cfg.train.eval_batch, ..EmbedOptions::default() }
+        EmbedOptions {
+            batch: self.cfg.train.eval_batch,
+            drop: self.cfg.train.sensors.dropped(),
+            ..EmbedOptions::default()
+        }
     }
 
     /// Mines the triplets of one chunk of kept queries with the current model.
@@ -162,6 +166,7 @@ impl Loop<'_> {
             Rows { data: &tiles.data, dim: tiles.dim },
             &sampled,
             t.negs_per_query,
+            t.negative_mining,
         )?;
         if !skipped.is_empty() {
             ev(&Event::Note(format!(
@@ -175,7 +180,7 @@ impl Loop<'_> {
     fn validate(&mut self, model: &MagVlaq) -> Result<Option<Evaluation>> {
         let Some(val) = self.data.val.as_ref() else { return Ok(None) };
         let t = &self.cfg.train;
-        let setting = EvalSetting { split: Split::Val, maps: val.maps, drop: None };
+        let setting = EvalSetting { split: Split::Val, maps: val.maps, drop: t.sensors.dropped() };
         let ev = self.hooks.event;
         let caches = if t.prefix_cache { Some(&mut self.caches) } else { None };
         let e = evaluate_run(&model.valid(), self.cfg, val, setting, caches, &self.plain, &|d, n| {
@@ -392,7 +397,7 @@ pub fn train(
     // The test split, once, with the best model.
     let best = build_model(&cfg, None, Some(&run.best_model()), &lp.plain)?;
     let test_view = spec.open(Split::Test)?;
-    let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: None };
+    let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: t.sensors.dropped() };
     let ev = hooks.event;
     let caches = if t.prefix_cache { Some(&mut lp.caches) } else { None };
     let test = evaluate_run(&best, &cfg, &test_view, setting, caches, &lp.plain, &|d, n| {

@@ -68,8 +68,7 @@ fn step_lines(run: &Path) -> Vec<String> {
 fn trains_resumes_bit_for_bit_and_evaluates() {
     let world = tempfile::tempdir().expect("tmp");
     generate(&SynthConfig::preset(Preset::Tiny, 3), world.path(), &|_| {}).expect("world");
-    let spec =
-        DataSpec { kind: DatasetKind::Kitti360Ag, root: world.path().to_path_buf(), maps: MapSelection::Satellite };
+    let spec = DataSpec::new(DatasetKind::Kitti360Ag, world.path(), MapSelection::Satellite);
     let cfg = RunConfig::from_toml(TINY, "tiny.toml", &overrides()).expect("config");
     let runs = tempfile::tempdir().expect("tmp");
     let run_a: PathBuf = runs.path().join("a");

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use magvlaq_data::{MapSelection, Split};
+use magvlaq_data::{MapSelection, Split, SplitConfig};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::Drop;
 use magvlaq_model::magvlaq::BranchCaches;
@@ -29,18 +29,23 @@ const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
 const TABLE_KS: [usize; 3] = [1, 5, 10];
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
+/// Seeds per ablation by default (`--seeds 3` gives the spreads; each seed adds about
+/// 10 minutes on 2 cores).
+const DEFAULT_SEEDS: u64 = 1;
+/// Training keeps every frame of the demo world (its frames are 4.5 m apart).
+const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
 
 /// Options of the demo.
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// small (the full demo, about 15 minutes on 2 cores) or tiny (about a minute: the
-    /// tiny world and a tiny random model, for CI).
+    /// small (the demo world and DINOv2-S, about 25 minutes on 2 cores) or tiny (about a
+    /// minute: the tiny world and a tiny random model, for CI).
     #[arg(long, default_value = "small")]
     pub preset: String,
     /// Output folder: the world, one run per ablation and seed, demo.md and demo.json.
     #[arg(long, default_value = "magvlaq-demo")]
     pub out: PathBuf,
-    /// Seeds per ablation (the table gives mean and spread); default 3 for small, 1 for tiny.
+    /// Seeds per ablation (the table gives mean and spread over them); default 1.
     #[arg(long)]
     pub seeds: Option<u64>,
     /// Trainings run at the same time (they share the caches).
@@ -59,8 +64,9 @@ struct Ablation {
 }
 
 /// The trained rows. BoQ is not among them: its self-attention over every LiDAR token
-/// (about 8k per synthetic scan, which Utonia's 5 cm grid barely pools) needs more than
-/// 20 GB at batch 4 (seen here); `--set head.aggregator="boq"` still trains it.
+/// (about 7k per synthetic scan, which Utonia's 5 cm grid barely pools) needs more than
+/// 20 GB at batch 4 (seen here); `--set head.aggregator="boq"` still trains it. The frozen
+/// encoder and road-map ablations train with `magvlaq train` (see the README).
 fn ablations() -> Vec<Ablation> {
     let a = |key, label, o: &[&str], maps, sensor_failures| Ablation {
         key,
@@ -73,26 +79,44 @@ fn ablations() -> Vec<Ablation> {
         a("gem", "pooling (GeM)", &["head.aggregator=\"gem\""], MapSelection::Satellite, false),
         a("vlaq", "static VLAQ", &["head.aggregator=\"vlaq\""], MapSelection::Satellite, false),
         a("odec", "ODE-C VLAQ (default)", &[], MapSelection::Satellite, true),
+        // The camera alone: what the image branch learns when the random frozen LiDAR
+        // tokens do not share its softmax (see the README's training section).
         a(
-            "odec-frozen",
-            "ODE-C VLAQ, frozen encoders",
-            &["image.adapt=\"Frozen\"", "aerial.adapt=\"Frozen\""],
+            "odec-camera",
+            "ODE-C VLAQ, camera only (trained and tested without LiDAR)",
+            &["train.sensors=\"camera\""],
             MapSelection::Satellite,
             false,
         ),
-        a("odec-roadmap", "ODE-C VLAQ (default), road map", &[], MapSelection::Roadmap, false),
     ]
 }
 
+/// What a demo preset sets: the world, the model preset and its overrides, the split.
+struct DemoPreset {
+    world: Preset,
+    text: &'static str,
+    origin: &'static str,
+    overrides: Vec<String>,
+    split: SplitConfig,
+}
+
 /// The preset text and its overrides for the world size.
-fn preset(name: &str) -> Result<(Preset, &'static str, &'static str, Vec<String>)> {
+fn preset(name: &str) -> Result<DemoPreset> {
     match name {
-        "small" => Ok((Preset::Small, DEMO_TOML, "configs/demo.toml", Vec::new())),
-        "tiny" => Ok((
-            Preset::Tiny,
-            TINY_TOML,
-            "configs/tiny.toml",
-            [
+        // The demo world's frames are 4.5 m apart: every frame is a training query (the
+        // reference keeps every 4th frame of a drive sampled about every metre).
+        "small" => Ok(DemoPreset {
+            world: Preset::Demo,
+            text: DEMO_TOML,
+            origin: "configs/demo.toml",
+            overrides: Vec::new(),
+            split: SplitConfig { train_downsample: DEMO_TRAIN_DOWNSAMPLE, ..SplitConfig::default() },
+        }),
+        "tiny" => Ok(DemoPreset {
+            world: Preset::Tiny,
+            text: TINY_TOML,
+            origin: "configs/tiny.toml",
+            overrides: [
                 "train.epochs=2",
                 "train.batch=2",
                 "train.negs_per_query=3",
@@ -108,7 +132,8 @@ fn preset(name: &str) -> Result<(Preset, &'static str, &'static str, Vec<String>
             .iter()
             .map(|s| s.to_string())
             .collect(),
-        )),
+            split: SplitConfig::default(),
+        }),
         other => anyhow::bail!("--preset {other:?}: small or tiny"),
     }
 }
@@ -137,12 +162,20 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// A recall report with the number of distinct top-1 tiles (None where not measured).
+struct Scored {
+    report: magvlaq_retrieval::RecallReport,
+    distinct_top1: Option<usize>,
+}
+
 /// One row of the table: recall per K, one value per seed.
 #[derive(Debug, Clone, Serialize)]
 struct Row {
     setting: String,
     /// K -> one value per seed.
     recall_at: Vec<(usize, Vec<f64>)>,
+    /// Distinct top-1 tiles, one value per seed (empty where not measured).
+    distinct_top1: Vec<usize>,
     runs: Vec<String>,
 }
 
@@ -151,37 +184,41 @@ impl Row {
         Self {
             setting: setting.into(),
             recall_at: TABLE_KS.iter().map(|&k| (k, Vec::new())).collect(),
+            distinct_top1: Vec::new(),
             runs: Vec::new(),
         }
     }
 
-    fn add(&mut self, report: &magvlaq_retrieval::RecallReport, run: Option<&Path>) {
+    fn add(&mut self, s: &Scored, run: Option<&Path>) {
         for (k, v) in &mut self.recall_at {
-            v.push(report.recall_at.get(&k.to_string()).unwrap_or(f64::NAN));
+            v.push(s.report.recall_at.get(&k.to_string()).unwrap_or(f64::NAN));
         }
+        self.distinct_top1.extend(s.distinct_top1);
         if let Some(r) = run {
             self.runs.push(r.display().to_string());
         }
     }
 
     fn cells(&self) -> Vec<String> {
-        self.recall_at
-            .iter()
-            .map(|(_, v)| {
-                let (m, s) = mean_std(v);
-                if v.len() > 1 {
-                    format!("{m:.1} ± {s:.1}")
-                } else {
-                    format!("{m:.1}")
-                }
-            })
-            .collect()
+        let fmt = |v: &[f64]| {
+            let (m, s) = mean_std(v);
+            if v.len() > 1 {
+                format!("{m:.1} ± {s:.1}")
+            } else {
+                format!("{m:.1}")
+            }
+        };
+        let mut cells: Vec<String> = self.recall_at.iter().map(|(_, v)| fmt(v)).collect();
+        let d: Vec<f64> = self.distinct_top1.iter().map(|&x| x as f64).collect();
+        cells.push(if d.is_empty() { "-".into() } else { fmt(&d) });
+        cells
     }
 }
 
-fn table(rows: &[Row], seeds: u64) -> String {
-    let mut out =
-        format!("| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 |\n|---|---:|---:|---:|\n");
+fn table(rows: &[Row], seeds: u64, tiles: usize) -> String {
+    let mut out = format!(
+        "| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 | distinct top-1 (of {tiles} tiles) |\n|---|---:|---:|---:|---:|\n"
+    );
     for r in rows {
         out.push_str(&format!("| {} | {} |\n", r.setting, r.cells().join(" | ")));
     }
@@ -192,14 +229,14 @@ struct JobOut {
     ablation: usize,
     seed: u64,
     run: PathBuf,
-    test: magvlaq_retrieval::RecallReport,
-    failures: Vec<(Drop, magvlaq_retrieval::RecallReport)>,
+    test: Scored,
+    failures: Vec<(Drop, Scored)>,
     seconds: f64,
 }
 
 /// Trains and evaluates one (ablation, seed).
 fn job(
-    base: (&str, &str, &[String]),
+    base: &DemoPreset,
     ab: &Ablation,
     seed: u64,
     world: &Path,
@@ -207,12 +244,12 @@ fn job(
     caches: BranchCaches,
 ) -> Result<(JobOut, BranchCaches)> {
     let t = Instant::now();
-    let mut overrides = base.2.to_vec();
+    let mut overrides = base.overrides.clone();
     overrides.extend(ab.overrides.iter().cloned());
     overrides.push(format!("train.seed={seed}"));
     overrides.push(format!("head.seed={seed}"));
-    let cfg = RunConfig::from_toml(base.0, base.1, &overrides)?;
-    let spec = DataSpec { kind: magvlaq_data::DatasetKind::Kitti360Ag, root: world.to_path_buf(), maps: ab.maps };
+    let cfg = RunConfig::from_toml(base.text, base.origin, &overrides)?;
+    let spec = DataSpec { split: base.split, ..DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, world, ab.maps) };
     let dir = runs.join(format!("{}-seed{seed}", ab.key));
     if dir.exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
@@ -228,7 +265,8 @@ fn job(
     )
     .with_context(|| format!("training {}", dir.display()))?;
     let mut caches = out.caches;
-    let test = out.test.context("the run gave no test evaluation")?.report;
+    let test = out.test.context("the run gave no test evaluation")?;
+    let test = Scored { report: test.report, distinct_top1: Some(test.diagnostics.collapse.distinct_top1) };
     let mut failures = Vec::new();
     if ab.sensor_failures {
         let device = Device::flex();
@@ -238,7 +276,8 @@ fn job(
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
             let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|_, _| {})?;
             magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
-            failures.push((drop, e.report));
+            failures
+                .push((drop, Scored { report: e.report, distinct_top1: Some(e.diagnostics.collapse.distinct_top1) }));
         }
     }
     Ok((JobOut { ablation: 0, seed, run: dir, test, failures, seconds: t.elapsed().as_secs_f64() }, caches))
@@ -255,8 +294,9 @@ struct DemoJson<'a> {
 /// Runs the demo.
 pub fn run(args: &DemoArgs) -> Result<()> {
     let started = Instant::now();
-    let (size, text, origin, base_overrides) = preset(&args.preset)?;
-    let seeds = args.seeds.unwrap_or(if size == Preset::Tiny { 1 } else { 3 });
+    let plan = preset(&args.preset)?;
+    let (size, text, origin, base_overrides) = (plan.world, plan.text, plan.origin, plan.overrides.clone());
+    let seeds = args.seeds.unwrap_or(DEFAULT_SEEDS);
     if seeds == 0 || args.jobs == 0 {
         anyhow::bail!("--seeds and --jobs must be >= 1");
     }
@@ -272,9 +312,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     // Chance and the untrained model (this also fills the caches with the test split).
     let spec = DataSpec {
-        kind: magvlaq_data::DatasetKind::Kitti360Ag,
-        root: world_dir.clone(),
-        maps: MapSelection::Satellite,
+        split: plan.split,
+        ..DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, world_dir.clone(), MapSelection::Satellite)
     };
     let test_view = spec.open(Split::Test)?;
     let ks = &base_cfg.train.recall_at;
@@ -310,10 +349,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             &device,
             &|_, _| {},
         )?;
-        untrained.add(&e.report, None);
+        untrained.add(&Scored { report: e.report, distinct_top1: Some(e.diagnostics.collapse.distinct_top1) }, None);
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // The hand-made bird's-eye-view baseline (no learning; given the heading).
+    let mut handmade = Row::new("hand-made LiDAR BEV vs road-map outlines (no learning, heading given)");
+    let report = super::demo_baseline::bev_baseline(&world_dir, plan.split, &TABLE_KS, radius)
+        .context("the hand-made baseline")?;
+    handmade.add(&Scored { report, distinct_top1: None }, None);
 
     // The trainings, `jobs` at a time.
     let abl = ablations();
@@ -331,14 +375,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         for _ in 0..args.jobs.min(jobs.len()) {
             let mut caches = caches.clone();
             let (next, results, first_error, bar, jobs, abl) = (&next, &results, &first_error, &bar, &jobs, &abl);
-            let (world_dir, runs, base_overrides) = (&world_dir, &runs, &base_overrides);
+            let (world_dir, runs, plan) = (&world_dir, &runs, &plan);
             s.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
                     return;
                 }
                 let (a, seed) = jobs[i];
-                match job((text, origin, base_overrides), &abl[a], seed, world_dir, runs, caches.clone()) {
+                match job(plan, &abl[a], seed, world_dir, runs, caches.clone()) {
                     Ok((mut out, c)) => {
                         caches = c;
                         out.ablation = a;
@@ -366,7 +410,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     results.sort_by_key(|r| (r.ablation, r.seed));
 
     // The table.
-    let mut rows = vec![chance, untrained];
+    let mut rows = vec![chance, untrained, handmade];
     let mut failure_rows =
         [Row::new("ODE-C VLAQ (default), camera fails"), Row::new("ODE-C VLAQ (default), LiDAR fails")];
     for (a, ab) in abl.iter().enumerate() {
@@ -380,14 +424,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         }
         rows.push(row);
     }
-    // Sensor failures after the default row, the road map last.
-    let roadmap = rows.pop();
+    // Sensor failures after the default row, the camera-only model last.
+    let camera_only = rows.pop();
     rows.extend(failure_rows);
-    rows.extend(roadmap);
+    rows.extend(camera_only);
     let seconds = started.elapsed().as_secs_f64();
     let md = format!(
         "{}\nSynthetic `{}` world ({} test queries, {} test tiles, positives within {radius} m); {} runs in {:.0} s.\n",
-        table(&rows, seeds),
+        table(&rows, seeds, test_view.tiles.len()),
         args.preset,
         test_view.queries.len(),
         test_view.tiles.len(),

@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod demo;
+pub mod demo_baseline;
 pub mod embed;
 pub mod eval;
 pub mod index;

@@ -15,6 +15,8 @@ pub enum PresetArg {
     Tiny,
     /// 2 sequences x 400 frames (a few minutes).
     Small,
+    /// The demo's world: 4 sequences x 700 frames 4.5 m apart (about 400 test tiles).
+    Demo,
     /// 4 sequences x 1200 frames.
     Medium,
 }
@@ -89,6 +91,7 @@ impl SynthArgs {
         let preset = match self.preset {
             PresetArg::Tiny => Preset::Tiny,
             PresetArg::Small => Preset::Small,
+            PresetArg::Demo => Preset::Demo,
             PresetArg::Medium => Preset::Medium,
         };
         let layout = match self.layout {

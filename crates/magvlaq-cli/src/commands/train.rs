@@ -35,6 +35,15 @@ pub struct TrainArgs {
     /// Continue the run in --run after its last finished epoch.
     #[arg(long)]
     pub resume: bool,
+    /// Fraction of each sequence that is training (the rest is test).
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_RATIO)]
+    pub train_ratio: f64,
+    /// Training keeps every n-th query and tile.
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_DOWNSAMPLE)]
+    pub train_downsample: usize,
+    /// Fraction of each training part (from its end) used for validation.
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
+    pub val_fraction: f64,
 }
 
 /// Progress bars for the loop's events.
@@ -112,8 +121,10 @@ impl Bars {
                 let val = r.val.as_ref().map_or("no validation split".to_string(), |v| {
                     v.iter().map(|(k, x)| format!("R@{k} {x:.1}")).collect::<Vec<_>>().join(" ")
                 });
-                let diag =
-                    r.val_diagnostics.as_ref().map_or(String::new(), |d| format!(" ({})", magvlaq_train::diagnostics::summary(d)));
+                let diag = r
+                    .val_diagnostics
+                    .as_ref()
+                    .map_or(String::new(), |d| format!(" ({})", magvlaq_train::diagnostics::summary(d)));
                 let _ =
                     self.multi.println(format!("epoch {}: train loss {:.4}; val {val}{diag}", r.epoch, r.train_loss));
             }
@@ -162,7 +173,14 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let cfg = RunConfig::load(config, &args.set).with_context(|| format!("reading {}", config.display()))?;
         let kind = args.dataset.context("--dataset is required for a new run")?;
         let root = args.root.clone().context("--root is required for a new run")?;
-        Some((cfg, DataSpec { kind, root, maps: args.maps }))
+        let split = magvlaq_data::SplitConfig {
+            train_ratio: args.train_ratio,
+            train_downsample: args.train_downsample,
+            val_fraction: args.val_fraction,
+            ..Default::default()
+        };
+        split.validate().context("the split options")?;
+        Some((cfg, DataSpec { split, ..DataSpec::new(kind, root, args.maps) }))
     };
     let bars = Bars::new(false);
     let hooks = Hooks { event: &|e| bars.on(e), interrupt: &|_, _| false };
