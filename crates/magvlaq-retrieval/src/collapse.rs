@@ -63,7 +63,7 @@ fn check(rows: &[f32], dim: usize, what: &'static str) -> Result<usize> {
     if dim == 0 {
         return Err(RetrievalError::ZeroDimension);
     }
-    if rows.len() % dim != 0 {
+    if !rows.len().is_multiple_of(dim) {
         return Err(RetrievalError::RaggedBuffer { what, len: rows.len(), dim });
     }
     let n = rows.len() / dim;

@@ -113,6 +113,7 @@ pub enum NegativeMining {
 /// candidates. Ties go to the lower tile row. A query with fewer than `negs` negatives
 /// among the candidates repeats its first ones cyclically; one with none is skipped
 /// (returned in the second list).
+#[allow(clippy::too_many_arguments)]
 pub fn select_triplets(
     plan: &MiningPlan,
     chunk: &[usize],

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use magvlaq_data::inspect::{deep_check, inspect, InspectReport};
 use magvlaq_data::kitti360::{KittiCamera, KittiOptions};
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, PointFormat, SplitConfig};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, PointFormat};
 
 /// Options of `magvlaq inspect`.
 #[derive(Args, Debug)]
@@ -41,15 +41,8 @@ pub struct InspectArgs {
     /// nuScenes locations to read; default: all four.
     #[arg(long, value_delimiter = ',')]
     pub locations: Vec<String>,
-    /// Fraction of each sequence that is training.
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_RATIO)]
-    pub train_ratio: f64,
-    /// Training keeps every n-th query and tile.
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_DOWNSAMPLE)]
-    pub train_downsample: usize,
-    /// Fraction of each training part (from its end) used for validation.
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
-    pub val_fraction: f64,
+    #[command(flatten)]
+    pub split: super::SplitArgs,
 }
 
 impl InspectArgs {
@@ -67,12 +60,7 @@ impl InspectArgs {
         };
         let mut cfg = DatasetConfig {
             maps: self.maps,
-            split: SplitConfig {
-                train_ratio: self.train_ratio,
-                train_downsample: self.train_downsample,
-                val_fraction: self.val_fraction,
-                ..Default::default()
-            },
+            split: self.split.config(),
             kitti: KittiOptions { sequences: self.sequences.clone(), camera, point_format },
             ..Default::default()
         };

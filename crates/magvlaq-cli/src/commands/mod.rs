@@ -11,3 +11,29 @@ pub mod serve;
 pub mod synth;
 pub mod train;
 pub mod weights;
+
+/// The split options shared by `inspect` and `train` (the reference split by default).
+#[derive(clap::Args, Debug, Clone)]
+pub struct SplitArgs {
+    /// Fraction of each sequence that is training (the rest is test).
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_RATIO)]
+    pub train_ratio: f64,
+    /// Training keeps every n-th query and tile.
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_DOWNSAMPLE)]
+    pub train_downsample: usize,
+    /// Fraction of each training part (from its end) used for validation.
+    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
+    pub val_fraction: f64,
+}
+
+impl SplitArgs {
+    /// The split these flags describe.
+    pub fn config(&self) -> magvlaq_data::SplitConfig {
+        magvlaq_data::SplitConfig {
+            train_ratio: self.train_ratio,
+            train_downsample: self.train_downsample,
+            val_fraction: self.val_fraction,
+            ..Default::default()
+        }
+    }
+}

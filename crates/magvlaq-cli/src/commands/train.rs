@@ -35,15 +35,8 @@ pub struct TrainArgs {
     /// Continue the run in --run after its last finished epoch.
     #[arg(long)]
     pub resume: bool,
-    /// Fraction of each sequence that is training (the rest is test).
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_RATIO)]
-    pub train_ratio: f64,
-    /// Training keeps every n-th query and tile.
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_TRAIN_DOWNSAMPLE)]
-    pub train_downsample: usize,
-    /// Fraction of each training part (from its end) used for validation.
-    #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
-    pub val_fraction: f64,
+    #[command(flatten)]
+    pub split: super::SplitArgs,
 }
 
 /// Progress bars for the loop's events.
@@ -173,12 +166,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let cfg = RunConfig::load(config, &args.set).with_context(|| format!("reading {}", config.display()))?;
         let kind = args.dataset.context("--dataset is required for a new run")?;
         let root = args.root.clone().context("--root is required for a new run")?;
-        let split = magvlaq_data::SplitConfig {
-            train_ratio: args.train_ratio,
-            train_downsample: args.train_downsample,
-            val_fraction: args.val_fraction,
-            ..Default::default()
-        };
+        let split = args.split.config();
         split.validate().context("the split options")?;
         Some((cfg, DataSpec { split, ..DataSpec::new(kind, root, args.maps) }))
     };
