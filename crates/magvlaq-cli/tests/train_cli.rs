@@ -153,17 +153,27 @@ fn tiny_demo_prints_the_table() {
         "untrained",
         "pooling (GeM)",
         "static VLAQ",
+        "hand-made LiDAR BEV",
         "ODE-C VLAQ (default)",
-        "frozen encoders",
         "camera fails",
         "LiDAR fails",
-        "road map",
+        "camera only",
+        "distinct top-1",
     ] {
         assert!(out.contains(row), "row {row:?} missing:\n{out}");
     }
     let j = read_json(&dir.path().join("demo.json"));
     let rows = j["rows"].as_array().expect("rows");
     assert_eq!(rows.len(), 9);
+    // Every trained row and the untrained one count their distinct top-1 tiles (one per seed).
+    for r in rows
+        .iter()
+        .filter(|r| !r["setting"].as_str().is_some_and(|s| s.starts_with("chance") || s.starts_with("hand-made")))
+    {
+        let d = r["distinct_top1"].as_array().expect("distinct_top1");
+        assert_eq!(d.len(), 1, "{r}");
+        assert!(d[0].as_u64().is_some_and(|x| x >= 1), "{r}");
+    }
     for r in rows {
         for kv in r["recall_at"].as_array().expect("recall") {
             let values = kv[1].as_array().expect("values");

@@ -1,7 +1,8 @@
 //! `magvlaq demo`: the README's first command. Generates the synthetic world, gets
-//! DINOv2-S, trains the demo preset and its ablations over several seeds (two runs at a
-//! time, sharing the frozen-encoder caches), evaluates satellite and road map and both
-//! sensor failures, and prints one Recall@K table (mean and spread over the seeds).
+//! DINOv2-S, trains the demo preset and its ablations (two runs at a time, sharing the
+//! frozen-encoder caches), evaluates both sensor failures, and prints one Recall@K table
+//! beside chance, the untrained model and the hand-made baseline, with the distinct top-1
+//! tiles of each row (mean and spread over the seeds).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
