@@ -194,8 +194,8 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
             }
         }
         // Frames and tiles in chunks rendered in parallel (each item's files depend on its
-        // own seeds only, so the output is the same on any number of threads); progress is
-        // reported after each chunk.
+        // own seeds only, so the output is the same on any number of threads); each item's
+        // progress report comes once its chunk is written.
         let mut points_total = 0usize;
         let frames: Vec<usize> = (0..seq.world.poses.len()).collect();
         for chunk in frames.chunks(PARALLEL_CHUNK) {
@@ -204,8 +204,10 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
                 .map(|&f| write_frame(cfg, out, seq, &rig, &pinhole, &mei, f))
                 .collect::<Result<_, _>>()?;
             points_total += counts.iter().sum::<usize>();
-            done += chunk.len();
-            progress(Progress { stage: Stage::Frames, sequence: k, done, total });
+            for _ in chunk {
+                done += 1;
+                progress(Progress { stage: Stage::Frames, sequence: k, done, total });
+            }
         }
         let sat_dir = out.join(SATELLITE_DIR).join(&seq.name);
         let map_dir = out.join(ROADMAP_DIR).join(&seq.name);
@@ -213,8 +215,10 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
         mkdirs(&map_dir)?;
         for chunk in seq.tiles.chunks(PARALLEL_CHUNK) {
             chunk.par_iter().try_for_each(|tile| write_tile(cfg, seq, tile, gsd, zone, &sat_dir, &map_dir))?;
-            done += chunk.len();
-            progress(Progress { stage: Stage::Tiles, sequence: k, done, total });
+            for _ in chunk {
+                done += 1;
+                progress(Progress { stage: Stage::Tiles, sequence: k, done, total });
+            }
         }
         summaries.push(SequenceSummary {
             name: seq.name.clone(),
@@ -234,7 +238,7 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
     Ok(SynthSummary { root: out.to_path_buf(), ground_resolution_m_per_px: gsd, sequences: summaries })
 }
 
-/// Items rendered in parallel between two progress reports.
+/// Items rendered in parallel at a time.
 const PARALLEL_CHUNK: usize = 16;
 
 /// Renders and writes frame `f` of `seq` (LiDAR, oxts, camera 00, fisheye pair); returns

@@ -430,10 +430,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     rows.extend(failure_rows);
     rows.extend(camera_only);
     let seconds = started.elapsed().as_secs_f64();
+    let world_name = format!("{size:?}").to_lowercase();
     let md = format!(
         "{}\nSynthetic `{}` world ({} test queries, {} test tiles, positives within {radius} m); {} runs in {:.0} s.\n",
         table(&rows, seeds, test_view.tiles.len()),
-        args.preset,
+        world_name,
         test_view.queries.len(),
         test_view.tiles.len(),
         results.len(),
