@@ -31,7 +31,7 @@ const TABLE_KS: [usize; 3] = [1, 5, 10];
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
 /// Seeds per ablation by default (`--seeds 3` gives the spreads; each seed adds about
-/// 10 minutes on 2 cores).
+/// 20 minutes on 2 cores: 4 runs in 1,292 s on 2026-12-17).
 const DEFAULT_SEEDS: u64 = 1;
 /// Training keeps every frame of the demo world (its frames are 4.5 m apart).
 const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
@@ -169,6 +169,12 @@ struct Scored {
     distinct_top1: Option<usize>,
 }
 
+impl Scored {
+    fn of(e: magvlaq_train::Evaluation) -> Self {
+        Self { distinct_top1: Some(e.diagnostics.collapse.distinct_top1), report: e.report }
+    }
+}
+
 /// One row of the table: recall per K, one value per seed.
 #[derive(Debug, Clone, Serialize)]
 struct Row {
@@ -266,8 +272,7 @@ fn job(
     )
     .with_context(|| format!("training {}", dir.display()))?;
     let mut caches = out.caches;
-    let test = out.test.context("the run gave no test evaluation")?;
-    let test = Scored { report: test.report, distinct_top1: Some(test.diagnostics.collapse.distinct_top1) };
+    let test = Scored::of(out.test.context("the run gave no test evaluation")?);
     let mut failures = Vec::new();
     if ab.sensor_failures {
         let device = Device::flex();
@@ -277,8 +282,7 @@ fn job(
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
             let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|_, _| {})?;
             magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
-            failures
-                .push((drop, Scored { report: e.report, distinct_top1: Some(e.diagnostics.collapse.distinct_top1) }));
+            failures.push((drop, Scored::of(e)));
         }
     }
     Ok((JobOut { ablation: 0, seed, run: dir, test, failures, seconds: t.elapsed().as_secs_f64() }, caches))
@@ -350,7 +354,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             &device,
             &|_, _| {},
         )?;
-        untrained.add(&Scored { report: e.report, distinct_top1: Some(e.diagnostics.collapse.distinct_top1) }, None);
+        untrained.add(&Scored::of(e), None);
         bar.inc(1);
     }
     bar.finish_and_clear();
