@@ -6,6 +6,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use magvlaq_data::lidar::{UtoniaInputConfig, UTONIA_VOXEL_M};
+
 use crate::adapt::AdaptMode;
 use crate::encoders::dinov2::Dinov2Preset;
 use crate::encoders::utonia::{UtoniaAdapt, UtoniaPreset};
@@ -43,6 +45,26 @@ pub struct LidarBranchConfig {
     pub adapt: UtoniaAdapt,
     /// Stages whose features are the scales (MAG-VLAQ: 0, 2, 4).
     pub out_stages: Vec<usize>,
+    /// Input voxel size in metres (the reference: 0.05). Stage s pools cells of
+    /// `voxel_m * 2^s`; a scan already voxelised coarser than `voxel_m` pools nothing in the
+    /// first stages (KITTI360-AG's 0.5 m scans at 5 cm: stages 0-3 keep every point).
+    #[serde(default = "reference_voxel_m")]
+    pub voxel_m: f32,
+}
+
+fn reference_voxel_m() -> f32 {
+    UTONIA_VOXEL_M
+}
+
+/// Key of [`LidarBranchConfig::voxel_m`] in a preset's `[lidar]` table.
+const VOXEL_KEY: &str = "voxel_m";
+
+impl LidarBranchConfig {
+    /// `base` (sampling, channels) with this encoder's voxel size: every caller that turns
+    /// scans into input for this model goes through here.
+    pub fn input_config(&self, base: UtoniaInputConfig) -> UtoniaInputConfig {
+        UtoniaInputConfig { voxel_m: self.voxel_m, ..base }
+    }
 }
 
 /// Everything that decides the model's architecture.
@@ -108,6 +130,9 @@ impl ModelConfig {
         if let Some(toml::Value::Table(head)) = table.get_mut("head") {
             merge_missing(head, &defaults);
         }
+        if let Some(toml::Value::Table(lidar)) = table.get_mut("lidar") {
+            lidar.entry(VOXEL_KEY).or_insert(toml::Value::Float(f64::from(UTONIA_VOXEL_M)));
+        }
         for o in overrides {
             set_key(&mut table, o)?;
         }
@@ -154,6 +179,12 @@ impl ModelConfig {
                 self.head.aerial_dim,
                 dim(self.image.preset),
                 dim(self.aerial.preset)
+            )));
+        }
+        if !(self.lidar.voxel_m.is_finite() && self.lidar.voxel_m > 0.0) {
+            return Err(ModelError::Config(format!(
+                "lidar.voxel_m {} must be a positive size in metres",
+                self.lidar.voxel_m
             )));
         }
         let utonia = crate::encoders::utonia::UtoniaConfig::preset(self.lidar.preset);

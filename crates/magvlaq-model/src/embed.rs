@@ -37,6 +37,7 @@ pub enum Drop {
 pub struct EmbedOptions {
     pub batch: usize,
     pub drop: Option<Drop>,
+    /// Sampling and channels; the voxel size is always the model's (`lidar.voxel_m`).
     pub lidar: UtoniaInputConfig,
     /// Colour the points from the ground camera when calibration allows it.
     pub colour_points: bool,
@@ -182,6 +183,7 @@ pub fn embed_rows(
         utm: Vec::new(),
         zones: Vec::new(),
     };
+    let lidar_cfg = cfg.lidar.input_config(opts.lidar);
     for (chunk_no, chunk) in rows.chunks(opts.batch).enumerate() {
         let desc = match side {
             Side::Ground => {
@@ -189,7 +191,7 @@ pub fn embed_rows(
                 let mut clouds = Vec::new();
                 for &i in chunk {
                     let raw = load_ground_raw(view, i, opts.drop, opts.colour_points)?;
-                    clouds.extend(cloud_of(&raw, &opts.lidar)?);
+                    clouds.extend(cloud_of(&raw, &lidar_cfg)?);
                     images.extend(raw.image);
                 }
                 let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };

@@ -46,7 +46,15 @@ fn parts(dev: &Device) -> Parts {
     .unwrap();
     dq.alpha = Param::from_tensor(Tensor::from_floats([ALPHA], dev));
     let vlaq = Vlaq::new(
-        &VlaqConfig { n_queries: S, query_dim: D, token_dim: C, out_dim: 5, dropout: 0.0, intra_norm: true },
+        &VlaqConfig {
+            n_queries: S,
+            query_dim: D,
+            token_dim: C,
+            out_dim: 5,
+            dropout: 0.0,
+            intra_norm: true,
+            ..Default::default()
+        },
         3,
         dev,
     )

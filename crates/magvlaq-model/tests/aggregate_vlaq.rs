@@ -49,7 +49,15 @@ fn vlaq_loops(z: &[f64], mask: &[f64], q: &[f64], bias: &[f64], b: usize, n: usi
 fn vlaq_residuals_match_loops_with_mask_and_bias() {
     let dev = Device::flex();
     let (b, n, s, d) = (2, 5, 3, 4);
-    let cfg = VlaqConfig { n_queries: s, query_dim: d, token_dim: d, out_dim: 6, dropout: 0.0, intra_norm: true };
+    let cfg = VlaqConfig {
+        n_queries: s,
+        query_dim: d,
+        token_dim: d,
+        out_dim: 6,
+        dropout: 0.0,
+        intra_norm: true,
+        ..Default::default()
+    };
     let vlaq = Vlaq::new(&cfg, 1, &dev).unwrap();
     assert!(vlaq.token_proj.is_none(), "token dim == query dim: identity, as the reference");
     let z = rand_vec(b * n * d, 2);
@@ -83,7 +91,15 @@ fn vlaq_hand_computed_single_query() {
     // One query q = (1, 0), tokens z1 = (1, 0), z2 = (0, 1), D = 2:
     // scores = (1/sqrt 2, 0); alpha = softmax; v = a1 (z1 - q) + a2 (z2 - q) = (-a2, a2).
     let dev = Device::flex();
-    let cfg = VlaqConfig { n_queries: 1, query_dim: 2, token_dim: 2, out_dim: 2, dropout: 0.0, intra_norm: false };
+    let cfg = VlaqConfig {
+        n_queries: 1,
+        query_dim: 2,
+        token_dim: 2,
+        out_dim: 2,
+        dropout: 0.0,
+        intra_norm: false,
+        ..Default::default()
+    };
     let mut vlaq = Vlaq::new(&cfg, 0, &dev).unwrap();
     vlaq.q_k = Param::from_tensor(t2(&[1.0, 0.0], [1, 2], &dev));
     let v = values(vlaq.residuals(t3(&[1.0, 0.0, 0.0, 1.0], [1, 2, 2], &dev), None, None).unwrap());
@@ -233,4 +249,22 @@ fn ode_fusion_matches_euler_loops() {
     // image projections are identities; check the error paths instead.
     assert!(fusion.forward(None, None).is_err());
     assert!(fusion.forward(Some(&[t2(&img[0], [1, c], &dev)]), None).is_err());
+}
+
+#[test]
+fn with_queries_sets_the_values_and_keeps_the_parameter() {
+    let dev = Device::flex();
+    let cfg = VlaqConfig { n_queries: 2, query_dim: 3, token_dim: 4, out_dim: 5, ..Default::default() };
+    let vlaq = Vlaq::new(&cfg, 1, &dev).unwrap();
+    let id = vlaq.q_k.id;
+    let q = [1.0f32, 2.0, 3.0, -1.0, 0.5, 0.0];
+    let vlaq = vlaq.with_queries(&q).unwrap();
+    assert_eq!(vlaq.q_k.id, id, "the optimiser finds the parameter by its id");
+    assert_eq!(values(vlaq.queries()), q.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
+    assert!(vlaq.with_queries(&q[..5]).is_err(), "wrong size");
+    // project_rows is the token projection of assign: [M, C] -> [M, D].
+    let vlaq = Vlaq::new(&cfg, 1, &dev).unwrap();
+    let rows = t2(&rand_vec(6 * 4, 3), [6, 4], &dev);
+    assert_eq!(vlaq.project_rows(rows).unwrap().dims(), [6, 3]);
+    assert!(vlaq.project_rows(t2(&rand_vec(6, 3), [2, 3], &dev)).is_err());
 }

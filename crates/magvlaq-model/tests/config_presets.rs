@@ -41,3 +41,18 @@ fn overrides_apply_and_unknown_keys_are_named() {
     let e = ModelConfig::from_toml("name = 3", "inline", &[]).unwrap_err().to_string();
     assert!(e.contains("inline"), "{e}");
 }
+
+#[test]
+fn the_lidar_voxel_defaults_to_the_reference_and_is_validated() {
+    let c = ModelConfig::load(&preset("paper"), &[]).unwrap();
+    assert_eq!(c.lidar.voxel_m, magvlaq_data::lidar::UTONIA_VOXEL_M, "a preset without the key: 5 cm");
+    assert_eq!(c.lidar.input_config(Default::default()).voxel_m, 0.05);
+    let c = ModelConfig::load(&preset("paper"), &["lidar.voxel_m=0.5".into()]).unwrap();
+    assert_eq!(c.lidar.voxel_m, 0.5);
+    assert_eq!(c.lidar.input_config(Default::default()).voxel_m, 0.5, "inputs follow the model");
+    let e = ModelConfig::load(&preset("paper"), &["lidar.voxel_m=0.0".into()]).unwrap_err().to_string();
+    assert!(e.contains("voxel_m"), "{e}");
+    let c = ModelConfig::load(&preset("paper"), &["head.vlaq.query_init=\"kmeans\"".into()]).unwrap();
+    assert_eq!(c.head.vlaq.query_init, magvlaq_model::aggregate::QueryInit::Kmeans);
+    assert!(ModelConfig::load(&preset("paper"), &["head.vlaq.query_init=\"random\"".into()]).is_err());
+}

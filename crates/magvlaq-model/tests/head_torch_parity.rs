@@ -47,7 +47,15 @@ fn assert_close<const K: usize>(got: Tensor<K>, want: Tensor<K>, what: &str) {
 }
 
 fn vlaq(sd: &StateDict, dev: &Device) -> Vlaq {
-    let cfg = VlaqConfig { n_queries: S, query_dim: D, token_dim: C, out_dim: OUT, dropout: 0.0, intra_norm: true };
+    let cfg = VlaqConfig {
+        n_queries: S,
+        query_dim: D,
+        token_dim: C,
+        out_dim: OUT,
+        dropout: 0.0,
+        intra_norm: true,
+        ..Default::default()
+    };
     let mut v = Vlaq::new(&cfg, 0, dev).unwrap();
     v.token_proj = Some(linear(sd, "vlaq.token_proj", dev));
     v.q_k = Param::from_tensor(get(sd, "vlaq.q_k", dev));

@@ -9,6 +9,7 @@
 
 use burn::tensor::Device;
 use magvlaq_data::SplitView;
+use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, Drop};
 use magvlaq_model::explain::{ground_attention, vlaq_of};
 use magvlaq_model::magvlaq::MagVlaq;
@@ -56,7 +57,7 @@ fn pick(n: usize, k: usize) -> Vec<usize> {
 pub fn sensor_mass(
     model: &MagVlaq,
     view: &SplitView,
-    input_size: usize,
+    cfg: &ModelConfig,
     drop: Option<Drop>,
     n: usize,
     device: &Device,
@@ -64,13 +65,14 @@ pub fn sensor_mass(
     if vlaq_of(model).is_err() || view.queries.is_empty() {
         return Ok(None);
     }
-    let pre = Preprocess::square(input_size);
+    let pre = Preprocess::square(cfg.image.input_size);
+    let lidar_cfg = cfg.lidar.input_config(Default::default());
     let picks = pick(view.queries.len(), n);
     let (mut image, mut lidar, mut n_img, mut n_pts) = (0.0, 0.0, 0.0, 0.0);
     for &q in &picks {
         let raw = load_ground_raw(view, q, drop, true)?;
         let img = raw.image.as_ref().map(|i| pre.image(i, device)).transpose()?;
-        let cloud = cloud_of(&raw, &Default::default())?;
+        let cloud = cloud_of(&raw, &lidar_cfg)?;
         let att = ground_attention(model, img, cloud.as_ref(), device)?;
         let (i, l) = (f64::from(att.image_total()), f64::from(att.lidar_total()));
         let total = (i + l).max(f64::MIN_POSITIVE);

@@ -120,8 +120,7 @@ pub fn evaluate(
     let report =
         recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
     let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
-    let sensor_mass =
-        crate::diagnostics::sensor_mass(model, view, cfg.image.input_size, setting.drop, SENSOR_MASS_QUERIES, device)?;
+    let sensor_mass = crate::diagnostics::sensor_mass(model, view, cfg, setting.drop, SENSOR_MASS_QUERIES, device)?;
     let diagnostics = Diagnostics { collapse, sensor_mass };
     Ok(Evaluation { setting, report, queries, tiles, ranked, diagnostics })
 }

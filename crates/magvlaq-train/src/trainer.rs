@@ -255,6 +255,7 @@ pub fn train(
         _ => {
             run.truncate_metrics(0)?;
             let model = build_model(&cfg, resolve, None, &device)?;
+            let model = crate::query_init::init_queries(model, &cfg, &data.train, &device)?;
             let adam = GroupedAdam::new(param_groups(&cfg), Default::default())?;
             let state = RunState {
                 epochs_done: 0,
@@ -280,7 +281,7 @@ pub fn train(
         device: &device,
         ground_pre: Preprocess::square(cfg.model.image.input_size),
         aerial_pre: Preprocess::square(cfg.model.aerial.input_size),
-        lidar: UtoniaInputConfig::default(),
+        lidar: cfg.model.lidar.input_config(UtoniaInputConfig::default()),
     };
 
     while !state.finished && state.epochs_done < t.epochs {

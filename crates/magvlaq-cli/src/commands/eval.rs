@@ -113,7 +113,7 @@ pub fn heatmaps(
     for q in pick(view.queries.len(), n) {
         let raw = load_ground_raw(view, q, drop, true)?;
         let image = raw.image.as_ref().map(|img| gpre.image(img, device)).transpose()?;
-        let cloud = magvlaq_model::embed::cloud_of(&raw, &Default::default())?;
+        let cloud = magvlaq_model::embed::cloud_of(&raw, &cfg.model.lidar.input_config(Default::default()))?;
         let att = ground_attention(model, image, cloud.as_ref(), device)?;
         let qpos = view.queries[q].utm;
         let Some(t) = (0..view.tiles.len())

@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{DataError, Result};
-use crate::lidar::grid::{grid_sample, GridSampleMode};
+use crate::lidar::grid::{grid_sample_voxel, GridSampleMode, UTONIA_VOXEL_M};
 use crate::lidar::normals::{estimate_normals, DEFAULT_NORMAL_K};
 
 /// Channels of the Utonia input.
@@ -23,11 +23,20 @@ pub struct UtoniaInputConfig {
     pub use_rgb: bool,
     /// Feed the normal channels (zeros when false).
     pub use_normals: bool,
+    /// Voxel size in metres of the input sampling (the reference: 0.05). A property of the
+    /// encoder a model was trained with: take it from the model's LiDAR config.
+    pub voxel_m: f32,
 }
 
 impl Default for UtoniaInputConfig {
     fn default() -> Self {
-        Self { sampling: GridSampleMode::FirstInOrder, normal_k: DEFAULT_NORMAL_K, use_rgb: true, use_normals: true }
+        Self {
+            sampling: GridSampleMode::FirstInOrder,
+            normal_k: DEFAULT_NORMAL_K,
+            use_rgb: true,
+            use_normals: true,
+            voxel_m: UTONIA_VOXEL_M,
+        }
     }
 }
 
@@ -61,7 +70,10 @@ pub fn utonia_input(points: &[[f32; 3]], colours: Option<&[[f32; 3]]>, cfg: &Uto
         }
     }
     let normals = if cfg.use_normals { Some(estimate_normals(points, cfg.normal_k, SENSOR_ORIGIN)?) } else { None };
-    let s = grid_sample(points, cfg.sampling);
+    if !(cfg.voxel_m.is_finite() && cfg.voxel_m > 0.0) {
+        return Err(DataError::BadConfig(format!("LiDAR voxel size {} m: must be positive", cfg.voxel_m)));
+    }
+    let s = grid_sample_voxel(points, cfg.sampling, cfg.voxel_m);
     let feat = s
         .indices
         .iter()

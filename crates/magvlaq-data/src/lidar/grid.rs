@@ -1,6 +1,8 @@
 //! Utonia's input sampling: coordinates scaled by 0.2, then one point per 0.01 grid cell
 //! (5 cm in metres): `grid = floor(c / 0.01) - min(grid)`, computed in f32 as the
-//! reference does with numpy float32 arrays.
+//! reference does with numpy float32 arrays. Another voxel size in metres (a model whose
+//! encoder is meant to pool coarser scans, see `UtoniaInputConfig::voxel_m`) scales the
+//! cell; the coordinates keep the 0.2 scale.
 
 use std::collections::HashMap;
 
@@ -10,6 +12,8 @@ use serde::{Deserialize, Serialize};
 pub const UTONIA_GLOBAL_SCALE: f32 = 0.2;
 /// Grid cell in scaled units (0.05 m in metres).
 pub const UTONIA_GRID_SIZE: f32 = 0.01;
+/// The reference voxel size in metres (`UTONIA_GRID_SIZE / UTONIA_GLOBAL_SCALE`).
+pub const UTONIA_VOXEL_M: f32 = 0.05;
 
 /// FNV-1a-style 64-bit hash parameters of Pointcept's `fnv_hash_vec`.
 const FNV_OFFSET: u64 = 14_695_981_039_346_656_037;
@@ -68,13 +72,24 @@ fn splitmix(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Scales and grid-samples points `[N][3]` (metres, sensor frame).
+/// Scales and grid-samples points `[N][3]` (metres, sensor frame) at the reference 5 cm.
 pub fn grid_sample(points: &[[f32; 3]], mode: GridSampleMode) -> GridSampled {
+    grid_sample_at(points, mode, UTONIA_GRID_SIZE)
+}
+
+/// [`grid_sample`] with a voxel of `voxel_m` metres (`voxel_m * 0.2` scaled units).
+pub fn grid_sample_voxel(points: &[[f32; 3]], mode: GridSampleMode, voxel_m: f32) -> GridSampled {
+    // The reference size goes through the constant itself, so its f32 cell is bit-exact.
+    let cell = if voxel_m == UTONIA_VOXEL_M { UTONIA_GRID_SIZE } else { voxel_m * UTONIA_GLOBAL_SCALE };
+    grid_sample_at(points, mode, cell)
+}
+
+fn grid_sample_at(points: &[[f32; 3]], mode: GridSampleMode, cell: f32) -> GridSampled {
     if points.is_empty() {
         return GridSampled::default();
     }
     let scaled: Vec<[f32; 3]> = points.iter().map(|p| p.map(|v| v * UTONIA_GLOBAL_SCALE)).collect();
-    let raw: Vec<[i32; 3]> = scaled.iter().map(|c| c.map(|v| (v / UTONIA_GRID_SIZE).floor() as i32)).collect();
+    let raw: Vec<[i32; 3]> = scaled.iter().map(|c| c.map(|v| (v / cell).floor() as i32)).collect();
     let mut min = [i32::MAX; 3];
     for g in &raw {
         for a in 0..3 {
@@ -122,6 +137,21 @@ pub fn grid_sample(points: &[[f32; 3]], mode: GridSampleMode) -> GridSampled {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_coarser_voxel_merges_by_hand() {
+        // 0.5 m voxels: x = 0.1, 0.4 share cell 0; 0.6 is cell 1; 1.2 cell 2; -0.2 cell -1.
+        let pts = [[0.1, 0.0, 0.0], [0.4, 0.0, 0.0], [0.6, 0.0, 0.0], [1.2, 0.0, 0.0], [-0.2, 0.0, 0.0]];
+        let s = grid_sample_voxel(&pts, GridSampleMode::FirstInOrder, 0.5);
+        assert_eq!(s.indices, vec![0, 2, 3, 4]);
+        assert_eq!(s.grid.iter().map(|g| g[0]).collect::<Vec<_>>(), vec![1, 2, 3, 0]);
+        assert!((s.coord[1][0] - 0.12).abs() < 1e-6, "coordinates keep the 0.2 scale");
+        // The reference size is the same computation as grid_sample.
+        assert_eq!(
+            grid_sample_voxel(&pts, GridSampleMode::HashFirst, UTONIA_VOXEL_M),
+            grid_sample(&pts, GridSampleMode::HashFirst)
+        );
+    }
 
     #[test]
     fn hand_computed_cells() {

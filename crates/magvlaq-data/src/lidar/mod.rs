@@ -14,4 +14,4 @@ pub mod grid;
 pub mod normals;
 
 pub use features::{utonia_input, UtoniaInput, UtoniaInputConfig};
-pub use grid::{grid_sample, GridSampleMode, GridSampled};
+pub use grid::{grid_sample, grid_sample_voxel, GridSampleMode, GridSampled, UTONIA_VOXEL_M};

@@ -5,9 +5,11 @@
 pub mod boq;
 pub mod deltaq;
 pub mod gem;
+pub mod query_init;
 pub mod vlaq;
 
 pub use boq::{Boq, BoqConfig};
 pub use deltaq::{DeltaQ, DeltaQConfig};
 pub use gem::{Gem, GemConfig};
+pub use query_init::QueryInit;
 pub use vlaq::{Vlaq, VlaqConfig};

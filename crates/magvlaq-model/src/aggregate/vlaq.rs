@@ -10,6 +10,7 @@ use burn::nn::{Dropout, DropoutConfig, Linear};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::query_init::QueryInit;
 use crate::error::{ModelError, Result};
 use crate::init::{linear, orthogonal_values, tensor, SeededRng};
 use crate::ops::{l2_normalize, masked_softmax_tokens};
@@ -25,11 +26,21 @@ pub struct VlaqConfig {
     pub dropout: f64,
     /// Intra-normalise each query's residual.
     pub intra_norm: bool,
+    /// How the queries start (the reference: orthogonal).
+    pub query_init: QueryInit,
 }
 
 impl Default for VlaqConfig {
     fn default() -> Self {
-        Self { n_queries: 64, query_dim: 64, token_dim: 256, out_dim: 512, dropout: 0.0, intra_norm: true }
+        Self {
+            n_queries: 64,
+            query_dim: 64,
+            token_dim: 256,
+            out_dim: 512,
+            dropout: 0.0,
+            intra_norm: true,
+            query_init: QueryInit::Orthogonal,
+        }
     }
 }
 
@@ -75,6 +86,30 @@ impl Vlaq {
     /// The shared query prototypes `[S, D]`.
     pub fn queries(&self) -> Tensor<2> {
         self.q_k.val()
+    }
+
+    /// The query-space projection of token rows. tokens: [M, C] -> z [M, D]
+    pub fn project_rows(&self, tokens: Tensor<2>) -> Result<Tensor<2>> {
+        let [m, c] = tokens.dims();
+        if c != self.token_dim {
+            return Err(ModelError::shape([m, self.token_dim], [m, c]));
+        }
+        Ok(match &self.token_proj {
+            Some(p) => p.forward(tokens),
+            None => tokens,
+        })
+    }
+
+    /// The same aggregator with these queries, `[S, D]` row-major (still trainable).
+    pub fn with_queries(mut self, q: &[f32]) -> Result<Self> {
+        let shape = [self.n_queries, self.query_dim];
+        if q.len() != shape[0] * shape[1] {
+            return Err(ModelError::shape(shape, q.len()));
+        }
+        let data = burn::tensor::TensorData::new(q.to_vec(), shape);
+        // map keeps the parameter's id and training state (the optimiser groups by them).
+        self.q_k = self.q_k.map(|old| Tensor::<2>::from_data(data, &old.device()));
+        Ok(self)
     }
 
     /// The projected tokens, the (shifted) queries and the assignment weights the

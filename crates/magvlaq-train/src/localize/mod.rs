@@ -62,6 +62,7 @@ pub struct LocalizerOptions {
     /// channels are zeros (as for a failed camera).
     pub calib: Option<Kitti360Calib>,
     pub camera: CameraModel,
+    /// Sampling and channels; the voxel size is always the model's (`lidar.voxel_m`).
     pub lidar: UtoniaInputConfig,
 }
 
@@ -143,8 +144,9 @@ impl Localizer {
                     ),
                     _ => None,
                 };
-                let input = utonia_input(xyz, colours.as_deref(), &self.opts.lidar)
-                    .map_err(|e| LocalizeError::bad("points", e.to_string()))?;
+                let input =
+                    utonia_input(xyz, colours.as_deref(), &self.model.config.lidar.input_config(self.opts.lidar))
+                        .map_err(|e| LocalizeError::bad("points", e.to_string()))?;
                 Some(vec![input])
             }
         };

@@ -1,0 +1,82 @@
+//! The k-means start of the VLAQ queries (`head.vlaq.query_init = "kmeans"`, see
+//! `magvlaq_model::aggregate::query_init` for why): before the first step of a fresh run,
+//! the aggregator's input tokens of a seeded sample of training queries and tiles are
+//! projected into query space, an equal share is taken from each token source (ground
+//! image, LiDAR, aerial: LiDAR tokens outnumber the others twentyfold and would otherwise
+//! own every centroid), and the queries become the k-means centroids of those rows.
+
+use burn::tensor::{Device, Tensor};
+use magvlaq_data::SplitView;
+use magvlaq_model::aggregate::query_init::{kmeans, spread_rows, KMEANS_ITERS};
+use magvlaq_model::aggregate::QueryInit;
+use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch};
+use magvlaq_model::explain::{aerial_alpha, ground_alpha};
+use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_model::preprocess::Preprocess;
+
+use crate::config::RunConfig;
+use crate::error::{Result, TrainError};
+use crate::rng::Rng;
+
+/// Random stream of the sample.
+const STREAM_QUERY_INIT: u64 = 12;
+/// Training queries and tiles whose tokens are clustered.
+pub const INIT_ITEMS: usize = 48;
+/// Rows kept per token source.
+pub const ROWS_PER_SOURCE: usize = 4096;
+
+fn rows_of(t: Tensor<2>) -> Result<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Invalid(format!("readback: {e:?}")))
+}
+
+/// `model` with k-means queries when its config asks for them (unchanged otherwise).
+/// `model` runs on `device` for the sample; the returned model keeps its parameters' ids.
+pub fn init_queries(model: MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<MagVlaq> {
+    let Some(vlaq) = model.head.vlaq.as_ref() else { return Ok(model) };
+    if cfg.model.head.vlaq.query_init != QueryInit::Kmeans {
+        return Ok(model);
+    }
+    let rows = sample_rows(&model, cfg, view, device)?;
+    let centres = kmeans(&rows, vlaq.query_dim, vlaq.n_queries, KMEANS_ITERS, cfg.train.seed)?;
+    let mut model = model;
+    if let Some(v) = model.head.vlaq.take() {
+        model.head.vlaq = Some(v.with_queries(&centres)?);
+    }
+    Ok(model)
+}
+
+/// The rows k-means clusters: query-space projections `[M, D]` of the aggregator's input
+/// tokens of a seeded sample of `view`, at most [`ROWS_PER_SOURCE`] per token source.
+pub fn sample_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<Vec<f32>> {
+    let vlaq = model.head.vlaq.as_ref().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
+    let dim = vlaq.query_dim;
+    let drop = cfg.train.sensors.dropped();
+    let gpre = Preprocess::square(cfg.model.image.input_size);
+    let apre = Preprocess::square(cfg.model.aerial.input_size);
+    let lidar_cfg = cfg.model.lidar.input_config(Default::default());
+    let (mut image, mut lidar, mut aerial) = (Vec::new(), Vec::new(), Vec::new());
+    let mut rng = Rng::derive(cfg.train.seed, &[STREAM_QUERY_INIT]);
+    for q in rng.sample(view.queries.len(), INIT_ITEMS) {
+        let raw = load_ground_raw(view, q, drop, true)?;
+        let img = raw.image.as_ref().map(|i| gpre.image(i, device)).transpose()?;
+        let cloud = cloud_of(&raw, &lidar_cfg)?;
+        let ga = ground_alpha(model, img, cloud.as_ref(), device)?;
+        let [_, n, c] = ga.tokens.tokens.dims();
+        let z = rows_of(vlaq.project_rows(ga.tokens.tokens.reshape([n, c]))?)?;
+        let split = ga.tokens.n_image * dim;
+        image.extend_from_slice(&z[..split]);
+        lidar.extend_from_slice(&z[split..]);
+    }
+    for t in rng.sample(view.tiles.len(), INIT_ITEMS) {
+        let tiles = tile_batch(view, &[t], &apre, device)?;
+        for a in aerial_alpha(model, &tiles)? {
+            let [_, n, c] = a.tokens.dims();
+            aerial.extend(rows_of(vlaq.project_rows(a.tokens.reshape([n, c]))?)?);
+        }
+    }
+    let mut rows = Vec::new();
+    for source in [&image, &lidar, &aerial] {
+        rows.extend(spread_rows(source, dim, ROWS_PER_SOURCE));
+    }
+    Ok(rows)
+}
