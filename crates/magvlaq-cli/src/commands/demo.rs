@@ -31,7 +31,7 @@ const TABLE_KS: [usize; 3] = [1, 5, 10];
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
 /// Seeds per ablation by default (`--seeds 3` gives the spreads; each seed adds about
-/// 20 minutes on 2 cores: 4 runs in 1,292 s on 2026-12-17).
+/// 15 minutes on 2 cores: 4 runs in 884 s on 2026-12-17).
 const DEFAULT_SEEDS: u64 = 1;
 /// Training keeps every frame of the demo world (its frames are 4.5 m apart).
 const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
@@ -39,7 +39,7 @@ const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
 /// Options of the demo.
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// small (the demo world and DINOv2-S, about 25 minutes on 2 cores) or tiny (about a
+    /// small (the demo world and DINOv2-S, about 16 minutes on 2 cores) or tiny (about a
     /// minute: the tiny world and a tiny random model, for CI).
     #[arg(long, default_value = "small")]
     pub preset: String,
