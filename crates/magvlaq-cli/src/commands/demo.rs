@@ -65,9 +65,10 @@ struct Ablation {
 }
 
 /// The trained rows. BoQ is not among them: its self-attention over every LiDAR token
-/// (about 7k per synthetic scan, which Utonia's 5 cm grid barely pools) needs more than
-/// 20 GB at batch 4 (seen here); `--set head.aggregator="boq"` still trains it. The frozen
-/// encoder and road-map ablations train with `magvlaq train` (see the README).
+/// needed more than 20 GB at batch 4 with about 7k tokens per synthetic scan (Utonia's
+/// 5 cm grid; not re-measured at the demo's 0.5 m voxels, about 1.2k tokens);
+/// `--set head.aggregator="boq"` still trains it. The last-2 adaptation and road-map
+/// ablations train with `magvlaq train` (see the README).
 fn ablations() -> Vec<Ablation> {
     let a = |key, label, o: &[&str], maps, sensor_failures| Ablation {
         key,
