@@ -10,6 +10,9 @@
 //! initialisation) put each query inside the token distribution: residuals are centred
 //! and depend on the input, and the assignments are sharper. This is a deviation from the
 //! reference's orthogonal init, chosen per config (`head.vlaq.query_init = "kmeans"`).
+//! Measured on the demo world (README, training finding 7): on its own it did not stop
+//! the collapse (ground cosine 0.9988 vs 0.9992 after 100 steps); the consistency-loss
+//! weight did (finding 10). The demo keeps it on; its separate effect is not isolated.
 
 use serde::{Deserialize, Serialize};
 
