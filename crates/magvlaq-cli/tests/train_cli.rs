@@ -7,7 +7,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use magvlaq_model::burn::tensor::Device;
+use magvlaq_model::encoders::utonia::weights::utonia_state_dict;
+use magvlaq_model::weights::state_dict::read_safetensors;
 use magvlaq_synth::{generate, Preset, SynthConfig};
+use magvlaq_train::localize::TrainedModel;
 
 const EPOCHS: usize = 4;
 /// Longest wait for the run to reach the second epoch.
@@ -117,6 +121,38 @@ fn killed_run_resumes_to_the_same_end_and_evaluates() {
         assert!((0.0..=100.0).contains(&v), "R@{k} = {v}");
     }
 
+    // The LiDAR encoder exported for another model's `lidar.weights`: the checkpoint's
+    // Utonia tensors, under the released checkpoint's names.
+    let exported = dir.path().join("utonia.safetensors");
+    let out = ok(
+        magvlaq()
+            .args(["weights", "export-lidar", "--checkpoint"])
+            .arg(&full)
+            .arg("--out")
+            .arg(&exported)
+            .output()
+            .expect("export"),
+        "export-lidar",
+    );
+    assert!(out.contains("Utonia tensors"), "{out}");
+    let trained = TrainedModel::load(&full, &Device::flex()).expect("load");
+    let want = utonia_state_dict(&trained.model.lidar.model).expect("state dict");
+    let got = read_safetensors(&exported).expect("read the export");
+    assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+    for (k, t) in &want {
+        assert_eq!(got[k].shape, t.shape, "{k}");
+        assert_eq!(got[k].data, t.data, "{k}");
+    }
+    assert!(!dir.path().join("utonia.safetensors.partial").exists(), "written atomically");
+    let o = magvlaq()
+        .args(["weights", "export-lidar", "--checkpoint"])
+        .arg(dir.path().join("nope"))
+        .arg("--out")
+        .arg(&exported)
+        .output()
+        .expect("export");
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("nope"));
+
     // Evaluation with the camera dropped.
     let out = ok(
         magvlaq()
@@ -158,17 +194,19 @@ fn tiny_demo_prints_the_table() {
         "camera fails",
         "LiDAR fails",
         "camera only",
+        "unseen world (seed 7): chance",
+        "unseen world (seed 7, ",
         "distinct top-1",
     ] {
         assert!(out.contains(row), "row {row:?} missing:\n{out}");
     }
     let j = read_json(&dir.path().join("demo.json"));
     let rows = j["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 9);
+    assert_eq!(rows.len(), 11);
     // Every trained row and the untrained one count their distinct top-1 tiles (one per seed).
     for r in rows
         .iter()
-        .filter(|r| !r["setting"].as_str().is_some_and(|s| s.starts_with("chance") || s.starts_with("hand-made")))
+        .filter(|r| !r["setting"].as_str().is_some_and(|s| s.contains("chance") || s.starts_with("hand-made")))
     {
         let d = r["distinct_top1"].as_array().expect("distinct_top1");
         assert_eq!(d.len(), 1, "{r}");
@@ -183,4 +221,31 @@ fn tiny_demo_prints_the_table() {
     }
     assert!(dir.path().join("demo.md").is_file());
     assert!(dir.path().join("runs/odec-seed0/eval/test-satellite/strips.png").is_file());
+    assert!(dir.path().join("runs/odec-seed0/eval/test-satellite@unseen-seed7/results.json").is_file());
+    assert!(dir.path().join("world-tiny-seed7/synth.json").is_file());
+
+    // A world folder of another seed is refused, not silently reused.
+    std::fs::remove_dir_all(dir.path().join("world-tiny")).expect("rm");
+    std::fs::rename(dir.path().join("world-tiny-seed7"), dir.path().join("world-tiny")).expect("mv");
+    let o = magvlaq().args(["demo", "--preset", "tiny", "--out"]).arg(dir.path()).output().expect("demo");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("world-tiny") && err.contains("remove the folder"), "{err}");
+}
+
+#[test]
+fn tiny_full_demo_adds_the_paper_ablations() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = ok(
+        magvlaq()
+            .args(["demo", "--preset", "tiny", "--full", "--seeds", "1", "--out"])
+            .arg(dir.path())
+            .output()
+            .expect("demo"),
+        "demo --full",
+    );
+    for row in ["| BoQ |", "last 2 DINOv2 blocks", "LoRA (r 8)", "MultiConv adapters", "MLP adapters"] {
+        assert!(out.contains(row), "row {row:?} missing:\n{out}");
+    }
+    let rows = read_json(&dir.path().join("demo.json"))["rows"].as_array().expect("rows").len();
+    assert_eq!(rows, 16);
 }

@@ -17,22 +17,27 @@ use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::Drop;
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::eval::{chance_recall, evaluate, evaluate_run, EvalSetting};
+use magvlaq_train::eval::{evaluate, evaluate_run, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, Hooks, RunConfig, RunDir};
 use serde::Serialize;
 
+use super::demo_ablations::{ablations, full_ablations, Ablation, DEFAULT_ABLATION};
+use super::demo_table::{chance_row, table, Row, Scored, TABLE_KS};
 use super::embed::resolve_weights;
 
 const DEMO_TOML: &str = include_str!("../../../../configs/demo.toml");
 const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
-/// The K reported in the table.
-const TABLE_KS: [usize; 3] = [1, 5, 10];
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
-/// Seeds per ablation by default (`--seeds 3` gives the spreads; each seed adds about
-/// 15 minutes on 2 cores: 4 runs in 884 s on 2026-12-17).
+/// The seed of the unseen world every trained ODE-C model is also tested on (neither the
+/// demo world, 0, nor the world the shipped Utonia was pre-trained on, 101).
+const UNSEEN_WORLD_SEED: u64 = 7;
+/// Its sequences (at most): half the demo world, to keep the demo within 20 minutes.
+const UNSEEN_WORLD_SEQUENCES: usize = 2;
+/// Seeds per ablation by default (`--seeds 3` gives the spreads); with `--full`, 3.
 const DEFAULT_SEEDS: u64 = 1;
+const FULL_SEEDS: u64 = 3;
 /// Training keeps every frame of the demo world (its frames are 4.5 m apart).
 const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
 
@@ -46,51 +51,17 @@ pub struct DemoArgs {
     /// Output folder: the world, one run per ablation and seed, demo.md and demo.json.
     #[arg(long, default_value = "magvlaq-demo")]
     pub out: PathBuf,
-    /// Seeds per ablation (the table gives mean and spread over them); default 1.
+    /// Seeds per ablation (the table gives mean and spread over them); default 1, with
+    /// --full 3.
     #[arg(long)]
     pub seeds: Option<u64>,
+    /// Also train the rest of the paper's ablation table: BoQ, and the last-2, LoRA,
+    /// MultiConv- and MLP-adapter adaptations of DINOv2 (hours on 2 cores).
+    #[arg(long)]
+    pub full: bool,
     /// Trainings run at the same time (they share the caches).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
-}
-
-/// One trained configuration of the table.
-struct Ablation {
-    key: &'static str,
-    label: &'static str,
-    overrides: Vec<String>,
-    maps: MapSelection,
-    /// Also evaluate with the camera and with the LiDAR dropped.
-    sensor_failures: bool,
-}
-
-/// The trained rows. BoQ is not among them: its self-attention over every LiDAR token
-/// needed more than 20 GB at batch 4 with about 7k tokens per synthetic scan (Utonia's
-/// 5 cm grid; not re-measured at the demo's 0.5 m voxels, about 1.2k tokens);
-/// `--set head.aggregator="boq"` still trains it. The last-2 adaptation and road-map
-/// ablations train with `magvlaq train` (see the README).
-fn ablations() -> Vec<Ablation> {
-    let a = |key, label, o: &[&str], maps, sensor_failures| Ablation {
-        key,
-        label,
-        overrides: o.iter().map(|s| s.to_string()).collect(),
-        maps,
-        sensor_failures,
-    };
-    vec![
-        a("gem", "pooling (GeM)", &["head.aggregator=\"gem\""], MapSelection::Satellite, false),
-        a("vlaq", "static VLAQ", &["head.aggregator=\"vlaq\""], MapSelection::Satellite, false),
-        a("odec", "ODE-C VLAQ (default)", &[], MapSelection::Satellite, true),
-        // The camera alone: what the image branch learns when the random frozen LiDAR
-        // tokens do not share its softmax (see the README's training section).
-        a(
-            "odec-camera",
-            "ODE-C VLAQ, camera only (trained and tested without LiDAR)",
-            &["train.sensors=\"camera\""],
-            MapSelection::Satellite,
-            false,
-        ),
-    ]
 }
 
 /// What a demo preset sets: the world, the model preset and its overrides, the split.
@@ -140,97 +111,41 @@ fn preset(name: &str) -> Result<DemoPreset> {
     }
 }
 
-/// Generates the world unless a complete one is there.
-fn world(preset: Preset, dir: &Path) -> Result<()> {
-    if dir.join("synth.json").is_file() {
+/// Generates the world of `cfg` unless a complete one is there (a folder holding another
+/// seed's or size's world is refused: its numbers would be silently different).
+fn world(cfg: &SynthConfig, dir: &Path) -> Result<()> {
+    let stamp = dir.join("synth.json");
+    if stamp.is_file() {
+        let text = std::fs::read_to_string(&stamp).with_context(|| format!("reading {}", stamp.display()))?;
+        let found: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", stamp.display()))?;
+        let (seed, sequences) = (found["config"]["seed"].as_u64(), found["config"]["sequences"].as_u64());
+        if seed != Some(cfg.seed) || sequences != Some(cfg.sequences as u64) {
+            anyhow::bail!(
+                "{} holds a world of seed {seed:?} with {sequences:?} sequences, not seed {} with {}: remove the folder",
+                dir.display(),
+                cfg.seed,
+                cfg.sequences
+            );
+        }
         println!("world: reusing {}", dir.display());
         return Ok(());
     }
     let t = Instant::now();
     let bar = ProgressBar::new_spinner();
-    bar.set_message(format!("generating the {preset:?} world in {}", dir.display()));
+    bar.set_message(format!("generating the world of seed {} in {}", cfg.seed, dir.display()));
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
-    let summary = generate(&SynthConfig::preset(preset, WORLD_SEED), dir, &|_| {}).context("generating the world")?;
+    let summary = generate(cfg, dir, &|_| {}).context("generating the world")?;
     bar.finish_and_clear();
     println!("world: {} sequences in {:.0} s -> {}", summary.sequences.len(), t.elapsed().as_secs_f64(), dir.display());
     Ok(())
 }
 
-/// Mean and sample standard deviation.
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n.max(1.0);
-    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
-    (mean, var.sqrt())
-}
-
-/// A recall report with the number of distinct top-1 tiles (None where not measured).
-struct Scored {
-    report: magvlaq_retrieval::RecallReport,
-    distinct_top1: Option<usize>,
-}
-
-impl Scored {
-    fn of(e: magvlaq_train::Evaluation) -> Self {
-        Self { distinct_top1: Some(e.diagnostics.collapse.distinct_top1), report: e.report }
-    }
-}
-
-/// One row of the table: recall per K, one value per seed.
-#[derive(Debug, Clone, Serialize)]
-struct Row {
-    setting: String,
-    /// K -> one value per seed.
-    recall_at: Vec<(usize, Vec<f64>)>,
-    /// Distinct top-1 tiles, one value per seed (empty where not measured).
-    distinct_top1: Vec<usize>,
-    runs: Vec<String>,
-}
-
-impl Row {
-    fn new(setting: &str) -> Self {
-        Self {
-            setting: setting.into(),
-            recall_at: TABLE_KS.iter().map(|&k| (k, Vec::new())).collect(),
-            distinct_top1: Vec::new(),
-            runs: Vec::new(),
-        }
-    }
-
-    fn add(&mut self, s: &Scored, run: Option<&Path>) {
-        for (k, v) in &mut self.recall_at {
-            v.push(s.report.recall_at.get(&k.to_string()).unwrap_or(f64::NAN));
-        }
-        self.distinct_top1.extend(s.distinct_top1);
-        if let Some(r) = run {
-            self.runs.push(r.display().to_string());
-        }
-    }
-
-    fn cells(&self) -> Vec<String> {
-        let fmt = |v: &[f64]| {
-            let (m, s) = mean_std(v);
-            if v.len() > 1 {
-                format!("{m:.1} ± {s:.1}")
-            } else {
-                format!("{m:.1}")
-            }
-        };
-        let mut cells: Vec<String> = self.recall_at.iter().map(|(_, v)| fmt(v)).collect();
-        let d: Vec<f64> = self.distinct_top1.iter().map(|&x| x as f64).collect();
-        cells.push(if d.is_empty() { "-".into() } else { fmt(&d) });
-        cells
-    }
-}
-
-fn table(rows: &[Row], seeds: u64, tiles: usize) -> String {
-    let mut out = format!(
-        "| setting (test split, {seeds} seeds: mean ± std) | R@1 | R@5 | R@10 | distinct top-1 (of {tiles} tiles) |\n|---|---:|---:|---:|---:|\n"
-    );
-    for r in rows {
-        out.push_str(&format!("| {} | {} |\n", r.setting, r.cells().join(" | ")));
-    }
-    out
+/// The unseen world: the demo preset's world with another seed and fewer sequences.
+fn unseen_world_config(preset: Preset) -> SynthConfig {
+    let mut cfg = SynthConfig::preset(preset, UNSEEN_WORLD_SEED);
+    cfg.sequences = cfg.sequences.min(UNSEEN_WORLD_SEQUENCES);
+    cfg
 }
 
 struct JobOut {
@@ -289,6 +204,77 @@ fn job(
     Ok((JobOut { ablation: 0, seed, run: dir, test, failures, seconds: t.elapsed().as_secs_f64() }, caches))
 }
 
+/// Fills the shared frozen-encoder caches with every query and tile of the training and
+/// validation splits, once, before the trainings start. Without it the parallel trainings
+/// compute the same cold features at the same time (they mine the same queries in the
+/// same order), and the cold pass dominated the demo's time.
+fn warm_caches(
+    model: &magvlaq_model::magvlaq::MagVlaq,
+    cfg: &RunConfig,
+    spec: &DataSpec,
+    caches: &mut BranchCaches,
+    device: &Device,
+) -> Result<()> {
+    let data = magvlaq_train::TrainData::open(spec).context("opening the training and validation splits")?;
+    let t = &cfg.train;
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));
+    for view in std::iter::once(&data.train).chain(data.val.as_ref()) {
+        bar.set_message(format!("frozen features of the {} split", view.split));
+        let setting = EvalSetting { split: view.split, maps: MapSelection::Satellite, drop: None };
+        evaluate(
+            model,
+            &cfg.model,
+            view,
+            setting,
+            &t.recall_at,
+            t.negative_radius,
+            t.eval_batch,
+            Some(caches),
+            device,
+            &|d, n| {
+                bar.set_length(n as u64);
+                bar.set_position(d as u64);
+            },
+        )?;
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
+/// Every default (ODE-C VLAQ) run on the test split of the unseen world: chance and the
+/// trained models, and the size of that split.
+fn unseen_rows(
+    size: Preset,
+    args: &DemoArgs,
+    spec: &DataSpec,
+    results: &[JobOut],
+    abl: &[Ablation],
+    caches: &mut BranchCaches,
+    radius: f64,
+) -> Result<(Vec<Row>, usize, usize)> {
+    let dir = args.out.join(format!("world-{}-seed{UNSEEN_WORLD_SEED}", args.preset));
+    world(&unseen_world_config(size), &dir)?;
+    let view = DataSpec { root: dir, ..spec.clone() }.open(Split::Test)?;
+    let chance = chance_row(&format!("unseen world (seed {UNSEEN_WORLD_SEED}): chance"), &view, radius)?;
+    let mut trained = Row::new(&format!(
+        "unseen world (seed {UNSEEN_WORLD_SEED}, {} tiles): ODE-C VLAQ (default) trained on the demo world",
+        view.tiles.len()
+    ));
+    let device = Device::flex();
+    let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
+    for r in results.iter().filter(|r| abl[r.ablation].key == DEFAULT_ABLATION) {
+        let run = RunDir::new(&r.run);
+        let (cfg, _) = run.load_setup().with_context(|| format!("reading {}", r.run.display()))?;
+        let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
+        let e = evaluate_run(&model, &cfg, &view, setting, Some(caches), &device, &|_, _| {})?;
+        let slug = format!("{}@unseen-seed{UNSEEN_WORLD_SEED}", setting.slug());
+        magvlaq_train::report::write_results(&r.run.join("eval").join(slug), &[&e], None)?;
+        trained.add(&Scored::of(e), Some(&r.run));
+    }
+    Ok((vec![chance, trained], view.queries.len(), view.tiles.len()))
+}
+
 #[derive(Serialize)]
 struct DemoJson<'a> {
     preset: &'a str,
@@ -302,15 +288,16 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let started = Instant::now();
     let plan = preset(&args.preset)?;
     let (size, text, origin, base_overrides) = (plan.world, plan.text, plan.origin, plan.overrides.clone());
-    let seeds = args.seeds.unwrap_or(DEFAULT_SEEDS);
+    let seeds = args.seeds.unwrap_or(if args.full { FULL_SEEDS } else { DEFAULT_SEEDS });
     if seeds == 0 || args.jobs == 0 {
         anyhow::bail!("--seeds and --jobs must be >= 1");
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let world_dir = args.out.join(format!("world-{}", args.preset));
-    world(size, &world_dir)?;
+    world(&SynthConfig::preset(size, WORLD_SEED), &world_dir)?;
     let base_cfg = RunConfig::from_toml(text, origin, &base_overrides)?;
-    for name in [&base_cfg.model.image.weights, &base_cfg.model.aerial.weights].into_iter().flatten() {
+    let named = [&base_cfg.model.image.weights, &base_cfg.model.aerial.weights, &base_cfg.model.lidar.weights];
+    for name in named.into_iter().flatten() {
         resolve_weights(name).with_context(|| format!("getting the {name} weights"))?;
     }
     let runs = args.out.join("runs");
@@ -324,11 +311,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let test_view = spec.open(Split::Test)?;
     let ks = &base_cfg.train.recall_at;
     let radius = base_cfg.train.negative_radius;
-    let mut chance = Row::new("chance (random ranking)");
-    let c = chance_recall(&test_view, &TABLE_KS, radius)?;
-    for (k, v) in &mut chance.recall_at {
-        v.push(c.iter().find(|(kk, _)| kk == k).map_or(f64::NAN, |x| x.1));
-    }
+    let chance = chance_row("chance (random ranking)", &test_view, radius)?;
     let device = Device::flex();
     let mut caches = BranchCaches::in_memory(&base_cfg.model);
     let mut untrained = Row::new("untrained head (pretrained encoders)");
@@ -356,6 +339,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             &|_, _| {},
         )?;
         untrained.add(&Scored::of(e), None);
+        if seed == 0 {
+            warm_caches(&model, &cfg, &spec, &mut caches, &device)?;
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -366,7 +352,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     handmade.add(&Scored { report, distinct_top1: None }, None);
 
     // The trainings, `jobs` at a time.
-    let abl = ablations();
+    let mut abl = ablations();
+    if args.full {
+        abl.extend(full_ablations());
+    }
     let jobs: Vec<(usize, u64)> = (0..abl.len()).flat_map(|a| (0..seeds).map(move |s| (a, s))).collect();
     let bar = ProgressBar::new(jobs.len() as u64);
     bar.set_style(
@@ -417,10 +406,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     // The table.
     let mut rows = vec![chance, untrained, handmade];
-    let mut failure_rows =
-        [Row::new("ODE-C VLAQ (default), camera fails"), Row::new("ODE-C VLAQ (default), LiDAR fails")];
+    // Each ablation's row in order; the default model's sensor failures right after it.
     for (a, ab) in abl.iter().enumerate() {
         let mut row = Row::new(ab.label);
+        let mut failure_rows =
+            [Row::new(&format!("{}, camera fails", ab.label)), Row::new(&format!("{}, LiDAR fails", ab.label))];
         for r in results.iter().filter(|r| r.ablation == a) {
             row.add(&r.test, Some(&r.run));
             for (drop, rep) in &r.failures {
@@ -429,15 +419,18 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             }
         }
         rows.push(row);
+        if ab.sensor_failures {
+            rows.extend(failure_rows);
+        }
     }
-    // Sensor failures after the default row, the camera-only model last.
-    let camera_only = rows.pop();
-    rows.extend(failure_rows);
-    rows.extend(camera_only);
+    let (unseen, unseen_queries, unseen_tiles) = unseen_rows(size, args, &spec, &results, &abl, &mut caches, radius)?;
+    rows.extend(unseen);
     let seconds = started.elapsed().as_secs_f64();
     let world_name = format!("{size:?}").to_lowercase();
     let md = format!(
-        "{}\nSynthetic `{}` world ({} test queries, {} test tiles, positives within {radius} m); {} runs in {:.0} s.\n",
+        "{}\nSynthetic `{}` world of seed {WORLD_SEED} ({} test queries, {} test tiles, positives within {radius} m); \
+         unseen world: seed {UNSEEN_WORLD_SEED}, {unseen_queries} test queries, {unseen_tiles} test tiles; {} runs in \
+         {:.0} s.\n",
         table(&rows, seeds, test_view.tiles.len()),
         world_name,
         test_view.queries.len(),
@@ -450,7 +443,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     magvlaq_data::atomic::write_atomic(&args.out.join("demo.json"), &json)?;
 
     // Pictures of the default run with seed 0.
-    if let Some(r) = results.iter().find(|r| abl[r.ablation].key == "odec" && r.seed == 0) {
+    if let Some(r) = results.iter().find(|r| abl[r.ablation].key == DEFAULT_ABLATION && r.seed == 0) {
         let run = RunDir::new(&r.run);
         super::train::plot_run(&run)?;
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };

@@ -37,7 +37,12 @@ pub struct EvalArgs {
     /// Weights (default: the run's best validation epoch).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Output folder (default: RUN/eval/<split>-<maps>[-no-<sensor>]).
+    /// Evaluate on another dataset root of the run's layout instead of the one it trained
+    /// on (a synthetic world of another seed, say): the run's split rule applies to it.
+    #[arg(long)]
+    pub root: Option<PathBuf>,
+    /// Output folder (default: RUN/eval/<split>-<maps>[-no-<sensor>], with `@<root folder
+    /// name>` appended under --root).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Queries shown in the retrieval strips (0: none).
@@ -148,10 +153,13 @@ pub fn eval_run(
     out: &Path,
     args: Option<&EvalArgs>,
 ) -> Result<Evaluation> {
-    let (cfg, spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
+    let (cfg, mut spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
+    if let Some(root) = args.and_then(|a| a.root.as_ref()) {
+        spec.root = root.clone();
+    }
     let view = spec
         .open_with_maps(setting.split, setting.maps)
-        .with_context(|| format!("opening the {} split", setting.split))?;
+        .with_context(|| format!("opening the {} split of {}", setting.split, spec.root.display()))?;
     let device = Device::flex();
     let weights = checkpoint.map(Path::to_path_buf).unwrap_or_else(|| run.best_model());
     let model =
@@ -194,11 +202,19 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         maps: args.maps.unwrap_or(spec.maps),
         drop: parse_drop(args.drop.as_deref())?,
     };
-    let out = args.out.clone().unwrap_or_else(|| run.root.join("eval").join(setting.slug()));
+    let slug = match &args.root {
+        Some(root) => {
+            let name = root.file_name().map_or_else(|| "root".into(), |n| n.to_string_lossy().into_owned());
+            format!("{}@{name}", setting.slug())
+        }
+        None => setting.slug(),
+    };
+    let out = args.out.clone().unwrap_or_else(|| run.root.join("eval").join(slug));
     let e = eval_run(&run, setting, args.checkpoint.as_deref(), &out, Some(args))?;
     let recall: Vec<String> = e.report.recall_at.iter().map(|(k, v)| format!("R@{k} {v:.1}")).collect();
+    let on = args.root.as_ref().map(|r| format!(" on {}", r.display())).unwrap_or_default();
     println!(
-        "{}: {} ({} queries, {} tiles) -> {}",
+        "{}{on}: {} ({} queries, {} tiles) -> {}",
         setting.label(),
         recall.join(" "),
         e.report.queries,

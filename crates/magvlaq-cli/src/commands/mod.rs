@@ -1,7 +1,9 @@
 //! One module per subcommand.
 
 pub mod demo;
+pub mod demo_ablations;
 pub mod demo_baseline;
+pub mod demo_table;
 pub mod embed;
 pub mod eval;
 pub mod index;

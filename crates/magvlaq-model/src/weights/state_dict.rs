@@ -130,8 +130,13 @@ pub fn write_safetensors(path: &Path, dict: &StateDict) -> Result<()> {
         views.push((k.clone(), view));
     }
     let out = safetensors::serialize(views, None).map_err(|e| format_err(path, e))?;
-    if let Some(parent) = path.parent() {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
     }
-    std::fs::write(path, out).map_err(|e| ModelError::io(path, e))
+    // Atomic: a crash leaves the old file or the new one, never half of one.
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, out).map_err(|e| ModelError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
 }
