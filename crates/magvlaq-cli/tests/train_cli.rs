@@ -172,6 +172,32 @@ fn killed_run_resumes_to_the_same_end_and_evaluates() {
     assert_eq!(r["split"], "test");
     assert!(std::fs::read_to_string(e.join("results.md")).expect("md").contains("| test, satellite, camera fails |"));
 
+    // Another root: the same world under another name, so the numbers must equal the
+    // run's own test evaluation; the output folder is named after the root.
+    let alias = dir.path().join("world-alias");
+    std::os::unix::fs::symlink(&world, &alias).expect("symlink");
+    let out = ok(
+        magvlaq()
+            .args(["eval", "--strips", "0", "--heatmaps", "0", "--run"])
+            .arg(&full)
+            .arg("--root")
+            .arg(&alias)
+            .output()
+            .expect("eval --root"),
+        "eval --root",
+    );
+    assert!(out.contains("world-alias"), "{out}");
+    let on_alias = read_json(&full.join("eval").join("test-satellite@world-alias").join("results.json"));
+    assert_eq!(on_alias["recall_at"], rf["recall_at"]);
+    let o = magvlaq()
+        .args(["eval", "--run"])
+        .arg(&full)
+        .arg("--root")
+        .arg(dir.path().join("nowhere"))
+        .output()
+        .expect("eval");
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("nowhere"));
+
     // Clear errors.
     let o = magvlaq().args(["eval", "--run"]).arg(dir.path().join("nope")).output().expect("eval");
     assert!(!o.status.success());
