@@ -8,8 +8,8 @@
 //! training set, a broken gradient path or mining).
 //!
 //! The tiny world (5 test tiles, chance R@1 50%) cannot measure this, so the world here is
-//! the demo preset cut to 2 x 300 frames (the whole test took 13 minutes on 2 cores while
-//! a demo run shared them).
+//! the demo preset cut to 2 x 300 frames (the whole test: 257 s in a fresh-clone `.ci/run`
+//! on 2 cores).
 
 use magvlaq_data::{DatasetKind, MapSelection, Split, SplitConfig};
 use magvlaq_model::weights::fetch::get_weights;
