@@ -12,7 +12,7 @@
 //! on 2 cores).
 
 use magvlaq_data::{DatasetKind, MapSelection, Split, SplitConfig};
-use magvlaq_model::weights::fetch::get_weights;
+use magvlaq_model::weights::fetch::resolve_weights;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::eval::{chance_recall, evaluate, EvalSetting};
 use magvlaq_train::trainer::build_model;
@@ -36,11 +36,7 @@ const MARGIN_R10: f64 = 8.0;
 const MIN_R1_OVER_CHANCE: f64 = 1.5;
 
 fn resolve(name: &str) -> magvlaq_model::Result<std::path::PathBuf> {
-    let p = std::path::PathBuf::from(name);
-    if p.is_file() {
-        return Ok(p);
-    }
-    get_weights(name, &mut |_| {})
+    resolve_weights(name, &mut |_| {})
 }
 
 #[test]

@@ -11,7 +11,6 @@ use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{embed_split, EmbedOptions, Side};
 use magvlaq_model::magvlaq::MagVlaq;
-use magvlaq_model::weights::fetch::get_weights;
 use serde::Serialize;
 
 /// Options of `magvlaq embed`.
@@ -65,11 +64,7 @@ pub fn ids_path(npy: &Path) -> PathBuf {
 
 /// Resolves a config's `weights` entry: a name `magvlaq weights get` knows, or a path.
 pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
-    let p = PathBuf::from(name);
-    if p.is_file() {
-        return Ok(p);
-    }
-    get_weights(name, &mut |line| tracing::info!("{line}"))
+    magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| tracing::info!("{line}"))
 }
 
 /// Loads a model as configured, with a checkpoint when given.

@@ -134,6 +134,16 @@ fn write_shipped(name: &str, bytes: &[u8], cache: &Path, log: &mut dyn FnMut(&st
     Ok(out)
 }
 
+/// A weights reference as configs write it: an existing file path as is, else a name
+/// [`get_weights`] knows (fetched into the user cache on first use).
+pub fn resolve_weights(name: &str, log: &mut dyn FnMut(&str)) -> Result<PathBuf> {
+    let p = PathBuf::from(name);
+    if p.is_file() {
+        return Ok(p);
+    }
+    get_weights(name, log)
+}
+
 /// [`get_weights_in`] the user cache ([`cache_dir`]).
 pub fn get_weights(name: &str, log: &mut dyn FnMut(&str)) -> Result<PathBuf> {
     get_weights_in(name, &cache_dir()?, log)
