@@ -229,8 +229,11 @@ impl PrefixCache {
             return Ok(Some(e));
         }
         if let Some(path) = self.path(key).filter(|p| p.is_file()) {
-            let dict = read_safetensors(&path)?;
-            if let Some(entry) = decode_entry(&dict) {
+            // A torn or foreign file is a miss: the entry is recomputed and rewritten.
+            let dict = read_safetensors(&path)
+                .map_err(|e| tracing::warn!("image cache entry {} unreadable ({e}); recomputing it", path.display()))
+                .ok();
+            if let Some(entry) = dict.as_ref().and_then(decode_entry) {
                 self.stats.hits += 1;
                 self.memory.insert(key.to_string(), entry.clone());
                 return Ok(Some(entry));
@@ -269,8 +272,13 @@ fn encode_entry(e: &CachedPrefix) -> Result<StateDict> {
 
 fn decode_entry(dict: &StateDict) -> Option<CachedPrefix> {
     let g = &dict.get("grid")?.data;
-    let grid = TokenGrid { prefix: g[0] as usize, h: g[1] as usize, w: g[2] as usize };
-    let hidden = dict.get(HIDDEN_KEY)?.data.clone();
+    let (&prefix, &h, &w) = (g.first()?, g.get(1)?, g.get(2)?);
+    let grid = TokenGrid { prefix: prefix as usize, h: h as usize, w: w as usize };
+    let hidden = dict.get(HIDDEN_KEY)?;
+    if hidden.data.len() != grid.tokens() * hidden.shape.get(1).copied().unwrap_or(0) {
+        return None;
+    }
+    let hidden = hidden.data.clone();
     let kept =
         dict.iter().filter_map(|(k, v)| Some((k.strip_prefix(KEPT_PREFIX)?.parse().ok()?, v.data.clone()))).collect();
     Some(CachedPrefix { grid, hidden, kept })

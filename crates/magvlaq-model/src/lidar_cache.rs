@@ -2,7 +2,12 @@
 //! trains, a cloud's output-stage features depend only on the cloud and the weights, so
 //! they are computed once per cloud (keyed by the cloud's bytes and a digest of the
 //! weights) and reused by every later step, mining refresh and evaluation. Clouds change
-//! with LiDAR augmentation, so a cache only pays off without it.
+//! with LiDAR augmentation, so a cache only pays off without it. A disk-backed cache keeps
+//! each entry as one safetensors file under its directory as well, so a later process
+//! (another training, an evaluation, a rerun of the demo) skips the encoder; a file that
+//! cannot be read (torn by a crash, foreign) is recomputed and rewritten, never an error.
+
+use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -12,6 +17,10 @@ use magvlaq_data::lidar::UtoniaInput;
 use crate::cache::{CacheStats, Fingerprint, SharedMap};
 use crate::encoders::utonia::{StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
+use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
+
+/// Key prefix of one output stage inside a disk entry (`stage.<s>`, `[n_s, c_s]`).
+const STAGE_PREFIX: &str = "stage.";
 
 /// One cloud's output stages: `[n_s, c_s]` rows per stage.
 #[derive(Debug, Clone)]
@@ -24,6 +33,8 @@ struct Entry {
 pub struct LidarCache {
     /// Shared by clones.
     memory: SharedMap<Entry>,
+    /// Directory of the disk entries (none: memory only).
+    disk: Option<PathBuf>,
     bound_ids: Vec<u64>,
     context: String,
     pub stats: CacheStats,
@@ -39,6 +50,30 @@ fn floats(t: Tensor<2>) -> Result<Vec<f32>> {
 impl LidarCache {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A memory cache backed by one file per cloud under `dir` (created).
+    pub fn on_disk(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        Ok(Self { disk: Some(dir.to_path_buf()), ..Self::default() })
+    }
+
+    fn path(&self, key: &str) -> Option<PathBuf> {
+        self.disk.as_ref().map(|d| d.join(format!("{key}.safetensors")))
+    }
+
+    /// The disk entry of `key` when it exists and holds `stages` with `channels` columns
+    /// each; anything else (missing, torn, foreign) is a miss.
+    fn read_disk(&self, key: &str, stages: &[usize], channels: &[usize]) -> Option<Entry> {
+        let path = self.path(key).filter(|p| p.is_file())?;
+        let dict = match read_safetensors(&path) {
+            Ok(d) => d,
+            Err(e) => {
+                tracing::warn!("LiDAR cache entry {} unreadable ({e}); recomputing it", path.display());
+                return None;
+            }
+        };
+        decode_entry(&dict, stages, channels)
     }
 
     pub fn len(&self) -> usize {
@@ -109,10 +144,19 @@ impl LidarCache {
                 entries.push(e);
                 continue;
             }
+            if let Some(e) = self.read_disk(&key, &encoder.out_stages, &encoder.model.config.channels) {
+                self.stats.hits += 1;
+                self.memory.insert(key, e.clone());
+                entries.push(e);
+                continue;
+            }
             self.stats.misses += 1;
             let out = encoder.tokens(std::slice::from_ref(cloud), device)?;
             let stages = out.into_iter().map(|s| Ok((s.stage, floats(s.feat)?))).collect::<Result<Vec<_>>>()?;
             let entry = Entry { stages };
+            if let Some(path) = self.path(&key) {
+                write_safetensors(&path, &encode_entry(&entry, &encoder.model.config.channels)?)?;
+            }
             self.memory.insert(key, entry.clone());
             entries.push(entry);
         }
@@ -138,5 +182,107 @@ impl LidarCache {
             out.push(StageOutput { stage, feat, coord: Vec::new(), grid: Vec::new(), offsets });
         }
         Ok(out)
+    }
+}
+
+fn encode_entry(e: &Entry, channels: &[usize]) -> Result<StateDict> {
+    let mut dict = StateDict::new();
+    for (s, v) in &e.stages {
+        let c = channels.get(*s).copied().unwrap_or(1).max(1);
+        dict.insert(format!("{STAGE_PREFIX}{s}"), RawTensor::new(vec![v.len() / c, c], v.clone())?);
+    }
+    Ok(dict)
+}
+
+/// The entry of a disk file, or `None` unless it holds exactly `stages`, each with its
+/// stage's channel count.
+fn decode_entry(dict: &StateDict, stages: &[usize], channels: &[usize]) -> Option<Entry> {
+    if dict.len() != stages.len() {
+        return None;
+    }
+    let stages = stages
+        .iter()
+        .map(|&s| {
+            let t = dict.get(&format!("{STAGE_PREFIX}{s}"))?;
+            let ok = t.shape.len() == 2 && Some(&t.shape[1]) == channels.get(s);
+            ok.then(|| (s, t.data.clone()))
+        })
+        .collect::<Option<Vec<_>>>()?;
+    Some(Entry { stages })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaConfig, UtoniaPreset};
+
+    /// A small deterministic cloud: a 6 x 6 x 2 block of voxels.
+    fn cloud(shift: f32) -> UtoniaInput {
+        let mut c = UtoniaInput { coord: Vec::new(), grid: Vec::new(), feat: Vec::new() };
+        for x in 0..6 {
+            for y in 0..6 {
+                for z in 0..2 {
+                    let p = [x as f32 * 0.1 + shift, y as f32 * 0.1, z as f32 * 0.1];
+                    c.coord.push(p);
+                    c.grid.push([x, y, z]);
+                    c.feat.push([p[0], p[1], p[2], 0.5, 0.5, 0.5, 0.0, 0.0, 1.0]);
+                }
+            }
+        }
+        c
+    }
+
+    fn encoder(device: &Device) -> UtoniaEncoder {
+        device.seed(7);
+        let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), device).expect("config");
+        UtoniaEncoder::new(model, UtoniaAdapt::Frozen, Some(vec![0, 2])).expect("encoder")
+    }
+
+    fn values(out: Vec<StageOutput>) -> Vec<Vec<f32>> {
+        out.into_iter().map(|s| s.feat.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32")).collect()
+    }
+
+    #[test]
+    fn disk_entries_serve_a_new_process_and_a_torn_file_is_recomputed() {
+        let device = Device::flex();
+        let enc = encoder(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let clouds = [cloud(0.0), cloud(0.35)];
+        let direct = values(enc.tokens(&clouds, &device).expect("forward"));
+
+        let mut first = LidarCache::on_disk(dir.path()).expect("cache");
+        assert_eq!(values(first.tokens(&enc, &clouds, &device).expect("cached")), direct);
+        assert_eq!((first.stats.hits, first.stats.misses), (0, 2));
+        let files: Vec<_> = std::fs::read_dir(dir.path()).expect("dir").map(|e| e.expect("entry").path()).collect();
+        assert_eq!(files.len(), 2, "one file per cloud");
+
+        // A second cache on the same directory (a later process) reads, computes nothing.
+        let mut second = LidarCache::on_disk(dir.path()).expect("cache");
+        assert_eq!(values(second.tokens(&enc, &clouds, &device).expect("from disk")), direct);
+        assert_eq!((second.stats.hits, second.stats.misses), (2, 0));
+
+        // Torn files (a crash mid-write of an older version) are misses, then rewritten.
+        for f in &files {
+            let bytes = std::fs::read(f).expect("read");
+            std::fs::write(f, &bytes[..bytes.len() / 2]).expect("tear");
+        }
+        let mut third = LidarCache::on_disk(dir.path()).expect("cache");
+        assert_eq!(values(third.tokens(&enc, &clouds, &device).expect("recomputed")), direct);
+        assert_eq!((third.stats.hits, third.stats.misses), (0, 2));
+        let mut fourth = LidarCache::on_disk(dir.path()).expect("cache");
+        fourth.tokens(&enc, &clouds, &device).expect("from disk again");
+        assert_eq!((fourth.stats.hits, fourth.stats.misses), (2, 0), "the torn files were rewritten");
+    }
+
+    #[test]
+    fn a_disk_entry_with_other_stages_is_a_miss() {
+        let device = Device::flex();
+        let enc = encoder(&device);
+        let channels = &enc.model.config.channels;
+        let entry = Entry { stages: vec![(0, vec![0.0; 2 * channels[0]])] };
+        let dict = encode_entry(&entry, channels).expect("encode");
+        assert!(decode_entry(&dict, &[0], channels).is_some());
+        assert!(decode_entry(&dict, &[0, 2], channels).is_none(), "a stage missing");
+        assert!(decode_entry(&dict, &[2], channels).is_none(), "another stage");
     }
 }

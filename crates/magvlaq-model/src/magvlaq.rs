@@ -48,6 +48,20 @@ impl BranchCaches {
         }
     }
 
+    /// Caches that also keep every entry under `dir` (`image/`, `aerial/`, `lidar/`), so
+    /// a later process with the same weights and preprocessing reads instead of
+    /// recomputing. Entries are keyed by content and weights: one directory can serve
+    /// any number of configs and worlds.
+    pub fn on_disk(cfg: &ModelConfig, dir: &std::path::Path) -> Result<Self> {
+        use crate::preprocess::Preprocess;
+        Ok(Self {
+            image: PrefixCache::on_disk_for(&Preprocess::square(cfg.image.input_size), &dir.join("image"))?,
+            aerial: PrefixCache::on_disk_for(&Preprocess::square(cfg.aerial.input_size), &dir.join("aerial"))?,
+            lidar: LidarCache::on_disk(&dir.join("lidar"))?,
+            sizes: (cfg.image.input_size, cfg.aerial.input_size),
+        })
+    }
+
     /// `previous` when it was made for the same preprocessing as `cfg` (entries are keyed
     /// by weights, so other weights simply miss), else fresh caches.
     pub fn reuse_or_new(previous: Option<Self>, cfg: &ModelConfig) -> Self {

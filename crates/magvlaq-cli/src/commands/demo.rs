@@ -62,6 +62,10 @@ pub struct DemoArgs {
     /// Trainings run at the same time (they share the caches).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    /// Keep the frozen encoders' outputs under this directory (about 1.5 GB for the small
+    /// demo), so a rerun skips the ~8-minute cold pass. Off by default.
+    #[arg(long)]
+    pub feature_cache: Option<PathBuf>,
 }
 
 /// What a demo preset sets: the world, the model preset and its overrides, the split.
@@ -313,7 +317,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let radius = base_cfg.train.negative_radius;
     let chance = chance_row("chance (random ranking)", &test_view, radius)?;
     let device = Device::flex();
-    let mut caches = BranchCaches::in_memory(&base_cfg.model);
+    let mut caches = super::feature_caches(&base_cfg.model, args.feature_cache.as_deref())?;
     let mut untrained = Row::new("untrained head (pretrained encoders)");
     let bar = ProgressBar::new(seeds);
     bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));

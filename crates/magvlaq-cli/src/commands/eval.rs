@@ -11,7 +11,7 @@ use magvlaq_data::{MapSelection, Split, SplitView};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::{load_ground_raw, tile_batch, Drop};
 use magvlaq_model::explain::{aerial_attention, ground_attention};
-use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
+use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_model::preprocess::Preprocess;
 use magvlaq_train::eval::{evaluate_run, EvalSetting, Evaluation};
 use magvlaq_train::trainer::build_model;
@@ -48,6 +48,10 @@ pub struct EvalArgs {
     /// Queries shown in the retrieval strips (0: none).
     #[arg(long, default_value_t = 8)]
     pub strips: usize,
+    /// Read and keep the frozen encoders' outputs under this directory (as `train
+    /// --feature-cache`).
+    #[arg(long)]
+    pub feature_cache: Option<PathBuf>,
     /// Retrieved tiles per strip row.
     #[arg(long, default_value_t = 5)]
     pub strip_k: usize,
@@ -164,7 +168,7 @@ pub fn eval_run(
     let weights = checkpoint.map(Path::to_path_buf).unwrap_or_else(|| run.best_model());
     let model =
         build_model(&cfg, None, Some(&weights), &device).with_context(|| format!("loading {}", weights.display()))?;
-    let mut caches = BranchCaches::in_memory(&cfg.model);
+    let mut caches = super::feature_caches(&cfg.model, args.and_then(|a| a.feature_cache.as_deref()))?;
     let t = &cfg.train;
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(

@@ -28,6 +28,20 @@ pub struct SplitArgs {
     pub val_fraction: f64,
 }
 
+/// Caches of the frozen encoders' outputs for `cfg`: on disk under `dir` when one is
+/// given (`--feature-cache`), else in memory.
+pub fn feature_caches(
+    cfg: &magvlaq_model::config::ModelConfig,
+    dir: Option<&std::path::Path>,
+) -> anyhow::Result<magvlaq_model::magvlaq::BranchCaches> {
+    use anyhow::Context;
+    match dir {
+        Some(d) => magvlaq_model::magvlaq::BranchCaches::on_disk(cfg, d)
+            .with_context(|| format!("opening the feature cache {}", d.display())),
+        None => Ok(magvlaq_model::magvlaq::BranchCaches::in_memory(cfg)),
+    }
+}
+
 impl SplitArgs {
     /// The split these flags describe.
     pub fn config(&self) -> magvlaq_data::SplitConfig {

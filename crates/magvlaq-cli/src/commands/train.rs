@@ -37,6 +37,11 @@ pub struct TrainArgs {
     pub resume: bool,
     #[command(flatten)]
     pub split: super::SplitArgs,
+    /// Keep the frozen encoders' outputs under this directory (about 0.5 MB per image and
+    /// 0.1 MB per scan), so later trainings and evaluations with the same weights skip
+    /// them. Entries are keyed by content and weights; one directory serves every run.
+    #[arg(long)]
+    pub feature_cache: Option<PathBuf>,
 }
 
 /// Progress bars for the loop's events.
@@ -170,9 +175,19 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         split.validate().context("the split options")?;
         Some((cfg, DataSpec { split, ..DataSpec::new(kind, root, args.maps) }))
     };
+    let caches = match &args.feature_cache {
+        Some(dir) => {
+            let model_cfg = match &setup {
+                Some((cfg, _)) => cfg.model.clone(),
+                None => run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?.0.model,
+            };
+            Some(super::feature_caches(&model_cfg, Some(dir))?)
+        }
+        None => None,
+    };
     let bars = Bars::new(false);
     let hooks = Hooks { event: &|e| bars.on(e), interrupt: &|_, _| false };
-    let out = magvlaq_train::train(&run, setup, args.resume, Some(&resolve_weights), None, &hooks)
+    let out = magvlaq_train::train(&run, setup, args.resume, Some(&resolve_weights), caches, &hooks)
         .with_context(|| format!("training in {}", run.root.display()))?;
     plot_run(&run)?;
     summary(&run, &out);
