@@ -37,8 +37,13 @@ fn fails(o: std::process::Output, what: &str) -> String {
 
 /// A random tiny model saved as `dir/model.safetensors` (+ model.json), seeded.
 fn save_model(dir: &Path, seed: u64) -> PathBuf {
+    save_model_with(dir, seed, &[])
+}
+
+/// [`save_model`] with config overrides.
+fn save_model_with(dir: &Path, seed: u64, overrides: &[String]) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
-    let cfg = ModelConfig::load(&tiny_config(), &[]).unwrap();
+    let cfg = ModelConfig::load(&tiny_config(), overrides).unwrap();
     let device = Device::flex();
     device.seed(seed);
     let model = MagVlaq::new(&cfg, None, &device).unwrap();
@@ -259,4 +264,58 @@ fn index_localize_and_serve_on_the_tiny_world() {
     std::fs::write(&desc, bytes).unwrap();
     let e = fails(magvlaq().args(["index", "stats", "--index"]).arg(&index).output().unwrap(), "damaged index");
     assert!(e.contains("checksum mismatch"), "{e}");
+}
+
+/// A model that reads north-up scans refuses a scan without a heading, and with the
+/// heading from the query's oxts pose answers exactly as the split evaluation (which reads
+/// the heading itself) does.
+#[test]
+fn a_north_up_model_needs_the_heading_and_uses_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let world = dir.path().join("world");
+    generate(&SynthConfig::preset(Preset::Tiny, 5), &world, &|_| {}).expect("world");
+    let ck = save_model_with(&dir.path().join("model"), 1, &["lidar.north_up=true".to_string()]);
+    let view = SplitView::open(DatasetKind::Kitti360Ag, &world, Split::Test, &DatasetConfig::default()).unwrap();
+    let index = dir.path().join("index");
+    let mut c = magvlaq();
+    c.args(["index", "build", "--dataset", "kitti360-ag", "--split", "test", "--checkpoint"]).arg(&ck);
+    ok(c.arg("--root").arg(&world).arg("--out").arg(&index).output().unwrap(), "index build");
+
+    let q = &view.queries[0];
+    let points = q.lidar.to_string_lossy().into_owned();
+    let k_arg = view.tiles.len().min(5).to_string();
+    let mut c = magvlaq();
+    c.args(["localize", "--points", &points, "--points-format", "xyz", "-k", &k_arg, "--index"]).arg(&index);
+    let e = fails(c.arg("--checkpoint").arg(&ck).output().unwrap(), "no heading");
+    assert!(e.contains("heading") && e.contains("north-up"), "{e}");
+
+    let yaw = magvlaq_data::oxts::read_oxts(&q.pose_source).unwrap().yaw.expect("the synthetic oxts has a yaw");
+    let yaw_arg = yaw.to_string();
+    let answer = localize_json(
+        &index,
+        &ck,
+        &["--points", &points, "--points-format", "xyz", "-k", &k_arg, "--heading", &yaw_arg],
+    );
+    let report_path = dir.path().join("split.json");
+    let mut c = magvlaq();
+    c.args(["localize", "--dataset", "kitti360-ag", "--split", "test", "--drop", "camera", "-k", &k_arg, "--index"]);
+    c.arg(&index).arg("--checkpoint").arg(&ck).arg("--root").arg(&world).arg("--out").arg(&report_path);
+    ok(c.output().unwrap(), "localize split");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    let first = &report["outcomes"][0]["answer"];
+    let distances = |a: &serde_json::Value| -> Vec<f64> {
+        a["hits"].as_array().unwrap().iter().map(|h| h["distance"].as_f64().unwrap()).collect()
+    };
+    assert_eq!(first["hits"].as_array().map(|h| h.len()), answer["hits"].as_array().map(|h| h.len()));
+    for (a, b) in distances(&answer).iter().zip(distances(first)) {
+        assert!((a - b).abs() < 1e-5, "{answer} vs {first}");
+    }
+    // Another heading gives another descriptor (the rotation is applied).
+    let turned = (yaw + std::f64::consts::FRAC_PI_2).to_string();
+    let other = localize_json(
+        &index,
+        &ck,
+        &["--points", &points, "--points-format", "xyz", "-k", &k_arg, "--heading", &turned],
+    );
+    assert_ne!(distances(&other), distances(&answer), "the heading changed nothing");
 }

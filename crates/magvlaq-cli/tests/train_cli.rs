@@ -220,6 +220,7 @@ fn tiny_demo_prints_the_table() {
         "camera fails",
         "LiDAR fails",
         "camera only",
+        "CSLS hubness correction",
         "unseen world (seed 7): chance",
         "unseen world (seed 7, ",
         "distinct top-1",
@@ -228,7 +229,7 @@ fn tiny_demo_prints_the_table() {
     }
     let j = read_json(&dir.path().join("demo.json"));
     let rows = j["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 11);
+    assert_eq!(rows.len(), 12);
     // Every trained row and the untrained one count their distinct top-1 tiles (one per seed).
     for r in rows
         .iter()
@@ -248,6 +249,7 @@ fn tiny_demo_prints_the_table() {
     assert!(dir.path().join("demo.md").is_file());
     assert!(dir.path().join("runs/odec-seed0/eval/test-satellite/strips.png").is_file());
     assert!(dir.path().join("runs/odec-seed0/eval/test-satellite@unseen-seed7/results.json").is_file());
+    assert!(dir.path().join("runs/odec-seed0/eval/test-satellite-csls10/results.json").is_file());
     assert!(dir.path().join("world-tiny-seed7/synth.json").is_file());
 
     // A world folder of another seed is refused, not silently reused.
@@ -273,5 +275,5 @@ fn tiny_full_demo_adds_the_paper_ablations() {
         assert!(out.contains(row), "row {row:?} missing:\n{out}");
     }
     let rows = read_json(&dir.path().join("demo.json"))["rows"].as_array().expect("rows").len();
-    assert_eq!(rows, 16);
+    assert_eq!(rows, 17);
 }

@@ -50,6 +50,10 @@ pub struct LidarBranchConfig {
     /// first stages (KITTI360-AG's 0.5 m scans at 5 cm: stages 0-3 keep every point).
     #[serde(default = "reference_voxel_m")]
     pub voxel_m: f32,
+    /// Feed scans rotated north-up with the vehicle heading (KITTI oxts yaw) instead of
+    /// the sensor frame (the reference). See `UtoniaInputConfig::north_up`.
+    #[serde(default)]
+    pub north_up: bool,
 }
 
 fn reference_voxel_m() -> f32 {
@@ -63,7 +67,7 @@ impl LidarBranchConfig {
     /// `base` (sampling, channels) with this encoder's voxel size: every caller that turns
     /// scans into input for this model goes through here.
     pub fn input_config(&self, base: UtoniaInputConfig) -> UtoniaInputConfig {
-        UtoniaInputConfig { voxel_m: self.voxel_m, ..base }
+        UtoniaInputConfig { voxel_m: self.voxel_m, north_up: self.north_up, ..base }
     }
 }
 

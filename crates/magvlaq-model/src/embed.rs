@@ -9,6 +9,7 @@ use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSourc
 use magvlaq_data::lidar::{utonia_input, UtoniaInput, UtoniaInputConfig};
 use magvlaq_data::{DatasetKind, Modalities, SplitView};
 use magvlaq_geo::UtmZone;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
@@ -78,6 +79,9 @@ pub struct GroundRaw {
     pub xyz: Option<Vec<[f32; 3]>>,
     /// `[N][3]` colours in [0, 1] from the camera, when calibration allows it.
     pub colours: Option<Vec<[f32; 3]>>,
+    /// Vehicle heading (rad, east = 0, counter-clockwise) when the pose gives one (KITTI
+    /// oxts), or why not.
+    pub heading: std::result::Result<f64, String>,
 }
 
 /// Reads query `i` of `view` without the `drop`ped sensor; points are coloured from the
@@ -100,7 +104,25 @@ pub fn load_ground_raw(view: &SplitView, i: usize, drop: Option<Drop>, colour: b
         }
         _ => None,
     };
-    Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours })
+    let heading = heading_of(view, i);
+    Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours, heading })
+}
+
+/// The heading of query `i` from its KITTI oxts pose, or why there is none.
+fn heading_of(view: &SplitView, i: usize) -> std::result::Result<f64, String> {
+    let q = &view.queries[i];
+    if view.kind != DatasetKind::Kitti360Ag {
+        return Err(format!("headings are read from KITTI oxts poses only, not {}", view.kind));
+    }
+    let pose = magvlaq_data::oxts::read_oxts(&q.pose_source).map_err(|e| e.to_string())?;
+    pose.yaw.ok_or_else(|| format!("{}: the oxts line has no yaw field", q.pose_source.display()))
+}
+
+/// `xyz` rotated about z by `yaw`: sensor x forward / y left -> x east / y north.
+pub fn rotate_north_up(xyz: &[[f32; 3]], yaw: f64) -> Vec<[f32; 3]> {
+    let (s, c) = yaw.sin_cos();
+    let (s, c) = (s as f32, c as f32);
+    xyz.iter().map(|&[x, y, z]| [c * x - s * y, s * x + c * y, z]).collect()
 }
 
 /// Per-point colours `[N][3]` from the ground camera image: the perspective camera 00,
@@ -121,8 +143,43 @@ pub fn colour_from_camera(
 }
 
 /// The Utonia input of a raw sample (None without LiDAR).
+/// With `cfg.north_up` the scan is first rotated by the sample's heading.
 pub fn cloud_of(raw: &GroundRaw, cfg: &UtoniaInputConfig) -> Result<Option<UtoniaInput>> {
-    raw.xyz.as_ref().map(|xyz| utonia_input(xyz, raw.colours.as_deref(), cfg).map_err(data_err)).transpose()
+    let Some(xyz) = raw.xyz.as_ref() else { return Ok(None) };
+    let cloud = if cfg.north_up {
+        let yaw = raw.heading.as_ref().map_err(|why| {
+            ModelError::Config(format!("lidar.north_up needs each scan's heading, and this one has none: {why}"))
+        })?;
+        utonia_input(&rotate_north_up(xyz, *yaw), raw.colours.as_deref(), cfg)
+    } else {
+        utonia_input(xyz, raw.colours.as_deref(), cfg)
+    };
+    cloud.map(Some).map_err(data_err)
+}
+
+/// The camera images and Utonia inputs of queries `rows` of `view`, in row order, read
+/// and preprocessed in parallel (decoding, colouring and normals are per sample).
+pub fn load_ground_batch(
+    view: &SplitView,
+    rows: &[usize],
+    drop: Option<Drop>,
+    colour: bool,
+    lidar: &UtoniaInputConfig,
+) -> Result<(Vec<RgbImage>, Vec<UtoniaInput>)> {
+    let samples = rows
+        .par_iter()
+        .map(|&i| {
+            let raw = load_ground_raw(view, i, drop, colour)?;
+            Ok((cloud_of(&raw, lidar)?, raw.image))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut images = Vec::with_capacity(rows.len());
+    let mut clouds = Vec::with_capacity(rows.len());
+    for (cloud, image) in samples {
+        clouds.extend(cloud);
+        images.extend(image);
+    }
+    Ok((images, clouds))
 }
 
 /// Embeds every query (ground) or tile (aerial) of `view`. `progress(done, total)` is
@@ -187,13 +244,7 @@ pub fn embed_rows(
     for (chunk_no, chunk) in rows.chunks(opts.batch).enumerate() {
         let desc = match side {
             Side::Ground => {
-                let mut images = Vec::new();
-                let mut clouds = Vec::new();
-                for &i in chunk {
-                    let raw = load_ground_raw(view, i, opts.drop, opts.colour_points)?;
-                    clouds.extend(cloud_of(&raw, &lidar_cfg)?);
-                    images.extend(raw.image);
-                }
+                let (images, clouds) = load_ground_batch(view, chunk, opts.drop, opts.colour_points, &lidar_cfg)?;
                 let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
                 let clouds = if clouds.is_empty() { None } else { Some(clouds) };
                 model.ground_forward(images, clouds.as_deref(), caches.as_deref_mut(), false, device)?.output.descriptor
@@ -228,11 +279,49 @@ pub fn embed_rows(
 pub fn tile_batch(view: &SplitView, rows: &[usize], pre: &Preprocess, device: &Device) -> Result<Vec<Tensor<4>>> {
     let types = view.maps.types().len();
     let mut per_type: Vec<Vec<RgbImage>> = vec![Vec::new(); types];
-    for &i in rows {
-        let tile = view.load_tile(i).map_err(data_err)?;
+    // Decoded in parallel, kept in row order.
+    let tiles = rows.par_iter().map(|&i| view.load_tile(i).map_err(data_err)).collect::<Result<Vec<_>>>()?;
+    for tile in tiles {
         for (k, (_, img)) in tile.images.into_iter().enumerate() {
             per_type[k].push(img);
         }
     }
     per_type.iter().map(|imgs| pre.batch(imgs, device)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TOL: f32 = 1e-6;
+
+    fn close(a: [f32; 3], b: [f32; 3]) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() < TOL)
+    }
+
+    #[test]
+    fn north_up_turns_the_sensor_frame_by_the_heading() {
+        let forward_left = [[1.0, 0.0, 0.5], [0.0, 1.0, -0.5]];
+        // Heading east (0): the sensor frame is already east / north.
+        let east = rotate_north_up(&forward_left, 0.0);
+        assert!(close(east[0], [1.0, 0.0, 0.5]) && close(east[1], [0.0, 1.0, -0.5]));
+        // Heading north: forward is north, left is west; heights unchanged.
+        let north = rotate_north_up(&forward_left, std::f64::consts::FRAC_PI_2);
+        assert!(close(north[0], [0.0, 1.0, 0.5]), "{:?}", north[0]);
+        assert!(close(north[1], [-1.0, 0.0, -0.5]), "{:?}", north[1]);
+    }
+
+    #[test]
+    fn north_up_without_a_heading_is_a_clear_error() {
+        let raw = GroundRaw {
+            image: None,
+            xyz: Some(vec![[1.0, 2.0, 0.0]; 4]),
+            colours: None,
+            heading: Err("headings are read from KITTI oxts poses only, not nuscenes-ag".into()),
+        };
+        let cfg = UtoniaInputConfig { north_up: true, ..Default::default() };
+        let err = cloud_of(&raw, &cfg).expect_err("no heading").to_string();
+        assert!(err.contains("north_up") && err.contains("nuscenes-ag"), "{err}");
+        assert!(cloud_of(&raw, &UtoniaInputConfig::default()).expect("sensor frame").is_some());
+    }
 }

@@ -13,6 +13,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use magvlaq_data::lidar::features::UTONIA_IN_CHANNELS;
 use magvlaq_data::lidar::UtoniaInput;
+use rayon::prelude::*;
 
 use crate::cache::{CacheStats, Fingerprint, SharedMap};
 use crate::encoders::utonia::{StageOutput, UtoniaEncoder};
@@ -136,27 +137,33 @@ impl LidarCache {
             return encoder.tokens(clouds, device);
         }
         self.bind(encoder);
+        let (stages, channels) = (&encoder.out_stages, &encoder.model.config.channels);
+        // Keys, disk reads and the encoder runs of the misses are per cloud: in parallel,
+        // each cloud alone (its tokens never depend on the batch), results in input order.
+        let keys: Vec<String> = clouds.par_iter().map(|c| self.key(c)).collect();
+        let mut found: Vec<Option<Entry>> =
+            keys.par_iter().map(|k| self.memory.get(k).or_else(|| self.read_disk(k, stages, channels))).collect();
+        let missing: Vec<usize> = (0..clouds.len()).filter(|&i| found[i].is_none()).collect();
+        self.stats.hits += clouds.len() - missing.len();
+        self.stats.misses += missing.len();
+        let computed = missing
+            .par_iter()
+            .map(|&i| {
+                let out = encoder.tokens(std::slice::from_ref(&clouds[i]), device)?;
+                let entry =
+                    Entry { stages: out.into_iter().map(|s| Ok((s.stage, floats(s.feat)?))).collect::<Result<_>>()? };
+                if let Some(path) = self.path(&keys[i]) {
+                    write_safetensors(&path, &encode_entry(&entry, channels)?)?;
+                }
+                Ok((i, entry))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (i, entry) in computed {
+            found[i] = Some(entry);
+        }
         let mut entries = Vec::with_capacity(clouds.len());
-        for cloud in clouds {
-            let key = self.key(cloud);
-            if let Some(e) = self.memory.get(&key) {
-                self.stats.hits += 1;
-                entries.push(e);
-                continue;
-            }
-            if let Some(e) = self.read_disk(&key, &encoder.out_stages, &encoder.model.config.channels) {
-                self.stats.hits += 1;
-                self.memory.insert(key, e.clone());
-                entries.push(e);
-                continue;
-            }
-            self.stats.misses += 1;
-            let out = encoder.tokens(std::slice::from_ref(cloud), device)?;
-            let stages = out.into_iter().map(|s| Ok((s.stage, floats(s.feat)?))).collect::<Result<Vec<_>>>()?;
-            let entry = Entry { stages };
-            if let Some(path) = self.path(&key) {
-                write_safetensors(&path, &encode_entry(&entry, &encoder.model.config.channels)?)?;
-            }
+        for (key, entry) in keys.into_iter().zip(found) {
+            let entry = entry.ok_or_else(|| ModelError::Config("LiDAR cache: a cloud was not computed".into()))?;
             self.memory.insert(key, entry.clone());
             entries.push(entry);
         }

@@ -17,6 +17,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -138,10 +139,12 @@ impl Preprocess {
             return Err(ModelError::Config("preprocess needs at least one image".into()));
         }
         let plane = self.height * self.width;
+        // Resized in parallel (bilinear resampling of camera panoramas is per image).
+        let planes =
+            images.par_iter().map(|image| Ok(self.normalize(&self.resize(image)?))).collect::<Result<Vec<_>>>()?;
         let mut data = Vec::with_capacity(images.len() * CHANNELS * plane);
-        for image in images {
-            let resized = self.resize(image)?;
-            data.extend(self.normalize(&resized));
+        for p in planes {
+            data.extend(p);
         }
         Ok(Tensor::from_data(TensorData::new(data, [images.len(), CHANNELS, self.height, self.width]), device))
     }

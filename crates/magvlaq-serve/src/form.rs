@@ -14,8 +14,11 @@ pub(crate) const FIELD_POINTS: &str = "points";
 pub(crate) const FIELD_POINTS_FORMAT: &str = "points_format";
 /// Text field with the number of tiles to return.
 pub(crate) const FIELD_K: &str = "k";
+/// Text field with the vehicle heading (rad, east = 0, counter-clockwise), needed with
+/// the scan by models that read north-up scans.
+pub(crate) const FIELD_HEADING: &str = "heading";
 /// The fields a form may have.
-const KNOWN_FIELDS: [&str; 4] = [FIELD_IMAGE, FIELD_POINTS, FIELD_POINTS_FORMAT, FIELD_K];
+const KNOWN_FIELDS: [&str; 5] = [FIELD_IMAGE, FIELD_POINTS, FIELD_POINTS_FORMAT, FIELD_K, FIELD_HEADING];
 /// Scan format when the form has no `points_format` (a KITTI velodyne `.bin`).
 pub(crate) const DEFAULT_POINT_FORMAT: PointFormat = PointFormat::Xyzi;
 /// Longest text field accepted, bytes.
@@ -32,6 +35,7 @@ pub(crate) struct LocalizeForm {
     pub points: Option<(String, Vec<u8>)>,
     pub point_format: PointFormat,
     pub k: usize,
+    pub heading: Option<f64>,
 }
 
 /// `s` cut to [`MAX_ECHOED_CHARS`], for error messages.
@@ -76,6 +80,18 @@ pub(crate) fn parse_k(s: &str, max_k: usize) -> Result<usize, ApiError> {
     Ok(k)
 }
 
+/// Parses a `heading` value (finite radians).
+pub(crate) fn parse_heading(s: &str) -> Result<f64, ApiError> {
+    let s = s.trim();
+    match s.parse::<f64>() {
+        Ok(h) if h.is_finite() => Ok(h),
+        _ => Err(ApiError::bad_request(format!(
+            "field `{FIELD_HEADING}`: `{}` is not a finite angle in radians",
+            echo(s)
+        ))),
+    }
+}
+
 /// Reads a short text field.
 async fn text_field(field: axum::extract::multipart::Field<'_>, name: &str) -> Result<String, ApiError> {
     let bytes = field.bytes().await.map_err(multipart_error)?;
@@ -104,6 +120,7 @@ pub(crate) async fn parse(mut multipart: Multipart, max_k: usize, default_k: usi
     let mut points: Option<(String, Vec<u8>)> = None;
     let mut point_format: Option<PointFormat> = None;
     let mut k: Option<usize> = None;
+    let mut heading: Option<f64> = None;
     while let Some(field) = multipart.next_field().await.map_err(multipart_error)? {
         let name = field.name().unwrap_or_default().to_string();
         let file_name = field.file_name().map(echo);
@@ -129,6 +146,10 @@ pub(crate) async fn parse(mut multipart: Multipart, max_k: usize, default_k: usi
             FIELD_K => {
                 once(&k, FIELD_K)?;
                 k = Some(parse_k(&text_field(field, FIELD_K).await?, max_k)?);
+            }
+            FIELD_HEADING => {
+                once(&heading, FIELD_HEADING)?;
+                heading = Some(parse_heading(&text_field(field, FIELD_HEADING).await?)?);
             }
             "" => return Err(ApiError::bad_request("a multipart field has no name")),
             other => {
@@ -159,7 +180,7 @@ pub(crate) async fn parse(mut multipart: Multipart, max_k: usize, default_k: usi
         }
     }
     let k = k.unwrap_or_else(|| default_k.clamp(1, max_k.max(1)));
-    Ok(LocalizeForm { images, points, point_format, k })
+    Ok(LocalizeForm { images, points, point_format, k, heading })
 }
 
 #[cfg(test)]
@@ -173,6 +194,10 @@ mod tests {
         assert!(parse_k("11", 10).is_err());
         assert!(parse_k("-1", 10).is_err());
         assert!(parse_k("five", 10).is_err());
+        assert_eq!(parse_heading(" -1.5 ").ok(), Some(-1.5));
+        assert!(parse_heading("NaN").is_err());
+        assert!(parse_heading("inf").is_err());
+        assert!(parse_heading("north").is_err());
         assert_eq!(parse_point_format("XYZ").ok(), Some(PointFormat::Xyz));
         assert_eq!(parse_point_format("nuscenes5").ok(), Some(PointFormat::NuScenes5));
         assert!(parse_point_format("pcd").is_err());

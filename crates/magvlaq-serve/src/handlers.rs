@@ -231,6 +231,7 @@ async fn parse_form(app: &AppState, parts: Parts, bytes: Vec<u8>) -> Result<Loca
 /// Decodes the query and localises it (on a blocking thread).
 fn run_query(backend: &dyn Backend, form: &LocalizeForm) -> Result<Localization, LocalizeError> {
     let points = form.points.as_ref().map(|(label, bytes)| (label.as_str(), bytes.as_slice(), form.point_format));
-    let query = QueryInput::decode(&form.images, points)?;
+    let mut query = QueryInput::decode(&form.images, points)?;
+    query.heading = form.heading;
     backend.localize(query, form.k)
 }

@@ -30,7 +30,8 @@ fn valid_query_round_trips_and_reaches_the_backend() {
         .part("image", file_part(png(8, 4), "left.png"))
         .part("image", file_part(png(6, 4), "right.png"))
         .part("points", file_part(points(10, 4), "scan.bin"))
-        .text("k", "3");
+        .text("k", "3")
+        .text("heading", "-1.571");
     let response = http.post(server.url("/localize")).multipart(form).send().expect("request");
     assert_eq!(response.status().as_u16(), 200);
     let got: Localization = response.json().expect("Localization JSON");
@@ -51,9 +52,10 @@ fn valid_query_round_trips_and_reaches_the_backend() {
 
     let seen = fake.seen();
     assert_eq!(seen.len(), 3);
-    assert_eq!(seen[0], common::Seen { images: vec![(8, 4), (6, 4)], points: Some(10), k: 3 });
-    assert_eq!(seen[1], common::Seen { images: vec![], points: Some(7), k: magvlaq_serve::DEFAULT_K });
-    assert_eq!(seen[2], common::Seen { images: vec![(5, 3)], points: None, k: magvlaq_serve::DEFAULT_K });
+    let seen_of = |images, points, k, heading_mrad| common::Seen { images, points, k, heading_mrad };
+    assert_eq!(seen[0], seen_of(vec![(8, 4), (6, 4)], Some(10), 3, Some(-1571)));
+    assert_eq!(seen[1], seen_of(vec![], Some(7), magvlaq_serve::DEFAULT_K, None));
+    assert_eq!(seen[2], seen_of(vec![(5, 3)], None, magvlaq_serve::DEFAULT_K, None));
     assert_eq!(server.stop(), Ok(()), "graceful shutdown");
 }
 
@@ -96,6 +98,11 @@ fn malformed_requests_get_json_errors() {
     error_json(post_raw(&server, "application/json", b"{}".to_vec()), 415);
     // Only a k.
     error_json(send(Form::new().text("k", "3")), 400);
+    // A heading that is not a finite angle, or given twice.
+    let msg = error_json(send(common::valid_form().text("heading", "NaN")), 400);
+    assert!(msg.contains("heading"), "{msg}");
+    let msg = error_json(send(common::valid_form().text("heading", "1").text("heading", "2")), 400);
+    assert!(msg.contains("more than once"), "{msg}");
     // Undecodable image.
     let msg = error_json(send(Form::new().part("image", file_part(b"GIF89a nope".to_vec(), "x.gif"))), 400);
     assert!(msg.contains("x.gif"), "{msg}");

@@ -125,6 +125,44 @@ pub fn evaluate(
     Ok(Evaluation { setting, report, queries, tiles, ranked, diagnostics })
 }
 
+/// `eval` re-ranked with the CSLS hubness correction (`magvlaq_retrieval::hubness`): each
+/// tile's penalty is the mean cosine to its `k_csls` nearest `reference` queries (held-out
+/// ground descriptors of the same model, e.g. the validation split, never the evaluated
+/// queries); recall and the collapse diagnostics are recomputed, the sensor mass kept.
+/// Not part of MAG-VLAQ (which ranks by L2 alone): an evaluation option.
+pub fn with_csls(
+    eval: &Evaluation,
+    reference: &Embeddings,
+    k_csls: usize,
+    ks: &[usize],
+    radius_m: f64,
+) -> Result<Evaluation> {
+    let tiles = &eval.tiles;
+    let queries = &eval.queries;
+    let t = magvlaq_retrieval::Descriptors::new(&tiles.data, tiles.dim)?;
+    let q = magvlaq_retrieval::Descriptors::new(&queries.data, queries.dim)?;
+    let penalty = magvlaq_retrieval::csls_penalty(
+        t,
+        magvlaq_retrieval::Descriptors::new(&reference.data, reference.dim)?,
+        k_csls,
+    )?;
+    let k = ks.iter().copied().max().unwrap_or(1);
+    let ranked = magvlaq_retrieval::search_penalised(t, q, &penalty, k)?;
+    let store = DescriptorStore::with_zones(
+        tiles.dim,
+        tiles.data.clone(),
+        tiles.ids.clone(),
+        tiles.utm.clone(),
+        tiles.zones.clone(),
+    )?;
+    let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
+    let report =
+        recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
+    let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
+    let diagnostics = Diagnostics { collapse, sensor_mass: eval.diagnostics.sensor_mass.clone() };
+    Ok(Evaluation { report, ranked, diagnostics, ..eval.clone() })
+}
+
 /// The validation score used for model selection and the LR plateau: R@1 + R@5 + R@10
 /// (the reference's selection metric, here on the validation split).
 pub fn selection_score(report: &RecallReport) -> f64 {

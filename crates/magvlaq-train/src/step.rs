@@ -11,6 +11,7 @@ use magvlaq_data::SplitView;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
+use rayon::prelude::*;
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
@@ -88,17 +89,26 @@ pub fn train_step(
     ctx.device.seed(Rng::derive(seed, &[STREAM_DEVICE, epoch as u64, step]).next_u64());
 
     // Ground inputs, augmented.
+    // Read and preprocessed in parallel; each sample's augmentation is drawn from its own
+    // stream, so the order of the work does not change the numbers.
+    let samples = batch
+        .par_iter()
+        .enumerate()
+        .map(|(i, tr)| {
+            let mut raw = load_ground_raw(ctx.view, tr.query, drop, true)?;
+            let draw = t.augment.draw(Rng::derive(seed, &[STREAM_AUGMENT, epoch as u64, step, i as u64]).next_u64());
+            let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
+            if let Some(xyz) = raw.xyz.as_mut() {
+                *xyz = LidarAugment::apply(&draw, xyz);
+            }
+            Ok((cloud_of(&raw, &lidar_cfg)?, raw.image))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut images = Vec::with_capacity(batch.len());
     let mut clouds = Vec::with_capacity(batch.len());
-    for (i, tr) in batch.iter().enumerate() {
-        let mut raw = load_ground_raw(ctx.view, tr.query, drop, true)?;
-        let draw = t.augment.draw(Rng::derive(seed, &[STREAM_AUGMENT, epoch as u64, step, i as u64]).next_u64());
-        let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
-        if let Some(xyz) = raw.xyz.as_mut() {
-            *xyz = LidarAugment::apply(&draw, xyz);
-        }
-        clouds.extend(cloud_of(&raw, &lidar_cfg)?);
-        images.extend(raw.image);
+    for (cloud, image) in samples {
+        clouds.extend(cloud);
+        images.extend(image);
     }
     let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
     let clouds = if clouds.is_empty() { None } else { Some(clouds) };

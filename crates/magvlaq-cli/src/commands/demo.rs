@@ -14,10 +14,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::{MapSelection, Split, SplitConfig};
 use magvlaq_model::burn::tensor::Device;
-use magvlaq_model::embed::Drop;
+use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Side};
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::eval::{evaluate, evaluate_run, EvalSetting};
+use magvlaq_train::eval::{evaluate, evaluate_run, with_csls, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, Hooks, RunConfig, RunDir};
 use serde::Serialize;
@@ -44,7 +44,7 @@ const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
 /// Options of the demo.
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// small (the demo world and DINOv2-S, about 16 minutes on 2 cores) or tiny (about a
+    /// small (the demo world and DINOv2-S, about 20 minutes on 2 cores) or tiny (about a
     /// minute: the tiny world and a tiny random model, for CI).
     #[arg(long, default_value = "small")]
     pub preset: String,
@@ -62,8 +62,8 @@ pub struct DemoArgs {
     /// Trainings run at the same time (they share the caches).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
-    /// Keep the frozen encoders' outputs under this directory (about 1.5 GB for the small
-    /// demo), so a rerun skips the ~8-minute cold pass. Off by default.
+    /// Keep the frozen encoders' outputs under this directory (about 3 GB for the small
+    /// demo), so a rerun skips the ~7-minute cold pass. Off by default.
     #[arg(long)]
     pub feature_cache: Option<PathBuf>,
 }
@@ -158,8 +158,15 @@ struct JobOut {
     run: PathBuf,
     test: Scored,
     failures: Vec<(Drop, Scored)>,
+    /// The test split re-ranked with CSLS (default model only).
+    csls: Option<Scored>,
     seconds: f64,
 }
+
+/// Neighbours of the CSLS hubness correction of the demo's extra row: each test tile's
+/// penalty is its mean cosine to its 10 nearest validation queries (Conneau et al. 2018
+/// use 10).
+const DEMO_CSLS_K: usize = 10;
 
 /// Trains and evaluates one (ablation, seed).
 fn job(
@@ -192,11 +199,24 @@ fn job(
     )
     .with_context(|| format!("training {}", dir.display()))?;
     let mut caches = out.caches;
-    let test = Scored::of(out.test.context("the run gave no test evaluation")?);
+    let test_eval = out.test.context("the run gave no test evaluation")?;
     let mut failures = Vec::new();
+    let mut csls = None;
     if ab.sensor_failures {
         let device = Device::flex();
         let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
+        // The hubness-corrected ranking: penalties from the validation queries (held out
+        // from training, never the test queries).
+        let val = spec.open(Split::Val)?;
+        let rows: Vec<usize> = (0..val.queries.len()).collect();
+        let opts = EmbedOptions { batch: cfg.train.eval_batch, ..EmbedOptions::default() };
+        let reference =
+            embed_rows(&model, &cfg.model, &val, Side::Ground, &rows, &opts, Some(&mut caches), &device, &|_, _| {})?;
+        let corrected =
+            with_csls(&test_eval, &reference, DEMO_CSLS_K, &cfg.train.recall_at, cfg.train.negative_radius)?;
+        let slug = format!("{}-csls{DEMO_CSLS_K}", test_eval.setting.slug());
+        magvlaq_train::report::write_results(&dir.join("eval").join(slug), &[&corrected], out.state.best_epoch)?;
+        csls = Some(Scored::of(corrected));
         let view = spec.open(Split::Test)?;
         for drop in [Drop::Camera, Drop::Lidar] {
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
@@ -205,7 +225,9 @@ fn job(
             failures.push((drop, Scored::of(e)));
         }
     }
-    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, seconds: t.elapsed().as_secs_f64() }, caches))
+    let test = Scored::of(test_eval);
+    let seconds = t.elapsed().as_secs_f64();
+    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls, seconds }, caches))
 }
 
 /// Fills the shared frozen-encoder caches with every query and tile of the training and
@@ -415,16 +437,24 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let mut row = Row::new(ab.label);
         let mut failure_rows =
             [Row::new(&format!("{}, camera fails", ab.label)), Row::new(&format!("{}, LiDAR fails", ab.label))];
+        let mut csls_row = Row::new(&format!(
+            "{}, CSLS hubness correction (k = {DEMO_CSLS_K}, validation queries; not the paper's ranking)",
+            ab.label
+        ));
         for r in results.iter().filter(|r| r.ablation == a) {
             row.add(&r.test, Some(&r.run));
             for (drop, rep) in &r.failures {
                 let slot = if *drop == Drop::Camera { 0 } else { 1 };
                 failure_rows[slot].add(rep, Some(&r.run));
             }
+            if let Some(c) = &r.csls {
+                csls_row.add(c, Some(&r.run));
+            }
         }
         rows.push(row);
         if ab.sensor_failures {
             rows.extend(failure_rows);
+            rows.push(csls_row);
         }
     }
     let (unseen, unseen_queries, unseen_tiles) = unseen_rows(size, args, &spec, &results, &abl, &mut caches, radius)?;

@@ -83,6 +83,10 @@ pub struct LocalizeArgs {
     /// or nuscenes5.
     #[arg(long, default_value = "xyzi")]
     pub points_format: String,
+    /// Vehicle heading with --points (rad, east = 0, counter-clockwise): needed by models
+    /// that read north-up scans (`lidar.north_up`, the demo preset).
+    #[arg(long, allow_hyphen_values = true)]
+    pub heading: Option<f64>,
     /// Tiles to return.
     #[arg(short = 'k', long = "k", default_value_t = 10)]
     pub k: usize,
@@ -132,7 +136,9 @@ pub fn run(a: &LocalizeArgs) -> Result<()> {
     let images: Vec<(String, Vec<u8>)> =
         a.image.iter().map(|p| Ok((p.display().to_string(), read(p)?))).collect::<Result<_>>()?;
     let points = a.points.as_ref().map(|p| Ok::<_, anyhow::Error>((p.display().to_string(), read(p)?))).transpose()?;
-    let query = QueryInput::decode(&images, points.as_ref().map(|(n, b)| (n.as_str(), b.as_slice(), format)))?;
+    let mut query = QueryInput::decode(&images, points.as_ref().map(|(n, b)| (n.as_str(), b.as_slice(), format)))?;
+    query.heading = a.heading;
+    query.check()?;
     let localizer = a.localizer.load()?;
     let answer = localizer.localize(&query, a.k)?;
     if a.json {

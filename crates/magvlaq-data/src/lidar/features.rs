@@ -26,6 +26,11 @@ pub struct UtoniaInputConfig {
     /// Voxel size in metres of the input sampling (the reference: 0.05). A property of the
     /// encoder a model was trained with: take it from the model's LiDAR config.
     pub voxel_m: f32,
+    /// Rotate each scan about the vertical axis by the vehicle heading first, so that x
+    /// points east and y north, as the aerial tiles do (the sample must carry its heading).
+    /// Not the reference, which feeds the sensor frame and augments with a full yaw
+    /// rotation; a documented choice of the demo preset (README, training findings).
+    pub north_up: bool,
 }
 
 impl Default for UtoniaInputConfig {
@@ -36,6 +41,7 @@ impl Default for UtoniaInputConfig {
             use_rgb: true,
             use_normals: true,
             voxel_m: UTONIA_VOXEL_M,
+            north_up: false,
         }
     }
 }

@@ -37,6 +37,8 @@ pub struct Seen {
     pub images: Vec<(u32, u32)>,
     pub points: Option<usize>,
     pub k: usize,
+    /// The heading as given, in milliradians (f64 is not Eq).
+    pub heading_mrad: Option<i64>,
 }
 
 /// A backend that answers a fixed localisation after an optional delay.
@@ -86,6 +88,7 @@ impl Backend for Fake {
                 images: query.images.iter().map(|im| (im.width(), im.height())).collect(),
                 points: query.points.as_ref().map(Vec::len),
                 k,
+                heading_mrad: query.heading.map(|h| (h * 1000.0).round() as i64),
             });
         }
         std::thread::sleep(self.delay);

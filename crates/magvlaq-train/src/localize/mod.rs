@@ -6,7 +6,7 @@
 //! ```no_run
 //! use magvlaq_train::localize::{Localizer, LocalizerOptions, QueryInput};
 //! let loc = Localizer::load("index".as_ref(), "runs/a".as_ref(), LocalizerOptions::default())?;
-//! let query = QueryInput { images: vec![image::open("q.png").unwrap().to_rgb8()], points: None };
+//! let query = QueryInput { images: vec![image::open("q.png").unwrap().to_rgb8()], points: None, heading: None };
 //! let answer = loc.localize(&query, 10)?;
 //! println!("{:.1} {:.1}", answer.estimate.east, answer.estimate.north);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
@@ -26,7 +26,7 @@ use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::hconcat;
 use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
 use magvlaq_geo::{utm_to_latlon, Utm};
-use magvlaq_model::embed::colour_from_camera;
+use magvlaq_model::embed::{colour_from_camera, rotate_north_up};
 use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
@@ -144,9 +144,23 @@ impl Localizer {
                     ),
                     _ => None,
                 };
-                let input =
-                    utonia_input(xyz, colours.as_deref(), &self.model.config.lidar.input_config(self.opts.lidar))
-                        .map_err(|e| LocalizeError::bad("points", e.to_string()))?;
+                let lidar_cfg = self.model.config.lidar.input_config(self.opts.lidar);
+                let rotated;
+                let xyz = if lidar_cfg.north_up {
+                    let yaw = query.heading.ok_or_else(|| {
+                        LocalizeError::bad(
+                            "heading",
+                            "this model reads north-up scans: give the vehicle heading with the scan \
+                             (rad, east = 0, counter-clockwise)",
+                        )
+                    })?;
+                    rotated = rotate_north_up(xyz, yaw);
+                    &rotated
+                } else {
+                    xyz
+                };
+                let input = utonia_input(xyz, colours.as_deref(), &lidar_cfg)
+                    .map_err(|e| LocalizeError::bad("points", e.to_string()))?;
                 Some(vec![input])
             }
         };

@@ -14,6 +14,9 @@ pub struct QueryInput {
     pub images: Vec<RgbImage>,
     /// `[N][3]` sensor-frame points, metres.
     pub points: Option<Vec<[f32; 3]>>,
+    /// Vehicle heading (rad, east = 0, counter-clockwise): needed with the scan by a model
+    /// that reads north-up scans (`lidar.north_up`), ignored otherwise.
+    pub heading: Option<f64>,
 }
 
 impl QueryInput {
@@ -51,6 +54,9 @@ impl QueryInput {
         }
         if self.points.as_ref().is_some_and(|p| p.is_empty()) {
             return Err(LocalizeError::bad("points", "the scan has no points"));
+        }
+        if let Some(h) = self.heading.filter(|h| !h.is_finite()) {
+            return Err(LocalizeError::bad("heading", format!("{h} is not a finite angle in radians")));
         }
         Ok(())
     }
