@@ -65,6 +65,17 @@ pub struct Evaluation {
     pub diagnostics: Diagnostics,
 }
 
+/// The tiles' descriptors with their positions, for search and ground truth.
+fn tile_store(tiles: &Embeddings) -> Result<DescriptorStore> {
+    Ok(DescriptorStore::with_zones(
+        tiles.dim,
+        tiles.data.clone(),
+        tiles.ids.clone(),
+        tiles.utm.clone(),
+        tiles.zones.clone(),
+    )?)
+}
+
 /// [`evaluate`] with a run's settings: `cfg.train`'s Recall@K list, negative radius
 /// (ground truth) and evaluation batch.
 pub fn evaluate_run(
@@ -106,13 +117,7 @@ pub fn evaluate(
     })?;
     let queries =
         embed_rows(model, cfg, view, Side::Ground, &q_rows, &opts, caches, device, &|d, _| progress(nt + d, total))?;
-    let store = DescriptorStore::with_zones(
-        tiles.dim,
-        tiles.data.clone(),
-        tiles.ids.clone(),
-        tiles.utm.clone(),
-        tiles.zones.clone(),
-    )?;
+    let store = tile_store(&tiles)?;
     let k = ks.iter().copied().max().unwrap_or(1);
     let descriptors = magvlaq_retrieval::Descriptors::new(&queries.data, queries.dim)?;
     let ranked = store.search(descriptors, k, &KnnConfig::default())?;
@@ -148,13 +153,7 @@ pub fn with_csls(
     )?;
     let k = ks.iter().copied().max().unwrap_or(1);
     let ranked = magvlaq_retrieval::search_penalised(t, q, &penalty, k)?;
-    let store = DescriptorStore::with_zones(
-        tiles.dim,
-        tiles.data.clone(),
-        tiles.ids.clone(),
-        tiles.utm.clone(),
-        tiles.zones.clone(),
-    )?;
+    let store = tile_store(tiles)?;
     let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
     let report =
         recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
