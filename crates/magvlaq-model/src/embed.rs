@@ -145,16 +145,27 @@ pub fn colour_from_camera(
 /// The Utonia input of a raw sample (None without LiDAR).
 /// With `cfg.north_up` the scan is first rotated by the sample's heading.
 pub fn cloud_of(raw: &GroundRaw, cfg: &UtoniaInputConfig) -> Result<Option<UtoniaInput>> {
-    let Some(xyz) = raw.xyz.as_ref() else { return Ok(None) };
+    let heading = raw.heading.as_ref().map(|h| *h).map_err(String::as_str);
+    raw.xyz.as_ref().map(|xyz| scan_input(xyz, raw.colours.as_deref(), heading, cfg)).transpose()
+}
+
+/// The Utonia input of one scan `[N][3]` (sensor frame) with optional colours; with
+/// `cfg.north_up` it is first rotated by `heading` (or refused, saying why there is none).
+pub fn scan_input(
+    xyz: &[[f32; 3]],
+    colours: Option<&[[f32; 3]]>,
+    heading: std::result::Result<f64, &str>,
+    cfg: &UtoniaInputConfig,
+) -> Result<UtoniaInput> {
     let cloud = if cfg.north_up {
-        let yaw = raw.heading.as_ref().map_err(|why| {
+        let yaw = heading.map_err(|why| {
             ModelError::Config(format!("lidar.north_up needs each scan's heading, and this one has none: {why}"))
         })?;
-        utonia_input(&rotate_north_up(xyz, *yaw), raw.colours.as_deref(), cfg)
+        utonia_input(&rotate_north_up(xyz, yaw), colours, cfg)
     } else {
-        utonia_input(xyz, raw.colours.as_deref(), cfg)
+        utonia_input(xyz, colours, cfg)
     };
-    cloud.map(Some).map_err(data_err)
+    cloud.map_err(data_err)
 }
 
 /// The camera images and Utonia inputs of queries `rows` of `view`, in row order, read

@@ -141,8 +141,16 @@ impl LidarCache {
         // Keys, disk reads and the encoder runs of the misses are per cloud: in parallel,
         // each cloud alone (its tokens never depend on the batch), results in input order.
         let keys: Vec<String> = clouds.par_iter().map(|c| self.key(c)).collect();
-        let mut found: Vec<Option<Entry>> =
-            keys.par_iter().map(|k| self.memory.get(k).or_else(|| self.read_disk(k, stages, channels))).collect();
+        // (entry, whether memory must store it: read from disk or computed)
+        let mut found: Vec<Option<(Entry, bool)>> = keys
+            .par_iter()
+            .map(|k| {
+                self.memory
+                    .get(k)
+                    .map(|e| (e, false))
+                    .or_else(|| self.read_disk(k, stages, channels).map(|e| (e, true)))
+            })
+            .collect();
         let missing: Vec<usize> = (0..clouds.len()).filter(|&i| found[i].is_none()).collect();
         self.stats.hits += clouds.len() - missing.len();
         self.stats.misses += missing.len();
@@ -159,12 +167,15 @@ impl LidarCache {
             })
             .collect::<Result<Vec<_>>>()?;
         for (i, entry) in computed {
-            found[i] = Some(entry);
+            found[i] = Some((entry, true));
         }
         let mut entries = Vec::with_capacity(clouds.len());
         for (key, entry) in keys.into_iter().zip(found) {
-            let entry = entry.ok_or_else(|| ModelError::Config("LiDAR cache: a cloud was not computed".into()))?;
-            self.memory.insert(key, entry.clone());
+            let (entry, store) =
+                entry.ok_or_else(|| ModelError::Config("LiDAR cache: a cloud was not computed".into()))?;
+            if store {
+                self.memory.insert(key, entry.clone());
+            }
             entries.push(entry);
         }
         let mut out = Vec::with_capacity(encoder.out_stages.len());

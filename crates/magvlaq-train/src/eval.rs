@@ -76,6 +76,21 @@ fn tile_store(tiles: &Embeddings) -> Result<DescriptorStore> {
     )?)
 }
 
+/// Recall@K and the collapse diagnostics of one ranking of `tiles` for `queries`.
+fn score(
+    ranked: &KnnResult,
+    queries: &Embeddings,
+    tiles: &Embeddings,
+    store: &DescriptorStore,
+    ks: &[usize],
+    radius_m: f64,
+) -> Result<(RecallReport, magvlaq_retrieval::CollapseReport)> {
+    let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
+    let report = recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), store, radius_m, &options)?;
+    let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
+    Ok((report, collapse))
+}
+
 /// [`evaluate`] with a run's settings: `cfg.train`'s Recall@K list, negative radius
 /// (ground truth) and evaluation batch.
 pub fn evaluate_run(
@@ -121,10 +136,7 @@ pub fn evaluate(
     let k = ks.iter().copied().max().unwrap_or(1);
     let descriptors = magvlaq_retrieval::Descriptors::new(&queries.data, queries.dim)?;
     let ranked = store.search(descriptors, k, &KnnConfig::default())?;
-    let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
-    let report =
-        recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
-    let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
+    let (report, collapse) = score(&ranked, &queries, &tiles, &store, ks, radius_m)?;
     let sensor_mass = crate::diagnostics::sensor_mass(model, view, cfg, setting.drop, SENSOR_MASS_QUERIES, device)?;
     let diagnostics = Diagnostics { collapse, sensor_mass };
     Ok(Evaluation { setting, report, queries, tiles, ranked, diagnostics })
@@ -153,11 +165,7 @@ pub fn with_csls(
     )?;
     let k = ks.iter().copied().max().unwrap_or(1);
     let ranked = magvlaq_retrieval::search_penalised(t, q, &penalty, k)?;
-    let store = tile_store(tiles)?;
-    let options = RecallOptions { ks: ks.to_vec(), ..RecallOptions::default() };
-    let report =
-        recall_from_positions(&ranked.indices, &queries.utm, Some(&queries.zones), &store, radius_m, &options)?;
-    let collapse = magvlaq_retrieval::collapse_report(&ranked.indices, &queries.data, &tiles.data, queries.dim)?;
+    let (report, collapse) = score(&ranked, queries, tiles, &tile_store(tiles)?, ks, radius_m)?;
     let diagnostics = Diagnostics { collapse, sensor_mass: eval.diagnostics.sensor_mass.clone() };
     Ok(Evaluation { report, ranked, diagnostics, ..eval.clone() })
 }

@@ -24,9 +24,9 @@ use std::time::Instant;
 use burn::tensor::Device;
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::hconcat;
-use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
+use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_geo::{utm_to_latlon, Utm};
-use magvlaq_model::embed::{colour_from_camera, rotate_north_up};
+use magvlaq_model::embed::{colour_from_camera, scan_input};
 use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
@@ -145,21 +145,11 @@ impl Localizer {
                     _ => None,
                 };
                 let lidar_cfg = self.model.config.lidar.input_config(self.opts.lidar);
-                let rotated;
-                let xyz = if lidar_cfg.north_up {
-                    let yaw = query.heading.ok_or_else(|| {
-                        LocalizeError::bad(
-                            "heading",
-                            "this model reads north-up scans: give the vehicle heading with the scan \
-                             (rad, east = 0, counter-clockwise)",
-                        )
-                    })?;
-                    rotated = rotate_north_up(xyz, yaw);
-                    &rotated
-                } else {
-                    xyz
-                };
-                let input = utonia_input(xyz, colours.as_deref(), &lidar_cfg)
+                let heading = query.heading.ok_or(
+                    "this model reads north-up scans: give the vehicle heading with the scan \
+                     (rad, east = 0, counter-clockwise)",
+                );
+                let input = scan_input(xyz, colours.as_deref(), heading, &lidar_cfg)
                     .map_err(|e| LocalizeError::bad("points", e.to_string()))?;
                 Some(vec![input])
             }
