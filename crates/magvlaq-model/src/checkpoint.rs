@@ -7,6 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{MismatchedKey, ModelError, Result};
@@ -104,10 +105,22 @@ fn differing_keys(a: &serde_json::Value, b: &serde_json::Value, prefix: &str, ou
 
 /// Loads `weights` into `module`, refusing another config, a damaged file, or tensors
 /// that do not fit.
-pub fn load<M: ModuleSnapshot, C: Serialize>(module: &mut M, config: &C, weights: &Path) -> Result<CheckpointMeta> {
+/// A checkpoint written before a config key existed loads when the key's default is
+/// the value asked for: the stored config is read back through `C` (filling new keys with
+/// their defaults) before the comparison.
+pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
+    module: &mut M,
+    config: &C,
+    weights: &Path,
+) -> Result<CheckpointMeta> {
     let meta = read_meta(weights)?;
     let (hash, value) = config_hash(config)?;
-    if hash != meta.config_hash {
+    let same = hash == meta.config_hash
+        || serde_json::from_value::<C>(meta.config.clone())
+            .ok()
+            .and_then(|stored| config_hash(&stored).ok())
+            .is_some_and(|(h, _)| h == hash);
+    if !same {
         let mut keys = Vec::new();
         differing_keys(&meta.config, &value, "", &mut keys);
         return Err(ModelError::Config(format!(

@@ -166,7 +166,12 @@ pub fn ground_alpha(
     if tokens.n_lidar != lidar_coord.len() {
         return Err(ModelError::shape(format!("{} LiDAR token coordinates", tokens.n_lidar), lidar_coord.len()));
     }
-    let alpha = vlaq.attention(tokens.tokens.clone(), Some(tokens.mask.clone()), tokens.query_shift.clone())?;
+    let alpha = vlaq.attention_with_prior(
+        tokens.tokens.clone(),
+        Some(tokens.mask.clone()),
+        tokens.query_shift.clone(),
+        tokens.log_prior.clone(),
+    )?;
     Ok(GroundAlpha { alpha, tokens, grid, lidar_coord })
 }
 

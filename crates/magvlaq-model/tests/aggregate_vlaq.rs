@@ -268,3 +268,31 @@ fn with_queries_sets_the_values_and_keeps_the_parameter() {
     assert_eq!(vlaq.project_rows(rows).unwrap().dims(), [6, 3]);
     assert!(vlaq.project_rows(t2(&rand_vec(6, 3), [2, 3], &dev)).is_err());
 }
+
+#[test]
+fn a_token_prior_of_ln2_equals_the_token_twice() {
+    // alpha = w exp(s) / sum w exp(s): prior mass 2 on token 0 is token 0 appearing twice.
+    let dev = Device::flex();
+    let (n, s, d) = (4, 3, 4);
+    let cfg = VlaqConfig { n_queries: s, query_dim: d, token_dim: d, out_dim: 6, dropout: 0.0, ..Default::default() };
+    let vlaq = Vlaq::new(&cfg, 5, &dev).unwrap();
+    let z = rand_vec(n * d, 6);
+    let prior = [2f64.ln(), 0.0, 0.0, 0.0];
+    let got =
+        values(vlaq.residuals_with_prior(t3(&z, [1, n, d], &dev), None, None, Some(t2(&prior, [1, n], &dev))).unwrap());
+    let mut twice = z[..d].to_vec();
+    twice.extend_from_slice(&z);
+    let want = values(vlaq.residuals(t3(&twice, [1, n + 1, d], &dev), None, None).unwrap());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-5, "{g} vs {w}");
+    }
+    // A constant prior changes nothing.
+    let flat = [-3.0; 4];
+    let a =
+        values(vlaq.forward_with_prior(t3(&z, [1, n, d], &dev), None, None, Some(t2(&flat, [1, n], &dev))).unwrap());
+    let b = values(vlaq.forward(t3(&z, [1, n, d], &dev), None, None).unwrap());
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-5);
+    }
+    assert!(vlaq.residuals_with_prior(t3(&z, [1, n, d], &dev), None, None, Some(t2(&[0.0; 3], [1, 3], &dev))).is_err());
+}

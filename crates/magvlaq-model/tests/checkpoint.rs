@@ -78,3 +78,26 @@ fn damaged_and_misfitting_checkpoints_are_refused() {
     std::fs::remove_file(meta_path(&path)).unwrap();
     assert!(load(&mut m, &cfg(1), &path).unwrap_err().to_string().contains("model.json"));
 }
+
+#[test]
+fn a_checkpoint_from_before_a_new_key_loads_at_its_default() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let a = MagVlaqHead::new(&cfg(1), &dev).unwrap();
+    save(&a, &cfg(1), &path).unwrap();
+    // An older build wrote no `modality_balance` (and so another config hash).
+    let meta = meta_path(&path);
+    let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+    json["config"].as_object_mut().unwrap().remove("modality_balance").expect("the key is written today");
+    json["config_hash"] = serde_json::Value::String("0".repeat(64));
+    std::fs::write(&meta, serde_json::to_vec(&json).unwrap()).unwrap();
+    let mut b = MagVlaqHead::new(&cfg(2), &dev).unwrap();
+    load(&mut b, &cfg(1), &path).expect("the new key at its default is the old behaviour");
+    assert_eq!(aerial(&a, &dev), aerial(&b, &dev));
+    // Asked with the new key on, it is another model: refused, naming the key.
+    let on = HeadConfig { modality_balance: true, ..cfg(1) };
+    let mut c = MagVlaqHead::new(&on, &dev).unwrap();
+    let e = load(&mut c, &on, &path).unwrap_err().to_string();
+    assert!(e.contains("modality_balance"), "{e}");
+}

@@ -154,3 +154,90 @@ fn paper_head_parameter_count() {
         + (1 + lin(1024, 512)) + (1 + lin(576, 512)); // image-only and LiDAR-only GeM heads
     assert_eq!(head.num_params(), want);
 }
+
+fn balanced(kind: AggregatorKind) -> HeadConfig {
+    HeadConfig { modality_balance: true, ..cfg(kind) }
+}
+
+#[test]
+fn modality_balance_gives_each_sensor_half_the_mass_at_equal_scores() {
+    let dev = Device::flex();
+    // Zero queries: every score is 0, so alpha is the prior alone.
+    let zero_q = vec![0.0f32; 4 * 4];
+    let mut head = MagVlaqHead::new(&balanced(AggregatorKind::Vlaq), &dev).unwrap();
+    head.vlaq = Some(head.vlaq.take().unwrap().with_queries(&zero_q).unwrap());
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let t = head.ground_tokens(Some(&img), Some(&pts)).unwrap();
+    assert_eq!((t.n_image, t.n_lidar), (6, 9));
+    let prior = vals(t.log_prior.clone().unwrap());
+    // Sample 0: 6 image tokens, 9 LiDAR; sample 1: 6 image, 4 LiDAR + 5 padding slots.
+    for (i, p) in prior.iter().enumerate() {
+        let (b, n) = (i / 15, i % 15);
+        let want = match (b, n) {
+            (_, 0..=5) => -(6f32.ln()),
+            (0, _) => -(9f32.ln()),
+            (1, 6..=9) => -(4f32.ln()),
+            _ => 0.0,
+        };
+        assert!((p - want).abs() < 1e-6, "prior[{b}, {n}] = {p}, want {want}");
+    }
+    let vlaq = head.vlaq.as_ref().unwrap();
+    let alpha = vlaq
+        .attention_with_prior(t.tokens.clone(), Some(t.mask.clone()), None, t.log_prior.clone())
+        .unwrap()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    // alpha [2, 15, 4]: image tokens 1/12 each, LiDAR 1/18 (sample 0) or 1/8 (sample 1).
+    for (i, a) in alpha.iter().enumerate() {
+        let (b, n) = (i / 60, (i / 4) % 15);
+        let want = match (b, n) {
+            (_, 0..=5) => 1.0 / 12.0,
+            (0, _) => 1.0 / 18.0,
+            (1, 6..=9) => 1.0 / 8.0,
+            _ => 0.0,
+        };
+        assert!((a - want).abs() < 1e-6, "alpha[{b}, {n}] = {a}, want {want}");
+    }
+    // Unbalanced, the same scores split by count: image 6 / 15 of sample 0's mass.
+    let plain = vlaq.attention(t.tokens, Some(t.mask), None).unwrap().into_data().try_to_vec::<f32>().unwrap();
+    assert!((plain[0] - 1.0 / 15.0).abs() < 1e-6);
+}
+
+#[test]
+fn modality_balance_changes_only_the_two_sensor_descriptor() {
+    let dev = Device::flex();
+    let plain = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let bal = MagVlaqHead::new(&balanced(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let both = |h: &MagVlaqHead| vals(h.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    assert_ne!(both(&plain), both(&bal), "two sensors: the balance reweighs the softmax");
+    // One sensor: the prior is a constant per sample, the softmax is unchanged.
+    for (i, l) in [(Some(&img[..]), None), (None, Some(&pts[..]))] {
+        let a = vals(plain.ground(i, l).unwrap().descriptor);
+        let b = vals(bal.ground(i, l).unwrap().descriptor);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    }
+    // Padding stays invisible: sample 1 alone equals its row in the padded batch.
+    let img1: Vec<Tensor<3>> = img.iter().map(|t| t.clone().narrow(0, 1, 1)).collect();
+    let pts1: Vec<PointTokens> =
+        pts.iter().map(|p| PointTokens::new(p.feat.clone().narrow(0, 9, 4), vec![0, 4]).unwrap()).collect();
+    let alone = vals(bal.ground(Some(&img1), Some(&pts1)).unwrap().descriptor);
+    for (x, y) in alone.iter().zip(&both(&bal)[OUT..]) {
+        assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+    }
+    // The aerial side has one token set and no prior.
+    let tiles = [t3([3, 5, 10], 1, &dev), t3([3, 5, 10], 2, &dev)];
+    assert_eq!(vals(plain.aerial(&tiles).unwrap()), vals(bal.aerial(&tiles).unwrap()));
+}
+
+#[test]
+fn modality_balance_needs_a_vlaq_aggregator() {
+    let dev = Device::flex();
+    for kind in [AggregatorKind::Gem, AggregatorKind::Boq] {
+        let err = MagVlaqHead::new(&balanced(kind), &dev).err().expect("balance without VLAQ must be refused");
+        assert!(err.to_string().contains("modality_balance"), "{err}");
+    }
+}

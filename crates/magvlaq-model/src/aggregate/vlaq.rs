@@ -121,14 +121,15 @@ impl Vlaq {
         tokens: Tensor<3>,
         mask: Option<Tensor<2>>,
         q_bias: Option<Tensor<3>>,
+        log_prior: Option<Tensor<2>>,
     ) -> Result<(Tensor<3>, Tensor<3>, Tensor<3>)> {
         let [b, n, c] = tokens.dims();
         if c != self.token_dim {
             return Err(ModelError::shape([b, n, self.token_dim], [b, n, c]));
         }
-        if let Some(m) = &mask {
-            if m.dims() != [b, n] {
-                return Err(ModelError::shape([b, n], m.dims()));
+        for t in [&mask, &log_prior].into_iter().flatten() {
+            if t.dims() != [b, n] {
+                return Err(ModelError::shape([b, n], t.dims()));
             }
         }
         let z = match &self.token_proj {
@@ -148,6 +149,11 @@ impl Vlaq {
         };
         // scores [B, N, S] = z q^T / sqrt(D); softmax over tokens.
         let scores = z.clone().matmul(q.clone().swap_dims(1, 2)).div_scalar((d as f64).sqrt());
+        // A token's prior mass w_n enters as + ln w_n: alpha = w exp(s) / sum w exp(s).
+        let scores = match log_prior {
+            Some(p) => scores + p.unsqueeze_dim::<3>(2).expand([b, n, self.n_queries]),
+            None => scores,
+        };
         let alpha = masked_softmax_tokens(scores, mask);
         Ok((z, q, alpha))
     }
@@ -162,7 +168,21 @@ impl Vlaq {
         mask: Option<Tensor<2>>,
         q_bias: Option<Tensor<3>>,
     ) -> Result<Tensor<3>> {
-        Ok(self.assign(tokens, mask, q_bias)?.2)
+        Ok(self.assign(tokens, mask, q_bias, None)?.2)
+    }
+
+    /// [`attention`](Self::attention) with a log prior mass per token added to the scores
+    /// (alpha[n, s] = w_n exp(score) / sum_m w_m exp(score), `log_prior` = ln w; the
+    /// ground side's per-sensor balance, `head.modality_balance`).
+    /// tokens: [B, N, C], mask: [B, N], q_bias: [B, S, D], log_prior: [B, N] -> [B, N, S]
+    pub fn attention_with_prior(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+        log_prior: Option<Tensor<2>>,
+    ) -> Result<Tensor<3>> {
+        Ok(self.assign(tokens, mask, q_bias, log_prior)?.2)
     }
 
     /// The per-query residuals before the output projection.
@@ -173,7 +193,20 @@ impl Vlaq {
         mask: Option<Tensor<2>>,
         q_bias: Option<Tensor<3>>,
     ) -> Result<Tensor<3>> {
-        let (z, q, alpha) = self.assign(tokens, mask, q_bias)?;
+        self.residuals_with_prior(tokens, mask, q_bias, None)
+    }
+
+    /// [`residuals`](Self::residuals) with a log prior mass per token (see
+    /// [`attention_with_prior`](Self::attention_with_prior)).
+    /// tokens: [B, N, C], mask: [B, N], q_bias: [B, S, D], log_prior: [B, N] -> [B, S, D]
+    pub fn residuals_with_prior(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+        log_prior: Option<Tensor<2>>,
+    ) -> Result<Tensor<3>> {
+        let (z, q, alpha) = self.assign(tokens, mask, q_bias, log_prior)?;
         // sum_n alpha[n, s] (z_n - q_s) = alpha^T z - (sum_n alpha[n, s]) q_s
         let weight = alpha.clone().sum_dim(1).swap_dims(1, 2); // [B, S, 1]
         let residual = alpha.swap_dims(1, 2).matmul(z) - q * weight;
@@ -182,7 +215,21 @@ impl Vlaq {
 
     /// tokens: [B, N, C], mask: [B, N], q_bias: [B, S, D] -> descriptor [B, out], L2-normalised
     pub fn forward(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, q_bias: Option<Tensor<3>>) -> Result<Tensor<2>> {
-        let v = self.residuals(tokens, mask, q_bias)?;
+        self.forward_with_prior(tokens, mask, q_bias, None)
+    }
+
+    /// [`forward`](Self::forward) with a log prior mass per token (see
+    /// [`attention_with_prior`](Self::attention_with_prior)).
+    /// tokens: [B, N, C], mask: [B, N], q_bias: [B, S, D], log_prior: [B, N]
+    /// -> descriptor [B, out], L2-normalised
+    pub fn forward_with_prior(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        q_bias: Option<Tensor<3>>,
+        log_prior: Option<Tensor<2>>,
+    ) -> Result<Tensor<2>> {
+        let v = self.residuals_with_prior(tokens, mask, q_bias, log_prior)?;
         let v = if self.intra_norm { l2_normalize(v) } else { v };
         let [b, s, d] = v.dims();
         let flat = self.dropout.forward(v).reshape([b, s * d]);

@@ -41,6 +41,14 @@ pub struct HeadConfig {
     pub share_image_projection: bool,
     /// LayerNorm on the projected tokens before aggregation (the paper; the code has none).
     pub token_norm: bool,
+    /// Per-sensor balance of the ground side's VLAQ softmax (ours, not the reference):
+    /// each token's score is offset by -ln N_m, N_m the real token count of its sensor in
+    /// the sample, so that at equal scores the camera and the LiDAR get half the mass
+    /// each. The reference puts all ground tokens into one softmax, where the sensor with
+    /// more tokens takes the mass by count (demo: 64 image against ~1,100 LiDAR tokens,
+    /// 3% on the camera). With one sensor present the offset is a constant and changes
+    /// nothing. VLAQ aggregators only.
+    pub modality_balance: bool,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
     pub vlaq: VlaqConfig,
@@ -62,6 +70,7 @@ impl Default for HeadConfig {
             map_types: 1,
             share_image_projection: false,
             token_norm: true,
+            modality_balance: false,
             aggregator: AggregatorKind::OdecVlaq,
             descriptor_dim: 512,
             vlaq: VlaqConfig::default(),
@@ -85,6 +94,12 @@ impl HeadConfig {
         let bad = |m: String| Err(ModelError::Config(m));
         if self.token_dim == 0 || self.image_dim == 0 || self.aerial_dim == 0 || self.descriptor_dim == 0 {
             return bad(format!("head widths must be positive: {self:?}"));
+        }
+        if self.modality_balance && !matches!(self.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq) {
+            return bad(format!(
+                "modality_balance weighs the VLAQ softmax; the {:?} aggregator has none (set it false)",
+                self.aggregator
+            ));
         }
         if self.lidar_dims.is_empty() || self.lidar_dims.contains(&0) {
             return bad(format!("lidar_dims must list positive stage widths, got {:?}", self.lidar_dims));

@@ -23,6 +23,15 @@ const SEED_IMAGE_ONLY: u64 = 5;
 const SEED_LIDAR_ONLY: u64 = 6;
 const SEED_BOQ: u64 = 7;
 
+/// `-ln N` on the real tokens of one sensor's mask (N its real tokens per sample), 0 on
+/// padding: each sensor's prior mass in the balanced softmax totals 1.
+/// mask: [B, N] (1 real, 0 padding) -> [B, N]
+fn log_inverse_count(mask: &Tensor<2>) -> Tensor<2> {
+    let [b, n] = mask.dims();
+    let count = mask.clone().sum_dim(1).clamp_min(1.0);
+    count.log().neg().expand([b, n]) * mask.clone()
+}
+
 /// The ground branch's results.
 #[derive(Debug, Clone)]
 pub struct GroundOutput {
@@ -42,6 +51,9 @@ pub struct GroundTokens {
     pub mask: Tensor<2>,
     /// The query shift `[B, S, D]` (ODE-C VLAQ only).
     pub query_shift: Option<Tensor<3>>,
+    /// `[B, N_img + N_pts]`, ln of each token's prior mass in the VLAQ softmax, `-ln N_m`
+    /// for a token of sensor m (`head.modality_balance` only; 0 on padding).
+    pub log_prior: Option<Tensor<2>>,
     /// Image tokens at the front of the token axis (0 without a camera).
     pub n_image: usize,
     /// Padded LiDAR token slots after the image tokens (0 without a LiDAR).
@@ -69,6 +81,7 @@ pub struct MagVlaqHead {
     pub image_only: Gem,
     pub lidar_only: Gem,
     pub shared_image_projection: bool,
+    pub modality_balance: bool,
 }
 
 impl MagVlaqHead {
@@ -133,6 +146,7 @@ impl MagVlaqHead {
             image_only: only(cfg.image_dim, cfg.seed.wrapping_add(SEED_IMAGE_ONLY))?,
             lidar_only: only(*cfg.lidar_dims.last().unwrap_or(&cfg.token_dim), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
             shared_image_projection: cfg.share_image_projection,
+            modality_balance: cfg.modality_balance,
         })
     }
 
@@ -155,9 +169,18 @@ impl MagVlaqHead {
         }
     }
 
-    fn aggregate(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>, shift: Option<Tensor<3>>) -> Result<Tensor<2>> {
+    fn aggregate(
+        &self,
+        tokens: Tensor<3>,
+        mask: Option<Tensor<2>>,
+        shift: Option<Tensor<3>>,
+        log_prior: Option<Tensor<2>>,
+    ) -> Result<Tensor<2>> {
+        if log_prior.is_some() && self.vlaq.is_none() {
+            return Err(ModelError::Config("a token prior needs the VLAQ aggregator".into()));
+        }
         match (&self.vlaq, &self.gem, &self.boq) {
-            (Some(v), _, _) => v.forward(tokens, mask, shift),
+            (Some(v), _, _) => v.forward_with_prior(tokens, mask, shift, log_prior),
             (None, Some(g), _) => Ok(g.forward(tokens, mask)),
             (None, None, Some(b)) => Ok(b.forward(tokens, mask)),
             (None, None, None) => Err(ModelError::Config("the head has no aggregator".into())),
@@ -169,7 +192,7 @@ impl MagVlaqHead {
     /// offsets -> [B, out]
     pub fn ground(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundOutput> {
         let t = self.ground_tokens(image, lidar)?;
-        let descriptor = self.aggregate(t.tokens, Some(t.mask), t.query_shift.clone())?;
+        let descriptor = self.aggregate(t.tokens, Some(t.mask), t.query_shift.clone(), t.log_prior)?;
         Ok(GroundOutput { descriptor, query_shift: t.query_shift })
     }
 
@@ -234,10 +257,11 @@ impl MagVlaqHead {
             masks.push(m);
         }
         let n_image = z_img.as_ref().map_or(0, |z| z[l - 1].dims()[1]);
+        let log_prior = self.modality_balance.then(|| Tensor::cat(masks.iter().map(log_inverse_count).collect(), 1));
         let tokens = Tensor::cat(parts, 1);
         let mask = Tensor::cat(masks, 1);
         let n_lidar = tokens.dims()[1] - n_image;
-        Ok(GroundTokens { tokens, mask, query_shift, n_image, n_lidar })
+        Ok(GroundTokens { tokens, mask, query_shift, log_prior, n_image, n_lidar })
     }
 
     /// The aerial descriptor: one token set per map type, each projected by its own
@@ -246,7 +270,7 @@ impl MagVlaqHead {
     pub fn aerial(&self, tiles: &[Tensor<3>]) -> Result<Tensor<2>> {
         let mut sum: Option<Tensor<2>> = None;
         for z in self.aerial_tokens(tiles)? {
-            let d = self.aggregate(z, None, None)?;
+            let d = self.aggregate(z, None, None, None)?;
             sum = Some(match sum {
                 Some(s) => s + d,
                 None => d,
