@@ -237,7 +237,7 @@ fn modality_balance_changes_only_the_two_sensor_descriptor() {
 fn modality_balance_needs_a_vlaq_aggregator() {
     let dev = Device::flex();
     for kind in [AggregatorKind::Gem, AggregatorKind::Boq] {
-        let err = MagVlaqHead::new(&balanced(kind), &dev).err().expect("balance without VLAQ must be refused");
+        let err = MagVlaqHead::new(&balanced(kind), &dev).expect_err("balance without VLAQ must be refused");
         assert!(err.to_string().contains("modality_balance"), "{err}");
     }
 }
