@@ -123,6 +123,12 @@ pub struct TrainConfig {
     /// Probability that a training sample loses its camera (half of it) or its LiDAR
     /// (the other half): sensor-failure robustness. 0 = off (the reference).
     pub modality_dropout: f32,
+    /// Decay of an exponential moving average of the trained weights (Polyak averaging),
+    /// folded after every optimiser step; validation, the best checkpoint and the test
+    /// use the average, training the live weights. 0 = off (the reference). Ours: the
+    /// demo's one-epoch runs wander (validation R@10 33-57% between checkpoints 67 steps
+    /// apart), the average of the last ~1 / (1 - d) steps does not.
+    pub ema_decay: f64,
     /// The ground sensors a model trains, mines, validates and tests with: `"both"` (the
     /// reference), `"camera"` (a camera-only model) or `"lidar"` (a LiDAR-only model).
     pub sensors: Sensors,
@@ -155,6 +161,7 @@ impl Default for TrainConfig {
             early_stop: 10,
             augment: LidarAugment::default(),
             modality_dropout: 0.0,
+            ema_decay: 0.0,
             sensors: Sensors::Both,
             prefix_cache: true,
             eval_batch: 8,
@@ -187,6 +194,9 @@ impl TrainConfig {
         }
         if !(0.0..=1.0).contains(&self.modality_dropout) {
             return bad(format!("train.modality_dropout {} must be in [0, 1]", self.modality_dropout));
+        }
+        if !(self.ema_decay == 0.0 || (self.ema_decay > 0.0 && self.ema_decay < 1.0)) {
+            return bad(format!("train.ema_decay {} must be 0 (off) or in (0, 1)", self.ema_decay));
         }
         if self.recall_at.is_empty() || self.recall_at.contains(&0) {
             return bad("train.recall_at must list K values >= 1".into());

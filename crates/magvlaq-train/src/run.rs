@@ -27,6 +27,8 @@ pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const STATE_FILE: &str = "state.json";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const OPTIM_FILE: &str = "optim.safetensors";
+/// The weight average of an epoch checkpoint (`train.ema_decay > 0`).
+pub const EMA_FILE: &str = "ema.safetensors";
 pub const BEST_DIR: &str = "best";
 pub const CHECKPOINT_DIR: &str = "checkpoint";
 

@@ -20,9 +20,9 @@ use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
 use crate::mining::{select_triplets, tiles_to_embed, MiningPlan, Rows, Triplet};
-use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau};
+use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau, WeightEma};
 use crate::rng::Rng;
-use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
+use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
 use crate::step::{train_step, StepContext};
 
 /// Serialises model construction (see [`build_model`]).
@@ -243,11 +243,15 @@ pub fn train(
     )));
 
     // Model, optimiser, state: fresh or from the last finished epoch.
+    let mut ema = None;
     let (mut model, mut adam, mut state) = match state {
         Some(s) if s.epochs_done > 0 => {
             let dir = run.epoch_dir(s.epochs_done - 1);
             let model = build_model(&cfg, None, Some(&dir.join(MODEL_FILE)), &device)?;
             let adam = GroupedAdam::load(&dir.join(OPTIM_FILE), &param_groups(&cfg))?;
+            if t.ema_decay > 0.0 {
+                ema = Some(WeightEma::load(&dir.join(EMA_FILE), t.ema_decay)?);
+            }
             run.truncate_metrics(s.epochs_done)?;
             (hooks.event)(&Event::Note(format!("resuming after epoch {} ({} steps)", s.epochs_done, s.steps_done)));
             (model, adam, s)
@@ -268,6 +272,9 @@ pub fn train(
                 finished: false,
                 stop_reason: None,
             };
+            if t.ema_decay > 0.0 {
+                ema = Some(WeightEma::new(t.ema_decay)?);
+            }
             (model, adam, state)
         }
     };
@@ -306,6 +313,9 @@ pub fn train(
                 let t0 = Instant::now();
                 let (m, terms) = train_step(&ctx, model, &mut adam, &mut lp.caches, batch, epoch, state.steps_done)?;
                 model = m;
+                if let Some(e) = ema.as_mut() {
+                    e.update(&model, |path| adam.param_step(path).is_some())?;
+                }
                 state.steps_done += 1;
                 let dt = t0.elapsed().as_secs_f64();
                 steps_s += dt;
@@ -330,8 +340,13 @@ pub fn train(
         }
         let train_loss = if steps > 0 { loss_sum / steps as f64 } else { f64::NAN };
         // Validation, selection, plateau, early stopping.
+        // The weights validated, kept as the best and tested: the average when there is one.
+        let eval_model = match &ema {
+            Some(e) => e.apply(model.clone())?,
+            None => model.clone(),
+        };
         let t_val = Instant::now();
-        let val = lp.validate(&model)?;
+        let val = lp.validate(&eval_model)?;
         let val_s = t_val.elapsed().as_secs_f64();
         let score = val.as_ref().map(|e| selection_score(&e.report));
         let improved = match (score, state.best_score) {
@@ -378,12 +393,15 @@ pub fn train(
         std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
         checkpoint::save(&model, &cfg.model, &dir.join(MODEL_FILE))?;
         adam.save(&dir.join(OPTIM_FILE))?;
+        if let Some(e) = &ema {
+            e.save(&dir.join(EMA_FILE))?;
+        }
         if improved {
             let best = run.best_model();
             if let Some(parent) = best.parent() {
                 std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
             }
-            checkpoint::save(&model, &cfg.model, &best)?;
+            checkpoint::save(&eval_model, &cfg.model, &best)?;
         }
         run.save_state(&state)?;
         run.prune_checkpoints(epoch)?;

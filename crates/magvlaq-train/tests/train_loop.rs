@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use magvlaq_data::{DatasetKind, MapSelection};
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::run::{METRICS_FILE, MODEL_FILE, OPTIM_FILE, STATE_FILE};
+use magvlaq_train::run::{EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE, STATE_FILE};
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 
 const TINY: &str = include_str!("../../../configs/tiny.toml");
@@ -26,6 +26,8 @@ fn overrides() -> Vec<String> {
         // Exercise the sensor-failure dropout and the augmentation paths.
         "train.modality_dropout=0.3".into(),
         "train.grad_clip=5.0".into(),
+        // The weight average: validated, kept as best, tested, resumed.
+        "train.ema_decay=0.9".into(),
     ]
     .into()
 }
@@ -125,7 +127,7 @@ fn trains_resumes_bit_for_bit_and_evaluates() {
         assert_eq!(x, y, "step line {i} differs");
     }
     let last = |run: &Path| run.join("checkpoint").join(format!("epoch-{:04}", EPOCHS - 1));
-    for file in [MODEL_FILE, OPTIM_FILE] {
+    for file in [MODEL_FILE, OPTIM_FILE, EMA_FILE] {
         let (da, db) = (digest(&last(&run_a).join(file)), digest(&last(&run_b).join(file)));
         assert_eq!(da.len(), db.len(), "{file}: tensor count");
         for (x, y) in da.iter().zip(&db) {
@@ -133,6 +135,12 @@ fn trains_resumes_bit_for_bit_and_evaluates() {
         }
     }
     assert_eq!(resumed.state.history, a.state.history);
+    // The best model is the average, not the live weights of its epoch.
+    // (Only the last epoch's checkpoint is kept; compare when it is the best.)
+    if a.state.best_epoch == Some(EPOCHS - 1) {
+        let best = digest(&run_a.join("best/model.safetensors"));
+        assert_ne!(best, digest(&last(&run_a).join(MODEL_FILE)), "best/ holds the weight average");
+    }
     assert_eq!(resumed.test.expect("test").report, a.test.as_ref().expect("test").report);
 
     // A finished run is never overwritten by a new one.

@@ -148,14 +148,14 @@ impl ModuleVisitor for Inspector<'_> {
 
 /// The parameter's autodiff state, captured before the update and put back after it (as
 /// burn's own optimisers do).
-struct AutodiffContext {
+pub(super) struct AutodiffContext {
     require_grad: bool,
     distributed: bool,
     checkpointing: Option<burn::tensor::GradientCheckpointingStrategy>,
 }
 
 impl AutodiffContext {
-    fn capture<const D: usize>(t: &Tensor<D>) -> Self {
+    pub(super) fn capture<const D: usize>(t: &Tensor<D>) -> Self {
         let checkpointing = t.gradient_checkpointing_strategy();
         // burn panics asking a tensor without autodiff whether it is distributed.
         let on_autodiff = checkpointing.is_some();
@@ -166,7 +166,7 @@ impl AutodiffContext {
         }
     }
 
-    fn restore<const D: usize>(self, inner: Tensor<D>, id: ParamId) -> Tensor<D> {
+    pub(super) fn restore<const D: usize>(self, inner: Tensor<D>, id: ParamId) -> Tensor<D> {
         let Some(strategy) = self.checkpointing else {
             return inner;
         };

@@ -8,12 +8,14 @@
 
 mod adam;
 mod clip;
+mod ema;
 mod paths;
 mod plateau;
 mod state;
 
 pub use adam::{AdamSettings, GroupedAdam, ParamGroup};
 pub use clip::{clip_grad_norm, CLIP_NORM_EPS};
+pub use ema::{WeightEma, EMA_FORMAT};
 pub use paths::{param_paths, path_matches_prefix, ParamInfo};
 pub use plateau::{PlateauMode, PlateauSettings, ReduceLrOnPlateau};
 pub use state::{OptimStateDict, StateTensor, OPTIM_STATE_FORMAT};
