@@ -62,6 +62,8 @@ fn reference_voxel_m() -> f32 {
 
 /// Key of [`LidarBranchConfig::voxel_m`] in a preset's `[lidar]` table.
 const VOXEL_KEY: &str = "voxel_m";
+/// Key of [`LidarBranchConfig::north_up`] in a preset's `[lidar]` table.
+const NORTH_UP_KEY: &str = "north_up";
 
 impl LidarBranchConfig {
     /// `base` (sampling, channels) with this encoder's voxel size: every caller that turns
@@ -134,8 +136,17 @@ impl ModelConfig {
         if let Some(toml::Value::Table(head)) = table.get_mut("head") {
             merge_missing(head, &defaults);
         }
-        if let Some(toml::Value::Table(lidar)) = table.get_mut("lidar") {
-            lidar.entry(VOXEL_KEY).or_insert(toml::Value::Float(f64::from(UTONIA_VOXEL_M)));
+        // The branch keys a preset may leave out, at the values serde would fill in.
+        let optional = [
+            ("image", "registers", toml::Value::Boolean(false)),
+            ("aerial", "registers", toml::Value::Boolean(false)),
+            ("lidar", VOXEL_KEY, toml::Value::Float(f64::from(UTONIA_VOXEL_M))),
+            ("lidar", NORTH_UP_KEY, toml::Value::Boolean(false)),
+        ];
+        for (section, key, value) in optional {
+            if let Some(toml::Value::Table(t)) = table.get_mut(section) {
+                t.entry(key).or_insert(value);
+            }
         }
         for o in overrides {
             set_key(&mut table, o)?;

@@ -56,3 +56,18 @@ fn the_lidar_voxel_defaults_to_the_reference_and_is_validated() {
     assert_eq!(c.head.vlaq.query_init, magvlaq_model::aggregate::QueryInit::Kmeans);
     assert!(ModelConfig::load(&preset("paper"), &["head.vlaq.query_init=\"random\"".into()]).is_err());
 }
+
+#[test]
+fn optional_branch_keys_can_be_set_on_a_preset_that_leaves_them_out() {
+    let text = std::fs::read_to_string(preset("paper")).unwrap();
+    let stripped: String = text
+        .lines()
+        .filter(|l| !l.starts_with("north_up") && !l.starts_with("registers"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let c = ModelConfig::from_toml(&stripped, "stripped", &[]).unwrap();
+    assert!(!c.lidar.north_up && !c.image.registers, "absent: the defaults");
+    let sets = vec!["lidar.north_up=true".to_string(), "aerial.registers=true".into()];
+    let c = ModelConfig::from_toml(&stripped, "stripped", &sets).unwrap();
+    assert!(c.lidar.north_up && c.aerial.registers && !c.image.registers);
+}
