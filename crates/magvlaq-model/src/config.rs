@@ -54,6 +54,10 @@ pub struct LidarBranchConfig {
     /// the sensor frame (the reference). See `UtoniaInputConfig::north_up`.
     #[serde(default)]
     pub north_up: bool,
+    /// Side in metres of the square around the sensor whose points are fed (0: the whole
+    /// scan, the reference). See `UtoniaInputConfig::crop_m`.
+    #[serde(default)]
+    pub crop_m: f32,
 }
 
 fn reference_voxel_m() -> f32 {
@@ -64,12 +68,14 @@ fn reference_voxel_m() -> f32 {
 const VOXEL_KEY: &str = "voxel_m";
 /// Key of [`LidarBranchConfig::north_up`] in a preset's `[lidar]` table.
 const NORTH_UP_KEY: &str = "north_up";
+/// Key of [`LidarBranchConfig::crop_m`] in a preset's `[lidar]` table.
+const CROP_KEY: &str = "crop_m";
 
 impl LidarBranchConfig {
     /// `base` (sampling, channels) with this encoder's voxel size: every caller that turns
     /// scans into input for this model goes through here.
     pub fn input_config(&self, base: UtoniaInputConfig) -> UtoniaInputConfig {
-        UtoniaInputConfig { voxel_m: self.voxel_m, north_up: self.north_up, ..base }
+        UtoniaInputConfig { voxel_m: self.voxel_m, north_up: self.north_up, crop_m: self.crop_m, ..base }
     }
 }
 
@@ -142,6 +148,7 @@ impl ModelConfig {
             ("aerial", "registers", toml::Value::Boolean(false)),
             ("lidar", VOXEL_KEY, toml::Value::Float(f64::from(UTONIA_VOXEL_M))),
             ("lidar", NORTH_UP_KEY, toml::Value::Boolean(false)),
+            ("lidar", CROP_KEY, toml::Value::Float(0.0)),
         ];
         for (section, key, value) in optional {
             if let Some(toml::Value::Table(t)) = table.get_mut(section) {
@@ -200,6 +207,12 @@ impl ModelConfig {
             return Err(ModelError::Config(format!(
                 "lidar.voxel_m {} must be a positive size in metres",
                 self.lidar.voxel_m
+            )));
+        }
+        if !(self.lidar.crop_m.is_finite() && self.lidar.crop_m >= 0.0) {
+            return Err(ModelError::Config(format!(
+                "lidar.crop_m {} must be 0 (the whole scan) or a positive side in metres",
+                self.lidar.crop_m
             )));
         }
         let utonia = crate::encoders::utonia::UtoniaConfig::preset(self.lidar.preset);

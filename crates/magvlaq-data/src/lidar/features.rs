@@ -31,6 +31,12 @@ pub struct UtoniaInputConfig {
     /// Not the reference, which feeds the sensor frame and augments with a full yaw
     /// rotation; a documented choice of the demo preset (README, training findings).
     pub north_up: bool,
+    /// Keep only the points within a square of this side (metres) centred on the sensor,
+    /// in the frame fed (north-up: aligned with the tiles); 0 keeps the whole scan (the
+    /// reference). Normals are still estimated on the whole scan. Not the reference: an
+    /// aerial tile shows ~31 m around the vehicle, a scan reaches 50 m and more, so most
+    /// LiDAR tokens describe ground the tile does not show.
+    pub crop_m: f32,
 }
 
 impl Default for UtoniaInputConfig {
@@ -42,6 +48,7 @@ impl Default for UtoniaInputConfig {
             use_normals: true,
             voxel_m: UTONIA_VOXEL_M,
             north_up: false,
+            crop_m: 0.0,
         }
     }
 }
@@ -79,12 +86,29 @@ pub fn utonia_input(points: &[[f32; 3]], colours: Option<&[[f32; 3]]>, cfg: &Uto
     if !(cfg.voxel_m.is_finite() && cfg.voxel_m > 0.0) {
         return Err(DataError::BadConfig(format!("LiDAR voxel size {} m: must be positive", cfg.voxel_m)));
     }
-    let s = grid_sample_voxel(points, cfg.sampling, cfg.voxel_m);
+    if !(cfg.crop_m.is_finite() && cfg.crop_m >= 0.0) {
+        return Err(DataError::BadConfig(format!("LiDAR crop {} m: must be 0 (off) or positive", cfg.crop_m)));
+    }
+    // Points kept by the crop, as indices into `points` (all of them without one).
+    let kept: Option<Vec<usize>> = (cfg.crop_m > 0.0).then(|| {
+        let half = cfg.crop_m / 2.0;
+        (0..points.len()).filter(|&i| points[i][0].abs() <= half && points[i][1].abs() <= half).collect()
+    });
+    let cropped: Option<Vec<[f32; 3]>> = kept.as_ref().map(|k| k.iter().map(|&i| points[i]).collect());
+    if cropped.as_ref().is_some_and(Vec::is_empty) && !points.is_empty() {
+        return Err(DataError::BadConfig(format!(
+            "no LiDAR point of {} lies within the {} m crop around the sensor",
+            points.len(),
+            cfg.crop_m
+        )));
+    }
+    let s = grid_sample_voxel(cropped.as_deref().unwrap_or(points), cfg.sampling, cfg.voxel_m);
     let feat = s
         .indices
         .iter()
+        .map(|&i| kept.as_ref().map_or(i, |k| k[i]))
         .zip(&s.coord)
-        .map(|(&i, c)| {
+        .map(|(i, c)| {
             let rgb = if cfg.use_rgb { colours.map_or([0.0; 3], |col| col[i]) } else { [0.0; 3] };
             let n = normals.as_ref().map_or([0.0; 3], |n| n[i]);
             [c[0], c[1], c[2], rgb[0], rgb[1], rgb[2], n[0], n[1], n[2]]
@@ -96,6 +120,7 @@ pub fn utonia_input(points: &[[f32; 3]], colours: Option<&[[f32; 3]]>, cfg: &Uto
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lidar::grid::UTONIA_GLOBAL_SCALE;
 
     fn ground() -> Vec<[f32; 3]> {
         (0..900).map(|i| [(i % 30) as f32 * 0.1, (i / 30) as f32 * 0.1, -1.7]).collect()
@@ -126,5 +151,26 @@ mod tests {
         let x = utonia_input(&pts, None, &UtoniaInputConfig::default()).unwrap();
         assert!(x.feat.iter().all(|f| f[3..6].iter().all(|v| *v == 0.0)), "no camera: black");
         assert!(utonia_input(&pts, Some(&cols[..3]), &UtoniaInputConfig::default()).is_err());
+    }
+
+    #[test]
+    fn the_crop_keeps_the_square_around_the_sensor_with_its_colours_and_normals() {
+        // A 3 m x 3 m patch from (0, 0) at 10 cm; a 2 m crop keeps x, y in [0, 1].
+        let pts = ground();
+        let cols: Vec<[f32; 3]> = pts.iter().map(|p| [p[0] / 3.0, p[1] / 3.0, 1.0]).collect();
+        let cfg = UtoniaInputConfig { crop_m: 2.0, ..Default::default() };
+        let x = utonia_input(&pts, Some(&cols), &cfg).unwrap();
+        assert_eq!(x.len(), 11 * 11, "x, y in 0.0, 0.1, ..., 1.0");
+        let scale = UTONIA_GLOBAL_SCALE;
+        for f in &x.feat {
+            let (px, py) = (f[0] / scale, f[1] / scale);
+            assert!(px <= 1.0 + 1e-4 && py <= 1.0 + 1e-4, "({px}, {py}) outside the crop");
+            assert!((f[3] - px / 3.0).abs() < 1e-4 && (f[4] - py / 3.0).abs() < 1e-4, "colour of its own point");
+            assert!((f[8] - 1.0).abs() < 1e-5, "normals from the whole scan");
+        }
+        let far: Vec<[f32; 3]> = pts.iter().map(|p| [p[0] + 10.0, p[1], p[2]]).collect();
+        let e = utonia_input(&far, None, &cfg).unwrap_err().to_string();
+        assert!(e.contains("crop"), "{e}");
+        assert!(utonia_input(&pts, None, &UtoniaInputConfig { crop_m: -1.0, ..Default::default() }).is_err());
     }
 }
