@@ -234,10 +234,43 @@ fn modality_balance_changes_only_the_two_sensor_descriptor() {
 }
 
 #[test]
-fn modality_balance_needs_a_vlaq_aggregator() {
+fn modality_balance_needs_a_vlaq_or_gem_aggregator() {
     let dev = Device::flex();
-    for kind in [AggregatorKind::Gem, AggregatorKind::Boq] {
-        let err = MagVlaqHead::new(&balanced(kind), &dev).expect_err("balance without VLAQ must be refused");
-        assert!(err.to_string().contains("modality_balance"), "{err}");
+    let err = MagVlaqHead::new(&balanced(AggregatorKind::Boq), &dev).expect_err("BoQ has no token prior");
+    assert!(err.to_string().contains("modality_balance"), "{err}");
+}
+
+#[test]
+fn balanced_gem_weighs_each_sensor_equally() {
+    let dev = Device::flex();
+    let plain = MagVlaqHead::new(&cfg(AggregatorKind::Gem), &dev).unwrap();
+    let bal = MagVlaqHead::new(&balanced(AggregatorKind::Gem), &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let both = |h: &MagVlaqHead| vals(h.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    assert_ne!(both(&plain), both(&bal));
+    for (i, l) in [(Some(&img[..]), None), (None, Some(&pts[..]))] {
+        let a = vals(plain.ground(i, l).unwrap().descriptor);
+        let b = vals(bal.ground(i, l).unwrap().descriptor);
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "one sensor: {x} vs {y}");
+        }
+    }
+    // The balanced pool is the mean of the two sensors' own GeM means of x^p.
+    let t = bal.ground_tokens(Some(&img), Some(&pts)).unwrap();
+    let gem = bal.gem.as_ref().unwrap();
+    let weights = t.mask.clone() * t.log_prior.clone().unwrap().exp();
+    let pooled = vals(gem.pool(t.tokens.clone(), Some(weights)));
+    let p = vals(gem.p.val().unsqueeze_dim::<2>(0))[0];
+    let tok = t.tokens.clone().into_data().try_to_vec::<f32>().unwrap();
+    let (n, c) = (15, TOKEN);
+    for (b, n_lidar) in [(0usize, 9usize), (1, 4)] {
+        for ch in 0..c {
+            let pow = |k: usize| tok[(b * n + k) * c + ch].max(1e-6).powf(p);
+            let img_mean = (0..6).map(pow).sum::<f32>() / 6.0;
+            let lid_mean = (6..6 + n_lidar).map(pow).sum::<f32>() / n_lidar as f32;
+            let want = (0.5 * (img_mean + lid_mean)).powf(1.0 / p);
+            let got = pooled[b * c + ch];
+            assert!((got - want).abs() < 1e-4 * want.abs().max(1.0), "sample {b} channel {ch}: {got} vs {want}");
+        }
     }
 }

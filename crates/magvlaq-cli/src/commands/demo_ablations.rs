@@ -63,7 +63,13 @@ pub fn full_ablations() -> Vec<Ablation> {
             format!("{{ Adapter = {{ kind = \"Mlp\", bottleneck = 64, blocks = {b} }} }}"),
         ),
     ];
-    let mut out = vec![ablation("boq", "BoQ", &["head.aggregator=\"boq\""], false)];
+    // BoQ's attention has no per-token prior: its row feeds the ground tokens unbalanced.
+    let mut out = vec![ablation(
+        "boq",
+        "BoQ (ground tokens unbalanced)",
+        &["head.aggregator=\"boq\"", "head.modality_balance=false"],
+        false,
+    )];
     for (key, label, mode) in adapt {
         out.push(Ablation { overrides: both(&mode), ..ablation(key, label, &[], false) });
     }

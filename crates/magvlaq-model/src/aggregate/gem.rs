@@ -48,7 +48,8 @@ impl Gem {
         })
     }
 
-    /// The pooled vector before the projection.
+    /// The pooled vector before the projection; `mask` holds each token's weight in the
+    /// mean (1 real, 0 padding, or the per-sensor masses of `head.modality_balance`).
     /// tokens: [B, N, C], mask: [B, N] -> [B, C]
     pub fn pool(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<2> {
         let p3 = self.p.val().reshape([1, 1, 1]);

@@ -47,7 +47,7 @@ pub struct HeadConfig {
     /// each. The reference puts all ground tokens into one softmax, where the sensor with
     /// more tokens takes the mass by count (demo: 64 image against ~1,100 LiDAR tokens,
     /// 3% on the camera). With one sensor present the offset is a constant and changes
-    /// nothing. VLAQ aggregators only.
+    /// nothing. VLAQ and GeM (whose mean of x^p is weighted the same way) only.
     pub modality_balance: bool,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
@@ -95,11 +95,10 @@ impl HeadConfig {
         if self.token_dim == 0 || self.image_dim == 0 || self.aerial_dim == 0 || self.descriptor_dim == 0 {
             return bad(format!("head widths must be positive: {self:?}"));
         }
-        if self.modality_balance && !matches!(self.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq) {
-            return bad(format!(
-                "modality_balance weighs the VLAQ softmax; the {:?} aggregator has none (set it false)",
-                self.aggregator
-            ));
+        if self.modality_balance && self.aggregator == AggregatorKind::Boq {
+            return bad("modality_balance weighs the VLAQ softmax or the GeM mean; BoQ's attention has no \
+                 per-token prior (set it false)"
+                .into());
         }
         if self.lidar_dims.is_empty() || self.lidar_dims.contains(&0) {
             return bad(format!("lidar_dims must list positive stage widths, got {:?}", self.lidar_dims));

@@ -176,12 +176,20 @@ impl MagVlaqHead {
         shift: Option<Tensor<3>>,
         log_prior: Option<Tensor<2>>,
     ) -> Result<Tensor<2>> {
-        if log_prior.is_some() && self.vlaq.is_none() {
-            return Err(ModelError::Config("a token prior needs the VLAQ aggregator".into()));
+        if log_prior.is_some() && self.vlaq.is_none() && self.gem.is_none() {
+            return Err(ModelError::Config("a token prior needs the VLAQ or GeM aggregator".into()));
         }
         match (&self.vlaq, &self.gem, &self.boq) {
             (Some(v), _, _) => v.forward_with_prior(tokens, mask, shift, log_prior),
-            (None, Some(g), _) => Ok(g.forward(tokens, mask)),
+            // GeM: the prior masses weigh the mean of x^p (padding keeps weight 0).
+            (None, Some(g), _) => {
+                let weights = match (mask, log_prior) {
+                    (Some(m), Some(p)) => Some(m * p.exp()),
+                    (None, Some(p)) => Some(p.exp()),
+                    (m, None) => m,
+                };
+                Ok(g.forward(tokens, weights))
+            }
             (None, None, Some(b)) => Ok(b.forward(tokens, mask)),
             (None, None, None) => Err(ModelError::Config("the head has no aggregator".into())),
         }
