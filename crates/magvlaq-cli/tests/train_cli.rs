@@ -271,7 +271,13 @@ fn tiny_full_demo_adds_the_paper_ablations() {
             .expect("demo"),
         "demo --full",
     );
-    for row in ["| BoQ (ground tokens unbalanced) |", "last 2 DINOv2 blocks", "LoRA (r 8)", "MultiConv adapters", "MLP adapters"] {
+    for row in [
+        "| BoQ (ground tokens unbalanced) |",
+        "last 2 DINOv2 blocks",
+        "LoRA (r 8)",
+        "MultiConv adapters",
+        "MLP adapters",
+    ] {
         assert!(out.contains(row), "row {row:?} missing:\n{out}");
     }
     let rows = read_json(&dir.path().join("demo.json"))["rows"].as_array().expect("rows").len();
