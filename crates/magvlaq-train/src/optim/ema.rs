@@ -14,11 +14,12 @@ use std::path::Path;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::adam::AutodiffContext;
 use super::paths::PathStack;
+use super::state::{read_f32_file, StateTensor};
 use crate::error::{Result, TrainError};
 
 /// Safetensors metadata key of the description.
@@ -26,19 +27,12 @@ const META_KEY: &str = "magvlaq.ema";
 /// Version of the saved layout.
 pub const EMA_FORMAT: u32 = 1;
 
-/// One averaged parameter.
-#[derive(Debug, Clone, PartialEq)]
-struct Averaged {
-    shape: Vec<usize>,
-    data: Vec<f32>,
-}
-
 /// The running average of the trained parameters, keyed by module path.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WeightEma {
     decay: f64,
     updates: u64,
-    avg: BTreeMap<String, Averaged>,
+    avg: BTreeMap<String, StateTensor>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -91,7 +85,7 @@ impl<F: Fn(&str) -> bool> ModuleVisitor for Folder<'_, F> {
                 )));
             }
             None => {
-                self.ema.avg.insert(path, Averaged { shape, data });
+                self.ema.avg.insert(path, StateTensor { shape, data });
             }
         }
     }
@@ -100,7 +94,7 @@ impl<F: Fn(&str) -> bool> ModuleVisitor for Folder<'_, F> {
 /// Replaces the averaged parameters' values.
 struct Applier<'a> {
     stack: PathStack,
-    avg: &'a BTreeMap<String, Averaged>,
+    avg: &'a BTreeMap<String, StateTensor>,
     error: Option<TrainError>,
 }
 
@@ -211,26 +205,14 @@ impl WeightEma {
     /// Reads [`to_bytes`](Self::to_bytes) output.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let bad = |e: String| TrainError::Invalid(format!("weight average: {e}"));
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
-        let json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(META_KEY))
-            .ok_or_else(|| bad(format!("no {META_KEY:?} metadata (not a weight average file)")))?;
-        let meta: MetaRepr = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
+        let (json, avg) = read_f32_file(bytes, META_KEY, "a weight average").map_err(bad)?;
+        let meta: MetaRepr = serde_json::from_str(&json).map_err(|e| bad(e.to_string()))?;
         if meta.format != EMA_FORMAT {
             return Err(bad(format!("format {} (this build reads {EMA_FORMAT})", meta.format)));
         }
         let mut ema = Self::new(meta.decay).map_err(|e| bad(e.to_string()))?;
         ema.updates = meta.updates;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-        for (name, view) in st.iter() {
-            if view.dtype() != Dtype::F32 {
-                return Err(bad(format!("{name} is {:?}, expected F32", view.dtype())));
-            }
-            let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            ema.avg.insert(name.to_string(), Averaged { shape: view.shape().to_vec(), data });
-        }
+        ema.avg = avg;
         Ok(ema)
     }
 

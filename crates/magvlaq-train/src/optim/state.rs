@@ -45,6 +45,33 @@ pub struct OptimStateDict {
     pub tensors: BTreeMap<String, StateTensor>,
 }
 
+/// The JSON text under `key` in a safetensors file's metadata and its tensors, every one
+/// f32 (the optimiser state and the weight average are both written so); `what` names the
+/// kind of file in the errors.
+pub(super) fn read_f32_file(
+    bytes: &[u8],
+    key: &str,
+    what: &str,
+) -> std::result::Result<(String, BTreeMap<String, StateTensor>), String> {
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(key))
+        .cloned()
+        .ok_or_else(|| format!("no {key:?} metadata (not {what} file)"))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.iter() {
+        if view.dtype() != Dtype::F32 {
+            return Err(format!("{name} is {:?}, expected F32", view.dtype()));
+        }
+        let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        tensors.insert(name.to_string(), StateTensor { shape: view.shape().to_vec(), data });
+    }
+    Ok((json, tensors))
+}
+
 /// The JSON form of the description, f64 values as exact strings.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -196,22 +223,8 @@ impl GroupedAdam {
     /// Reads [`to_bytes`](Self::to_bytes) output.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let bad = |e: String| TrainError::Invalid(format!("optimiser state: {e}"));
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
-        let json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(META_KEY))
-            .ok_or_else(|| bad(format!("no {META_KEY:?} metadata (not an optimiser state file)")))?;
-        let meta: MetaRepr = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
-        let st = SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
-        let mut tensors = BTreeMap::new();
-        for (name, view) in st.iter() {
-            if view.dtype() != Dtype::F32 {
-                return Err(bad(format!("{name} is {:?}, expected F32", view.dtype())));
-            }
-            let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            tensors.insert(name.to_string(), StateTensor { shape: view.shape().to_vec(), data });
-        }
+        let (json, tensors) = read_f32_file(bytes, META_KEY, "an optimiser state").map_err(bad)?;
+        let meta: MetaRepr = serde_json::from_str(&json).map_err(|e| bad(e.to_string()))?;
         Self::from_state_dict(OptimStateDict {
             format: meta.format,
             groups: meta
