@@ -68,6 +68,18 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
     Ok(meta)
 }
 
+/// Places the saved checkpoint `src` (weights + the JSON beside them) at `dst` as well,
+/// sharing the bytes on disk (a hard link; a copy where the file system has none).
+/// The run's `best/` is the epoch's checkpoint shared this way: one copy of the weights
+/// on disk instead of two.
+pub fn share(src: &Path, dst: &Path) -> Result<()> {
+    for (from, to) in [(src.to_path_buf(), dst.to_path_buf()), (meta_path(src), meta_path(dst))] {
+        magvlaq_data::atomic::link_atomic(&from, &to)
+            .map_err(|e| ModelError::Format { path: to.clone(), reason: e.to_string() })?;
+    }
+    Ok(())
+}
+
 /// Reads a checkpoint's metadata.
 pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
     let p = meta_path(weights);

@@ -12,7 +12,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
 
-/// Loss weights: `L = triplet * L_tri + aux * sum(L_aux terms) + query_shift * L_q`.
+/// Temperature of the contrastive term: 0.07, MoCo's and SupCon's default.
+pub const DEFAULT_TEMPERATURE: f32 = 0.07;
+
+/// Loss weights: `L = triplet * L_tri + aux * sum(L_aux terms) + query_shift * L_q
+/// + contrastive * L_nce`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LossWeights {
@@ -21,11 +25,14 @@ pub struct LossWeights {
     pub aux: f32,
     /// lambda_q of the query-shift penalty. The paper gives no value; 0.01 is our choice.
     pub query_shift: f32,
+    /// Weight of the multi-positive InfoNCE of the ground descriptors against every
+    /// aerial tile of the step (`losses::contrastive_loss`). 0 = off (the reference).
+    pub contrastive: f32,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { triplet: 1.0, aux: 0.01, query_shift: 0.01 }
+        Self { triplet: 1.0, aux: 0.01, query_shift: 0.01, contrastive: 0.0 }
     }
 }
 
@@ -111,6 +118,8 @@ pub struct TrainConfig {
     /// Train negatives beyond this radius (metres); also the validation/test radius.
     pub negative_radius: f64,
     pub margin: f32,
+    /// Temperature of the contrastive term (cosine similarities divided by it).
+    pub temperature: f32,
     pub weights: LossWeights,
     pub lr: GroupLrs,
     /// Clip the global gradient norm to this (0: no clipping, the reference default).
@@ -154,6 +163,7 @@ impl Default for TrainConfig {
             positive_radius: 10.0,
             negative_radius: 25.0,
             margin: 0.1,
+            temperature: DEFAULT_TEMPERATURE,
             weights: LossWeights::default(),
             lr: GroupLrs::default(),
             grad_clip: 0.0,
@@ -188,6 +198,13 @@ impl TrainConfig {
                 "train.positive_radius {} must be > 0 and <= negative_radius {}",
                 self.positive_radius, self.negative_radius
             ));
+        }
+        if !(self.temperature > 0.0 && self.temperature.is_finite()) {
+            return bad(format!("train.temperature {} must be > 0", self.temperature));
+        }
+        let w = &self.weights;
+        if [w.triplet, w.aux, w.query_shift, w.contrastive].iter().any(|x| !(*x >= 0.0 && x.is_finite())) {
+            return bad(format!("train.weights must be finite and >= 0: {w:?}"));
         }
         if self.grad_clip < 0.0 || !self.grad_clip.is_finite() {
             return bad(format!("train.grad_clip {} must be >= 0", self.grad_clip));

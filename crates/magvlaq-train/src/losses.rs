@@ -7,6 +7,8 @@
 //!   as logits of BCE-with-logits against geo targets (0 within 10 m, 1 beyond 25 m,
 //!   masked in between; self pairs included), four terms weighted 0.01 each.
 //! - [`query_shift_penalty`]: L_q = mean over the batch of `||dq||_F^2`.
+//! - [`contrastive_loss`] (ours, off by default): multi-positive InfoNCE of the queries
+//!   against every aerial tile of the step.
 //!
 //! Every function works on any device; on an autodiff device the result carries the graph.
 
@@ -298,6 +300,86 @@ pub fn multi_domain_consistency(inputs: AuxInputs<'_>, radii: MiningRadii) -> Re
         None => None,
     };
     Ok(AuxTerms { aerial_aerial, ground, image, lidar })
+}
+
+/// Additive mask value of an excluded logit: `exp(x + EXCLUDED - max)` underflows to 0.
+const EXCLUDED: f32 = -1e30;
+
+/// Multi-positive InfoNCE (supervised contrastive) of ground queries against every aerial
+/// tile of the step: for query b, with s_bm = q_b . a_m / temperature,
+/// `L_b = logsumexp_{m in P_b or N_b} s_bm - logsumexp_{m in P_b} s_bm`, where P_b are the
+/// tiles within the positive radius and N_b those beyond the negative radius ([`bce_targets`]:
+/// the tiles in between are left out); mean over the queries with at least one positive
+/// and one negative, `None` when none has both. Ours, not the reference (which trains with
+/// [`triplet_loss`] alone): the triplet term sees 3 of the step's 16 tiles per query, this
+/// one all of them, and pushes the query away from every negative at once in proportion
+/// to how close it is (README, training findings).
+/// q: [B, D], a: [M, D] (both L2-normalised) -> [1]
+pub fn contrastive_loss(
+    q: Tensor<2>,
+    q_pos: &[[f64; 2]],
+    a: Tensor<2>,
+    a_pos: &[[f64; 2]],
+    radii: MiningRadii,
+    temperature: f32,
+) -> Result<Option<Tensor<1>>> {
+    let ([b, d], [m, da]) = (q.dims(), a.dims());
+    if d != da || q_pos.len() != b || a_pos.len() != m {
+        return Err(shape_err(
+            "contrastive_loss",
+            format!(
+                "queries {:?} ({} positions), tiles {:?} ({} positions)",
+                [b, d],
+                q_pos.len(),
+                [m, da],
+                a_pos.len()
+            ),
+        ));
+    }
+    if !(temperature > 0.0 && temperature.is_finite()) {
+        return Err(TrainError::Config(format!("contrastive temperature {temperature} must be > 0")));
+    }
+    let targets = bce_targets(q_pos, a_pos, radii)?;
+    let mut all_mask = vec![EXCLUDED; b * m];
+    let mut pos_mask = vec![EXCLUDED; b * m];
+    let mut row_weight = vec![0f32; b];
+    for r in 0..b {
+        let (mut has_pos, mut has_neg) = (false, false);
+        for c in 0..m {
+            let i = r * m + c;
+            if targets.weight[i] == 0.0 {
+                continue;
+            }
+            all_mask[i] = 0.0;
+            if targets.target[i] == 0.0 {
+                pos_mask[i] = 0.0;
+                has_pos = true;
+            } else {
+                has_neg = true;
+            }
+        }
+        if has_pos && has_neg {
+            row_weight[r] = 1.0;
+        } else {
+            // A row left out: both sums over every tile, so its term is exactly 0 with a
+            // zero gradient (a log of an empty sum would give inf * 0 = NaN).
+            all_mask[r * m..(r + 1) * m].fill(0.0);
+            pos_mask[r * m..(r + 1) * m].fill(0.0);
+        }
+    }
+    let rows = row_weight.iter().filter(|&&w| w > 0.0).count();
+    if rows == 0 {
+        return Ok(None);
+    }
+    let device = q.device();
+    let mask = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [b, m]), &device);
+    let logits = q.matmul(a.transpose()).div_scalar(temperature); // [B, M]
+                                                                  // A constant per row (no gradient) keeps the exponentials in range; it cancels.
+    let shift = logits.clone().detach().max_dim(1); // [B, 1]
+    let lse = |extra: Tensor<2>| (logits.clone() - shift.clone() + extra).exp().sum_dim(1).log(); // [B, 1]
+    let per_row = lse(mask(all_mask)) - lse(mask(pos_mask)); // [B, 1]
+    let w = Tensor::<2>::from_data(TensorData::new(row_weight, [b, 1]), &device);
+    Ok(Some((per_row * w).sum().div_scalar(rows as f32)))
 }
 
 /// The query-shift penalty L_q = mean over the batch of `||dq_b||_F^2` (delegates to

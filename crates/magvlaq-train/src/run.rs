@@ -137,6 +137,17 @@ impl RunDir {
         Ok(())
     }
 
+    /// Removes every epoch checkpoint (the resume state) of a finished run; `best/`, the
+    /// results and the history stay. For runs nobody will resume (the demo's): a checkpoint
+    /// of the demo model is ~170 MB.
+    pub fn remove_checkpoints(&self) -> Result<()> {
+        let dir = self.root.join(CHECKPOINT_DIR);
+        match std::fs::remove_dir_all(&dir) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(TrainError::io(&dir, e)),
+            _ => Ok(()),
+        }
+    }
+
     /// Keeps only the metric lines of finished epochs (a resumed run rewrites the partial
     /// epoch's step lines). Rewritten atomically.
     pub fn truncate_metrics(&self, epochs_done: usize) -> Result<()> {

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
-use crate::losses::{multi_domain_consistency, query_shift_penalty, triplet_loss, AuxInputs};
+use crate::losses::{contrastive_loss, multi_domain_consistency, query_shift_penalty, triplet_loss, AuxInputs};
 use crate::mining::Triplet;
 use crate::optim::{clip_grad_norm, GroupedAdam};
 use crate::rng::Rng;
@@ -134,7 +134,7 @@ pub fn train_step(
     let aerial_unique = model.aerial_cached(&tiles, Some(&mut caches.aerial))?;
     let gather: Vec<i64> = layout.iter().map(|r| rows.binary_search(r).unwrap_or(0) as i64).collect();
     let idx = Tensor::<1, Int>::from_data(TensorData::new(gather, [layout.len()]), ctx.device);
-    let aerial = aerial_unique.select(0, idx); // [B * (1 + K), D]
+    let aerial = aerial_unique.clone().select(0, idx); // [B * (1 + K), D]
     let b = batch.len();
     let d = aerial.dims()[1];
     let per_query = aerial.clone().reshape([b, 1 + k, d]);
@@ -142,15 +142,25 @@ pub fn train_step(
     let neg = per_query.narrow(1, 1, k);
 
     let q = ground.output.descriptor.clone();
-    let l_tri = triplet_loss(q, pos, neg, t.margin)?;
+    let l_tri = triplet_loss(q.clone(), pos, neg, t.margin)?;
     let mut out = StepTerms { dropped: drop, ..StepTerms::default() };
     out.terms.insert("triplet".into(), scalar(&l_tri)?);
     let mut total = l_tri.mul_scalar(t.weights.triplet);
 
+    let radii = magvlaq_geo::MiningRadii::new(t.positive_radius, t.negative_radius)
+        .map_err(|e| TrainError::Config(e.to_string()))?;
+    let ground_pos: Vec<[f64; 2]> = batch.iter().map(|tr| ctx.view.queries[tr.query].utm).collect();
+    if t.weights.contrastive > 0.0 {
+        // Every distinct tile of the step once (a tile mined for two queries would
+        // otherwise count twice in the denominators).
+        let unique_pos: Vec<[f64; 2]> = rows.iter().map(|&r| ctx.view.tiles[r].utm).collect();
+        let term = contrastive_loss(q.clone(), &ground_pos, aerial_unique.clone(), &unique_pos, radii, t.temperature)?;
+        if let Some(l) = term {
+            out.terms.insert("contrastive".into(), scalar(&l)?);
+            total = total + l.mul_scalar(t.weights.contrastive);
+        }
+    }
     if want_aux {
-        let radii = magvlaq_geo::MiningRadii::new(t.positive_radius, t.negative_radius)
-            .map_err(|e| TrainError::Config(e.to_string()))?;
-        let ground_pos: Vec<[f64; 2]> = batch.iter().map(|tr| ctx.view.queries[tr.query].utm).collect();
         let aerial_pos: Vec<[f64; 2]> = layout.iter().map(|&r| ctx.view.tiles[r].utm).collect();
         let aux = multi_domain_consistency(
             AuxInputs {

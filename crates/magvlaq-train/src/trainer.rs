@@ -401,7 +401,14 @@ pub fn train(
             if let Some(parent) = best.parent() {
                 std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
             }
-            checkpoint::save(&eval_model, &cfg.model, &best)?;
+            match &ema {
+                // The average is not the epoch's weights: its own file.
+                Some(_) => {
+                    checkpoint::save(&eval_model, &cfg.model, &best)?;
+                }
+                // The epoch's weights: the checkpoint just written, shared on disk.
+                None => checkpoint::share(&dir.join(MODEL_FILE), &best)?,
+            }
         }
         run.save_state(&state)?;
         run.prune_checkpoints(epoch)?;

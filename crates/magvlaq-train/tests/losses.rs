@@ -6,8 +6,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use magvlaq_geo::MiningRadii;
 use magvlaq_model::init::SeededRng;
 use magvlaq_train::losses::{
-    bce_targets, cdist, distance_consistency, multi_domain_consistency, pairwise_distance, query_shift_penalty,
-    triplet_loss, AuxInputs, CDIST_TINY, DEFAULT_AUX_WEIGHT, PAIRWISE_EPS,
+    bce_targets, cdist, contrastive_loss, distance_consistency, multi_domain_consistency, pairwise_distance,
+    query_shift_penalty, triplet_loss, AuxInputs, CDIST_TINY, DEFAULT_AUX_WEIGHT, PAIRWISE_EPS,
 };
 
 /// Step of the central differences (on the f64 reference).
@@ -426,4 +426,83 @@ fn multi_domain_terms_and_missing_modalities() {
     let mut bad = inputs(true, true);
     bad.ground_pos = &gp[..2];
     assert!(multi_domain_consistency(bad, radii()).is_err());
+}
+
+// ---- contrastive (multi-positive InfoNCE) ----------------------------------------------
+
+/// f64 reference: per query, logsumexp over positives and negatives minus logsumexp over
+/// positives of `q . a / tau`; mean over the queries that have both.
+fn ref_contrastive(q: &Rows, qp: &[[f64; 2]], a: &Rows, ap: &[[f64; 2]], tau: f64) -> Option<f64> {
+    let r = radii();
+    let (mut sum, mut n) = (0.0, 0);
+    for (qi, &pq) in q.iter().zip(qp) {
+        let (mut all, mut pos) = (Vec::new(), Vec::new());
+        for (ai, &pa) in a.iter().zip(ap) {
+            let s = qi.iter().zip(ai).map(|(x, y)| x * y).sum::<f64>() / tau;
+            let g = geo(pq, pa);
+            if g < r.positive_m {
+                pos.push(s);
+                all.push(s);
+            } else if g > r.negative_m {
+                all.push(s);
+            }
+        }
+        if pos.is_empty() || pos.len() == all.len() {
+            continue;
+        }
+        let lse = |v: &[f64]| v.iter().map(|x| x.exp()).sum::<f64>().ln();
+        sum += lse(&all) - lse(&pos);
+        n += 1;
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
+#[test]
+fn contrastive_loss_by_hand() {
+    let dev = Device::flex();
+    // One query at x = 0; tiles at 2 m (positive), 15 m (between the radii: left out) and
+    // 40 m (negative). q . a = 1, 0.5, 0; tau = 0.5 -> logits 2, (1), 0.
+    let q = vec![vec![1.0, 0.0]];
+    let a = vec![vec![1.0, 0.0], vec![0.5, 0.0], vec![0.0, 1.0]];
+    let (qp, ap) = (line_positions(&[0.0]), line_positions(&[2.0, 15.0, 40.0]));
+    let got = scalar(contrastive_loss(t2(&q, &dev), &qp, t2(&a, &dev), &ap, radii(), 0.5).unwrap().unwrap());
+    // -log(e^2 / (e^2 + e^0)) = log(1 + e^-2)
+    close(got, (1.0 + (-2.0f64).exp()).ln(), 1e-6, "one positive, one negative");
+    // Two positives: L = log(e^2 + e^1 + e^0) - log(e^2 + e^1).
+    let ap2 = line_positions(&[2.0, 5.0, 40.0]);
+    let got = scalar(contrastive_loss(t2(&q, &dev), &qp, t2(&a, &dev), &ap2, radii(), 0.5).unwrap().unwrap());
+    let (e0, e1, e2) = (1.0f64, 1f64.exp(), 2f64.exp());
+    close(got, ((e2 + e1 + e0) / (e2 + e1)).ln(), 1e-6, "two positives");
+    // No negative in the step (every tile near): nothing to contrast.
+    let near = line_positions(&[2.0, 5.0, 8.0]);
+    assert!(contrastive_loss(t2(&q, &dev), &qp, t2(&a, &dev), &near, radii(), 0.5).unwrap().is_none());
+    // A bad temperature or mismatched positions are errors.
+    assert!(contrastive_loss(t2(&q, &dev), &qp, t2(&a, &dev), &ap, radii(), 0.0).is_err());
+    assert!(contrastive_loss(t2(&q, &dev), &qp, t2(&a, &dev), &ap[..2], radii(), 0.5).is_err());
+}
+
+#[test]
+fn contrastive_loss_matches_f64_reference_and_its_gradients() {
+    let ad = Device::flex().autodiff();
+    let unit = |x: Rows| -> Rows {
+        x.into_iter()
+            .map(|r| {
+                let n = r.iter().map(|v| v * v).sum::<f64>().sqrt();
+                r.into_iter().map(|v| v / n).collect()
+            })
+            .collect()
+    };
+    let q = f32_rows(&unit(rows(3, 4, 61)));
+    let a = f32_rows(&unit(rows(6, 4, 62)));
+    // Query 2 has no positive among the tiles: it is left out of the mean.
+    let qp = line_positions(&[0.0, 30.0, 200.0]);
+    let ap = line_positions(&[1.0, 6.0, 18.0, 29.0, 33.0, 90.0]);
+    let tau = 0.1;
+    let want = ref_contrastive(&q, &qp, &a, &ap, tau).unwrap();
+    let (tq, ta) = (t2(&q, &ad).require_grad(), t2(&a, &ad).require_grad());
+    let loss = contrastive_loss(tq.clone(), &qp, ta.clone(), &ap, radii(), tau as f32).unwrap().unwrap();
+    close(scalar(loss.clone().inner()), want, 1e-5, "contrastive");
+    let grads = loss.backward();
+    grad_close(&grad_of(&tq, &grads), &fd_grad(&q, |x| ref_contrastive(x, &qp, &a, &ap, tau).unwrap()), "dq");
+    grad_close(&grad_of(&ta, &grads), &fd_grad(&a, |x| ref_contrastive(&q, &qp, x, &ap, tau).unwrap()), "da");
 }

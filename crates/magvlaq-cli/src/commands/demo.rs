@@ -198,6 +198,8 @@ fn job(
         &Hooks::silent(),
     )
     .with_context(|| format!("training {}", dir.display()))?;
+    // The demo trains every run afresh: the resume state is never read again.
+    run.remove_checkpoints().with_context(|| format!("removing the checkpoints of {}", dir.display()))?;
     let mut caches = out.caches;
     let test_eval = out.test.context("the run gave no test evaluation")?;
     let mut failures = Vec::new();
