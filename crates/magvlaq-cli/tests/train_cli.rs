@@ -120,6 +120,15 @@ fn killed_run_resumes_to_the_same_end_and_evaluates() {
         let v = rk["recall_at"][k].as_f64().expect("recall");
         assert!((0.0..=100.0).contains(&v), "R@{k} = {v}");
     }
+    // Chance of the same database: with at most 20 tiles a random top 20 holds every
+    // tile, so chance R@20 is the share of queries that have a positive at all.
+    let chance = &rk["diagnostics"]["chance_recall_at"];
+    let (n, without) = (rk["queries"].as_f64().expect("n"), rk["queries_without_positive"].as_f64().expect("w"));
+    assert!(rk["database"].as_u64().is_some_and(|m| m <= 20), "{rk}");
+    let c20 = chance["20"].as_f64().expect("chance R@20");
+    assert!((c20 - 100.0 * (n - without) / n).abs() < 1e-9, "chance R@20 {c20}");
+    let c1 = chance["1"].as_f64().expect("chance R@1");
+    assert!(c1 > 0.0 && c1 <= chance["5"].as_f64().expect("chance R@5"), "{chance}");
 
     // The LiDAR encoder exported for another model's `lidar.weights`: the checkpoint's
     // Utonia tensors, under the released checkpoint's names.

@@ -307,6 +307,13 @@ mod tests {
         assert_eq!(back, cfg);
         let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.batch=0".into()]).expect_err("batch 0");
         assert!(err.to_string().contains("batch"), "{err}");
+        for bad in ["train.temperature=0.0", "train.temperature=-1.0", "train.weights.contrastive=-0.5"] {
+            let err = RunConfig::from_toml(TINY, "tiny.toml", &[bad.into()]).expect_err(bad);
+            let key = if bad.contains("temperature") { "temperature" } else { "weights" };
+            assert!(err.to_string().contains(key), "{bad}: {err}");
+        }
+        let on = RunConfig::from_toml(TINY, "tiny.toml", &["train.weights.contrastive=0.5".into()]).expect("on");
+        assert_eq!((on.train.weights.contrastive, on.train.temperature), (0.5, DEFAULT_TEMPERATURE));
     }
 
     #[test]

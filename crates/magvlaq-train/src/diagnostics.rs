@@ -44,6 +44,11 @@ pub struct Diagnostics {
     pub collapse: CollapseReport,
     /// VLAQ heads only (None for GeM and BoQ).
     pub sensor_mass: Option<SensorMass>,
+    /// Recall@K (percent) of a random ranking of the same database with the same
+    /// positives: the number each recall is to be read against (a split with more tiles
+    /// has a lower chance).
+    #[serde(default)]
+    pub chance_recall_at: std::collections::BTreeMap<String, f64>,
 }
 
 /// Evenly spaced picks of `k` out of `n`.
@@ -110,6 +115,12 @@ pub fn markdown(d: &Diagnostics) -> String {
         c.queries.effective_rank,
         c.database.effective_rank,
     );
+    if !d.chance_recall_at.is_empty() {
+        let mut ks: Vec<(&String, &f64)> = d.chance_recall_at.iter().collect();
+        ks.sort_by_key(|(k, _)| k.parse::<usize>().unwrap_or(usize::MAX));
+        let parts: Vec<String> = ks.iter().map(|(k, v)| format!("R@{k} {v:.1}")).collect();
+        s.push_str(&format!(" Chance (a random ranking of these tiles): {}.", parts.join(", ")));
+    }
     if let Some(m) = &d.sensor_mass {
         s.push_str(&format!(
             " Ground aggregation mass ({} queries): image {:.0}% over {:.0} tokens, LiDAR {:.0}% over {:.0} tokens.",

@@ -138,7 +138,8 @@ pub fn evaluate(
     let ranked = store.search(descriptors, k, &KnnConfig::default())?;
     let (report, collapse) = score(&ranked, &queries, &tiles, &store, ks, radius_m)?;
     let sensor_mass = crate::diagnostics::sensor_mass(model, view, cfg, setting.drop, SENSOR_MASS_QUERIES, device)?;
-    let diagnostics = Diagnostics { collapse, sensor_mass };
+    let chance_recall_at = chance_recall(view, ks, radius_m)?.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+    let diagnostics = Diagnostics { collapse, sensor_mass, chance_recall_at };
     Ok(Evaluation { setting, report, queries, tiles, ranked, diagnostics })
 }
 
@@ -166,7 +167,7 @@ pub fn with_csls(
     let k = ks.iter().copied().max().unwrap_or(1);
     let ranked = magvlaq_retrieval::search_penalised(t, q, &penalty, k)?;
     let (report, collapse) = score(&ranked, queries, tiles, &tile_store(tiles)?, ks, radius_m)?;
-    let diagnostics = Diagnostics { collapse, sensor_mass: eval.diagnostics.sensor_mass.clone() };
+    let diagnostics = Diagnostics { collapse, ..eval.diagnostics.clone() };
     Ok(Evaluation { report, ranked, diagnostics, ..eval.clone() })
 }
 

@@ -28,6 +28,8 @@ fn overrides() -> Vec<String> {
         "train.grad_clip=5.0".into(),
         // The weight average: validated, kept as best, tested, resumed.
         "train.ema_decay=0.9".into(),
+        // The contrastive term (off by default) through a real step.
+        "train.weights.contrastive=0.5".into(),
     ]
     .into()
 }
@@ -126,6 +128,8 @@ fn trains_resumes_bit_for_bit_and_evaluates() {
     for (i, (x, y)) in la.iter().zip(&lb).enumerate() {
         assert_eq!(x, y, "step line {i} differs");
     }
+    let nce = la.iter().filter(|l| l.contains("\"contrastive\":")).count();
+    assert!(nce > 0, "no step logged the contrastive term");
     let last = |run: &Path| run.join("checkpoint").join(format!("epoch-{:04}", EPOCHS - 1));
     for file in [MODEL_FILE, OPTIM_FILE, EMA_FILE] {
         let (da, db) = (digest(&last(&run_a).join(file)), digest(&last(&run_b).join(file)));
