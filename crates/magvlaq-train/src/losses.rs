@@ -373,8 +373,8 @@ pub fn contrastive_loss(
     }
     let device = q.device();
     let mask = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [b, m]), &device);
-    let logits = q.matmul(a.transpose()).div_scalar(temperature); // [B, M]
-                                                                  // A constant per row (no gradient) keeps the exponentials in range; it cancels.
+    // [B, M]; a constant per row (no gradient) keeps the exponentials in range, it cancels.
+    let logits = q.matmul(a.transpose()).div_scalar(temperature);
     let shift = logits.clone().detach().max_dim(1); // [B, 1]
     let lse = |extra: Tensor<2>| (logits.clone() - shift.clone() + extra).exp().sum_dim(1).log(); // [B, 1]
     let per_row = lse(mask(all_mask)) - lse(mask(pos_mask)); // [B, 1]

@@ -401,13 +401,12 @@ pub fn train(
             if let Some(parent) = best.parent() {
                 std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
             }
-            match &ema {
+            if ema.is_some() {
                 // The average is not the epoch's weights: its own file.
-                Some(_) => {
-                    checkpoint::save(&eval_model, &cfg.model, &best)?;
-                }
+                checkpoint::save(&eval_model, &cfg.model, &best)?;
+            } else {
                 // The epoch's weights: the checkpoint just written, shared on disk.
-                None => checkpoint::share(&dir.join(MODEL_FILE), &best)?,
+                checkpoint::share(&dir.join(MODEL_FILE), &best)?;
             }
         }
         run.save_state(&state)?;
