@@ -262,6 +262,14 @@ fn with_queries_sets_the_values_and_keeps_the_parameter() {
     assert_eq!(vlaq.q_k.id, id, "the optimiser finds the parameter by its id");
     assert_eq!(values(vlaq.queries()), q.iter().map(|v| f64::from(*v)).collect::<Vec<_>>());
     assert!(vlaq.with_queries(&q[..5]).is_err(), "wrong size");
+    // Set queries still train: on an autodiff device they receive a gradient (they once
+    // lost it, a tensor made from data does not require one, and k-means queries froze).
+    let ad = Device::flex().autodiff();
+    let vlaq = Vlaq::new(&cfg, 1, &ad).unwrap().with_queries(&q).unwrap();
+    let tokens = t3(&rand_vec(2 * 5 * 4, 7), [2, 5, 4], &ad);
+    let grads = vlaq.forward(tokens, None, None).unwrap().sum().backward();
+    let g = vlaq.q_k.val().grad(&grads).expect("the set queries get a gradient");
+    assert!(values(g).iter().any(|v| v.abs() > 0.0), "a nonzero gradient");
     // project_rows is the token projection of assign: [M, C] -> [M, D].
     let vlaq = Vlaq::new(&cfg, 1, &dev).unwrap();
     let rows = t2(&rand_vec(6 * 4, 3), [6, 4], &dev);

@@ -101,3 +101,22 @@ fn a_checkpoint_from_before_a_new_key_loads_at_its_default() {
     let e = load(&mut c, &on, &path).unwrap_err().to_string();
     assert!(e.contains("modality_balance"), "{e}");
 }
+
+#[test]
+fn input_statistics_travel_with_the_weights() {
+    use magvlaq_model::head::InputNorm;
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let on = HeadConfig { standardise_inputs: true, ..cfg(1) };
+    let mut a = MagVlaqHead::new(&on, &dev).unwrap();
+    a.aerial_input =
+        vec![InputNorm::identity(6, &dev).with_stats(&[0.5, -1.0, 2.0, 0.0, 0.1, 3.0], &[2.0, 1.0, 0.5, 1.0, 1.0, 4.0]).unwrap()];
+    let plain = MagVlaqHead::new(&on, &dev).unwrap();
+    assert_ne!(aerial(&a, &dev), aerial(&plain, &dev), "the statistics change the descriptor");
+    save(&a, &on, &path).unwrap();
+    let mut b = MagVlaqHead::new(&HeadConfig { standardise_inputs: true, ..cfg(2) }, &dev).unwrap();
+    load(&mut b, &on, &path).unwrap();
+    assert_eq!(aerial(&a, &dev), aerial(&b, &dev), "loaded statistics give the same descriptor");
+    assert!(!b.aerial_input[0].mean.is_require_grad(), "loaded statistics stay frozen");
+}

@@ -8,6 +8,7 @@ pub mod data;
 pub mod diagnostics;
 pub mod error;
 pub mod eval;
+pub mod input_stats;
 pub mod localize;
 pub mod losses;
 pub mod mining;

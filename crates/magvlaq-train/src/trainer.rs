@@ -259,6 +259,8 @@ pub fn train(
         _ => {
             run.truncate_metrics(0)?;
             let model = build_model(&cfg, resolve, None, &device)?;
+            // Statistics first: the k-means queries cluster the standardised tokens.
+            let model = crate::input_stats::init_input_stats(model, &cfg, &data.train, &device)?;
             let model = crate::query_init::init_queries(model, &cfg, &data.train, &device)?;
             let adam = GroupedAdam::new(param_groups(&cfg), Default::default())?;
             let state = RunState {

@@ -107,8 +107,18 @@ impl Vlaq {
             return Err(ModelError::shape(shape, q.len()));
         }
         let data = burn::tensor::TensorData::new(q.to_vec(), shape);
-        // map keeps the parameter's id and training state (the optimiser groups by them).
-        self.q_k = self.q_k.map(|old| Tensor::<2>::from_data(data, &old.device()));
+        // map keeps the parameter's id (the optimiser's state is keyed by it), but a
+        // parameter is trained only while its tensor requires a gradient, and a tensor made
+        // from data does not: the new values inherit the old tensor's state (without this
+        // the k-means queries stayed frozen).
+        self.q_k = self.q_k.map(|old| {
+            let new = Tensor::<2>::from_data(data, &old.device());
+            if old.is_require_grad() {
+                new.require_grad()
+            } else {
+                new
+            }
+        });
         Ok(self)
     }
 

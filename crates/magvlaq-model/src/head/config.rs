@@ -49,6 +49,11 @@ pub struct HeadConfig {
     /// 3% on the camera). With one sensor present the offset is a constant and changes
     /// nothing. VLAQ and GeM (whose mean of x^p is weighted the same way) only.
     pub modality_balance: bool,
+    /// Standardise every encoder feature per channel before its projector, with the
+    /// mean and std of training tokens measured before the first step and then fixed
+    /// (ours, not the reference, which projects raw tokens; see [`crate::head::InputNorm`]
+    /// for why). Off: the head has no statistics tensors.
+    pub standardise_inputs: bool,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
     pub vlaq: VlaqConfig,
@@ -71,6 +76,7 @@ impl Default for HeadConfig {
             share_image_projection: false,
             token_norm: true,
             modality_balance: false,
+            standardise_inputs: false,
             aggregator: AggregatorKind::OdecVlaq,
             descriptor_dim: 512,
             vlaq: VlaqConfig::default(),

@@ -8,12 +8,17 @@
 //! - Modality-only ground descriptors (for the distance-consistency loss): GeM pooling of
 //!   each modality's last-scale tokens, as the reference's image / voxel pooling heads.
 //!
+//! - With `head.standardise_inputs` every encoder feature is first standardised per
+//!   channel with fixed training statistics ([`InputNorm`]).
+//!
 //! A missing modality (sensor failure) contributes no tokens and no fusion term.
 
 pub mod config;
+pub mod input_norm;
 pub mod model;
 pub mod tokens;
 
 pub use config::{AggregatorKind, HeadConfig};
+pub use input_norm::InputNorm;
 pub use model::{GroundOutput, MagVlaqHead};
 pub use tokens::PointTokens;

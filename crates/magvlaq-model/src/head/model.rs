@@ -8,6 +8,7 @@ use crate::aggregate::{Boq, DeltaQ, Gem, Vlaq};
 use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusion;
 use crate::head::config::{AggregatorKind, HeadConfig};
+use crate::head::input_norm::InputNorm;
 use crate::head::tokens::PointTokens;
 use crate::init::{linear, SeededRng};
 use crate::ops::l2_normalize;
@@ -63,6 +64,12 @@ pub struct GroundTokens {
 /// Projectors, fusion and aggregation of MAG-VLAQ.
 #[derive(Module, Debug)]
 pub struct MagVlaqHead {
+    /// Fixed standardisation of the ground image tokens per scale, the LiDAR features
+    /// per stage and the aerial tokens per map type (`head.standardise_inputs`; empty
+    /// when off).
+    pub image_input: Vec<InputNorm>,
+    pub lidar_input: Vec<InputNorm>,
+    pub aerial_input: Vec<InputNorm>,
     /// Ground image projector per scale (one entry when shared).
     pub image_proj: Vec<Linear>,
     /// LiDAR projector per stage.
@@ -131,7 +138,17 @@ impl MagVlaqHead {
                 device,
             )
         };
+        let inputs = |dims: Vec<usize>| {
+            if cfg.standardise_inputs {
+                dims.into_iter().map(|d| InputNorm::identity(d, device)).collect()
+            } else {
+                Vec::new()
+            }
+        };
         Ok(Self {
+            image_input: inputs(vec![cfg.image_dim; cfg.scales()]),
+            lidar_input: inputs(cfg.lidar_dims.clone()),
+            aerial_input: inputs(vec![cfg.aerial_dim; cfg.map_types]),
             image_proj,
             lidar_proj,
             aerial_proj,
@@ -159,6 +176,14 @@ impl MagVlaqHead {
             &self.image_proj[0]
         } else {
             &self.image_proj[scale]
+        }
+    }
+
+    /// `x` standardised by entry `i` of `inputs` (unchanged when the head has none).
+    fn standardise<const D: usize>(inputs: &[InputNorm], i: usize, x: Tensor<D>) -> Tensor<D> {
+        match inputs.get(i) {
+            Some(n) => n.forward(x),
+            None => x,
         }
     }
 
@@ -235,10 +260,19 @@ impl MagVlaqHead {
             }
         }
         // Projected tokens per scale.
-        let z_img: Option<Vec<Tensor<3>>> =
-            image.map(|img| img.iter().enumerate().map(|(i, t)| self.image_projector(i).forward(t.clone())).collect());
-        let z_pts: Option<Vec<PointTokens>> =
-            lidar.map(|pts| pts.iter().zip(&self.lidar_proj).map(|(p, proj)| p.map(|f| proj.forward(f))).collect());
+        let z_img: Option<Vec<Tensor<3>>> = image.map(|img| {
+            img.iter()
+                .enumerate()
+                .map(|(i, t)| self.image_projector(i).forward(Self::standardise(&self.image_input, i, t.clone())))
+                .collect()
+        });
+        let z_pts: Option<Vec<PointTokens>> = lidar.map(|pts| {
+            pts.iter()
+                .zip(&self.lidar_proj)
+                .enumerate()
+                .map(|(i, (p, proj))| p.map(|f| proj.forward(Self::standardise(&self.lidar_input, i, f))))
+                .collect()
+        });
         // Fusion -> query shift.
         let query_shift = match (&self.fusion, &self.deltaq, &self.vlaq) {
             (Some(fusion), Some(dq), Some(vlaq)) => {
@@ -298,7 +332,10 @@ impl MagVlaqHead {
         Ok(tiles
             .iter()
             .zip(&self.aerial_proj)
-            .map(|(t, proj)| Self::norm3(&self.aerial_norm, proj.forward(t.clone())))
+            .enumerate()
+            .map(|(i, (t, proj))| {
+                Self::norm3(&self.aerial_norm, proj.forward(Self::standardise(&self.aerial_input, i, t.clone())))
+            })
             .collect())
     }
 
