@@ -110,8 +110,9 @@ fn input_statistics_travel_with_the_weights() {
     let path = dir.path().join("model.safetensors");
     let on = HeadConfig { standardise_inputs: true, ..cfg(1) };
     let mut a = MagVlaqHead::new(&on, &dev).unwrap();
-    a.aerial_input =
-        vec![InputNorm::identity(6, &dev).with_stats(&[0.5, -1.0, 2.0, 0.0, 0.1, 3.0], &[2.0, 1.0, 0.5, 1.0, 1.0, 4.0]).unwrap()];
+    a.aerial_input = vec![InputNorm::identity(6, &dev)
+        .with_stats(&[0.5, -1.0, 2.0, 0.0, 0.1, 3.0], &[2.0, 1.0, 0.5, 1.0, 1.0, 4.0])
+        .unwrap()];
     let plain = MagVlaqHead::new(&on, &dev).unwrap();
     assert_ne!(aerial(&a, &dev), aerial(&plain, &dev), "the statistics change the descriptor");
     save(&a, &on, &path).unwrap();

@@ -40,8 +40,11 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
     let apre = Preprocess::square(cfg.model.aerial.input_size);
     let lidar_cfg = cfg.model.lidar.input_config(Default::default());
     let h = &cfg.model.head;
-    let mut rows =
-        InputRows { image: vec![Vec::new(); h.scales()], lidar: vec![Vec::new(); h.scales()], aerial: vec![Vec::new(); h.map_types] };
+    let mut rows = InputRows {
+        image: vec![Vec::new(); h.scales()],
+        lidar: vec![Vec::new(); h.scales()],
+        aerial: vec![Vec::new(); h.map_types],
+    };
     let mut rng = Rng::derive(cfg.train.seed, &[STREAM_INPUT_STATS]);
     for q in rng.sample(view.queries.len(), STATS_ITEMS) {
         let raw = load_ground_raw(view, q, drop, true)?;
