@@ -228,7 +228,6 @@ fn tiny_demo_prints_the_table() {
         "ODE-C VLAQ (default)",
         "camera fails",
         "LiDAR fails",
-        "camera only",
         "CSLS hubness correction",
         "unseen world (seed 7): chance",
         "unseen world (seed 7, ",
@@ -238,7 +237,8 @@ fn tiny_demo_prints_the_table() {
     }
     let j = read_json(&dir.path().join("demo.json"));
     let rows = j["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 12);
+    assert_eq!(rows.len(), 11);
+    assert!(!out.contains("camera only"), "the camera-only model is a --full row:\n{out}");
     // Every trained row and the untrained one count their distinct top-1 tiles (one per seed).
     for r in rows
         .iter()
@@ -281,6 +281,7 @@ fn tiny_full_demo_adds_the_paper_ablations() {
         "demo --full",
     );
     for row in [
+        "camera only",
         "| BoQ (ground tokens unbalanced) |",
         "last 2 DINOv2 blocks",
         "LoRA (r 8)",

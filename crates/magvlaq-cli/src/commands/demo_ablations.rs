@@ -16,22 +16,14 @@ pub struct Ablation {
     pub sensor_failures: bool,
 }
 
-/// The trained rows of the default demo. The last-2 adaptation and road-map ablations
-/// train with `magvlaq train` (see the README); `--full` adds the rest of the paper's
-/// ablation table ([`full_ablations`]).
+/// The trained rows of the default demo. The road-map ablation trains with `magvlaq
+/// train` (see the README); `--full` adds the camera-only model and the rest of the
+/// paper's ablation table ([`full_ablations`]).
 pub fn ablations() -> Vec<Ablation> {
     vec![
         ablation("gem", "pooling (GeM)", &["head.aggregator=\"gem\""], false),
         ablation("vlaq", "static VLAQ", &["head.aggregator=\"vlaq\""], false),
         ablation(DEFAULT_ABLATION, "ODE-C VLAQ (default)", &[], true),
-        // The camera alone: what the image branch learns without the LiDAR tokens in its
-        // softmax (see the README's training section).
-        ablation(
-            "odec-camera",
-            "ODE-C VLAQ, camera only (trained and tested without LiDAR)",
-            &["train.sensors=\"camera\""],
-            false,
-        ),
     ]
 }
 
@@ -64,12 +56,23 @@ pub fn full_ablations() -> Vec<Ablation> {
         ),
     ];
     // BoQ's attention has no per-token prior: its row feeds the ground tokens unbalanced.
-    let mut out = vec![ablation(
-        "boq",
-        "BoQ (ground tokens unbalanced)",
-        &["head.aggregator=\"boq\"", "head.modality_balance=false"],
-        false,
-    )];
+    let mut out = vec![
+        // The camera alone: what the image branch learns without the LiDAR tokens in its
+        // softmax (see the README's training section; in `--full` since the default demo
+        // trains twice as many steps, to keep it near 20 minutes).
+        ablation(
+            "odec-camera",
+            "ODE-C VLAQ, camera only (trained and tested without LiDAR)",
+            &["train.sensors=\"camera\""],
+            false,
+        ),
+        ablation(
+            "boq",
+            "BoQ (ground tokens unbalanced)",
+            &["head.aggregator=\"boq\"", "head.modality_balance=false"],
+            false,
+        ),
+    ];
     for (key, label, mode) in adapt {
         out.push(Ablation { overrides: both(&mode), ..ablation(key, label, &[], false) });
     }
