@@ -72,7 +72,7 @@ impl InputNorm {
 /// Per-channel mean and standard deviation (population, f64 sums) of `rows` row-major
 /// `[M, dim]`; None when there are no rows.
 pub fn channel_stats(rows: &[f32], dim: usize) -> Option<(Vec<f32>, Vec<f32>)> {
-    if dim == 0 || rows.is_empty() || rows.len() % dim != 0 {
+    if dim == 0 || rows.is_empty() || !rows.len().is_multiple_of(dim) {
         return None;
     }
     let m = (rows.len() / dim) as f64;
