@@ -26,7 +26,6 @@ use crate::aggregate::Vlaq;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::model::GroundTokens;
-use crate::head::PointTokens;
 use crate::magvlaq::MagVlaq;
 
 /// Observations one explanation covers (one query or one tile).
@@ -149,15 +148,7 @@ pub fn ground_alpha(
                 .last()
                 .map(|s| s.coord.iter().map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect())
                 .unwrap_or_default();
-            let tokens = stages
-                .into_iter()
-                .map(|s| {
-                    let mut offsets = Vec::with_capacity(s.offsets.len() + 1);
-                    offsets.push(0);
-                    offsets.extend(s.offsets.iter().copied());
-                    PointTokens::new(s.feat, offsets)
-                })
-                .collect::<Result<Vec<_>>>()?;
+            let tokens = crate::magvlaq::point_tokens(stages)?;
             (Some(tokens), coord)
         }
         None => (None, Vec::new()),

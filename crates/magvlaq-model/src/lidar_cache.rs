@@ -22,11 +22,21 @@ use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor,
 
 /// Key prefix of one output stage inside a disk entry (`stage.<s>`, `[n_s, c_s]`).
 const STAGE_PREFIX: &str = "stage.";
+/// Key prefix of one output stage's token coordinates (`coord.<s>`, `[n_s, 3]`).
+const COORD_PREFIX: &str = "coord.";
 
-/// One cloud's output stages: `[n_s, c_s]` rows per stage.
+/// One output stage of one cloud: `[n_s, c_s]` features and `[n_s]` scaled coordinates.
+#[derive(Debug, Clone)]
+struct CachedStage {
+    stage: usize,
+    feat: Vec<f32>,
+    coord: Vec<[f32; 3]>,
+}
+
+/// One cloud's output stages.
 #[derive(Debug, Clone)]
 struct Entry {
-    stages: Vec<(usize, Vec<f32>)>,
+    stages: Vec<CachedStage>,
 }
 
 /// The cache (in memory; clones share the entries).
@@ -158,8 +168,11 @@ impl LidarCache {
             .par_iter()
             .map(|&i| {
                 let out = encoder.tokens(std::slice::from_ref(&clouds[i]), device)?;
-                let entry =
-                    Entry { stages: out.into_iter().map(|s| Ok((s.stage, floats(s.feat)?))).collect::<Result<_>>()? };
+                let stages = out
+                    .into_iter()
+                    .map(|s| Ok(CachedStage { stage: s.stage, feat: floats(s.feat)?, coord: s.coord }))
+                    .collect::<Result<_>>()?;
+                let entry = Entry { stages };
                 if let Some(path) = self.path(&keys[i]) {
                     write_safetensors(&path, &encode_entry(&entry, channels)?)?;
                 }
@@ -181,23 +194,22 @@ impl LidarCache {
         let mut out = Vec::with_capacity(encoder.out_stages.len());
         for (k, &stage) in encoder.out_stages.iter().enumerate() {
             let mut data = Vec::new();
+            let mut coord = Vec::new();
             let mut offsets = Vec::with_capacity(entries.len());
-            let mut channels = 0;
+            let channels = encoder.model.config.channels[stage];
             let mut rows = 0;
             for e in &entries {
-                let (s, v) =
-                    e.stages.get(k).ok_or_else(|| ModelError::Config("LiDAR cache entry lacks a stage".into()))?;
-                if *s != stage {
-                    return Err(ModelError::Config(format!("LiDAR cache entry holds stage {s}, not {stage}")));
+                let s = e.stages.get(k).ok_or_else(|| ModelError::Config("LiDAR cache entry lacks a stage".into()))?;
+                if s.stage != stage {
+                    return Err(ModelError::Config(format!("LiDAR cache entry holds stage {}, not {stage}", s.stage)));
                 }
-                let c = encoder.model.config.channels[stage];
-                channels = c;
-                rows += v.len() / c.max(1);
+                rows += s.feat.len() / channels.max(1);
                 offsets.push(rows);
-                data.extend_from_slice(v);
+                data.extend_from_slice(&s.feat);
+                coord.extend_from_slice(&s.coord);
             }
             let feat = Tensor::<2>::from_data(TensorData::new(data, [rows, channels]), device);
-            out.push(StageOutput { stage, feat, coord: Vec::new(), grid: Vec::new(), offsets });
+            out.push(StageOutput { stage, feat, coord, grid: Vec::new(), offsets });
         }
         Ok(out)
     }
@@ -205,25 +217,36 @@ impl LidarCache {
 
 fn encode_entry(e: &Entry, channels: &[usize]) -> Result<StateDict> {
     let mut dict = StateDict::new();
-    for (s, v) in &e.stages {
-        let c = channels.get(*s).copied().unwrap_or(1).max(1);
-        dict.insert(format!("{STAGE_PREFIX}{s}"), RawTensor::new(vec![v.len() / c, c], v.clone())?);
+    for s in &e.stages {
+        let c = channels.get(s.stage).copied().unwrap_or(1).max(1);
+        dict.insert(format!("{STAGE_PREFIX}{}", s.stage), RawTensor::new(vec![s.feat.len() / c, c], s.feat.clone())?);
+        let xyz = s.coord.iter().flatten().copied().collect();
+        dict.insert(format!("{COORD_PREFIX}{}", s.stage), RawTensor::new(vec![s.coord.len(), 3], xyz)?);
     }
     Ok(dict)
 }
 
 /// The entry of a disk file, or `None` unless it holds exactly `stages`, each with its
-/// stage's channel count.
+/// stage's channel count and one coordinate per row (an entry of an older version,
+/// without coordinates, is a miss and gets rewritten).
 fn decode_entry(dict: &StateDict, stages: &[usize], channels: &[usize]) -> Option<Entry> {
-    if dict.len() != stages.len() {
+    if dict.len() != 2 * stages.len() {
         return None;
     }
     let stages = stages
         .iter()
         .map(|&s| {
             let t = dict.get(&format!("{STAGE_PREFIX}{s}"))?;
-            let ok = t.shape.len() == 2 && Some(&t.shape[1]) == channels.get(s);
-            ok.then(|| (s, t.data.clone()))
+            let xyz = dict.get(&format!("{COORD_PREFIX}{s}"))?;
+            let ok = t.shape.len() == 2
+                && Some(&t.shape[1]) == channels.get(s)
+                && xyz.shape == [t.shape[0], 3]
+                && xyz.data.len() == 3 * t.shape[0];
+            ok.then(|| CachedStage {
+                stage: s,
+                feat: t.data.clone(),
+                coord: xyz.data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect(),
+            })
         })
         .collect::<Option<Vec<_>>>()?;
     Some(Entry { stages })
@@ -256,8 +279,11 @@ mod tests {
         UtoniaEncoder::new(model, UtoniaAdapt::Frozen, Some(vec![0, 2])).expect("encoder")
     }
 
-    fn values(out: Vec<StageOutput>) -> Vec<Vec<f32>> {
-        out.into_iter().map(|s| s.feat.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32")).collect()
+    /// Each stage's features and coordinates.
+    fn values(out: Vec<StageOutput>) -> Vec<(Vec<f32>, Vec<[f32; 3]>)> {
+        out.into_iter()
+            .map(|s| (s.feat.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32"), s.coord))
+            .collect()
     }
 
     #[test]
@@ -297,10 +323,21 @@ mod tests {
         let device = Device::flex();
         let enc = encoder(&device);
         let channels = &enc.model.config.channels;
-        let entry = Entry { stages: vec![(0, vec![0.0; 2 * channels[0]])] };
+        let entry = Entry {
+            stages: vec![CachedStage { stage: 0, feat: vec![0.0; 2 * channels[0]], coord: vec![[1.0, 2.0, 3.0]; 2] }],
+        };
         let dict = encode_entry(&entry, channels).expect("encode");
         assert!(decode_entry(&dict, &[0], channels).is_some());
         assert!(decode_entry(&dict, &[0, 2], channels).is_none(), "a stage missing");
         assert!(decode_entry(&dict, &[2], channels).is_none(), "another stage");
+        let decoded = decode_entry(&dict, &[0], channels).expect("decoded");
+        assert_eq!(decoded.stages[0].coord, vec![[1.0, 2.0, 3.0]; 2], "coordinates round-trip");
+        // An entry of the older format (features only) is a miss, so it is recomputed.
+        let mut old = StateDict::new();
+        old.insert(
+            format!("{STAGE_PREFIX}0"),
+            RawTensor::new(vec![2, channels[0]], vec![0.0; 2 * channels[0]]).unwrap(),
+        );
+        assert!(decode_entry(&old, &[0], channels).is_none(), "no coordinates");
     }
 }

@@ -7,7 +7,8 @@
 use std::path::PathBuf;
 
 use burn::module::Module;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_data::lidar::grid::UTONIA_GLOBAL_SCALE;
 use magvlaq_data::lidar::UtoniaInput;
 
 use crate::cache::PrefixCache;
@@ -104,15 +105,26 @@ fn image_branch(
     ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)
 }
 
-/// Utonia stage outputs as head tokens (offsets gain the leading 0).
-fn point_tokens(stages: Vec<StageOutput>) -> Result<Vec<PointTokens>> {
+/// Utonia stage outputs as head tokens (offsets gain the leading 0); each stage's
+/// coordinates, when it has them, become the tokens' positions in metres.
+pub(crate) fn point_tokens(stages: Vec<StageOutput>) -> Result<Vec<PointTokens>> {
     stages
         .into_iter()
         .map(|s| {
             let mut offsets = Vec::with_capacity(s.offsets.len() + 1);
             offsets.push(0);
             offsets.extend(s.offsets.iter().copied());
-            PointTokens::new(s.feat, offsets)
+            let [rows, _] = s.feat.dims();
+            let device = s.feat.device();
+            let tokens = PointTokens::new(s.feat, offsets)?;
+            if s.coord.is_empty() {
+                return Ok(tokens);
+            }
+            if s.coord.len() != rows {
+                return Err(ModelError::shape(format!("{rows} stage coordinates"), s.coord.len()));
+            }
+            let metres: Vec<f32> = s.coord.iter().flat_map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect();
+            tokens.with_positions(Tensor::from_data(TensorData::new(metres, [rows, 3]), &device))
         })
         .collect()
 }

@@ -274,3 +274,56 @@ fn balanced_gem_weighs_each_sensor_equally() {
         }
     }
 }
+
+/// `pts` with positions `[N, 3]` drawn from `seed` (tens of metres).
+fn with_positions(pts: Vec<PointTokens>, seed: u64, dev: &Device) -> Vec<PointTokens> {
+    pts.into_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let n = p.feat.dims()[0];
+            let xyz: Vec<f32> = rand(&[n, 3], seed + i as u64, dev).into_iter().map(|v| 20.0 * v).collect();
+            p.with_positions(Tensor::from_data(TensorData::new(xyz, [n, 3]), dev)).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn lidar_positions_widen_the_projector_and_move_the_descriptor() {
+    let dev = Device::flex();
+    let mut c = cfg(AggregatorKind::OdecVlaq);
+    c.lidar_position_octaves = 3;
+    let head = MagVlaqHead::new(&c, &dev).unwrap();
+    for (proj, d) in head.lidar_proj.iter().zip([5, 6, 7]) {
+        assert_eq!(proj.weight.dims(), [d + 12, TOKEN], "features + 4 channels per octave");
+    }
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    assert!(head.ground(Some(&img), Some(&pts)).is_err(), "tokens without positions are refused");
+    let placed = with_positions(pts.clone(), 300, &dev);
+    let a = vals(head.ground(Some(&img), Some(&placed)).unwrap().descriptor);
+    assert_unit(&a);
+    // The same features elsewhere around the sensor: another descriptor.
+    let moved = with_positions(pts.clone(), 400, &dev);
+    let b = vals(head.ground(Some(&img), Some(&moved)).unwrap().descriptor);
+    let diff: f32 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum();
+    assert!(diff > 1e-2, "positions must reach the descriptor ({diff})");
+    // Heights are not encoded: changing z alone changes nothing.
+    let lifted: Vec<PointTokens> = placed
+        .iter()
+        .map(|p| {
+            let pos = p.pos.clone().unwrap();
+            let n = pos.dims()[0];
+            let dz = Tensor::<2>::from_data(TensorData::new([0.0f32, 0.0, 5.0].repeat(n), [n, 3]), &dev);
+            p.clone().with_positions(pos + dz).unwrap()
+        })
+        .collect();
+    assert_eq!(vals(head.ground(Some(&img), Some(&lifted)).unwrap().descriptor), a);
+    // Off (the reference): positions are ignored.
+    let off = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    assert_eq!(
+        vals(off.ground(Some(&img), Some(&placed)).unwrap().descriptor),
+        vals(off.ground(Some(&img), Some(&moved)).unwrap().descriptor)
+    );
+    // Wrongly shaped positions are refused.
+    let n = pts[0].feat.dims()[0];
+    assert!(pts[0].clone().with_positions(Tensor::zeros([n, 2], &dev)).is_err());
+}

@@ -4,26 +4,20 @@
 //! deviation over tokens (ground image tokens per scale, LiDAR features per stage, aerial
 //! tokens per map type). They stay fixed for the run and are saved with the weights.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use magvlaq_data::SplitView;
-use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch};
 use magvlaq_model::head::input_norm::channel_stats;
 use magvlaq_model::head::InputNorm;
 use magvlaq_model::magvlaq::MagVlaq;
-use magvlaq_model::preprocess::Preprocess;
 
 use crate::config::RunConfig;
-use crate::error::{Result, TrainError};
-use crate::rng::Rng;
+use crate::error::Result;
+use crate::sample::{rows_of, Sample};
 
 /// Random stream of the sample.
 const STREAM_INPUT_STATS: u64 = 13;
 /// Training queries and tiles whose tokens give the statistics.
 pub const STATS_ITEMS: usize = 64;
-
-fn rows_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Invalid(format!("readback: {e:?}")))
-}
 
 /// Token rows `[M, C]` gathered per head input: image scales, LiDAR stages, aerial map types.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -35,34 +29,30 @@ pub struct InputRows {
 
 /// The raw encoder rows of a seeded sample of `view` (the sensors the run trains with).
 pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<InputRows> {
-    let drop = cfg.train.sensors.dropped();
-    let gpre = Preprocess::square(cfg.model.image.input_size);
-    let apre = Preprocess::square(cfg.model.aerial.input_size);
-    let lidar_cfg = cfg.model.lidar.input_config(Default::default());
+    let sample = Sample::draw(cfg, view, STREAM_INPUT_STATS, STATS_ITEMS);
     let h = &cfg.model.head;
     let mut rows = InputRows {
         image: vec![Vec::new(); h.scales()],
         lidar: vec![Vec::new(); h.scales()],
         aerial: vec![Vec::new(); h.map_types],
     };
-    let mut rng = Rng::derive(cfg.train.seed, &[STREAM_INPUT_STATS]);
-    for q in rng.sample(view.queries.len(), STATS_ITEMS) {
-        let raw = load_ground_raw(view, q, drop, true)?;
-        if let Some(img) = raw.image.as_ref() {
-            let tokens = model.image.tokens(gpre.image(img, device)?)?;
+    for &q in &sample.queries {
+        let (img, cloud) = sample.ground(view, q, device)?;
+        if let Some(img) = img {
+            let tokens = model.image.tokens(img)?;
             for (acc, t) in rows.image.iter_mut().zip(tokens) {
                 acc.extend(rows_of(t)?);
             }
         }
-        if let Some(cloud) = cloud_of(&raw, &lidar_cfg)? {
+        if let Some(cloud) = cloud {
             let stages = model.lidar.tokens(std::slice::from_ref(&cloud), device)?;
             for (acc, s) in rows.lidar.iter_mut().zip(stages) {
                 acc.extend(rows_of(s.feat)?);
             }
         }
     }
-    for t in rng.sample(view.tiles.len(), STATS_ITEMS) {
-        for (acc, x) in rows.aerial.iter_mut().zip(tile_batch(view, &[t], &apre, device)?) {
+    for &t in &sample.tiles {
+        for (acc, x) in rows.aerial.iter_mut().zip(sample.tile(view, t, device)?) {
             let mut tokens = model.aerial.tokens(x)?;
             acc.extend(rows_of(tokens.remove(tokens.len() - 1))?);
         }

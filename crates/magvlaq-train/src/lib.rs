@@ -17,6 +17,7 @@ pub mod query_init;
 pub mod report;
 pub mod rng;
 pub mod run;
+mod sample;
 pub mod step;
 pub mod trainer;
 

@@ -5,18 +5,16 @@
 //! image, LiDAR, aerial: LiDAR tokens outnumber the others twentyfold and would otherwise
 //! own every centroid), and the queries become the k-means centroids of those rows.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use magvlaq_data::SplitView;
 use magvlaq_model::aggregate::query_init::{kmeans, spread_rows, KMEANS_ITERS};
 use magvlaq_model::aggregate::QueryInit;
-use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch};
 use magvlaq_model::explain::{aerial_alpha, ground_alpha};
 use magvlaq_model::magvlaq::MagVlaq;
-use magvlaq_model::preprocess::Preprocess;
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
-use crate::rng::Rng;
+use crate::sample::{rows_of, Sample};
 
 /// Random stream of the sample.
 const STREAM_QUERY_INIT: u64 = 12;
@@ -24,10 +22,6 @@ const STREAM_QUERY_INIT: u64 = 12;
 pub const INIT_ITEMS: usize = 48;
 /// Rows kept per token source.
 pub const ROWS_PER_SOURCE: usize = 4096;
-
-fn rows_of(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Invalid(format!("readback: {e:?}")))
-}
 
 /// `model` with k-means queries when its config asks for them (unchanged otherwise).
 /// `model` runs on `device` for the sample; the returned model keeps its parameters' ids.
@@ -50,16 +44,10 @@ pub fn init_queries(model: MagVlaq, cfg: &RunConfig, view: &SplitView, device: &
 pub fn sample_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<Vec<f32>> {
     let vlaq = model.head.vlaq.as_ref().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
     let dim = vlaq.query_dim;
-    let drop = cfg.train.sensors.dropped();
-    let gpre = Preprocess::square(cfg.model.image.input_size);
-    let apre = Preprocess::square(cfg.model.aerial.input_size);
-    let lidar_cfg = cfg.model.lidar.input_config(Default::default());
+    let sample = Sample::draw(cfg, view, STREAM_QUERY_INIT, INIT_ITEMS);
     let (mut image, mut lidar, mut aerial) = (Vec::new(), Vec::new(), Vec::new());
-    let mut rng = Rng::derive(cfg.train.seed, &[STREAM_QUERY_INIT]);
-    for q in rng.sample(view.queries.len(), INIT_ITEMS) {
-        let raw = load_ground_raw(view, q, drop, true)?;
-        let img = raw.image.as_ref().map(|i| gpre.image(i, device)).transpose()?;
-        let cloud = cloud_of(&raw, &lidar_cfg)?;
+    for &q in &sample.queries {
+        let (img, cloud) = sample.ground(view, q, device)?;
         let ga = ground_alpha(model, img, cloud.as_ref(), device)?;
         let [_, n, c] = ga.tokens.tokens.dims();
         let z = rows_of(vlaq.project_rows(ga.tokens.tokens.reshape([n, c]))?)?;
@@ -67,9 +55,8 @@ pub fn sample_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &
         image.extend_from_slice(&z[..split]);
         lidar.extend_from_slice(&z[split..]);
     }
-    for t in rng.sample(view.tiles.len(), INIT_ITEMS) {
-        let tiles = tile_batch(view, &[t], &apre, device)?;
-        for a in aerial_alpha(model, &tiles)? {
+    for &t in &sample.tiles {
+        for a in aerial_alpha(model, &sample.tile(view, t, device)?)? {
             let [_, n, c] = a.tokens.dims();
             aerial.extend(rows_of(vlaq.project_rows(a.tokens.reshape([n, c]))?)?);
         }

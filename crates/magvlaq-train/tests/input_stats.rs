@@ -4,12 +4,12 @@
 //! and with identity statistics the descriptors equal those of a head without them.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use magvlaq_data::{DatasetKind, MapSelection, Split};
 use magvlaq_model::head::input_norm::channel_stats;
 use magvlaq_model::head::InputNorm;
-use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::input_stats::{init_input_stats, sample_input_rows};
-use magvlaq_train::{build_model, DataSpec, RunConfig};
+use magvlaq_train::{build_model, RunConfig};
+
+mod common;
 
 const TINY: &str = include_str!("../../../configs/tiny.toml");
 const ON: &str = "head.standardise_inputs=true";
@@ -27,10 +27,7 @@ fn through(norm: &InputNorm, rows: &[f32], dev: &Device) -> Vec<f32> {
 
 #[test]
 fn measured_statistics_standardise_the_sampled_tokens() {
-    let world = tempfile::tempdir().expect("tmp");
-    generate(&SynthConfig::preset(Preset::Tiny, 5), world.path(), &|_| {}).expect("world");
-    let spec = DataSpec::new(DatasetKind::Kitti360Ag, world.path(), MapSelection::Satellite);
-    let view = spec.open(Split::Train).expect("train split");
+    let (_world, view) = common::tiny_train_view(5);
     let dev = Device::flex();
 
     // Off: no statistics tensors, init is a no-op.

@@ -4,10 +4,10 @@
 //! untouched.
 
 use burn::tensor::Device;
-use magvlaq_data::{DatasetKind, MapSelection, Split};
-use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::query_init::{init_queries, sample_rows};
-use magvlaq_train::{build_model, DataSpec, RunConfig};
+use magvlaq_train::{build_model, RunConfig};
+
+mod common;
 
 const TINY: &str = include_str!("../../../configs/tiny.toml");
 
@@ -30,10 +30,7 @@ fn inertia(rows: &[f32], centres: &[f32], dim: usize) -> f64 {
 
 #[test]
 fn kmeans_queries_fit_the_tokens() {
-    let world = tempfile::tempdir().expect("tmp");
-    generate(&SynthConfig::preset(Preset::Tiny, 5), world.path(), &|_| {}).expect("world");
-    let spec = DataSpec::new(DatasetKind::Kitti360Ag, world.path(), MapSelection::Satellite);
-    let view = spec.open(Split::Train).expect("train split");
+    let (_world, view) = common::tiny_train_view(5);
     let dev = Device::flex();
 
     let plain = RunConfig::from_toml(TINY, "tiny.toml", &["head.aggregator=\"vlaq\"".into()]).expect("config");

@@ -6,6 +6,10 @@ use crate::aggregate::{BoqConfig, DeltaQConfig, GemConfig, VlaqConfig};
 use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusionConfig;
 
+/// Most octaves of LiDAR position features (the shortest wavelength is then 1/2^15 of
+/// the longest: finer than any voxel).
+const MAX_POSITION_OCTAVES: usize = 16;
+
 /// Which aggregator turns tokens into descriptors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -54,6 +58,12 @@ pub struct HeadConfig {
     /// (ours, not the reference, which projects raw tokens; see [`crate::head::InputNorm`]
     /// for why). Off: the head has no statistics tensors.
     pub standardise_inputs: bool,
+    /// Octaves of Fourier features of each LiDAR token's east/north offset from the
+    /// sensor appended to its (standardised) features before the projector (ours, not
+    /// the reference; 0 = off, the reference). See [`crate::head::positions`].
+    pub lidar_position_octaves: usize,
+    /// Longest wavelength of those features (m); octave k has `longest / 2^k`.
+    pub lidar_position_wavelength_m: f64,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
     pub vlaq: VlaqConfig,
@@ -77,6 +87,8 @@ impl Default for HeadConfig {
             token_norm: true,
             modality_balance: false,
             standardise_inputs: false,
+            lidar_position_octaves: 0,
+            lidar_position_wavelength_m: crate::head::positions::DEFAULT_LONGEST_WAVELENGTH_M,
             aggregator: AggregatorKind::OdecVlaq,
             descriptor_dim: 512,
             vlaq: VlaqConfig::default(),
@@ -90,6 +102,12 @@ impl Default for HeadConfig {
 }
 
 impl HeadConfig {
+    /// Width of stage `i`'s LiDAR projector input: its features plus the position
+    /// channels.
+    pub fn lidar_input_dim(&self, i: usize) -> usize {
+        self.lidar_dims[i] + crate::head::positions::CHANNELS_PER_OCTAVE * self.lidar_position_octaves
+    }
+
     /// Number of scales (LiDAR stages = image blocks).
     pub fn scales(&self) -> usize {
         self.lidar_dims.len()
@@ -108,6 +126,18 @@ impl HeadConfig {
         }
         if self.lidar_dims.is_empty() || self.lidar_dims.contains(&0) {
             return bad(format!("lidar_dims must list positive stage widths, got {:?}", self.lidar_dims));
+        }
+        if self.lidar_position_octaves > MAX_POSITION_OCTAVES {
+            return bad(format!(
+                "lidar_position_octaves must be at most {MAX_POSITION_OCTAVES}, got {}",
+                self.lidar_position_octaves
+            ));
+        }
+        if !(self.lidar_position_wavelength_m.is_finite() && self.lidar_position_wavelength_m > 0.0) {
+            return bad(format!(
+                "lidar_position_wavelength_m must be a positive length, got {}",
+                self.lidar_position_wavelength_m
+            ));
         }
         if self.map_types == 0 {
             return bad("map_types must be >= 1".into());

@@ -10,12 +10,15 @@
 //!
 //! - With `head.standardise_inputs` every encoder feature is first standardised per
 //!   channel with fixed training statistics ([`InputNorm`]).
+//! - With `head.lidar_position_octaves` the LiDAR features gain Fourier features of
+//!   their horizontal positions before the projector ([`positions`]).
 //!
 //! A missing modality (sensor failure) contributes no tokens and no fusion term.
 
 pub mod config;
 pub mod input_norm;
 pub mod model;
+pub mod positions;
 pub mod tokens;
 
 pub use config::{AggregatorKind, HeadConfig};

@@ -9,6 +9,7 @@ use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusion;
 use crate::head::config::{AggregatorKind, HeadConfig};
 use crate::head::input_norm::InputNorm;
+use crate::head::positions::fourier_positions;
 use crate::head::tokens::PointTokens;
 use crate::init::{linear, SeededRng};
 use crate::ops::l2_normalize;
@@ -89,6 +90,9 @@ pub struct MagVlaqHead {
     pub lidar_only: Gem,
     pub shared_image_projection: bool,
     pub modality_balance: bool,
+    /// `head.lidar_position_octaves` and the longest wavelength (m).
+    pub lidar_position_octaves: usize,
+    pub lidar_position_wavelength_m: f64,
 }
 
 impl MagVlaqHead {
@@ -98,7 +102,8 @@ impl MagVlaqHead {
         let mut rng = SeededRng::new(cfg.seed);
         let n_img = if cfg.share_image_projection { 1 } else { cfg.scales() };
         let image_proj = (0..n_img).map(|_| linear(cfg.image_dim, cfg.token_dim, &mut rng, device)).collect();
-        let lidar_proj = cfg.lidar_dims.iter().map(|d| linear(*d, cfg.token_dim, &mut rng, device)).collect();
+        let lidar_proj =
+            (0..cfg.scales()).map(|i| linear(cfg.lidar_input_dim(i), cfg.token_dim, &mut rng, device)).collect();
         let aerial_proj = (0..cfg.map_types).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
         let norm =
             || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
@@ -164,6 +169,8 @@ impl MagVlaqHead {
             lidar_only: only(*cfg.lidar_dims.last().unwrap_or(&cfg.token_dim), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
             shared_image_projection: cfg.share_image_projection,
             modality_balance: cfg.modality_balance,
+            lidar_position_octaves: cfg.lidar_position_octaves,
+            lidar_position_wavelength_m: cfg.lidar_position_wavelength_m,
         })
     }
 
@@ -185,6 +192,21 @@ impl MagVlaqHead {
             Some(n) => n.forward(x),
             None => x,
         }
+    }
+
+    /// Stage `i`'s projector input: its standardised features, then the position
+    /// features when the head encodes positions (the tokens must carry them).
+    /// feat: [N, C_i], pos: [N, 3] metres -> [N, C_i + 4 * octaves]
+    fn lidar_input_row(&self, i: usize, feat: Tensor<2>, pos: Option<&Tensor<2>>) -> Result<Tensor<2>> {
+        let feat = Self::standardise(&self.lidar_input, i, feat);
+        if self.lidar_position_octaves == 0 {
+            return Ok(feat);
+        }
+        let pos = pos.ok_or_else(|| {
+            ModelError::Config("head.lidar_position_octaves needs LiDAR tokens with positions".into())
+        })?;
+        let enc = fourier_positions(pos.clone(), self.lidar_position_octaves, self.lidar_position_wavelength_m);
+        Ok(Tensor::cat(vec![feat, enc], 1))
     }
 
     fn norm3(norm: &Option<LayerNorm>, x: Tensor<3>) -> Tensor<3> {
@@ -266,13 +288,18 @@ impl MagVlaqHead {
                 .map(|(i, t)| self.image_projector(i).forward(Self::standardise(&self.image_input, i, t.clone())))
                 .collect()
         });
-        let z_pts: Option<Vec<PointTokens>> = lidar.map(|pts| {
-            pts.iter()
-                .zip(&self.lidar_proj)
-                .enumerate()
-                .map(|(i, (p, proj))| p.map(|f| proj.forward(Self::standardise(&self.lidar_input, i, f))))
-                .collect()
-        });
+        let z_pts: Option<Vec<PointTokens>> = lidar
+            .map(|pts| {
+                pts.iter()
+                    .zip(&self.lidar_proj)
+                    .enumerate()
+                    .map(|(i, (p, proj))| {
+                        let input = self.lidar_input_row(i, p.feat.clone(), p.pos.as_ref())?;
+                        Ok(p.map(|_| proj.forward(input)))
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .transpose()?;
         // Fusion -> query shift.
         let query_shift = match (&self.fusion, &self.deltaq, &self.vlaq) {
             (Some(fusion), Some(dq), Some(vlaq)) => {

@@ -11,6 +11,9 @@ pub struct PointTokens {
     pub feat: Tensor<2>,
     /// Cumulative row counts, `B + 1` entries starting at 0.
     pub offsets: Vec<usize>,
+    /// `[N_total, 3]` token positions in metres in the scan's frame (sensor at the
+    /// origin), when known: what `head.lidar_position_octaves` encodes.
+    pub pos: Option<Tensor<2>>,
 }
 
 impl PointTokens {
@@ -20,7 +23,17 @@ impl PointTokens {
         if offsets.first() != Some(&0) || offsets.last() != Some(&n) || offsets.windows(2).any(|w| w[0] > w[1]) {
             return Err(ModelError::shape(format!("offsets from 0 to {n}, non-decreasing"), &offsets));
         }
-        Ok(Self { feat, offsets })
+        Ok(Self { feat, offsets, pos: None })
+    }
+
+    /// The same tokens with positions. pos: [N_total, 3] metres
+    pub fn with_positions(mut self, pos: Tensor<2>) -> Result<Self> {
+        let [n, _] = self.feat.dims();
+        if pos.dims() != [n, 3] {
+            return Err(ModelError::shape(format!("token positions [{n}, 3]"), pos.dims()));
+        }
+        self.pos = Some(pos);
+        Ok(self)
     }
 
     /// Number of clouds.
@@ -30,7 +43,7 @@ impl PointTokens {
 
     /// The same offsets over transformed features.
     pub fn map(&self, f: impl FnOnce(Tensor<2>) -> Tensor<2>) -> Self {
-        Self { feat: f(self.feat.clone()), offsets: self.offsets.clone() }
+        Self { feat: f(self.feat.clone()), offsets: self.offsets.clone(), pos: self.pos.clone() }
     }
 
     /// Mean over each cloud's rows. -> [B, C] (an empty cloud gives zeros).

@@ -1,0 +1,63 @@
+//! A seeded sample of training queries and tiles, read as the run's encoders take them:
+//! what the k-means query start ([`crate::query_init`]) and the input statistics
+//! ([`crate::input_stats`]) run the encoders on before the first step.
+
+use burn::tensor::{Device, Tensor};
+use magvlaq_data::lidar::{UtoniaInput, UtoniaInputConfig};
+use magvlaq_data::SplitView;
+use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
+use magvlaq_model::preprocess::Preprocess;
+
+use crate::config::RunConfig;
+use crate::error::{Result, TrainError};
+use crate::rng::Rng;
+
+/// A tensor's values, row-major.
+pub(crate) fn rows_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| TrainError::Invalid(format!("readback: {e:?}")))
+}
+
+/// The seeded sample: up to `items` query rows and `items` tile rows of `view`, drawn
+/// (queries first) from random stream `stream` of the run's seed.
+pub(crate) struct Sample {
+    pub queries: Vec<usize>,
+    pub tiles: Vec<usize>,
+    drop: Option<Drop>,
+    ground: Preprocess,
+    aerial: Preprocess,
+    lidar: UtoniaInputConfig,
+}
+
+impl Sample {
+    pub fn draw(cfg: &RunConfig, view: &SplitView, stream: u64, items: usize) -> Self {
+        let mut rng = Rng::derive(cfg.train.seed, &[stream]);
+        let queries = rng.sample(view.queries.len(), items);
+        let tiles = rng.sample(view.tiles.len(), items);
+        Self {
+            queries,
+            tiles,
+            drop: cfg.train.sensors.dropped(),
+            ground: Preprocess::square(cfg.model.image.input_size),
+            aerial: Preprocess::square(cfg.model.aerial.input_size),
+            lidar: cfg.model.lidar.input_config(Default::default()),
+        }
+    }
+
+    /// Query row `q`'s camera image `[1, 3, H, W]` and scan, each `None` where the run
+    /// trains without that sensor (or the frame has none).
+    pub fn ground(
+        &self,
+        view: &SplitView,
+        q: usize,
+        device: &Device,
+    ) -> Result<(Option<Tensor<4>>, Option<UtoniaInput>)> {
+        let raw = load_ground_raw(view, q, self.drop, true)?;
+        let img = raw.image.as_ref().map(|i| self.ground.image(i, device)).transpose()?;
+        Ok((img, cloud_of(&raw, &self.lidar)?))
+    }
+
+    /// Tile row `t`, one `[1, 3, H, W]` tensor per map type.
+    pub fn tile(&self, view: &SplitView, t: usize, device: &Device) -> Result<Vec<Tensor<4>>> {
+        Ok(tile_batch(view, &[t], &self.aerial, device)?)
+    }
+}
