@@ -48,7 +48,7 @@ mod tests {
         // x = 16 m, y = -8 m with a 64 m longest wavelength: octave 0 is a quarter and
         // an eighth of a turn, octave 1 half and a quarter.
         let pos = Tensor::<2>::from_data(TensorData::new(vec![16.0f32, -8.0, 3.0], [1, 3]), &dev);
-        let got = fourier_positions(pos, 2, 64.0).into_data().convert::<f32>().to_vec::<f32>().unwrap();
+        let got = fourier_positions(pos, 2, 64.0).into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
         let h = std::f32::consts::FRAC_1_SQRT_2;
         let want = [1.0, -h, 0.0, h, 0.0, -1.0, -1.0, 0.0];
         assert_eq!(got.len(), 2 * CHANNELS_PER_OCTAVE);
