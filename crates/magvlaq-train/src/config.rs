@@ -111,7 +111,8 @@ pub struct TrainConfig {
     pub neg_samples: usize,
     /// Negatives kept per query.
     pub negs_per_query: usize,
-    /// Which candidates become the negatives: `"hardest"` (the reference) or `"semi-hard"`.
+    /// Which candidates become the negatives: `"hardest"` (the reference), `"semi-hard"` or
+    /// `"random"` (no embedding pass).
     pub negative_mining: crate::mining::NegativeMining,
     /// Train positives within this radius (metres).
     pub positive_radius: f64,

@@ -105,6 +105,41 @@ pub enum NegativeMining {
     /// The nearest candidates farther than the positive, then the others (Schroff et al.,
     /// FaceNet 2015: hardest negatives "can result in a collapsed model" early on).
     SemiHard,
+    /// Uniformly random candidates and the positive nearest by position: nothing is
+    /// embedded (ours, a baseline for the cost of mining: the demo mines once, with the
+    /// untrained model).
+    Random,
+}
+
+/// The triplets of a chunk of kept queries without descriptors (`NegativeMining::Random`):
+/// each query's positive is its nearest positive tile by position, its negatives `negs`
+/// candidates of `sampled` beyond the negative radius in an order drawn from `rng` (a
+/// query with fewer repeats them cyclically; one with none is skipped and returned in
+/// the second list).
+pub fn random_triplets(
+    plan: &MiningPlan,
+    chunk: &[usize],
+    sampled: &[usize],
+    negs: usize,
+    rng: &mut crate::rng::Rng,
+) -> Result<(Vec<Triplet>, Vec<usize>)> {
+    let mut out = Vec::with_capacity(chunk.len());
+    let mut skipped = Vec::new();
+    for &k in chunk {
+        let positive = *plan.positives[k]
+            .first()
+            .ok_or_else(|| TrainError::Invalid(format!("mining: query {} has no positive", plan.queries[k])))?;
+        let mut cands: Vec<usize> =
+            sampled.iter().copied().filter(|t| plan.non_negatives[k].binary_search(t).is_err()).collect();
+        if cands.is_empty() {
+            skipped.push(plan.queries[k]);
+            continue;
+        }
+        rng.shuffle(&mut cands);
+        let negatives = (0..negs).map(|i| cands[i % cands.len()]).collect();
+        out.push(Triplet { query: plan.queries[k], positive, negatives });
+    }
+    Ok((out, skipped))
 }
 
 /// Selects the triplets of a chunk of kept queries (`chunk`: indices into
@@ -249,6 +284,31 @@ mod tests {
         .expect("skip");
         assert!(tr.is_empty());
         assert_eq!(skipped, vec![1]);
+    }
+
+    #[test]
+    fn random_negatives_lie_beyond_the_radius_and_follow_the_seed() {
+        let p = plan();
+        let chunk: Vec<usize> = (0..p.queries.len()).collect();
+        let sampled: Vec<usize> = (0..p.tiles).collect();
+        let draw = |seed| random_triplets(&p, &chunk, &sampled, 3, &mut crate::rng::Rng::new(seed)).expect("triplets");
+        let (a, skipped) = draw(1);
+        assert!(skipped.is_empty());
+        assert_eq!(a.len(), chunk.len());
+        for (k, tr) in a.iter().enumerate() {
+            assert_eq!(tr.positive, p.positives[k][0], "the nearest positive by position");
+            assert_eq!(tr.negatives.len(), 3);
+            for n in &tr.negatives {
+                assert!(p.non_negatives[k].binary_search(n).is_err(), "negative {n} within the radius");
+            }
+        }
+        assert_eq!(draw(1).0, a, "same seed, same triplets");
+        let other: Vec<_> = (2..6).map(|s| draw(s).0).collect();
+        assert!(other.iter().any(|o| *o != a), "the order follows the seed");
+        // Nothing beyond the radius: the query is skipped.
+        let near: Vec<usize> = p.non_negatives[0].clone();
+        let (t, skipped) = random_triplets(&p, &[0], &near, 3, &mut crate::rng::Rng::new(1)).expect("triplets");
+        assert!(t.is_empty() && skipped == vec![p.queries[0]]);
     }
 
     #[test]

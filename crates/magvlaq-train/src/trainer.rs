@@ -19,7 +19,7 @@ use crate::config::RunConfig;
 use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
-use crate::mining::{select_triplets, tiles_to_embed, MiningPlan, Rows, Triplet};
+use crate::mining::{random_triplets, select_triplets, tiles_to_embed, MiningPlan, NegativeMining, Rows, Triplet};
 use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau, WeightEma};
 use crate::rng::Rng;
 use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
@@ -129,7 +129,27 @@ impl Loop<'_> {
         let mut rng = Rng::derive(t.seed, &[STREAM_NEGATIVES, epoch as u64, chunk_no as u64]);
         let mut sampled = rng.sample(view.tiles.len(), t.neg_samples);
         sampled.sort_unstable();
-        let tile_rows = tiles_to_embed(&self.plan, chunk, &sampled);
+        let (triplets, skipped) = if t.negative_mining == NegativeMining::Random {
+            random_triplets(&self.plan, chunk, &sampled, t.negs_per_query, &mut rng)?
+        } else {
+            self.mine_by_descriptor(model, chunk, &sampled)?
+        };
+        if !skipped.is_empty() {
+            self.hooks_note(skipped.len());
+        }
+        Ok(triplets)
+    }
+
+    /// The triplets of `chunk` picked by the descriptors of the current model.
+    fn mine_by_descriptor(
+        &mut self,
+        model: &MagVlaq,
+        chunk: &[usize],
+        sampled: &[usize],
+    ) -> Result<(Vec<Triplet>, Vec<usize>)> {
+        let t = &self.cfg.train;
+        let view = &self.data.train;
+        let tile_rows = tiles_to_embed(&self.plan, chunk, sampled);
         let query_rows: Vec<usize> = chunk.iter().map(|&k| self.plan.queries[k]).collect();
         let valid = model.valid();
         let total = tile_rows.len() + query_rows.len();
@@ -158,23 +178,22 @@ impl Loop<'_> {
             &self.plain,
             &|d, _| ev(&Event::Phase { name: "mining".into(), done: tile_rows.len() + d, total }),
         )?;
-        let (triplets, skipped) = select_triplets(
+        select_triplets(
             &self.plan,
             chunk,
             Rows { data: &queries.data, dim: queries.dim },
             &tile_rows,
             Rows { data: &tiles.data, dim: tiles.dim },
-            &sampled,
+            sampled,
             t.negs_per_query,
             t.negative_mining,
-        )?;
-        if !skipped.is_empty() {
-            ev(&Event::Note(format!(
-                "{} queries had no negative among the sampled tiles and were skipped",
-                skipped.len()
-            )));
-        }
-        Ok(triplets)
+        )
+    }
+
+    fn hooks_note(&self, skipped: usize) {
+        (self.hooks.event)(&Event::Note(format!(
+            "{skipped} queries had no negative among the sampled tiles and were skipped"
+        )));
     }
 
     fn validate(&mut self, model: &MagVlaq) -> Result<Option<Evaluation>> {

@@ -126,10 +126,7 @@ fn write_shipped(name: &str, bytes: &[u8], cache: &Path, log: &mut dyn FnMut(&st
         log(&format!("{name}: up to date at {}", out.display()));
         return Ok(out);
     }
-    std::fs::create_dir_all(cache).map_err(|e| ModelError::io(cache, e))?;
-    let tmp = cache.join(format!("{name}.safetensors.partial"));
-    std::fs::write(&tmp, bytes).map_err(|e| ModelError::io(&tmp, e))?;
-    std::fs::rename(&tmp, &out).map_err(|e| ModelError::io(&out, e))?;
+    crate::weights::state_dict::write_file_atomic(&out, bytes)?;
     log(&format!("{name}: wrote the shipped weights ({} bytes, sha256 {digest}) to {}", bytes.len(), out.display()));
     Ok(out)
 }

@@ -130,13 +130,52 @@ pub fn write_safetensors(path: &Path, dict: &StateDict) -> Result<()> {
         views.push((k.clone(), view));
     }
     let out = safetensors::serialize(views, None).map_err(|e| format_err(path, e))?;
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
+    write_file_atomic(path, &out)
+}
+
+/// Writes `bytes` to `path` atomically (creating its folder): a crash leaves the old file
+/// or the new one, never half of one. The temporary file has a name of its own, so
+/// processes that write the same file at once (two runs sharing a feature cache) do not
+/// take each other's temporary file away; the last rename wins.
+pub(crate) fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| match e {
+        magvlaq_data::DataError::Io { path, source } => ModelError::io(path, source),
+        other => ModelError::Config(other.to_string()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Writers of one file at once (two runs filling one feature cache) all succeed and
+    /// leave one whole file: with a shared temporary name, one writer's rename took the
+    /// other's temporary file away ("No such file or directory" on the entry).
+    #[test]
+    fn concurrent_writers_of_one_file_all_succeed() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("sub").join("entry.safetensors");
+        let writers: Vec<_> = (0..8)
+            .map(|w| {
+                let path = path.clone();
+                std::thread::spawn(move || {
+                    for i in 0..25 {
+                        let mut dict = StateDict::new();
+                        let v = (w * 100 + i) as f32;
+                        dict.insert("x".into(), RawTensor::new(vec![2, 64], vec![v; 128]).expect("tensor"));
+                        write_safetensors(&path, &dict).expect("a concurrent write");
+                    }
+                })
+            })
+            .collect();
+        for w in writers {
+            w.join().expect("writer");
+        }
+        let back = read_safetensors(&path).expect("one whole file");
+        let x = &back["x"];
+        assert_eq!(x.shape, vec![2, 64]);
+        assert!(x.data.iter().all(|v| *v == x.data[0]), "one writer's content");
+        let names: Vec<_> = std::fs::read_dir(path.parent().expect("dir")).expect("ls").collect();
+        assert_eq!(names.len(), 1, "no temporary file left");
     }
-    // Atomic: a crash leaves the old file or the new one, never half of one.
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = std::path::PathBuf::from(tmp);
-    std::fs::write(&tmp, out).map_err(|e| ModelError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))
 }
