@@ -19,14 +19,13 @@
 //! [`MagVlaqHead::aerial_tokens`]: crate::head::MagVlaqHead::aerial_tokens
 
 use burn::tensor::{Device, Tensor};
-use magvlaq_data::lidar::grid::UTONIA_GLOBAL_SCALE;
 use magvlaq_data::lidar::UtoniaInput;
 
 use crate::aggregate::Vlaq;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::model::GroundTokens;
-use crate::magvlaq::MagVlaq;
+use crate::magvlaq::{coord_metres, point_tokens, MagVlaq};
 
 /// Observations one explanation covers (one query or one tile).
 const EXPLAIN_BATCH: usize = 1;
@@ -144,11 +143,8 @@ pub fn ground_alpha(
                 return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
             }
             let stages = model.lidar.tokens(std::slice::from_ref(c), device)?;
-            let coord = stages
-                .last()
-                .map(|s| s.coord.iter().map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect())
-                .unwrap_or_default();
-            let tokens = crate::magvlaq::point_tokens(stages)?;
+            let coord = stages.last().map(|s| coord_metres(&s.coord)).unwrap_or_default();
+            let tokens = point_tokens(stages, model.head.lidar_position_octaves > 0)?;
             (Some(tokens), coord)
         }
         None => (None, Vec::new()),

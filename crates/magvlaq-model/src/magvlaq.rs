@@ -105,9 +105,15 @@ fn image_branch(
     ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)
 }
 
-/// Utonia stage outputs as head tokens (offsets gain the leading 0); each stage's
-/// coordinates, when it has them, become the tokens' positions in metres.
-pub(crate) fn point_tokens(stages: Vec<StageOutput>) -> Result<Vec<PointTokens>> {
+/// Utonia's scaled stage coordinates in metres (the scan's frame, sensor at the origin).
+pub(crate) fn coord_metres(coord: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    coord.iter().map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect()
+}
+
+/// Utonia stage outputs as head tokens (offsets gain the leading 0). With `positions`
+/// (a head that encodes them) each stage's coordinates become the tokens' positions in
+/// metres; the stages must carry them.
+pub(crate) fn point_tokens(stages: Vec<StageOutput>, positions: bool) -> Result<Vec<PointTokens>> {
     stages
         .into_iter()
         .map(|s| {
@@ -117,13 +123,13 @@ pub(crate) fn point_tokens(stages: Vec<StageOutput>) -> Result<Vec<PointTokens>>
             let [rows, _] = s.feat.dims();
             let device = s.feat.device();
             let tokens = PointTokens::new(s.feat, offsets)?;
-            if s.coord.is_empty() {
+            if !positions {
                 return Ok(tokens);
             }
             if s.coord.len() != rows {
                 return Err(ModelError::shape(format!("{rows} stage coordinates"), s.coord.len()));
             }
-            let metres: Vec<f32> = s.coord.iter().flat_map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect();
+            let metres: Vec<f32> = coord_metres(&s.coord).into_iter().flatten().collect();
             tokens.with_positions(Tensor::from_data(TensorData::new(metres, [rows, 3]), &device))
         })
         .collect()
@@ -154,10 +160,11 @@ impl MagVlaq {
         if clouds.iter().any(|c| c.is_empty()) {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
-        point_tokens(match cache {
+        let stages = match cache {
             Some(c) => c.tokens(&self.lidar, clouds, device)?,
             None => self.lidar.tokens(clouds, device)?,
-        })
+        };
+        point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
 
     /// The ground descriptor. images: [B, 3, H, W]; clouds: B Utonia inputs -> [B, out]

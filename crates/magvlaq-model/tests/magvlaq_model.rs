@@ -97,3 +97,17 @@ fn paper_preset_parameter_count() {
     assert_eq!(model.num_params(), img + aer + utonia + head);
     assert_eq!(model.num_params(), 750_676_027);
 }
+
+/// With `head.lidar_position_octaves` the encoder's stage coordinates reach the head as
+/// token positions (the head refuses tokens without them).
+#[test]
+fn lidar_positions_reach_the_head() {
+    let dev = Device::flex();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let cfg = ModelConfig::load(&path, &["head.lidar_position_octaves=3".into()]).unwrap();
+    let model = MagVlaq::new(&cfg, None, &dev).unwrap();
+    let clouds = [cloud(0.0), cloud(0.5)];
+    let d = model.ground(Some(images(2, 1, &dev)), Some(&clouds), &dev).expect("positions attached").descriptor;
+    assert_eq!(d.dims(), [2, 64]);
+    unit_rows(d);
+}

@@ -135,7 +135,10 @@ impl Loop<'_> {
             self.mine_by_descriptor(model, chunk, &sampled)?
         };
         if !skipped.is_empty() {
-            self.hooks_note(skipped.len());
+            (self.hooks.event)(&Event::Note(format!(
+                "{} queries had no negative among the sampled tiles and were skipped",
+                skipped.len()
+            )));
         }
         Ok(triplets)
     }
@@ -188,12 +191,6 @@ impl Loop<'_> {
             t.negs_per_query,
             t.negative_mining,
         )
-    }
-
-    fn hooks_note(&self, skipped: usize) {
-        (self.hooks.event)(&Event::Note(format!(
-            "{skipped} queries had no negative among the sampled tiles and were skipped"
-        )));
     }
 
     fn validate(&mut self, model: &MagVlaq) -> Result<Option<Evaluation>> {
