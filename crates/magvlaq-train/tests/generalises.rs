@@ -35,8 +35,9 @@ const CACHE_REFRESH: usize = 200;
 /// 22.2/38.9/57.8 (R@1 +10.0 points and 1.9x chance, R@5 +6.7). With standardised inputs
 /// and the semi-hard single-pass mining of the demo preset (re-measured 2026-12-20,
 /// AVX2): untrained 12.2/32.2/62.2, trained 21.1/50.0/58.9 (R@1 +8.9 and 1.8x
-/// chance, R@5 +17.8). Since 2026-12-20 the preset draws random negatives (README,
-/// training finding 41); the numbers above are from semi-hard mining. R@10 is not asserted: at
+/// chance, R@5 +17.8). With random negatives (the preset since 2026-12-20, README
+/// training finding 41; measured AVX2): untrained 12.2/32.2/62.2, trained 18.9/42.2/56.7
+/// (R@1 +6.7 and 1.6x chance, R@5 +10.0). R@10 is not asserted: at
 /// 91 tiles its chance is 72.6% and both models sit below it, so it cannot tell them
 /// apart. One query is 1.1 points here; the bars are about half the measured gaps.
 const MARGIN_R1: f64 = 5.0;
