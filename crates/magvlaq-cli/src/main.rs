@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod commands;
 mod plots;
 pub mod report;
+mod ui;
 
 /// magvlaq: localise a vehicle's camera + LiDAR view against geo-referenced aerial tiles.
 #[derive(Parser, Debug)]
@@ -41,13 +42,23 @@ enum Command {
     Localize(commands::localize::LocalizeArgs),
     /// Serve localisation over HTTP: POST /localize, GET /health.
     Serve(commands::serve::ServeArgs),
+    /// What this machine offers magvlaq: SIMD level and kernel paths, threads, the weights
+    /// cache, the Python fallback, memory and disk, and what each command needs.
+    Doctor(commands::doctor::DoctorArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    // `demo --quiet` prints the table and errors only.
+    let level = match &cli.command {
+        Command::Demo(a) if a.quiet => "warn",
+        _ => cli.log.as_str(),
+    };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    // Colours only on a terminal: a log file gets plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).init();
     match &cli.command {
         Command::Synth(a) => commands::synth::run(a),
         Command::Inspect(a) => commands::inspect::run(a),
@@ -59,5 +70,6 @@ fn main() -> anyhow::Result<()> {
         Command::Index(c) => commands::index::run(c),
         Command::Localize(a) => commands::localize::run(a),
         Command::Serve(a) => commands::serve::run(a),
+        Command::Doctor(a) => commands::doctor::run(a),
     }
 }

@@ -218,7 +218,30 @@ fn killed_run_resumes_to_the_same_end_and_evaluates() {
 #[test]
 fn tiny_demo_prints_the_table() {
     let dir = tempfile::tempdir().expect("tmp");
-    let out = ok(magvlaq().args(["demo", "--preset", "tiny", "--out"]).arg(dir.path()).output().expect("demo"), "demo");
+    let o = magvlaq().args(["demo", "--preset", "tiny", "--out"]).arg(dir.path()).output().expect("demo");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    let out = ok(o, "demo");
+    // Not a terminal: plain lines, one start and one end per phase and per training, each
+    // training's end with its time and result, and no log line twice.
+    for line in [
+        "world of seed 0: started",
+        "world of seed 0: 2 sequences ->",
+        "training odec seed 0: started",
+        "training odec seed 0: test R@1 ",
+        "training gem seed 0: test R@1 ",
+        "world of seed 7: started",
+        "3 trainings, 2 at a time: done (",
+    ] {
+        assert!(err.contains(line), "line {line:?} missing from stderr:\n{err}");
+    }
+    assert!(!err.contains('\u{1b}'), "colour codes in a log that is not a terminal:\n{err}");
+    let mut seen = std::collections::HashSet::new();
+    for line in err.lines().filter(|l| l.contains("INFO")) {
+        let message = line.rsplit_once(": ").map_or(line, |(_, m)| m);
+        assert!(seen.insert(message.to_string()), "log line repeated: {line}\n{err}");
+    }
+    // The table ends with the time of each phase; demo.json has them too.
+    assert!(out.contains("| phase | time |") && out.contains("| **total** |"), "{out}");
     for row in [
         "chance",
         "untrained",
@@ -260,6 +283,21 @@ fn tiny_demo_prints_the_table() {
     assert!(dir.path().join("runs/odec-seed0/eval/test-satellite@unseen-seed7/results.json").is_file());
     assert!(dir.path().join("runs/odec-seed0/eval/test-satellite-csls10/results.json").is_file());
     assert!(dir.path().join("world-tiny-seed7/synth.json").is_file());
+    let phases = j["phases"].as_array().expect("phases");
+    assert!(phases.len() >= 5, "{phases:?}");
+    assert!(phases.iter().all(|p| p[1].as_f64().is_some_and(|s| s >= 0.0)), "{phases:?}");
+
+    // --quiet --json: stdout is demo.json, stderr is silent (the world is reused).
+    let o = magvlaq()
+        .args(["demo", "--preset", "tiny", "--quiet", "--json", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("demo");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    let out = ok(o, "demo --quiet --json");
+    let parsed: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!(parsed["rows"].as_array().map(Vec::len), Some(11));
+    assert!(err.trim().is_empty(), "--quiet wrote to stderr:\n{err}");
 
     // A world folder of another seed is refused, not silently reused.
     std::fs::remove_dir_all(dir.path().join("world-tiny")).expect("rm");

@@ -40,6 +40,11 @@ use crate::topk::TopK;
 mod kernel;
 mod stream;
 
+/// The path the exact k-NN dot blocks take on this CPU (for `magvlaq doctor`).
+pub fn kernel_path() -> &'static str {
+    kernel::Kernel::detect().name()
+}
+
 /// Default database rows per block.
 pub const DEFAULT_BLOCK_ROWS: usize = 1024;
 /// Default queries per task: a score block is `query_chunk * block_rows` f32, 2 MiB with

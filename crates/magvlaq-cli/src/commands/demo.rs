@@ -11,7 +11,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::{MapSelection, Split, SplitConfig};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Side};
@@ -19,12 +18,13 @@ use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::eval::{evaluate, evaluate_run, with_csls, EvalSetting};
 use magvlaq_train::trainer::build_model;
-use magvlaq_train::{DataSpec, Hooks, RunConfig, RunDir};
+use magvlaq_train::{DataSpec, Event, Hooks, RunConfig, RunDir};
 use serde::Serialize;
 
 use super::demo_ablations::{ablations, full_ablations, Ablation, DEFAULT_ABLATION};
 use super::demo_table::{chance_row, table, Row, Scored, TABLE_KS};
 use super::embed::resolve_weights;
+use crate::ui::{duration, Ui};
 
 const DEMO_TOML: &str = include_str!("../../../../configs/demo.toml");
 const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
@@ -67,6 +67,12 @@ pub struct DemoArgs {
     /// demo), so a rerun skips the ~7-minute cold pass. Off by default.
     #[arg(long)]
     pub feature_cache: Option<PathBuf>,
+    /// Print nothing but the final table (and errors).
+    #[arg(long)]
+    pub quiet: bool,
+    /// Print demo.json (rows and phase times) instead of the Markdown table.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// What a demo preset sets: the world, the model preset and its overrides, the split.
@@ -118,7 +124,7 @@ fn preset(name: &str) -> Result<DemoPreset> {
 
 /// Generates the world of `cfg` unless a complete one is there (a folder holding another
 /// seed's or size's world is refused: its numbers would be silently different).
-fn world(cfg: &SynthConfig, dir: &Path) -> Result<()> {
+fn world(ui: &Ui, cfg: &SynthConfig, dir: &Path) -> Result<()> {
     let stamp = dir.join("synth.json");
     if stamp.is_file() {
         let text = std::fs::read_to_string(&stamp).with_context(|| format!("reading {}", stamp.display()))?;
@@ -133,16 +139,16 @@ fn world(cfg: &SynthConfig, dir: &Path) -> Result<()> {
                 cfg.sequences
             );
         }
-        println!("world: reusing {}", dir.display());
+        ui.say(&format!("world of seed {}: reusing {}", cfg.seed, dir.display()));
         return Ok(());
     }
-    let t = Instant::now();
-    let bar = ProgressBar::new_spinner();
-    bar.set_message(format!("generating the world of seed {} in {}", cfg.seed, dir.display()));
-    bar.enable_steady_tick(std::time::Duration::from_millis(200));
-    let summary = generate(cfg, dir, &|_| {}).context("generating the world")?;
-    bar.finish_and_clear();
-    println!("world: {} sequences in {:.0} s -> {}", summary.sequences.len(), t.elapsed().as_secs_f64(), dir.display());
+    let phase = ui.phase(&format!("world of seed {}", cfg.seed), 0);
+    let summary = generate(cfg, dir, &|p| {
+        phase.note(&format!("{:?} of sequence {}", p.stage, p.sequence + 1).to_lowercase());
+        phase.set(p.done as u64, p.total as u64);
+    })
+    .context("generating the world")?;
+    phase.finish(&format!("{} sequences -> {}", summary.sequences.len(), dir.display()));
     Ok(())
 }
 
@@ -161,7 +167,6 @@ struct JobOut {
     failures: Vec<(Drop, Scored)>,
     /// The test split re-ranked with CSLS (default model only).
     csls: Option<Scored>,
-    seconds: f64,
 }
 
 /// Neighbours of the CSLS hubness correction of the demo's extra row: each test tile's
@@ -177,8 +182,21 @@ fn job(
     world: &Path,
     runs: &Path,
     caches: BranchCaches,
+    ui: &Ui,
 ) -> Result<(JobOut, BranchCaches)> {
-    let t = Instant::now();
+    let phase = ui.phase(&format!("training {} seed {seed}", ab.key), 0);
+    let on_event = |e: &Event| match e {
+        Event::Step { epoch, step_in_epoch, steps_in_epoch, .. } => {
+            phase.note(&format!("epoch {epoch}"));
+            phase.set(*step_in_epoch as u64 + 1, *steps_in_epoch as u64);
+        }
+        Event::Phase { name, done, total } => {
+            phase.note(name);
+            phase.set(*done as u64, *total as u64);
+        }
+        Event::Epoch(_) | Event::Note(_) => {}
+    };
+    let hooks = Hooks { event: &on_event, interrupt: &|_, _| false };
     let mut overrides = base.overrides.clone();
     overrides.extend(ab.overrides.iter().cloned());
     overrides.push(format!("train.seed={seed}"));
@@ -196,7 +214,7 @@ fn job(
         false,
         Some(&resolve_weights),
         Some(caches),
-        &Hooks::silent(),
+        &hooks,
     )
     .with_context(|| format!("training {}", dir.display()))?;
     // The demo trains every run afresh: the resume state is never read again.
@@ -228,9 +246,14 @@ fn job(
             failures.push((drop, Scored::of(e)));
         }
     }
+    let summary = format!(
+        "test R@1 {:.1}, {} distinct top-1",
+        test_eval.report.recall_at.get("1").unwrap_or(f64::NAN),
+        test_eval.diagnostics.collapse.distinct_top1
+    );
     let test = Scored::of(test_eval);
-    let seconds = t.elapsed().as_secs_f64();
-    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls, seconds }, caches))
+    phase.finish(&summary);
+    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls }, caches))
 }
 
 /// Fills the shared frozen-encoder caches with every query and tile of the training and
@@ -243,13 +266,12 @@ fn warm_caches(
     spec: &DataSpec,
     caches: &mut BranchCaches,
     device: &Device,
+    phase: &crate::ui::Phase<'_>,
 ) -> Result<()> {
     let data = magvlaq_train::TrainData::open(spec).context("opening the training and validation splits")?;
     let t = &cfg.train;
-    let bar = ProgressBar::new(0);
-    bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));
     for view in std::iter::once(&data.train).chain(data.val.as_ref()) {
-        bar.set_message(format!("frozen features of the {} split", view.split));
+        phase.note(&format!("frozen features of the {} split", view.split));
         let setting = EvalSetting { split: view.split, maps: MapSelection::Satellite, drop: None };
         evaluate(
             model,
@@ -261,29 +283,25 @@ fn warm_caches(
             t.eval_batch,
             Some(caches),
             device,
-            &|d, n| {
-                bar.set_length(n as u64);
-                bar.set_position(d as u64);
-            },
+            &|d, n| phase.set(d as u64, n as u64),
         )?;
     }
-    bar.finish_and_clear();
     Ok(())
 }
 
 /// Every default (ODE-C VLAQ) run on the test split of the unseen world: chance and the
 /// trained models, and the size of that split.
 fn unseen_rows(
-    size: Preset,
     args: &DemoArgs,
     spec: &DataSpec,
     results: &[JobOut],
     abl: &[Ablation],
     caches: &mut BranchCaches,
     radius: f64,
+    ui: &Ui,
 ) -> Result<(Vec<Row>, usize, usize)> {
     let dir = args.out.join(format!("world-{}-seed{UNSEEN_WORLD_SEED}", args.preset));
-    world(&unseen_world_config(size), &dir)?;
+    world(ui, &unseen_world_config(preset(&args.preset)?.world), &dir)?;
     let view = DataSpec { root: dir, ..spec.clone() }.open(Split::Test)?;
     let chance = chance_row(&format!("unseen world (seed {UNSEEN_WORLD_SEED}): chance"), &view, radius)?;
     let mut trained = Row::new(&format!(
@@ -310,11 +328,25 @@ struct DemoJson<'a> {
     seeds: u64,
     seconds: f64,
     rows: &'a [Row],
+    /// (phase, seconds) in order.
+    phases: &'a [(String, f64)],
+}
+
+/// The phase times as a Markdown table.
+fn phase_table(phases: &[(String, f64)], total: f64) -> String {
+    let mut md = String::from("| phase | time |\n|---|---:|\n");
+    for (name, s) in phases {
+        md.push_str(&format!("| {name} | {} |\n", duration(*s)));
+    }
+    md.push_str(&format!("| **total** | **{}** |\n", duration(total)));
+    md
 }
 
 /// Runs the demo.
 pub fn run(args: &DemoArgs) -> Result<()> {
     let started = Instant::now();
+    let ui = Ui::detect(args.quiet);
+    let mut phases: Vec<(String, f64)> = Vec::new();
     let plan = preset(&args.preset)?;
     let (size, text, origin, base_overrides) = (plan.world, plan.text, plan.origin, plan.overrides.clone());
     let seeds = args.seeds.unwrap_or(if args.full { FULL_SEEDS } else { DEFAULT_SEEDS });
@@ -323,12 +355,21 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let world_dir = args.out.join(format!("world-{}", args.preset));
-    world(&SynthConfig::preset(size, WORLD_SEED), &world_dir)?;
+    let t = Instant::now();
+    world(&ui, &SynthConfig::preset(size, WORLD_SEED), &world_dir)?;
+    phases.push(("synthetic world".into(), t.elapsed().as_secs_f64()));
     let base_cfg = RunConfig::from_toml(text, origin, &base_overrides)?;
     let named = [&base_cfg.model.image.weights, &base_cfg.model.aerial.weights, &base_cfg.model.lidar.weights];
+    let phase = ui.phase("pretrained weights", 0);
+    let mut got = Vec::new();
     for name in named.into_iter().flatten() {
-        resolve_weights(name).with_context(|| format!("getting the {name} weights"))?;
+        if !got.contains(name) {
+            let path = resolve_weights(name).with_context(|| format!("getting the {name} weights"))?;
+            ui.say(&format!("weights {name}: {}", path.display()));
+            got.push(name.clone());
+        }
     }
+    phases.push(("pretrained weights".into(), phase.finish(&got.join(", "))));
     let runs = args.out.join("runs");
     std::fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
 
@@ -344,9 +385,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let device = Device::flex();
     let mut caches = super::feature_caches(&base_cfg.model, args.feature_cache.as_deref())?;
     let mut untrained = Row::new("untrained head (pretrained encoders)");
-    let bar = ProgressBar::new(seeds);
-    bar.set_style(ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "));
-    bar.set_message("untrained baseline");
+    let phase = ui.phase("untrained model and the frozen features of every split", 0);
     for seed in 0..seeds {
         let cfg = RunConfig::from_toml(
             text,
@@ -355,6 +394,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         )?;
         let model = build_model(&cfg, Some(&resolve_weights), None, &device)?;
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
+        phase.note(&format!("untrained seed {seed} on the test split"));
         let e = evaluate(
             &model,
             &cfg.model,
@@ -365,20 +405,22 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             cfg.train.eval_batch,
             Some(&mut caches),
             &device,
-            &|_, _| {},
+            &|d, n| phase.set(d as u64, n as u64),
         )?;
         untrained.add(&Scored::of(e), None);
         if seed == 0 {
-            warm_caches(&model, &cfg, &spec, &mut caches, &device)?;
+            warm_caches(&model, &cfg, &spec, &mut caches, &device, &phase)?;
         }
-        bar.inc(1);
     }
-    bar.finish_and_clear();
+    phases.push(("untrained model, frozen features".into(), phase.finish(&format!("{seeds} seed(s)"))));
     // The hand-made bird's-eye-view baseline (no learning; given the heading).
+    let phase = ui.phase("hand-made BEV baseline", 0);
     let mut handmade = Row::new("hand-made LiDAR BEV vs road-map outlines (no learning, heading given)");
     let report = super::demo_baseline::bev_baseline(&world_dir, plan.split, &TABLE_KS, radius)
         .context("the hand-made baseline")?;
+    let summary = format!("test R@1 {:.1}", report.recall_at.get("1").unwrap_or(f64::NAN));
     handmade.add(&Scored { report, distinct_top1: None }, None);
+    phases.push(("hand-made baseline".into(), phase.finish(&summary)));
 
     // The trainings, `jobs` at a time.
     let mut abl = ablations();
@@ -386,32 +428,31 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         abl.extend(full_ablations());
     }
     let jobs: Vec<(usize, u64)> = (0..abl.len()).flat_map(|a| (0..seeds).map(move |s| (a, s))).collect();
-    let bar = ProgressBar::new(jobs.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("training [{bar:30}] {pos}/{len} runs {msg} elapsed {elapsed} eta {eta}")?
-            .progress_chars("=> "),
-    );
-    bar.enable_steady_tick(std::time::Duration::from_millis(500));
+    let all =
+        ui.phase(&format!("{} trainings, {} at a time", jobs.len(), args.jobs.min(jobs.len())), jobs.len() as u64);
     let next = AtomicUsize::new(0);
+    let finished = AtomicUsize::new(0);
     let results: Mutex<Vec<JobOut>> = Mutex::new(Vec::new());
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
     std::thread::scope(|s| {
         for _ in 0..args.jobs.min(jobs.len()) {
             let mut caches = caches.clone();
-            let (next, results, first_error, bar, jobs, abl) = (&next, &results, &first_error, &bar, &jobs, &abl);
-            let (world_dir, runs, plan) = (&world_dir, &runs, &plan);
+            let (next, finished, results, first_error, jobs, abl) =
+                (&next, &finished, &results, &first_error, &jobs, &abl);
+            let (world_dir, runs, plan, ui, all) = (&world_dir, &runs, &plan, &ui, &all);
             s.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
                     return;
                 }
                 let (a, seed) = jobs[i];
-                match job(plan, &abl[a], seed, world_dir, runs, caches.clone()) {
+                match job(plan, &abl[a], seed, world_dir, runs, caches.clone(), ui) {
                     Ok((mut out, c)) => {
                         caches = c;
                         out.ablation = a;
-                        bar.set_message(format!("(last: {} seed {seed}, {:.0} s)", abl[a].key, out.seconds));
-                        bar.inc(1);
+                        let n = finished.fetch_add(1, Ordering::SeqCst) + 1;
+                        all.note(&format!("last: {} seed {seed}", abl[a].key));
+                        all.set(n as u64, jobs.len() as u64);
                         if let Ok(mut r) = results.lock() {
                             r.push(out);
                         }
@@ -426,12 +467,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             });
         }
     });
-    bar.finish_and_clear();
     if let Some(e) = first_error.into_inner().ok().flatten() {
         return Err(e);
     }
     let mut results = results.into_inner().map_err(|_| anyhow::anyhow!("a training thread panicked"))?;
     results.sort_by_key(|r| (r.ablation, r.seed));
+    phases.push((format!("{} trainings and their evaluations", results.len()), all.finish("done")));
 
     // The table.
     let mut rows = vec![chance, untrained, handmade];
@@ -460,39 +501,45 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             rows.push(csls_row);
         }
     }
-    let (unseen, unseen_queries, unseen_tiles) = unseen_rows(size, args, &spec, &results, &abl, &mut caches, radius)?;
+    let t = Instant::now();
+    let (unseen, unseen_queries, unseen_tiles) = unseen_rows(args, &spec, &results, &abl, &mut caches, radius, &ui)?;
     rows.extend(unseen);
-    let seconds = started.elapsed().as_secs_f64();
-    let world_name = format!("{size:?}").to_lowercase();
-    let md = format!(
-        "{}\nSynthetic `{}` world of seed {WORLD_SEED} ({} test queries, {} test tiles, positives within {radius} m); \
-         unseen world: seed {UNSEEN_WORLD_SEED}, {unseen_queries} test queries, {unseen_tiles} test tiles; {} runs in \
-         {:.0} s.\n",
-        table(&rows, seeds, test_view.tiles.len()),
-        world_name,
-        test_view.queries.len(),
-        test_view.tiles.len(),
-        results.len(),
-        seconds
-    );
-    magvlaq_data::atomic::write_atomic(&args.out.join("demo.md"), md.as_bytes())?;
-    let json = serde_json::to_vec_pretty(&DemoJson { preset: &args.preset, seeds, seconds, rows: &rows })?;
-    magvlaq_data::atomic::write_atomic(&args.out.join("demo.json"), &json)?;
+    phases.push((format!("unseen world (seed {UNSEEN_WORLD_SEED}) and its evaluation"), t.elapsed().as_secs_f64()));
 
     // Pictures of the default run with seed 0.
     if let Some(r) = results.iter().find(|r| abl[r.ablation].key == DEFAULT_ABLATION && r.seed == 0) {
+        let phase = ui.phase("plots, retrieval strips and attention heatmaps", 0);
         let run = RunDir::new(&r.run);
         super::train::plot_run(&run)?;
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
         let out = r.run.join("eval").join(setting.slug());
         super::eval::eval_run(&run, setting, None, &out, None)?;
-        println!(
-            "plots, retrieval strips and attention heatmaps: {} and {}",
-            run.root.join("plots").display(),
-            out.display()
-        );
+        let where_ = format!("{} and {}", run.root.join("plots").display(), out.display());
+        phases.push(("pictures".into(), phase.finish(&where_)));
     }
-    println!("{md}");
-    println!("-> {} and {}", args.out.join("demo.md").display(), args.out.join("demo.json").display());
+    let seconds = started.elapsed().as_secs_f64();
+    let world_name = format!("{size:?}").to_lowercase();
+    let md = format!(
+        "{}\nSynthetic `{}` world of seed {WORLD_SEED} ({} test queries, {} test tiles, positives within {radius} m); \
+         unseen world: seed {UNSEEN_WORLD_SEED}, {unseen_queries} test queries, {unseen_tiles} test tiles; {} runs in \
+         {}.\n\n{}",
+        table(&rows, seeds, test_view.tiles.len()),
+        world_name,
+        test_view.queries.len(),
+        test_view.tiles.len(),
+        results.len(),
+        duration(seconds),
+        phase_table(&phases, seconds)
+    );
+    magvlaq_data::atomic::write_atomic(&args.out.join("demo.md"), md.as_bytes())?;
+    let json =
+        serde_json::to_vec_pretty(&DemoJson { preset: &args.preset, seeds, seconds, rows: &rows, phases: &phases })?;
+    magvlaq_data::atomic::write_atomic(&args.out.join("demo.json"), &json)?;
+    if args.json {
+        println!("{}", String::from_utf8_lossy(&json));
+    } else {
+        println!("{md}");
+    }
+    ui.say(&format!("-> {} and {}", args.out.join("demo.md").display(), args.out.join("demo.json").display()));
     Ok(())
 }

@@ -63,8 +63,24 @@ pub fn ids_path(npy: &Path) -> PathBuf {
 }
 
 /// Resolves a config's `weights` entry: a name `magvlaq weights get` knows, or a path.
+///
+/// Each line is logged once per process: a demo resolves the same weights for every model
+/// it builds, and thirty "up to date" lines said nothing new.
 pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
-    magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| tracing::info!("{line}"))
+    static SAID: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| {
+        let fresh = match SAID.lock() {
+            Ok(mut said) if !said.iter().any(|l| l == line) => {
+                said.push(line.to_string());
+                true
+            }
+            Ok(_) => false,
+            Err(_) => true,
+        };
+        if fresh {
+            tracing::info!("{line}");
+        }
+    })
 }
 
 /// Loads a model as configured, with a checkpoint when given.

@@ -15,6 +15,17 @@ pub mod grad;
 
 pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel};
 
+/// The code path each fused kernel family takes on this CPU (for `magvlaq doctor` and bug
+/// reports): (family, path).
+pub fn paths() -> Vec<(&'static str, &'static str)> {
+    let rows = match simd::isa() {
+        simd::Isa::Avx512 => "avx512 (16 lanes)",
+        simd::Isa::Avx2 => "avx2+fma (8 lanes)",
+        simd::Isa::Baseline => "portable",
+    };
+    vec![("row operations (LayerNorm, GELU, softmax)", rows), ("attention", attention::path_name())]
+}
+
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::Tensor;
 

@@ -52,6 +52,17 @@ impl Kernel {
         Self::Portable
     }
 
+    /// Its name, as `magvlaq doctor` prints it.
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => "avx512 (16 lanes)",
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2Fma => "avx2+fma+f16c (8 lanes)",
+            Self::Portable => "portable",
+        }
+    }
+
     /// Queries per register tile. With more queries than this, every row is loaded
     /// once per query group, so f16 rows are better widened once per block first.
     pub(crate) fn tile_queries(self) -> usize {

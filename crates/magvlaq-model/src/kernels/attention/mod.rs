@@ -50,6 +50,28 @@ pub(crate) fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, u
     (jobs, start)
 }
 
+/// The path [`Kernel::Auto`] takes on this CPU.
+pub fn path_name() -> &'static str {
+    if has_avx512() {
+        "avx512 (16 lanes)"
+    } else if has_avx2_fma() {
+        "avx2+fma (8 lanes)"
+    } else {
+        "portable"
+    }
+}
+
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -101,16 +123,7 @@ pub fn patch_attention_into(
             return;
         }
     }
-    let avx2 = {
-        #[cfg(target_arch = "x86_64")]
-        {
-            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    };
+    let avx2 = has_avx2_fma();
     let mut outs = vec![Vec::new(); jobs.len()];
     outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(
         portable::Scratch::new,
