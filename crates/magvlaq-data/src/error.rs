@@ -19,6 +19,8 @@ pub enum DataError {
     TruncatedPoints { path: PathBuf, len: u64, record: usize, floats: usize },
     #[error("point file {path} holds a non-finite coordinate at point {index}")]
     NonFinitePoint { path: PathBuf, index: usize },
+    #[error("point file {path}: point {index} lies {distance} m from the sensor on one axis, beyond the {limit} m any LiDAR sees (wrong units or a corrupt file?)")]
+    PointOutOfRange { path: PathBuf, index: usize, distance: f32, limit: f32 },
     #[error("unreadable image {path}: {reason}")]
     BadImage { path: PathBuf, reason: String },
     #[error("malformed pose file {path}: {reason}")]

@@ -7,6 +7,18 @@ use serde::{Deserialize, Serialize};
 use crate::error::{DataError, Result};
 use crate::types::PointFormat;
 
+/// The largest coordinate (metres from the sensor, on any axis) a scan may hold: no LiDAR
+/// sees 10 km, and far beyond it the voxel grid's integer cell indices would wrap.
+pub const MAX_POINT_COORD_M: f32 = 10_000.0;
+
+/// The first point of `xyz` beyond [`MAX_POINT_COORD_M`] on an axis: (index, |coordinate|).
+pub fn first_out_of_range(xyz: &[[f32; 3]]) -> Option<(usize, f32)> {
+    xyz.iter().enumerate().find_map(|(i, p)| {
+        let far = p.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        (far > MAX_POINT_COORD_M).then_some((i, far))
+    })
+}
+
 /// A point cloud as plain arrays, in the sensor frame (metres).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct PointCloud {
@@ -57,6 +69,14 @@ pub fn decode_points(path: &Path, bytes: &[u8], format: PointFormat) -> Result<P
         if !p.iter().all(|v| v.is_finite()) {
             return Err(DataError::NonFinitePoint { path: path.to_path_buf(), index: i });
         }
+        if let Some((_, distance)) = first_out_of_range(&[p]) {
+            return Err(DataError::PointOutOfRange {
+                path: path.to_path_buf(),
+                index: i,
+                distance,
+                limit: MAX_POINT_COORD_M,
+            });
+        }
         xyz.push(p);
         if let Some(v) = intensity.as_mut() {
             v.push(f(3));
@@ -94,6 +114,20 @@ pub fn encode_points(cloud: &PointCloud, format: PointFormat) -> Vec<u8> {
 mod tests {
     use super::*;
     use std::path::PathBuf;
+
+    #[test]
+    fn far_points_are_refused_with_their_index() {
+        // A huge but finite coordinate wrapped the voxel grid's i32 indices (HTTP 500).
+        let far = PointCloud { xyz: vec![[1.0, 2.0, 3.0], [0.0, -3.0e30, 0.0]], intensity: None };
+        let bytes = encode_points(&far, PointFormat::Xyz);
+        let e = decode_points(Path::new("scan.bin"), &bytes, PointFormat::Xyz).unwrap_err();
+        assert!(matches!(e, DataError::PointOutOfRange { index: 1, .. }), "{e}");
+        assert!(e.to_string().contains("scan.bin") && e.to_string().contains("point 1"), "{e}");
+        let edge = PointCloud { xyz: vec![[MAX_POINT_COORD_M, -MAX_POINT_COORD_M, 0.0]], intensity: None };
+        let bytes = encode_points(&edge, PointFormat::Xyz);
+        assert!(decode_points(Path::new("edge.bin"), &bytes, PointFormat::Xyz).is_ok());
+        assert_eq!(first_out_of_range(&[[0.0, 0.0, 10_001.0]]), Some((0, 10_001.0)));
+    }
 
     fn cloud() -> PointCloud {
         PointCloud { xyz: vec![[1.0, -2.0, 3.5], [0.25, 8.0, -1.0]], intensity: Some(vec![0.5, 0.75]) }

@@ -54,6 +54,8 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
         .map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
     let bytes =
         store.get_bytes().map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
+    let bytes =
+        canonical_safetensors(&bytes).map_err(|reason| ModelError::Format { path: weights.to_path_buf(), reason })?;
     write_atomic(weights, &bytes)?;
     let (hash, value) = config_hash(config)?;
     let meta = CheckpointMeta {
@@ -66,6 +68,42 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
     let json = serde_json::to_vec_pretty(&meta).map_err(|e| ModelError::Config(e.to_string()))?;
     write_atomic(&meta_path(weights), &json)?;
     Ok(meta)
+}
+
+/// The safetensors bytes with the header's JSON keys sorted (tensors and `__metadata__`
+/// alike) and no padding beyond the 8-byte alignment: the same tensors and metadata give
+/// the same bytes, so the sha256 that indexes record identifies the weights. The data
+/// part is unchanged (its offsets are relative to the end of the header).
+pub fn canonical_safetensors(bytes: &[u8]) -> std::result::Result<Vec<u8>, String> {
+    const LEN: usize = 8;
+    const ALIGN: usize = 8;
+    let head: [u8; LEN] = bytes.get(..LEN).and_then(|b| b.try_into().ok()).ok_or("shorter than its header length")?;
+    let n = usize::try_from(u64::from_le_bytes(head)).map_err(|_| "header length overflows")?;
+    let end = LEN.checked_add(n).filter(|&e| e <= bytes.len()).ok_or("header runs past the end")?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[LEN..end]).map_err(|e| format!("header is not JSON: {e}"))?;
+    let mut text = serde_json::to_vec(&sorted(header)).map_err(|e| e.to_string())?;
+    while !(LEN + text.len()).is_multiple_of(ALIGN) {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(LEN + text.len() + bytes.len() - end);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[end..]);
+    Ok(out)
+}
+
+/// `v` with every object's keys in sorted order (whatever order serde_json's map keeps).
+fn sorted(v: serde_json::Value) -> serde_json::Value {
+    match v {
+        serde_json::Value::Object(m) => {
+            let mut entries: Vec<(String, serde_json::Value)> = m.into_iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(&b.0));
+            serde_json::Value::Object(entries.into_iter().map(|(k, v)| (k, sorted(v))).collect())
+        }
+        serde_json::Value::Array(a) => serde_json::Value::Array(a.into_iter().map(sorted).collect()),
+        other => other,
+    }
 }
 
 /// Places the saved checkpoint `src` (weights + the JSON beside them) at `dst` as well,
@@ -168,4 +206,41 @@ pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
         });
     }
     Ok(meta)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut out = (header.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(data);
+        out
+    }
+
+    #[test]
+    fn canonical_header_sorts_keys_and_keeps_the_data() {
+        let data = [1u8, 2, 3, 4, 5, 6, 7, 8];
+        let t = r#""t":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}"#;
+        let a = file(&format!(r#"{{"__metadata__":{{"y":"1","x":"2"}},{t}}}"#), &data);
+        let b = file(&format!(r#"{{{t},"__metadata__":{{"x":"2","y":"1"}}}}   "#), &data);
+        let (ca, cb) = (canonical_safetensors(&a).unwrap(), canonical_safetensors(&b).unwrap());
+        assert_eq!(ca, cb, "one canonical form");
+        assert_eq!(&ca[ca.len() - data.len()..], &data);
+        assert_eq!((ca.len() - data.len()) % 8, 0, "the data starts aligned");
+        let n = u64::from_le_bytes(ca[..8].try_into().unwrap()) as usize;
+        let header = std::str::from_utf8(&ca[8..8 + n]).unwrap().trim_end();
+        assert!(header.starts_with(r#"{"__metadata__":{"x":"2","y":"1"},"t":{"data_offsets""#), "{header}");
+        // The canonical file reads back as safetensors with the same tensor.
+        let st = safetensors::SafeTensors::deserialize(&ca).unwrap();
+        assert_eq!(st.tensor("t").unwrap().data(), &data);
+        assert_eq!(canonical_safetensors(&ca).unwrap(), ca, "idempotent");
+        // Damaged input is an error, not a panic.
+        assert!(canonical_safetensors(&a[..4]).is_err());
+        assert!(canonical_safetensors(&file("{nope", &data)).is_err());
+        let mut huge = a.clone();
+        huge[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(canonical_safetensors(&huge).is_err());
+    }
 }

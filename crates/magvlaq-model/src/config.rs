@@ -155,6 +155,17 @@ impl ModelConfig {
                 t.entry(key).or_insert(value);
             }
         }
+        // Keys that are absent when unset (an `Option`, no TOML value for None): an override
+        // of one names a real key, so it may add it.
+        const UNSET_KEYS: [(&str, &str); 3] = [("image", "weights"), ("aerial", "weights"), ("lidar", "weights")];
+        for o in &overrides {
+            let key = o.split_once('=').map_or("", |(k, _)| k.trim());
+            if let Some((section, name)) = UNSET_KEYS.iter().find(|(s, n)| key == format!("{s}.{n}")) {
+                if let Some(toml::Value::Table(t)) = table.get_mut(*section) {
+                    t.entry(*name).or_insert(toml::Value::String(String::new()));
+                }
+            }
+        }
         for o in overrides {
             set_key(&mut table, o)?;
         }

@@ -19,20 +19,28 @@ impl std::fmt::Display for MismatchedKey {
     }
 }
 
-fn join_keys(keys: &[String]) -> String {
-    if keys.is_empty() {
-        "none".to_string()
-    } else {
-        keys.join(", ")
+/// Keys a weights error lists per kind before it counts the rest.
+pub const MAX_LISTED_KEYS: usize = 8;
+
+/// The first [`MAX_LISTED_KEYS`] items, then how many more (a wrong file can differ in
+/// every one of its hundreds of keys).
+fn join_listed<T: std::fmt::Display>(items: &[T]) -> String {
+    if items.is_empty() {
+        return "none".to_string();
     }
+    let mut text = items.iter().take(MAX_LISTED_KEYS).map(ToString::to_string).collect::<Vec<_>>().join(", ");
+    if items.len() > MAX_LISTED_KEYS {
+        text.push_str(&format!(", and {} more", items.len() - MAX_LISTED_KEYS));
+    }
+    text
+}
+
+fn join_keys(keys: &[String]) -> String {
+    join_listed(keys)
 }
 
 fn join_mismatched(keys: &[MismatchedKey]) -> String {
-    if keys.is_empty() {
-        "none".to_string()
-    } else {
-        keys.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
-    }
+    join_listed(keys)
 }
 
 /// Errors of the model crate.
@@ -60,6 +68,14 @@ pub enum ModelError {
         unexpected: Vec<String>,
         /// Keys present with the wrong shape.
         mismatched: Vec<MismatchedKey>,
+    },
+    /// An error about the contents of a named file (weights that do not fit the model).
+    #[error("{path}: {source}")]
+    InFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        source: Box<ModelError>,
     },
     /// An invalid configuration value.
     #[error("invalid configuration: {0}")]
@@ -106,6 +122,11 @@ impl ModelError {
         Self::Io { path: path.into(), source }
     }
 
+    /// This error, about the contents of `path`.
+    pub fn in_file(self, path: impl Into<PathBuf>) -> Self {
+        Self::InFile { path: path.into(), source: Box::new(self) }
+    }
+
     /// A shape error from two displayable shapes.
     pub fn shape(expected: impl std::fmt::Debug, found: impl std::fmt::Debug) -> Self {
         Self::Shape { expected: format!("{expected:?}"), found: format!("{found:?}") }
@@ -114,3 +135,21 @@ impl ModelError {
 
 /// Result alias of the crate.
 pub type Result<T> = std::result::Result<T, ModelError>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weight_errors_are_short_and_name_the_file() {
+        let missing: Vec<String> = (0..300).map(|i| format!("encoder.layer.{i}.mlp.fc1.weight")).collect();
+        let e = ModelError::Weights { missing, unexpected: vec!["x".into()], mismatched: Vec::new() }
+            .in_file("/w/wrong.safetensors");
+        let text = e.to_string();
+        assert!(text.starts_with("/w/wrong.safetensors: weights do not fit the model"), "{text}");
+        assert!(text.contains("encoder.layer.7.mlp.fc1.weight, and 292 more]"), "{text}");
+        assert!(!text.contains("encoder.layer.8."), "{text}");
+        assert!(text.contains("unexpected [x]; mis-shaped [none]"), "{text}");
+        assert!(text.len() < 1000, "{} bytes", text.len());
+    }
+}

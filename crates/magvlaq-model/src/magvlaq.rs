@@ -100,7 +100,8 @@ fn image_branch(
 ) -> Result<ImageEncoder> {
     let mut vit = Dinov2::new(&Dinov2Config::preset(cfg.preset, cfg.registers), device)?;
     if let (Some(name), Some(resolve)) = (&cfg.weights, resolve) {
-        vit = load_dinov2(vit, read_state_dict(&resolve(name)?)?)?;
+        let path = resolve(name)?;
+        vit = load_dinov2(vit, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
     }
     ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)
 }
@@ -144,7 +145,8 @@ impl MagVlaq {
         let aerial = image_branch(&cfg.aerial, resolve, device)?;
         let mut utonia = Utonia::new(&UtoniaConfig::preset(cfg.lidar.preset), device)?;
         if let (Some(name), Some(resolve)) = (&cfg.lidar.weights, resolve) {
-            utonia = load_utonia(utonia, read_state_dict(&resolve(name)?)?)?;
+            let path = resolve(name)?;
+            utonia = load_utonia(utonia, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
         }
         let lidar = UtoniaEncoder::new(utonia, cfg.lidar.adapt, Some(cfg.lidar.out_stages.clone()))?;
         let head = MagVlaqHead::new(&cfg.head, device)?;

@@ -43,6 +43,36 @@ fn round_trip_restores_every_weight() {
     assert_eq!(aerial(&a, &dev), aerial(&b, &dev));
 }
 
+/// Identical tensors give an identical file: the index identifies its model by the
+/// weights' sha256, and burn wrote the header's metadata in hash-map order (two saves of
+/// one model differed). Saved many times (each hash map draws its own order).
+#[test]
+fn the_same_weights_give_the_same_bytes() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let a = MagVlaqHead::new(&cfg(1), &dev).unwrap();
+    let first = dir.path().join("first.safetensors");
+    let meta = save(&a, &cfg(1), &first).unwrap();
+    let bytes = std::fs::read(&first).unwrap();
+    // The header's keys are in sorted order: burn writes its metadata (format, producer,
+    // version) in hash-map order, which differs between processes.
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap();
+    let at = |key: &str| header.find(&format!("\"{key}\"")).unwrap_or_else(|| panic!("{key} in {header}"));
+    assert!(at("format") < at("producer") && at("producer") < at("version"), "{}", &header[..120]);
+    assert!(at("__metadata__") < at("format"), "{}", &header[..120]);
+    for i in 0..8 {
+        let path = dir.path().join(format!("again-{i}.safetensors"));
+        let again = save(&a, &cfg(1), &path).unwrap();
+        assert_eq!(again.weights_sha256, meta.weights_sha256, "save {i}");
+        assert!(std::fs::read(&path).unwrap() == bytes, "save {i}: other bytes");
+    }
+    // And the canonical file still loads.
+    let mut c = MagVlaqHead::new(&cfg(2), &dev).unwrap();
+    load(&mut c, &cfg(1), &first).unwrap();
+    assert_eq!(aerial(&a, &dev), aerial(&c, &dev));
+}
+
 #[test]
 fn another_config_is_refused_with_the_differing_keys() {
     let dev = Device::flex();

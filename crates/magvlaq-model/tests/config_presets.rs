@@ -71,3 +71,20 @@ fn optional_branch_keys_can_be_set_on_a_preset_that_leaves_them_out() {
     let c = ModelConfig::from_toml(&stripped, "stripped", &sets).unwrap();
     assert!(c.lidar.north_up && c.aerial.registers && !c.image.registers);
 }
+
+/// `--set image.weights=...` on a preset without a `weights` line (tiny, random weights)
+/// was refused ("no key weights here") although the README says any key can be set.
+#[test]
+fn weights_can_be_set_on_a_preset_without_them() {
+    let tiny = preset("tiny");
+    let c = ModelConfig::load(&tiny, &[]).unwrap();
+    assert_eq!((c.image.weights.as_deref(), c.lidar.weights.as_deref()), (None, None));
+    let sets = vec!["image.weights=\"dinov2-small\"".to_string(), "lidar.weights=\"my.safetensors\"".into()];
+    let c = ModelConfig::load(&tiny, &sets).unwrap();
+    assert_eq!(c.image.weights.as_deref(), Some("dinov2-small"));
+    assert_eq!(c.lidar.weights.as_deref(), Some("my.safetensors"));
+    assert_eq!(c.aerial.weights, None);
+    // Other absent keys are still refused.
+    let e = ModelConfig::load(&tiny, &["image.weight=\"x\"".into()]).unwrap_err();
+    assert!(e.to_string().contains("weight"), "{e}");
+}

@@ -74,6 +74,13 @@ pub enum RetrievalError {
     /// A new index aimed at a folder that already holds one.
     #[error("index {path} already exists (append to it, or choose another folder)")]
     IndexExists { path: PathBuf },
+    /// Another writer committed a generation after this handle opened the index: its
+    /// rows would be lost if this one committed on top.
+    #[error(
+        "index {path} changed while this job was writing (generation {found} on disk, {expected} when opened): \
+         another writer appended; reopen the index and run again"
+    )]
+    IndexChanged { path: PathBuf, expected: u64, found: u64 },
     /// Descriptors from another model than the index's.
     #[error(
         "index {path} was built with model {expected}, the checkpoint is model {found}: \

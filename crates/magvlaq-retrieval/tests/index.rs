@@ -58,9 +58,13 @@ fn build(dir: &Path, rows: &[f32], dtype: Dtype, hnsw: HnswPolicy) -> Index {
     Index::create(dir, spec(dtype, hnsw), rows, tiles(0..rows.len() / DIM), &no_progress).unwrap()
 }
 
+/// The index's data files (not the writers' lock).
 fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> =
-        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n != magvlaq_retrieval::index::LOCK_FILE)
+        .collect();
     v.sort();
     v
 }
@@ -213,10 +217,76 @@ fn schema_problems_are_refused_with_the_reason() {
     v["files"]["tiles"]["name"] = "../elsewhere.jsonl".into();
     std::fs::write(&schema_path, serde_json::to_string(&v).unwrap()).unwrap();
     assert!(Index::open(dir.path()).unwrap_err().to_string().contains("not a plain name"));
+    // A huge dim whose byte size wraps to the file's size ("capacity overflow" in
+    // `index stats`, `localize` and `serve` at start-up): refused as corrupt.
+    for (rows, dim) in [(0u64, 1u64 << 62), (1, 1 << 62), (16, 1 << 17)] {
+        let mut v: serde_json::Value = serde_json::from_str(&original).unwrap();
+        v["rows"] = rows.into();
+        v["dim"] = dim.into();
+        std::fs::write(&schema_path, serde_json::to_string(&v).unwrap()).unwrap();
+        let e = Index::open(dir.path()).unwrap_err();
+        assert!(matches!(e, RetrievalError::IndexCorrupt { .. }) && e.to_string().contains("exceeds"), "{e}");
+    }
     std::fs::write(&schema_path, &original[..original.len() / 2]).unwrap();
     assert!(Index::open(dir.path()).unwrap_err().to_string().contains("not valid JSON"));
     let e = Index::open(&dir.path().join("nothing")).unwrap_err();
     assert!(e.to_string().contains("not a magvlaq index"), "{e}");
+}
+
+/// Two jobs appending to one index: before the lock and the generation check both
+/// exited 0 and one job's rows vanished. Now the second writer is refused with a clear
+/// error, and writers that reopen and retry lose nothing.
+#[test]
+fn concurrent_appends_lose_no_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = Rng(23);
+    build(dir.path(), &rng.unit_rows(4), Dtype::F32, HnswPolicy::Never);
+    // Two handles opened at the same generation: the first commits, the second is refused.
+    let mut a = Index::open(dir.path()).unwrap();
+    let mut b = Index::open(dir.path()).unwrap();
+    a.append(&rng.unit_rows(3), tiles(100..103), &no_progress).unwrap();
+    let e = b.append(&rng.unit_rows(2), tiles(200..202), &no_progress).unwrap_err();
+    assert!(matches!(e, RetrievalError::IndexChanged { expected: 1, found: 2, .. }), "{e}");
+    assert!(e.to_string().contains("another writer"), "{e}");
+    let now = Index::open(dir.path()).unwrap();
+    assert_eq!(now.len(), 7, "the first job's rows are kept, the refused job wrote nothing");
+    assert_eq!(names(dir.path()), vec!["descriptors-000002.f32", "schema.json", "tiles-000002.jsonl"]);
+
+    // Four writers at once, each retrying on a change: every row arrives.
+    let writers: Vec<_> = (0..4)
+        .map(|w| {
+            let path = dir.path().to_path_buf();
+            std::thread::spawn(move || {
+                let rows = Rng(100 + w).unit_rows(5);
+                let ids = 1000 * (w as usize + 1)..1000 * (w as usize + 1) + 5;
+                let mut refused = 0;
+                loop {
+                    let mut index = Index::open(&path).unwrap();
+                    match index.append(&rows, tiles(ids.clone()), &no_progress) {
+                        Ok(()) => return refused,
+                        Err(RetrievalError::IndexChanged { .. }) => refused += 1,
+                        Err(e) => panic!("writer {w}: {e}"),
+                    }
+                }
+            })
+        })
+        .collect();
+    for w in writers {
+        w.join().unwrap();
+    }
+    assert_eq!(Index::open(dir.path()).unwrap().len(), 7 + 4 * 5);
+}
+
+#[test]
+fn stats_refuses_huge_probe_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = build(dir.path(), &Rng(19).unit_rows(8), Dtype::F32, HnswPolicy::Never);
+    for queries in [usize::MAX, usize::MAX / 2, magvlaq_retrieval::index::MAX_STATS_QUERIES + 1] {
+        let opts = magvlaq_retrieval::index::StatsOptions { queries, ..Default::default() };
+        let e = index.stats(&opts).unwrap_err();
+        assert!(e.to_string().contains("probe queries"), "{e}");
+    }
+    assert!(index.stats(&magvlaq_retrieval::index::StatsOptions::default()).is_ok());
 }
 
 #[test]

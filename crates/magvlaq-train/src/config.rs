@@ -185,6 +185,11 @@ impl TrainConfig {
     /// The numbers must make sense together.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(TrainError::Config(m));
+        if self.epochs == 0 {
+            // With no epoch there is no model to save: the run ended with an I/O error on
+            // best/model.json.
+            return bad("train.epochs is 0: a run trains at least one epoch".into());
+        }
         if self.batch == 0 || self.cache_refresh == 0 || self.eval_batch == 0 || self.queries_per_epoch == 0 {
             return bad("train.batch, cache_refresh, eval_batch and queries_per_epoch must be >= 1".into());
         }
@@ -306,6 +311,8 @@ mod tests {
         let text = cfg.to_toml().expect("toml");
         let back = RunConfig::from_toml(&text, "resolved", &[]).expect("reparse");
         assert_eq!(back, cfg);
+        let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.epochs=0".into()]).expect_err("epochs 0");
+        assert!(err.to_string().contains("train.epochs is 0"), "{err}");
         let err = RunConfig::from_toml(TINY, "tiny.toml", &["train.batch=0".into()]).expect_err("batch 0");
         assert!(err.to_string().contains("batch"), "{err}");
         for bad in ["train.temperature=0.0", "train.temperature=-1.0", "train.weights.contrastive=-0.5"] {

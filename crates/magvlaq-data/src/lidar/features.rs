@@ -82,6 +82,12 @@ pub fn utonia_input(points: &[[f32; 3]], colours: Option<&[[f32; 3]]>, cfg: &Uto
             return Err(DataError::BadConfig(format!("{} colours for {} points", c.len(), points.len())));
         }
     }
+    if let Some((i, far)) = crate::points::first_out_of_range(points) {
+        return Err(DataError::BadConfig(format!(
+            "LiDAR point {i} lies {far} m from the sensor on one axis, beyond {} m",
+            crate::points::MAX_POINT_COORD_M
+        )));
+    }
     let normals = if cfg.use_normals { Some(estimate_normals(points, cfg.normal_k, SENSOR_ORIGIN)?) } else { None };
     if !(cfg.voxel_m.is_finite() && cfg.voxel_m > 0.0) {
         return Err(DataError::BadConfig(format!("LiDAR voxel size {} m: must be positive", cfg.voxel_m)));

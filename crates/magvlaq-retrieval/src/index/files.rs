@@ -227,7 +227,9 @@ pub fn read_entry(dir: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
 /// streaming, without holding the raw bytes and the values at once.
 pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, values: usize) -> Result<Values> {
     let (path, mut file) = open_checked(dir, entry)?;
-    let expected = values as u64 * dtype.bytes() as u64;
+    let expected = (values as u64)
+        .checked_mul(dtype.bytes() as u64)
+        .ok_or_else(|| corrupt(&path, format!("{values} values of {} bytes overflow a file size", dtype.bytes())))?;
     if entry.bytes != expected {
         return Err(corrupt(&path, format!("{} bytes, rows x dim needs {expected}", entry.bytes)));
     }

@@ -16,6 +16,11 @@
 //! old index or the new one, never a mix. Opening verifies every file's size and sha256
 //! and the consistency of rows, tiles and graph, so damaged, truncated or mismatched
 //! files are refused with the file and the reason.
+//!
+//! Writers lock the index (`writer.lock`, an OS file lock that a crash releases) for the
+//! whole commit, and commit only if `schema.json` still holds the generation they opened:
+//! a second writer waits for the first, then gets [`RetrievalError::IndexChanged`]
+//! instead of committing over its rows. Readers take no lock (the commit is a rename).
 
 mod files;
 pub mod schema;
@@ -30,7 +35,7 @@ pub use schema::{
     Dtype, FileEntry, HnswEntry, IndexFiles, ModelStamp, Schema, INDEX_FORMAT, INDEX_VERSION, SCHEMA_FILE,
 };
 use serde::{Deserialize, Serialize};
-pub use stats::{IndexStats, StatsOptions};
+pub use stats::{IndexStats, StatsOptions, MAX_STATS_QUERIES};
 pub use tiles::{zone_label, TileMeta};
 
 use crate::atomic::write_atomic;
@@ -43,6 +48,11 @@ use crate::rows::{squared_norms_rows, RowData};
 /// With [`HnswPolicy::Auto`], indexes of at least this many rows get an HNSW graph, and
 /// [`SearchMode::Auto`] searches them approximately.
 pub const APPROX_MIN_ROWS: usize = 50_000;
+/// The writers' lock file inside an index folder (empty; never removed).
+pub const LOCK_FILE: &str = "writer.lock";
+/// The widest descriptor an index may hold (the paper's is 512 wide; a schema claiming
+/// more is corrupt, and beyond it row buffers' sizes could wrap).
+pub const MAX_DIM: usize = 1 << 16;
 
 /// Whether a build or an append keeps an HNSW graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -209,6 +219,12 @@ impl Index {
         if schema.dim == 0 {
             return Err(corrupt(&schema_path, "dim is 0"));
         }
+        if schema.dim > MAX_DIM {
+            return Err(corrupt(
+                &schema_path,
+                format!("dim {} exceeds the widest descriptor an index holds ({MAX_DIM})", schema.dim),
+            ));
+        }
         if schema.metric != Metric::L2 {
             return Err(RetrievalError::IndexMismatch {
                 path: schema_path,
@@ -323,6 +339,7 @@ impl Index {
     /// Writes the next generation from `self.values` / `self.tiles` (which already hold
     /// `new_part`), commits it by replacing `schema.json`, and removes the previous one.
     fn commit_generation(&mut self, new_part: &Values, progress: Progress<'_>) -> Result<()> {
+        let _lock = self.lock_for_writing()?;
         let dim = self.schema.dim;
         let total = self.tiles.len();
         let want_graph = match self.policy {
@@ -374,6 +391,31 @@ impl Index {
         }
         self.hnsw = graph;
         Ok(())
+    }
+
+    /// Takes the writer lock (waiting for another writer) and checks that the committed
+    /// generation is still the one this handle holds.
+    fn lock_for_writing(&self) -> Result<std::fs::File> {
+        let path = self.dir.join(LOCK_FILE);
+        let io = |e| RetrievalError::Io { path: path.clone(), source: e };
+        let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(io)?;
+        file.lock().map_err(io)?;
+        let on_disk = match std::fs::read(self.dir.join(SCHEMA_FILE)) {
+            Ok(bytes) => serde_json::from_slice::<serde_json::Value>(&bytes)
+                .ok()
+                .and_then(|v| v.get("generation").and_then(|g| g.as_u64()))
+                .ok_or_else(|| corrupt(&self.dir.join(SCHEMA_FILE), "no generation"))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+            Err(e) => return Err(RetrievalError::Io { path: self.dir.join(SCHEMA_FILE), source: e }),
+        };
+        if on_disk != self.schema.generation {
+            return Err(RetrievalError::IndexChanged {
+                path: self.dir.clone(),
+                expected: self.schema.generation,
+                found: on_disk,
+            });
+        }
+        Ok(file)
     }
 
     /// Refuses descriptors from a model other than the index's.

@@ -6,12 +6,15 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use super::{Index, SearchMode};
-use crate::error::Result;
+use crate::error::{Result, RetrievalError};
 use crate::hnsw::{recall_against, HnswParams};
 use crate::rows::{l2_normalise_rows, Descriptors};
 
 /// Default number of probe queries.
 pub const DEFAULT_STATS_QUERIES: usize = 200;
+/// The most probe queries `stats` draws (each is a descriptor; more would only cost time
+/// and memory: recall@10 over 100,000 probes is exact to 0.3 points).
+pub const MAX_STATS_QUERIES: usize = 100_000;
 /// Default noise added to each sampled row (per-component standard deviation, before
 /// re-normalising), so that a probe is near a row without being it.
 pub const DEFAULT_STATS_NOISE: f32 = 0.02;
@@ -89,10 +92,10 @@ impl Index {
     pub fn probe_queries(&self, n: usize, noise: f32, seed: u64) -> Vec<f32> {
         let dim = self.dim();
         let mut d = Draws(seed ^ 0x5EED_F1DE);
-        let mut out = Vec::with_capacity(n * dim);
         if self.is_empty() {
-            return out;
+            return Vec::new();
         }
+        let mut out = Vec::with_capacity(n.saturating_mul(dim));
         for _ in 0..n {
             let r = (d.next() % self.len() as u64) as usize;
             let row = self.values().row_f32(r, dim);
@@ -105,6 +108,11 @@ impl Index {
     /// Counts, sizes, extent and (with a graph) the approximate search's recall@10
     /// against exact search on probe queries.
     pub fn stats(&self, opts: &StatsOptions) -> Result<IndexStats> {
+        if opts.queries > MAX_STATS_QUERIES {
+            return Err(RetrievalError::BadConfig {
+                reason: format!("{} probe queries: at most {MAX_STATS_QUERIES}", opts.queries),
+            });
+        }
         let s = self.schema();
         let mut bytes = s.files.descriptors.bytes + s.files.tiles.bytes;
         if let Some(h) = &s.files.hnsw {
