@@ -252,7 +252,8 @@ fn concurrent_appends_lose_no_rows() {
     assert_eq!(now.len(), 7, "the first job's rows are kept, the refused job wrote nothing");
     assert_eq!(names(dir.path()), vec!["descriptors-000002.f32", "schema.json", "tiles-000002.jsonl"]);
 
-    // Four writers at once, each retrying on a change: every row arrives.
+    // Four writers at once, each retrying on a change: every row arrives, and opening
+    // while the others commit (and remove the generation being read) never fails.
     let writers: Vec<_> = (0..4)
         .map(|w| {
             let path = dir.path().to_path_buf();

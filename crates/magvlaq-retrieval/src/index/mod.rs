@@ -20,7 +20,8 @@
 //! Writers lock the index (`writer.lock`, an OS file lock that a crash releases) for the
 //! whole commit, and commit only if `schema.json` still holds the generation they opened:
 //! a second writer waits for the first, then gets [`RetrievalError::IndexChanged`]
-//! instead of committing over its rows. Readers take no lock (the commit is a rename).
+//! instead of committing over its rows. Readers take no lock: one that races a commit
+//! (whose old generation's files are removed) opens the new generation instead.
 
 mod files;
 pub mod schema;
@@ -50,6 +51,8 @@ use crate::rows::{squared_norms_rows, RowData};
 pub const APPROX_MIN_ROWS: usize = 50_000;
 /// The writers' lock file inside an index folder (empty; never removed).
 pub const LOCK_FILE: &str = "writer.lock";
+/// How often an open is retried when writers keep committing while it reads.
+const OPEN_ATTEMPTS: usize = 64;
 /// The widest descriptor an index may hold (the paper's is 512 wide; a schema claiming
 /// more is corrupt, and beyond it row buffers' sizes could wrap).
 pub const MAX_DIM: usize = 1 << 16;
@@ -186,7 +189,28 @@ impl Index {
     }
 
     /// Opens and verifies the index in `dir`.
+    ///
+    /// Readers take no lock: a writer that commits while this reads may remove the
+    /// generation it is reading, and then the open is retried on the new one (a file that
+    /// is missing or damaged while `schema.json` stays the same is an error at once).
     pub fn open(dir: &Path) -> Result<Self> {
+        let schema_path = dir.join(SCHEMA_FILE);
+        let mut attempts = 0;
+        loop {
+            let before = std::fs::read(&schema_path).ok();
+            match Self::open_once(dir) {
+                Err(e @ RetrievalError::IndexCorrupt { .. }) => {
+                    attempts += 1;
+                    if attempts >= OPEN_ATTEMPTS || std::fs::read(&schema_path).ok() == before {
+                        return Err(e);
+                    }
+                }
+                other => return other,
+            }
+        }
+    }
+
+    fn open_once(dir: &Path) -> Result<Self> {
         let schema_path = dir.join(SCHEMA_FILE);
         let text = match std::fs::read_to_string(&schema_path) {
             Ok(t) => t,
