@@ -226,6 +226,7 @@ fn tiny_demo_prints_the_table() {
     for line in [
         "world of seed 0: started",
         "world of seed 0: 2 sequences ->",
+        "pretrained weights: none named (random weights) (",
         "training odec seed 0: started",
         "training odec seed 0: test R@1 ",
         "training gem seed 0: test R@1 ",

@@ -369,7 +369,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             got.push(name.clone());
         }
     }
-    phases.push(("pretrained weights".into(), phase.finish(&got.join(", "))));
+    let summary = if got.is_empty() { "none named (random weights)".to_string() } else { got.join(", ") };
+    phases.push(("pretrained weights".into(), phase.finish(&summary)));
     let runs = args.out.join("runs");
     std::fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
 
