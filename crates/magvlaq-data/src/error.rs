@@ -17,6 +17,8 @@ pub enum DataError {
     BadTileName { path: PathBuf, reason: String },
     #[error("truncated point file {path}: {len} bytes is not a multiple of the {record}-byte record ({floats} float32 per point)")]
     TruncatedPoints { path: PathBuf, len: u64, record: usize, floats: usize },
+    #[error("point file {path} holds no points (0 bytes): an empty or never-written scan")]
+    EmptyPoints { path: PathBuf },
     #[error("point file {path} holds a non-finite coordinate at point {index}")]
     NonFinitePoint { path: PathBuf, index: usize },
     #[error("point file {path}: point {index} lies {distance} m from the sensor on one axis, beyond the {limit} m any LiDAR sees (wrong units or a corrupt file?)")]

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::calib::Kitti360Calib;
 use crate::error::{DataError, Result};
 use crate::fsutil::{list_dirs, list_files, require_dir};
-use crate::oxts::read_oxts;
+use crate::oxts::{check_drive_span, read_oxts};
 use crate::points::check_point_file;
 use crate::split::SplitConfig;
 use crate::tiles::parse_tile_name;
@@ -178,10 +178,16 @@ pub fn read_split(
             require_dir(dir, &format!("sequence {seq}"))?;
         }
         let names = frames(&seq, &d, opts.camera)?;
+        let mut poses = Vec::new();
         for i in split_cfg.indices(names.len(), split) {
-            let frame = &names[i];
-            let pose_path = d.poses.join(format!("{frame}.txt"));
+            let pose_path = d.poses.join(format!("{}.txt", names[i]));
             let pose = read_oxts(&pose_path)?;
+            poses.push((i, pose_path, pose));
+        }
+        // A corrupt pose is blamed here, before it picks the zone the tiles are read in.
+        check_drive_span(&poses.iter().map(|(_, p, o)| (p.clone(), *o)).collect::<Vec<_>>())?;
+        for (i, pose_path, pose) in poses {
+            let frame = &names[i];
             let z = match zone {
                 Some(z) => z,
                 None => {

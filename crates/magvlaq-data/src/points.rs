@@ -41,6 +41,9 @@ impl PointCloud {
 /// the number of points.
 pub fn check_point_file(path: &Path, format: PointFormat) -> Result<usize> {
     let len = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.len();
+    if len == 0 {
+        return Err(DataError::EmptyPoints { path: path.to_path_buf() });
+    }
     let record = format.record_bytes();
     if len % record as u64 != 0 {
         return Err(DataError::TruncatedPoints { path: path.to_path_buf(), len, record, floats: format.floats() });
@@ -50,6 +53,9 @@ pub fn check_point_file(path: &Path, format: PointFormat) -> Result<usize> {
 
 /// Decodes a point buffer of the given format.
 pub fn decode_points(path: &Path, bytes: &[u8], format: PointFormat) -> Result<PointCloud> {
+    if bytes.is_empty() {
+        return Err(DataError::EmptyPoints { path: path.to_path_buf() });
+    }
     let record = format.record_bytes();
     if !bytes.len().is_multiple_of(record) {
         return Err(DataError::TruncatedPoints {
@@ -154,6 +160,9 @@ mod tests {
         bytes.pop();
         let e = decode_points(&p, &bytes, PointFormat::Xyz).unwrap_err().to_string();
         assert!(e.contains("0000000001.bin") && e.contains("23 bytes") && e.contains("12-byte"), "{e}");
+        // An empty file (issue 18: it passed `inspect --deep` and failed later, unnamed).
+        let e = decode_points(&p, &[], PointFormat::Xyzi).unwrap_err();
+        assert!(matches!(e, DataError::EmptyPoints { .. }) && e.to_string().contains("0000000001.bin"), "{e}");
         let bad = PointCloud { xyz: vec![[0.0, f32::NAN, 0.0]], intensity: None };
         let e = decode_points(&p, &encode_points(&bad, PointFormat::Xyz), PointFormat::Xyz).unwrap_err();
         assert!(matches!(e, DataError::NonFinitePoint { index: 0, .. }));

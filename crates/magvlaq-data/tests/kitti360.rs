@@ -236,3 +236,33 @@ fn bad_pose_file_is_named() {
     let e = open(dir.path(), Split::Test).unwrap_err().to_string();
     assert!(e.contains("malformed pose file") && e.contains("0000000036.txt"), "{e}");
 }
+
+/// An oxts pose far from its drive (issue 18): it used to pick the UTM zone and every
+/// tile name was blamed instead; now the pose file is named.
+#[test]
+fn a_pose_far_from_its_drive_is_named_not_the_tiles() {
+    let dir = fixture(&KittiFixture::default());
+    // The first test frame of the first sequence: valid syntax, about 850 km east (UTM zone
+    // 34 instead of 32, which it used to impose on the tiles).
+    let f = seq_dir(dir.path(), "data_poses", "oxts/data").join("0000000034.txt");
+    let text = std::fs::read_to_string(&f).unwrap();
+    let mut fields: Vec<String> = text.split_whitespace().map(String::from).collect();
+    fields[1] = "20.0".into();
+    std::fs::write(&f, fields.join(" ") + "\n").unwrap();
+    let e = open(dir.path(), Split::Test).unwrap_err().to_string();
+    assert!(
+        e.contains("malformed pose file") && e.contains("0000000034.txt") && e.contains("km from the drive"),
+        "{e}"
+    );
+    assert!(!e.contains("tile"), "{e}");
+}
+
+/// An empty LiDAR file (issue 18) is named at open and by the deep check.
+#[test]
+fn an_empty_point_file_is_named() {
+    let dir = fixture(&KittiFixture::default());
+    let f = seq_dir(dir.path(), "data_3d_voxel0.5", "velodyne_points/data").join("0000000034.bin");
+    std::fs::write(&f, b"").unwrap();
+    let e = open(dir.path(), Split::Test).unwrap_err().to_string();
+    assert!(e.contains("holds no points") && e.contains("0000000034.bin"), "{e}");
+}

@@ -279,7 +279,49 @@ fn decode_entry(dict: &StateDict) -> Option<CachedPrefix> {
         return None;
     }
     let hidden = hidden.data.clone();
-    let kept =
+    let kept: Vec<(usize, Vec<f32>)> =
         dict.iter().filter_map(|(k, v)| Some((k.strip_prefix(KEPT_PREFIX)?.parse().ok()?, v.data.clone()))).collect();
+    // A kept block of another size than the hidden state is a foreign or damaged entry.
+    if kept.iter().any(|(_, v)| v.len() != hidden.len()) {
+        return None;
+    }
     Some(CachedPrefix { grid, hidden, kept })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 2 x 2 patch grid with one prefix token, 3 channels, one kept block.
+    fn entry() -> CachedPrefix {
+        let grid = TokenGrid { prefix: 1, h: 2, w: 2 };
+        let hidden: Vec<f32> = (0..5 * 3).map(|i| i as f32 * 0.5).collect();
+        CachedPrefix { grid, hidden: hidden.clone(), kept: vec![(3, hidden.iter().map(|v| v + 1.0).collect())] }
+    }
+
+    #[test]
+    fn a_torn_or_foreign_disk_entry_is_a_miss_not_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cache = PrefixCache::on_disk("pre", dir.path()).unwrap();
+        cache.insert("k", entry()).unwrap();
+        // A new process reads it back from disk.
+        let mut fresh = PrefixCache::on_disk("pre", dir.path()).unwrap();
+        let back = fresh.get("k").unwrap().expect("hit");
+        assert_eq!((back.hidden.len(), back.kept.len()), (15, 1));
+        let file = dir.path().join("k.safetensors");
+        let bytes = std::fs::read(&file).unwrap();
+        // Torn by a crash: half the file.
+        std::fs::write(&file, &bytes[..bytes.len() / 2]).unwrap();
+        let mut torn = PrefixCache::on_disk("pre", dir.path()).unwrap();
+        assert!(torn.get("k").unwrap().is_none());
+        assert_eq!(torn.stats.misses, 1);
+        // Recomputed and rewritten: the next process hits again.
+        torn.insert("k", entry()).unwrap();
+        assert!(PrefixCache::on_disk("pre", dir.path()).unwrap().get("k").unwrap().is_some());
+        // A kept block of another size than the hidden state (a foreign entry) is a miss.
+        let mut dict = encode_entry(&entry()).unwrap();
+        assert!(decode_entry(&dict).is_some());
+        dict.insert(format!("{KEPT_PREFIX}3"), RawTensor::new(vec![4], vec![0.0; 4]).unwrap());
+        assert!(decode_entry(&dict).is_none());
+    }
 }

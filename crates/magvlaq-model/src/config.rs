@@ -64,12 +64,9 @@ fn reference_voxel_m() -> f32 {
     UTONIA_VOXEL_M
 }
 
-/// Key of [`LidarBranchConfig::voxel_m`] in a preset's `[lidar]` table.
-const VOXEL_KEY: &str = "voxel_m";
-/// Key of [`LidarBranchConfig::north_up`] in a preset's `[lidar]` table.
-const NORTH_UP_KEY: &str = "north_up";
-/// Key of [`LidarBranchConfig::crop_m`] in a preset's `[lidar]` table.
-const CROP_KEY: &str = "crop_m";
+/// Tables of a preset read into structs that refuse unknown fields (the branches): an
+/// override may add a key there that the preset leaves out.
+const STRICT_SECTIONS: [&str; 3] = ["image", "aerial", "lidar"];
 
 impl LidarBranchConfig {
     /// `base` (sampling, channels) with this encoder's voxel size: every caller that turns
@@ -142,27 +139,16 @@ impl ModelConfig {
         if let Some(toml::Value::Table(head)) = table.get_mut("head") {
             merge_missing(head, &defaults);
         }
-        // The branch keys a preset may leave out, at the values serde would fill in.
-        let optional = [
-            ("image", "registers", toml::Value::Boolean(false)),
-            ("aerial", "registers", toml::Value::Boolean(false)),
-            ("lidar", VOXEL_KEY, toml::Value::Float(f64::from(UTONIA_VOXEL_M))),
-            ("lidar", NORTH_UP_KEY, toml::Value::Boolean(false)),
-            ("lidar", CROP_KEY, toml::Value::Float(0.0)),
-        ];
-        for (section, key, value) in optional {
-            if let Some(toml::Value::Table(t)) = table.get_mut(section) {
-                t.entry(key).or_insert(value);
-            }
-        }
-        // Keys that are absent when unset (an `Option`, no TOML value for None): an override
-        // of one names a real key, so it may add it.
-        const UNSET_KEYS: [(&str, &str); 3] = [("image", "weights"), ("aerial", "weights"), ("lidar", "weights")];
+        // The branch tables are structs that refuse unknown fields: an override may add any
+        // key there (a preset may leave out optional keys, e.g. `weights` or `north_up`),
+        // and serde names a key the struct does not declare.
         for o in &overrides {
             let key = o.split_once('=').map_or("", |(k, _)| k.trim());
-            if let Some((section, name)) = UNSET_KEYS.iter().find(|(s, n)| key == format!("{s}.{n}")) {
-                if let Some(toml::Value::Table(t)) = table.get_mut(*section) {
-                    t.entry(*name).or_insert(toml::Value::String(String::new()));
+            let Some((section, name)) = key.split_once('.') else { continue };
+            if STRICT_SECTIONS.contains(&section) && !name.is_empty() && !name.contains('.') {
+                if let Some(toml::Value::Table(t)) = table.get_mut(section) {
+                    // A placeholder, replaced by the override below.
+                    t.entry(name).or_insert(toml::Value::Boolean(false));
                 }
             }
         }

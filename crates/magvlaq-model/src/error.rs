@@ -35,14 +35,6 @@ fn join_listed<T: std::fmt::Display>(items: &[T]) -> String {
     text
 }
 
-fn join_keys(keys: &[String]) -> String {
-    join_listed(keys)
-}
-
-fn join_mismatched(keys: &[MismatchedKey]) -> String {
-    join_listed(keys)
-}
-
 /// Errors of the model crate.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -57,9 +49,9 @@ pub enum ModelError {
     /// A state dict does not fit the module.
     #[error(
         "weights do not fit the model: missing [{}]; unexpected [{}]; mis-shaped [{}]",
-        join_keys(missing),
-        join_keys(unexpected),
-        join_mismatched(mismatched)
+        join_listed(missing),
+        join_listed(unexpected),
+        join_listed(mismatched)
     )]
     Weights {
         /// Keys the module needs that the file lacks.

@@ -44,6 +44,9 @@ const PROGRESS_EVERY: usize = 1024;
 const EF_RETRIES: usize = 4;
 /// Smallest buffer `from_bytes` hands to usearch (its header is 64 bytes).
 const MIN_SERIALISED_BYTES: usize = 64;
+/// What a graph usearch refuses to read is called (usearch's own message is not used: for
+/// some damaged graphs it is not safe to read).
+const USEARCH_REFUSED: &str = "usearch cannot read the graph";
 
 /// HNSW build and search settings.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -322,8 +325,9 @@ impl Hnsw {
     /// the connectivity of `params` (whose search breadths are applied). Cheap checks
     /// reject short, garbage or mismatched buffers with [`RetrievalError::HnswBytes`]:
     /// the header (metric squared L2, f32, one vector per key, `dim`), the length, and
-    /// that the keys are exactly `0..len`. Damage inside the graph links is not
-    /// detected; verify a checksum of the bytes first.
+    /// that the keys are exactly `0..len`, and the whole layout of the graph
+    /// ([`layout::check_layout`]: every neighbour list within its capacity, every
+    /// neighbour slot a node), so that damaged links are refused before usearch reads them.
     pub fn from_bytes(bytes: &[u8], dim: usize, params: &HnswParams) -> Result<Self> {
         let bad = |reason: String| RetrievalError::HnswBytes { reason };
         if dim == 0 {
@@ -333,7 +337,12 @@ impl Hnsw {
         if bytes.len() < MIN_SERIALISED_BYTES {
             return Err(bad(format!("{} bytes is shorter than a usearch header", bytes.len())));
         }
-        let meta = Index::metadata_from_buffer(bytes).map_err(|e| bad(format!("header: {}", e)))?;
+        // The whole layout first: usearch's own readers trust the links, and some of their
+        // error messages for damaged graphs are not safe to read (formatting one crashed).
+        let rows = bytes.get(..4).map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+        layout::check_layout(bytes, rows, dim * std::mem::size_of::<f32>())
+            .map_err(|reason| bad(format!("damaged graph: {reason}")))?;
+        let meta = Index::metadata_from_buffer(bytes).map_err(|_| bad(USEARCH_REFUSED.into()))?;
         if meta.dimensions != dim as u64 {
             return Err(bad(format!("graph of dimension {}, expected {dim}", meta.dimensions)));
         }
@@ -352,8 +361,11 @@ impl Hnsw {
         if min_len.is_none_or(|m| bytes.len() < m) {
             return Err(bad(format!("{} bytes cannot hold {count} rows of {dim} floats", bytes.len())));
         }
+        if count != rows {
+            return Err(bad(format!("header of {count} rows, matrix of {rows}")));
+        }
         let mut graph = Self::empty(dim, params)?;
-        graph.index.load_from_buffer(bytes).map_err(|e| bad(format!("load: {}", e)))?;
+        graph.index.load_from_buffer(bytes).map_err(|_| bad(USEARCH_REFUSED.into()))?;
         let index = &graph.index;
         if index.size() != count || index.dimensions() != dim {
             return Err(bad(format!("loaded {} rows of dimension {}", index.size(), index.dimensions())));
@@ -403,6 +415,8 @@ pub fn recall_against(approx: &KnnResult, exact: &KnnResult, k: usize) -> f64 {
         .sum();
     total / n as f64
 }
+
+mod layout;
 
 #[cfg(test)]
 mod tests;

@@ -191,6 +191,40 @@ fn damaged_truncated_and_missing_files_are_refused() {
     assert!(Index::open(dir.path()).unwrap_err().to_string().contains("checksum mismatch"));
 }
 
+/// A tile list edited with its checksum recomputed (issue 18: UTM zone 0 and latitude 1234
+/// opened and failed much later): refused at open, naming the file, the line and the field.
+#[test]
+fn tampered_tiles_with_a_matching_checksum_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = Rng(21).unit_rows(8);
+    build(dir.path(), &rows, Dtype::F32, HnswPolicy::Never);
+    let tiles_path = dir.path().join("tiles-000001.jsonl");
+    let schema_path = dir.path().join("schema.json");
+    let (tiles_text, schema_text) =
+        (std::fs::read_to_string(&tiles_path).unwrap(), std::fs::read_to_string(&schema_path).unwrap());
+    let tamper = |line: usize, edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut lines: Vec<String> = tiles_text.lines().map(String::from).collect();
+        let mut v: serde_json::Value = serde_json::from_str(&lines[line]).unwrap();
+        edit(&mut v);
+        lines[line] = serde_json::to_string(&v).unwrap();
+        let text = lines.join("\n") + "\n";
+        std::fs::write(&tiles_path, &text).unwrap();
+        let mut schema: serde_json::Value = serde_json::from_str(&schema_text).unwrap();
+        schema["files"]["tiles"]["sha256"] = magvlaq_retrieval::index::sha256_hex(text.as_bytes()).into();
+        schema["files"]["tiles"]["bytes"] = text.len().into();
+        std::fs::write(&schema_path, serde_json::to_string(&schema).unwrap()).unwrap();
+        Index::open(dir.path()).map(|_| ()).map_err(|e| e.to_string())
+    };
+    // The harness itself: an edit that keeps the row valid opens.
+    tamper(2, &|v| v["lat"] = 48.2.into()).unwrap();
+    let e = tamper(2, &|v| v["zone"]["number"] = 0.into()).unwrap_err();
+    assert!(e.contains("tiles-000001.jsonl") && e.contains("line 3") && e.contains("UTM zone 0"), "{e}");
+    let e = tamper(5, &|v| v["lat"] = 1234.0.into()).unwrap_err();
+    assert!(e.contains("line 6") && e.contains("out of range"), "{e}");
+    let e = tamper(0, &|v| v["id"] = "".into()).unwrap_err();
+    assert!(e.contains("line 1") && e.contains("empty tile id"), "{e}");
+}
+
 #[test]
 fn schema_problems_are_refused_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();

@@ -113,9 +113,15 @@ fn once<T>(slot: &Option<T>, name: &str) -> Result<(), ApiError> {
 }
 
 /// Reads every field of the form and checks it: known field names, at least an image or a
-/// scan, a scan length that is a whole number of records, a valid format and `k`. The
-/// images are not decoded here (that is CPU work, done on a worker).
-pub(crate) async fn parse(mut multipart: Multipart, max_k: usize, default_k: usize) -> Result<LocalizeForm, ApiError> {
+/// scan and at most `max_images` images, a scan length that is a whole number of records, a
+/// valid format and `k`. The images are not decoded here (that is CPU work, done on a
+/// worker).
+pub(crate) async fn parse(
+    mut multipart: Multipart,
+    max_k: usize,
+    default_k: usize,
+    max_images: usize,
+) -> Result<LocalizeForm, ApiError> {
     let mut images = Vec::new();
     let mut points: Option<(String, Vec<u8>)> = None;
     let mut point_format: Option<PointFormat> = None;
@@ -126,6 +132,11 @@ pub(crate) async fn parse(mut multipart: Multipart, max_k: usize, default_k: usi
         let file_name = field.file_name().map(echo);
         match name.as_str() {
             FIELD_IMAGE => {
+                if images.len() == max_images {
+                    return Err(ApiError::bad_request(format!(
+                        "more than {max_images} `{FIELD_IMAGE}` fields; a request may carry at most {max_images} images"
+                    )));
+                }
                 let label = match &file_name {
                     Some(f) => format!("image {} ({f})", images.len()),
                     None => format!("image {}", images.len()),

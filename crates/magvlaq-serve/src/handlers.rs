@@ -9,7 +9,7 @@ use axum::http::{header, request::Parts, HeaderMap, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use magvlaq_train::localize::{Localization, LocalizeError, QueryInput};
+use magvlaq_train::localize::{DecodeLimits, Localization, LocalizeError, QueryInput};
 use tokio::time::Instant;
 
 use crate::api_error::ApiError;
@@ -32,6 +32,8 @@ pub(crate) struct AppState {
     max_queued: usize,
     request_timeout: Duration,
     default_k: usize,
+    limits: DecodeLimits,
+    header_timeout: Duration,
 }
 
 impl AppState {
@@ -44,6 +46,8 @@ impl AppState {
             max_queued: cfg.max_queued,
             request_timeout: cfg.request_timeout,
             default_k: cfg.default_k,
+            limits: DecodeLimits { max_images: cfg.max_images, max_pixels: cfg.max_pixels },
+            header_timeout: cfg.header_timeout,
         }
     }
 }
@@ -71,6 +75,9 @@ pub(crate) async fn health(State(app): Shared) -> Response {
         "max_k": app.backend.max_k(),
         "default_k": app.default_k.clamp(1, app.backend.max_k().max(1)),
         "request_timeout_s": app.request_timeout.as_secs_f64(),
+        "header_timeout_s": app.header_timeout.as_secs_f64(),
+        "max_images": app.limits.max_images,
+        "max_pixels": app.limits.max_pixels,
     });
     if let serde_json::Value::Object(own) = own {
         doc.extend(own);
@@ -191,6 +198,7 @@ async fn localize_inner(app: &AppState, request: Request) -> Result<Localization
         Err(BodyError::Failed(e)) => return Err(ApiError::bad_request(format!("cannot read the request body: {e}"))),
     };
     let form = parse_form(app, parts, bytes).await?;
+    let limits = app.limits;
     let Some(running) = app.gate.run(admitted, deadline).await else {
         return Err(ApiError::overloaded("timed out waiting for a free localisation worker; retry later"));
     };
@@ -198,7 +206,7 @@ async fn localize_inner(app: &AppState, request: Request) -> Result<Localization
     let job = tokio::task::spawn_blocking(move || {
         // Held until the backend returns, even if the request has given up.
         let _running = running;
-        run_query(backend.as_ref(), &form)
+        run_query(backend.as_ref(), &form, &limits)
     });
     match tokio::time::timeout_at(deadline, job).await {
         Ok(Ok(Ok(localization))) => Ok(localization),
@@ -225,13 +233,17 @@ async fn parse_form(app: &AppState, parts: Parts, bytes: Vec<u8>) -> Result<Loca
     let multipart = axum::extract::Multipart::from_request(request, &())
         .await
         .map_err(|e| ApiError::bad_request(format!("malformed multipart request: {}", e.body_text())))?;
-    form::parse(multipart, app.backend.max_k(), app.default_k).await
+    let form = form::parse(multipart, app.backend.max_k(), app.default_k, app.limits.max_images).await?;
+    // Image sizes from their headers: a request over the pixel budget is refused before any
+    // decoding (which runs on a worker).
+    app.limits.check(&form.images).map_err(|e| ApiError::bad_request(e.to_string()))?;
+    Ok(form)
 }
 
 /// Decodes the query and localises it (on a blocking thread).
-fn run_query(backend: &dyn Backend, form: &LocalizeForm) -> Result<Localization, LocalizeError> {
+fn run_query(backend: &dyn Backend, form: &LocalizeForm, limits: &DecodeLimits) -> Result<Localization, LocalizeError> {
     let points = form.points.as_ref().map(|(label, bytes)| (label.as_str(), bytes.as_slice(), form.point_format));
-    let mut query = QueryInput::decode(&form.images, points)?;
+    let mut query = QueryInput::decode(&form.images, points, limits)?;
     query.heading = form.heading;
     backend.localize(query, form.k)
 }

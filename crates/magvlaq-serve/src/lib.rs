@@ -13,7 +13,8 @@
 //!   with [`Backend::describe`].
 //!
 //! Every error is a JSON document `{"error": "...", "status": N}`: `400` for a malformed
-//! request, `413` for a body over [`ServeConfig::max_body_bytes`], `415` for a body that is
+//! request (including more than [`ServeConfig::max_images`] images or more than
+//! [`ServeConfig::max_pixels`] pixels in all, read from the image headers before decoding), `413` for a body over [`ServeConfig::max_body_bytes`], `415` for a body that is
 //! not `multipart/form-data`, `404`/`405` for an unknown route or method, `500` when the
 //! backend fails or panics, `503` (with `Retry-After`) when the wait queue is full or a
 //! request waited too long for a worker, `504` when a localisation outran
@@ -27,6 +28,11 @@
 //! once, with at most [`ServeConfig::max_queued`] more requests admitted and waiting; the
 //! bound holds even for localisations whose request has already timed out, because the
 //! worker keeps its permits until the backend returns.
+//!
+//! Connections are HTTP/1.1. A connection that has not sent a whole request head within
+//! [`ServeConfig::header_timeout`] is closed, and so is a keep-alive connection idle for as
+//! long; on shutdown the server stops accepting, lets the requests in progress finish for at
+//! most [`ServeConfig::shutdown_grace`], then closes what is left.
 
 mod api_error;
 mod body;
@@ -41,10 +47,16 @@ use std::time::Duration;
 
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
-use axum::serve::ListenerExt;
 use axum::Router;
+use hyper_util::rt::{TokioIo, TokioTimer};
+use hyper_util::service::TowerToHyperService;
 pub use magvlaq_data::types::PointFormat;
-pub use magvlaq_train::localize::{Localization, LocalizeError, QueryInput};
+pub use magvlaq_train::localize::{
+    DecodeLimits, Localization, LocalizeError, QueryInput, DEFAULT_MAX_IMAGES, DEFAULT_MAX_PIXELS,
+};
+use tokio::net::TcpStream;
+use tokio::sync::watch;
+use tokio::task::JoinSet;
 
 /// Default [`ServeConfig::max_body_bytes`]: 64 MiB.
 pub const DEFAULT_MAX_BODY_BYTES: usize = 64 * 1024 * 1024;
@@ -54,6 +66,12 @@ pub const DEFAULT_MAX_CONCURRENT: usize = 2;
 pub const DEFAULT_MAX_QUEUED: usize = 16;
 /// Default [`ServeConfig::request_timeout`].
 pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(60);
+/// Default [`ServeConfig::header_timeout`].
+pub const DEFAULT_HEADER_TIMEOUT: Duration = Duration::from_secs(10);
+/// Default [`ServeConfig::shutdown_grace`].
+pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+/// Pause after an accept error that is not the peer's (e.g. out of file descriptors).
+const ACCEPT_ERROR_PAUSE: Duration = Duration::from_secs(1);
 /// Default [`ServeConfig::default_k`].
 pub const DEFAULT_K: usize = 10;
 /// Default [`ServeConfig::addr`]: loopback only.
@@ -95,6 +113,17 @@ pub struct ServeConfig {
     pub request_timeout: Duration,
     /// `k` when the request has no `k` field (capped at [`Backend::max_k`]).
     pub default_k: usize,
+    /// Images one request may carry; more get 400.
+    pub max_images: usize,
+    /// Pixels over all images of one request (read from the headers, before decoding);
+    /// more get 400.
+    pub max_pixels: u64,
+    /// Longest wait for a whole request head, and longest idle time of a keep-alive
+    /// connection between requests; then the connection is closed.
+    pub header_timeout: Duration,
+    /// After the shutdown signal: longest wait for the requests in progress before the
+    /// remaining connections are closed.
+    pub shutdown_grace: Duration,
 }
 
 impl Default for ServeConfig {
@@ -106,6 +135,10 @@ impl Default for ServeConfig {
             max_queued: DEFAULT_MAX_QUEUED,
             request_timeout: DEFAULT_REQUEST_TIMEOUT,
             default_k: DEFAULT_K,
+            max_images: DEFAULT_MAX_IMAGES,
+            max_pixels: DEFAULT_MAX_PIXELS,
+            header_timeout: DEFAULT_HEADER_TIMEOUT,
+            shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
         }
     }
 }
@@ -117,7 +150,7 @@ impl ServeConfig {
     }
 
     /// Refuses settings the service cannot work with (zero workers, zero body limit, zero
-    /// timeout, zero default `k`).
+    /// timeouts, zero default `k`, no image or pixel allowed).
     pub fn validate(&self) -> Result<(), ServeError> {
         let bad = |what: &str| Err(ServeError::Config(what.to_string()));
         if self.max_concurrent == 0 {
@@ -131,6 +164,12 @@ impl ServeConfig {
         }
         if self.default_k == 0 {
             return bad("default_k must be at least 1");
+        }
+        if self.max_images == 0 || self.max_pixels == 0 {
+            return bad("max_images and max_pixels must be at least 1");
+        }
+        if self.header_timeout.is_zero() {
+            return bad("header_timeout must be positive");
         }
         Ok(())
     }
@@ -177,6 +216,8 @@ pub struct Server {
     listener: tokio::net::TcpListener,
     addr: SocketAddr,
     router: Router,
+    header_timeout: Duration,
+    shutdown_grace: Duration,
 }
 
 impl Server {
@@ -186,22 +227,86 @@ impl Server {
     }
 
     /// Serves until `shutdown` completes, then stops accepting, lets the requests in
-    /// progress finish (each is bounded by [`ServeConfig::request_timeout`]) and returns.
+    /// progress finish for at most [`ServeConfig::shutdown_grace`] (idle connections close
+    /// at once), closes the connections still open and returns.
     ///
-    /// A localisation whose request already timed out keeps running on its blocking thread
-    /// until the backend returns; dropping the tokio runtime waits for it, so a caller that
-    /// must exit promptly should use `Runtime::shutdown_timeout`.
+    /// A localisation whose request already timed out or was cut off keeps running on its
+    /// blocking thread until the backend returns; dropping the tokio runtime waits for it,
+    /// so a caller that must exit promptly should use `Runtime::shutdown_timeout`.
     pub async fn run(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ServeError> {
-        let listener = self.listener.tap_io(|tcp| {
-            // Small JSON answers: do not wait for Nagle.
-            if let Err(e) = tcp.set_nodelay(true) {
-                tracing::debug!("cannot set TCP_NODELAY: {e}");
+        let Server { listener, addr, router, header_timeout, shutdown_grace } = self;
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let mut connections = JoinSet::new();
+        let mut shutdown = std::pin::pin!(shutdown);
+        tracing::info!(%addr, "serving");
+        loop {
+            tokio::select! {
+                () = &mut shutdown => break,
+                accepted = listener.accept() => match accepted {
+                    Ok((tcp, _peer)) => {
+                        connections.spawn(serve_connection(tcp, router.clone(), header_timeout, stop_rx.clone()));
+                    }
+                    Err(e) if is_peer_error(&e) => tracing::debug!("accept: {e}"),
+                    Err(e) => {
+                        tracing::warn!("accept failed ({e}); pausing {} s", ACCEPT_ERROR_PAUSE.as_secs());
+                        tokio::time::sleep(ACCEPT_ERROR_PAUSE).await;
+                    }
+                },
+                Some(_) = connections.join_next(), if !connections.is_empty() => {}
             }
-        });
-        tracing::info!(addr = %self.addr, "serving");
-        axum::serve(listener, self.router).with_graceful_shutdown(shutdown).await?;
-        tracing::info!(addr = %self.addr, "server stopped");
+        }
+        drop(listener);
+        // Every connection finishes its request in progress (if any) and closes.
+        let _ = stop_tx.send(true);
+        let open = connections.len();
+        let drained = tokio::time::timeout(shutdown_grace, async { while connections.join_next().await.is_some() {} })
+            .await
+            .is_ok();
+        if !drained {
+            tracing::warn!(
+                "{} of {open} connections still open {:.1} s after the shutdown signal; closing them",
+                connections.len(),
+                shutdown_grace.as_secs_f64()
+            );
+            connections.shutdown().await;
+        }
+        tracing::info!(%addr, "server stopped");
         Ok(())
+    }
+}
+
+/// Whether an accept error is the peer's doing (the listener itself is fine).
+fn is_peer_error(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind::{ConnectionAborted, ConnectionRefused, ConnectionReset};
+    matches!(e.kind(), ConnectionAborted | ConnectionRefused | ConnectionReset)
+}
+
+/// Serves one HTTP/1.1 connection until it closes, its head or idle timeout fires, or the
+/// stop signal asks it to finish the request in progress and close.
+async fn serve_connection(tcp: TcpStream, router: Router, header_timeout: Duration, mut stop: watch::Receiver<bool>) {
+    // Small JSON answers: do not wait for Nagle.
+    if let Err(e) = tcp.set_nodelay(true) {
+        tracing::debug!("cannot set TCP_NODELAY: {e}");
+    }
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder.timer(TokioTimer::new()).header_read_timeout(header_timeout);
+    let connection = builder.serve_connection(TokioIo::new(tcp), TowerToHyperService::new(router));
+    let mut connection = std::pin::pin!(connection);
+    tokio::select! {
+        result = connection.as_mut() => {
+            if let Err(e) = result {
+                tracing::debug!("connection ended: {e}");
+            }
+        }
+        () = async {
+            // The guard `wait_for` returns must not live across the drain below.
+            let _ = stop.wait_for(|stopping| *stopping).await;
+        } => {
+            connection.as_mut().graceful_shutdown();
+            if let Err(e) = connection.await {
+                tracing::debug!("connection ended while stopping: {e}");
+            }
+        }
     }
 }
 
@@ -212,7 +317,7 @@ pub async fn bind(backend: Arc<dyn Backend>, cfg: ServeConfig) -> Result<Server,
         tokio::net::TcpListener::bind(cfg.addr).await.map_err(|source| ServeError::Bind { addr: cfg.addr, source })?;
     let addr = listener.local_addr().map_err(|source| ServeError::Bind { addr: cfg.addr, source })?;
     let router = router(backend, &cfg);
-    Ok(Server { listener, addr, router })
+    Ok(Server { listener, addr, router, header_timeout: cfg.header_timeout, shutdown_grace: cfg.shutdown_grace })
 }
 
 /// [`bind`] then [`Server::run`]: serves on `cfg.addr` until `shutdown` completes.

@@ -8,6 +8,7 @@
 //! RUN/state.json           the last finished epoch (written last, atomically)
 //! RUN/checkpoint/epoch-E/  model.safetensors + model.json, optim.safetensors (+ .json)
 //! RUN/best/                model.safetensors + model.json of the best validation epoch
+//! RUN/best.new/            the next best/ while it is swapped in (see RunDir::publish_best)
 //! RUN/results.json|md      the final test evaluation
 //! ```
 
@@ -30,6 +31,10 @@ pub const OPTIM_FILE: &str = "optim.safetensors";
 /// The weight average of an epoch checkpoint (`train.ema_decay > 0`).
 pub const EMA_FILE: &str = "ema.safetensors";
 pub const BEST_DIR: &str = "best";
+/// Where the next `best/` is written before it is swapped in.
+pub const BEST_STAGING_DIR: &str = "best.new";
+/// Where the previous `best/` waits during the swap.
+pub const BEST_OLD_DIR: &str = "best.old";
 pub const CHECKPOINT_DIR: &str = "checkpoint";
 
 /// One validation result in the history.
@@ -82,8 +87,40 @@ impl RunDir {
     pub fn epoch_dir(&self, epoch: usize) -> PathBuf {
         self.root.join(CHECKPOINT_DIR).join(format!("epoch-{epoch:04}"))
     }
+    /// The best model's weights: `best/model.safetensors`, or, when a crash cut
+    /// [`Self::publish_best`] between its two renames (no `best/`), the complete staged
+    /// copy in `best.new/`.
     pub fn best_model(&self) -> PathBuf {
-        self.root.join(BEST_DIR).join(MODEL_FILE)
+        let best = self.root.join(BEST_DIR);
+        let staged = self.root.join(BEST_STAGING_DIR);
+        if !best.exists() && staged.join(MODEL_FILE).is_file() {
+            return staged.join(MODEL_FILE);
+        }
+        best.join(MODEL_FILE)
+    }
+
+    /// Replaces `best/` by the model that `write` puts at the path it is given (weights and
+    /// the JSON beside them), so that a crash at any moment leaves one complete pair
+    /// readable through [`Self::best_model`]: the pair is written into `best.new/`, then
+    /// `best/` is renamed to `best.old/`, `best.new/` to `best/`, and `best.old/` removed.
+    /// A swap cut short by a crash is finished first.
+    pub fn publish_best(&self, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+        let best = self.path(BEST_DIR);
+        let staged = self.path(BEST_STAGING_DIR);
+        let old = self.path(BEST_OLD_DIR);
+        // A crash between the two renames left no best/ and a complete best.new/.
+        if !best.exists() && staged.join(MODEL_FILE).is_file() {
+            rename(&staged, &best)?;
+        }
+        remove_dir_if_present(&staged)?;
+        remove_dir_if_present(&old)?;
+        std::fs::create_dir_all(&staged).map_err(|e| TrainError::io(&staged, e))?;
+        write(&staged.join(MODEL_FILE))?;
+        if best.exists() {
+            rename(&best, &old)?;
+        }
+        rename(&staged, &best)?;
+        remove_dir_if_present(&old)
     }
 
     /// Creates a new run: refuses a folder that already holds one.
@@ -165,6 +202,19 @@ impl RunDir {
     }
 }
 
+/// Renames a folder, naming it in the error.
+fn rename(from: &Path, to: &Path) -> Result<()> {
+    std::fs::rename(from, to).map_err(|e| TrainError::io(from, e))
+}
+
+/// Removes a folder and what it holds; nothing to do when it is not there.
+fn remove_dir_if_present(dir: &Path) -> Result<()> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(TrainError::io(dir, e)),
+        _ => Ok(()),
+    }
+}
+
 /// Appends JSON lines to `metrics.jsonl`, flushed after each line.
 pub struct MetricsLog {
     file: std::fs::File,
@@ -183,5 +233,59 @@ impl MetricsLog {
         line.push('\n');
         self.file.write_all(line.as_bytes()).map_err(|e| TrainError::io(&self.path, e))?;
         self.file.flush().map_err(|e| TrainError::io(&self.path, e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Writes a fake "model" pair (weights + JSON) holding `tag`.
+    fn fake_pair(weights: &Path, tag: &str) -> Result<()> {
+        write_atomic(weights, tag.as_bytes())?;
+        write_atomic(&weights.with_extension("json"), tag.as_bytes())
+    }
+
+    fn read(p: &Path) -> String {
+        std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+    }
+
+    #[test]
+    fn publish_best_replaces_the_pair_and_leaves_nothing_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        run.publish_best(|w| fake_pair(w, "epoch 1")).unwrap();
+        run.publish_best(|w| fake_pair(w, "epoch 2")).unwrap();
+        assert_eq!(run.best_model(), dir.path().join(BEST_DIR).join(MODEL_FILE));
+        assert_eq!(read(&run.best_model()), "epoch 2");
+        assert_eq!(read(&run.best_model().with_extension("json")), "epoch 2");
+        let mut names: Vec<String> =
+            std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into()).collect();
+        names.sort();
+        assert_eq!(names, vec![BEST_DIR.to_string()]);
+    }
+
+    #[test]
+    fn every_crash_point_leaves_a_complete_pair() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        run.publish_best(|w| fake_pair(w, "old")).unwrap();
+        // Crash while writing the staged pair (weights written, JSON not): best/ still reads.
+        let failed = run.publish_best(|w| {
+            write_atomic(w, b"new")?;
+            Err(TrainError::Invalid("crash".into()))
+        });
+        assert!(failed.is_err());
+        assert_eq!(read(&run.best_model()), "old");
+        assert_eq!(read(&run.best_model().with_extension("json")), "old");
+        // Crash between the two renames: no best/, the staged pair is complete.
+        fake_pair(&run.path(BEST_STAGING_DIR).join(MODEL_FILE), "new").unwrap();
+        std::fs::rename(run.path(BEST_DIR), run.path(BEST_OLD_DIR)).unwrap();
+        assert_eq!(read(&run.best_model()), "new");
+        assert_eq!(read(&run.best_model().with_extension("json")), "new");
+        // The next publish finishes the swap first, then replaces it.
+        run.publish_best(|w| fake_pair(w, "newer")).unwrap();
+        assert_eq!(read(&run.best_model()), "newer");
+        assert!(!run.path(BEST_STAGING_DIR).exists() && !run.path(BEST_OLD_DIR).exists());
     }
 }

@@ -415,17 +415,17 @@ pub fn train(
             e.save(&dir.join(EMA_FILE))?;
         }
         if improved {
-            let best = run.best_model();
-            if let Some(parent) = best.parent() {
-                std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
-            }
-            if ema.is_some() {
-                // The average is not the epoch's weights: its own file.
-                checkpoint::save(&eval_model, &cfg.model, &best)?;
-            } else {
-                // The epoch's weights: the checkpoint just written, shared on disk.
-                checkpoint::share(&dir.join(MODEL_FILE), &best)?;
-            }
+            // Staged and swapped in: a crash at any moment leaves one complete best pair.
+            run.publish_best(|best| {
+                if ema.is_some() {
+                    // The average is not the epoch's weights: its own file.
+                    checkpoint::save(&eval_model, &cfg.model, best)?;
+                } else {
+                    // The epoch's weights: the checkpoint just written, shared on disk.
+                    checkpoint::share(&dir.join(MODEL_FILE), best)?;
+                }
+                Ok(())
+            })?;
         }
         run.save_state(&state)?;
         run.prune_checkpoints(epoch)?;

@@ -64,23 +64,23 @@ pub fn ids_path(npy: &Path) -> PathBuf {
 
 /// Resolves a config's `weights` entry: a name `magvlaq weights get` knows, or a path.
 ///
-/// Each line is logged once per process: a demo resolves the same weights for every model
+/// Each weight is reported once per process (its first resolution's lines: found,
+/// verified, converted or up to date): a demo resolves the same weights for every model
 /// it builds, and thirty "up to date" lines said nothing new.
 pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
-    static SAID: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
-    magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| {
-        let fresh = match SAID.lock() {
-            Ok(mut said) if !said.iter().any(|l| l == line) => {
-                said.push(line.to_string());
-                true
-            }
-            Ok(_) => false,
-            Err(_) => true,
-        };
-        if fresh {
+    static RESOLVED: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let first = !RESOLVED.lock().is_ok_and(|r| r.iter().any(|n| n == name));
+    let path = magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| {
+        if first {
             tracing::info!("{line}");
         }
-    })
+    })?;
+    if let Ok(mut r) = RESOLVED.lock() {
+        if !r.iter().any(|n| n == name) {
+            r.push(name.to_string());
+        }
+    }
+    Ok(path)
 }
 
 /// Loads a model as configured, with a checkpoint when given.

@@ -10,7 +10,7 @@ use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
 use magvlaq_retrieval::index::SearchMode;
 use magvlaq_train::localize::evaluate::localize_split;
-use magvlaq_train::localize::{CameraModel, Localization, Localizer, LocalizerOptions, QueryInput};
+use magvlaq_train::localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
 
 /// Options shared by `localize` and `serve`: what to load and how to search.
 #[derive(clap::Args, Debug, Clone)]
@@ -136,7 +136,12 @@ pub fn run(a: &LocalizeArgs) -> Result<()> {
     let images: Vec<(String, Vec<u8>)> =
         a.image.iter().map(|p| Ok((p.display().to_string(), read(p)?))).collect::<Result<_>>()?;
     let points = a.points.as_ref().map(|p| Ok::<_, anyhow::Error>((p.display().to_string(), read(p)?))).transpose()?;
-    let mut query = QueryInput::decode(&images, points.as_ref().map(|(n, b)| (n.as_str(), b.as_slice(), format)))?;
+    // The user's own files: no size limit beyond the image decoder's.
+    let mut query = QueryInput::decode(
+        &images,
+        points.as_ref().map(|(n, b)| (n.as_str(), b.as_slice(), format)),
+        &DecodeLimits::NONE,
+    )?;
     query.heading = a.heading;
     query.check()?;
     let localizer = a.localizer.load()?;

@@ -10,8 +10,13 @@ use magvlaq_train::localize::{Localization, LocalizeError, Localizer, QueryInput
 
 use super::localize::LocalizerArgs;
 
-/// Seconds a stopping server waits for localisations still running.
-const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+/// How long a stopped server's runtime waits for localisations still running on its
+/// blocking threads (their requests were answered or cut off already).
+const RUNTIME_SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+/// Default `--max-megapixels` (the library's default pixel budget).
+const DEFAULT_MAX_MEGAPIXELS: f64 = magvlaq_serve::DEFAULT_MAX_PIXELS as f64 / PIXELS_PER_MEGAPIXEL;
+/// Pixels in a megapixel.
+const PIXELS_PER_MEGAPIXEL: f64 = 1e6;
 
 /// Options of `magvlaq serve`.
 #[derive(clap::Args, Debug)]
@@ -36,6 +41,18 @@ pub struct ServeArgs {
     /// k when a request gives none.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
+    /// Images one request may carry.
+    #[arg(long, default_value_t = magvlaq_serve::DEFAULT_MAX_IMAGES)]
+    pub max_images: usize,
+    /// Megapixels over all images of one request (read from the image headers before decoding).
+    #[arg(long, default_value_t = DEFAULT_MAX_MEGAPIXELS)]
+    pub max_megapixels: f64,
+    /// Seconds a connection may take to send a request head, and may stay idle between requests.
+    #[arg(long, default_value_t = magvlaq_serve::DEFAULT_HEADER_TIMEOUT.as_secs())]
+    pub header_timeout_s: u64,
+    /// Seconds the server waits for requests in progress after Ctrl-C or SIGTERM.
+    #[arg(long, default_value_t = magvlaq_serve::DEFAULT_SHUTDOWN_GRACE.as_secs())]
+    pub shutdown_grace_s: u64,
 }
 
 /// The localiser as the service's backend.
@@ -66,6 +83,9 @@ impl Backend for LocalizerBackend {
 
 /// Runs `magvlaq serve` until Ctrl-C or SIGTERM.
 pub fn run(a: &ServeArgs) -> Result<()> {
+    if !(a.max_megapixels.is_finite() && a.max_megapixels > 0.0) {
+        anyhow::bail!("--max-megapixels must be a positive number, got {}", a.max_megapixels);
+    }
     let localizer = a.localizer.load()?;
     let cfg = ServeConfig {
         addr: a.addr,
@@ -74,6 +94,11 @@ pub fn run(a: &ServeArgs) -> Result<()> {
         max_queued: a.max_queued,
         request_timeout: Duration::from_secs(a.timeout_s),
         default_k: a.k,
+        max_images: a.max_images,
+        // Rounded down to whole pixels; at least one.
+        max_pixels: ((a.max_megapixels * PIXELS_PER_MEGAPIXEL) as u64).max(1),
+        header_timeout: Duration::from_secs(a.header_timeout_s),
+        shutdown_grace: Duration::from_secs(a.shutdown_grace_s),
     };
     let backend: Arc<dyn Backend> = Arc::new(LocalizerBackend(localizer));
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
@@ -83,6 +108,6 @@ pub fn run(a: &ServeArgs) -> Result<()> {
         println!("listening on http://{}", server.local_addr());
         server.run(magvlaq_serve::shutdown_signal()).await
     });
-    runtime.shutdown_timeout(SHUTDOWN_GRACE);
+    runtime.shutdown_timeout(RUNTIME_SHUTDOWN_GRACE);
     result.context("serving")
 }

@@ -7,11 +7,11 @@ use std::sync::Mutex;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use magvlaq_data::{DatasetKind, MapSelection};
 use magvlaq_train::{DataSpec, Event, Hooks, RunConfig, RunDir, TrainOutcome};
 
 use super::embed::resolve_weights;
+use crate::ui::{Phase, Ui};
 
 /// Options of `magvlaq train`.
 #[derive(Args, Debug)]
@@ -44,78 +44,53 @@ pub struct TrainArgs {
     pub feature_cache: Option<PathBuf>,
 }
 
-/// Progress bars for the loop's events.
-pub struct Bars {
-    multi: MultiProgress,
-    epoch: Mutex<Option<ProgressBar>>,
-    phase: Mutex<Option<(String, ProgressBar)>>,
-    quiet: bool,
+/// The loop's events as progress: a bar (on a terminal) or timed plain lines per data
+/// phase and per epoch, and one line when an epoch ends.
+pub struct TrainProgress<'a> {
+    ui: &'a Ui,
+    epoch: Mutex<Option<Phase<'a>>>,
+    phase: Mutex<Option<(String, Phase<'a>)>>,
 }
 
-impl Bars {
-    pub fn new(quiet: bool) -> Self {
-        Self { multi: MultiProgress::new(), epoch: Mutex::new(None), phase: Mutex::new(None), quiet }
-    }
-
-    fn style(template: &str) -> ProgressStyle {
-        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ")
+impl<'a> TrainProgress<'a> {
+    pub fn new(ui: &'a Ui) -> Self {
+        Self { ui, epoch: Mutex::new(None), phase: Mutex::new(None) }
     }
 
     /// Renders one event.
     pub fn on(&self, e: &Event) {
         match e {
             Event::Phase { name, done, total } => {
-                if self.quiet {
-                    return;
-                }
                 let Ok(mut slot) = self.phase.lock() else { return };
-                let fresh = !matches!(&*slot, Some((n, _)) if n == name);
-                if fresh {
-                    if let Some((_, b)) = slot.take() {
-                        b.finish_and_clear();
+                if !matches!(&*slot, Some((n, _)) if n == name) {
+                    if let Some((_, p)) = slot.take() {
+                        p.finish("done");
                     }
-                    let b = self.multi.add(ProgressBar::new(*total as u64));
-                    b.set_style(Self::style("{msg:>10} [{bar:30}] {pos}/{len} eta {eta}"));
-                    b.set_message(name.clone());
-                    *slot = Some((name.clone(), b));
+                    *slot = Some((name.clone(), self.ui.phase(name, *total as u64)));
                 }
-                if let Some((_, b)) = slot.as_ref() {
-                    b.set_length(*total as u64);
-                    b.set_position(*done as u64);
-                    if done >= total {
-                        b.finish_and_clear();
-                        *slot = None;
+                if let Some((_, p)) = slot.as_ref() {
+                    p.set(*done as u64, *total as u64);
+                }
+                if done >= total {
+                    if let Some((_, p)) = slot.take() {
+                        p.finish(&format!("{total} done"));
                     }
                 }
             }
             Event::Step { epoch, step_in_epoch, steps_in_epoch, loss, samples_per_s } => {
-                if self.quiet {
-                    return;
-                }
                 let Ok(mut slot) = self.epoch.lock() else { return };
                 if *step_in_epoch == 0 || slot.is_none() {
-                    if let Some(b) = slot.take() {
-                        b.finish_and_clear();
+                    if let Some(p) = slot.take() {
+                        p.finish("interrupted");
                     }
-                    let b = self.multi.add(ProgressBar::new(*steps_in_epoch as u64));
-                    b.set_style(Self::style("epoch {prefix:>3} [{bar:30}] {pos}/{len} {msg} eta {eta}"));
-                    b.set_prefix(epoch.to_string());
-                    *slot = Some(b);
+                    *slot = Some(self.ui.phase(&format!("epoch {epoch}"), *steps_in_epoch as u64));
                 }
-                if let Some(b) = slot.as_ref() {
-                    b.set_position(*step_in_epoch as u64 + 1);
-                    b.set_message(format!("loss {loss:.4} {samples_per_s:.1} samples/s"));
+                if let Some(p) = slot.as_ref() {
+                    p.note(&format!("loss {loss:.4}, {samples_per_s:.1} samples/s"));
+                    p.set(*step_in_epoch as u64 + 1, *steps_in_epoch as u64);
                 }
             }
             Event::Epoch(r) => {
-                if let Ok(mut slot) = self.epoch.lock() {
-                    if let Some(b) = slot.take() {
-                        b.finish_and_clear();
-                    }
-                }
-                if self.quiet {
-                    return;
-                }
                 let val = r.val.as_ref().map_or("no validation split".to_string(), |v| {
                     v.iter().map(|(k, x)| format!("R@{k} {x:.1}")).collect::<Vec<_>>().join(" ")
                 });
@@ -123,8 +98,13 @@ impl Bars {
                     .val_diagnostics
                     .as_ref()
                     .map_or(String::new(), |d| format!(" ({})", magvlaq_train::diagnostics::summary(d)));
-                let _ =
-                    self.multi.println(format!("epoch {}: train loss {:.4}; val {val}{diag}", r.epoch, r.train_loss));
+                let summary = format!("train loss {:.4}; val {val}{diag}", r.train_loss);
+                match self.epoch.lock().ok().and_then(|mut slot| slot.take()) {
+                    Some(p) => {
+                        p.finish(&summary);
+                    }
+                    None => self.ui.say(&format!("epoch {}: {summary}", r.epoch)),
+                }
             }
             Event::Note(n) => tracing::info!("{n}"),
         }
@@ -185,8 +165,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         }
         None => None,
     };
-    let bars = Bars::new(false);
-    let hooks = Hooks { event: &|e| bars.on(e), interrupt: &|_, _| false };
+    let ui = Ui::detect(false);
+    let progress = TrainProgress::new(&ui);
+    let hooks = Hooks { event: &|e| progress.on(e), interrupt: &|_, _| false };
     let out = magvlaq_train::train(&run, setup, args.resume, Some(&resolve_weights), caches, &hooks)
         .with_context(|| format!("training in {}", run.root.display()))?;
     plot_run(&run)?;

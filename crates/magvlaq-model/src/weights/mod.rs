@@ -5,6 +5,7 @@ pub mod fetch;
 pub mod import_onnx;
 pub(crate) mod loader;
 pub mod onnx;
+pub mod pickle_guard;
 pub mod state_dict;
 
 pub use dinov2::load_dinov2;

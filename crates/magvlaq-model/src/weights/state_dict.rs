@@ -83,8 +83,11 @@ pub fn read_safetensors(path: &Path) -> Result<StateDict> {
 }
 
 /// Reads every floating-point tensor of a torch `.pth` / `.pt` checkpoint (zip, legacy or
-/// tar pickle), optionally under a top-level key such as `"model"` or `"state_dict"`.
+/// tar pickle), optionally under a top-level key such as `"model"` or `"state_dict"`. No
+/// code in the pickle runs; a checkpoint holding anything but tensors, plain containers
+/// and scalars (anywhere in the file) is refused ([`super::pickle_guard`]).
 pub fn read_pth(path: &Path, top_level_key: Option<&str>) -> Result<StateDict> {
+    super::pickle_guard::check_plain_pickle(path)?;
     let reader = match top_level_key {
         Some(key) => PytorchReader::with_top_level_key(path, key),
         None => PytorchReader::new(path),

@@ -144,6 +144,37 @@ fn bad_bytes_are_errors_not_crashes() {
     assert!(matches!(Hnsw::from_bytes(&bytes, 0, &p), Err(RetrievalError::ZeroDimension)));
 }
 
+/// Damaged links with a valid everything else (what a graph file edited with its checksum
+/// recomputed holds): usearch's loader took them and the first search read out of bounds
+/// (a segmentation fault found by fuzzing the index). The layout check refuses them.
+#[test]
+fn damaged_links_are_refused_before_usearch_reads_them() {
+    let n = 300;
+    let data = clustered(n, 10, 21);
+    let g = build(&data);
+    let bytes = g.to_bytes().unwrap();
+    let p = HnswParams::default();
+    // Node 0's first level-0 neighbour count and slot.
+    let node0 = 8 + n * DIM * 4 + 64 + 40 + 2 * n + 8 + 2;
+    let count = u32::from_le_bytes(bytes[node0..node0 + 4].try_into().unwrap());
+    assert!(count > 0, "node 0 has neighbours");
+    let mut far = bytes.clone();
+    far[node0 + 4..node0 + 8].copy_from_slice(&(n as u32 + 7).to_le_bytes());
+    let e = Hnsw::from_bytes(&far, DIM, &p).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("neighbour slot"), "{e}");
+    let mut crowded = bytes.clone();
+    crowded[node0..node0 + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    let e = Hnsw::from_bytes(&crowded, DIM, &p).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("neighbours, room for"), "{e}");
+    // The level table and the node disagree.
+    let mut level = bytes.clone();
+    let levels = 8 + n * DIM * 4 + 64 + 40;
+    level[levels..levels + 2].copy_from_slice(&7i16.to_le_bytes());
+    assert!(matches!(Hnsw::from_bytes(&level, DIM, &p), Err(RetrievalError::HnswBytes { .. })));
+    // The intact graph passes the same check.
+    assert!(layout::check_layout(&bytes, n, DIM * 4).is_ok());
+}
+
 #[test]
 fn one_thread_builds_are_reproducible() {
     let data = clustered(1500, 20, 13);

@@ -284,6 +284,11 @@ pub fn read_tiles(dir: &Path, entry: &FileEntry, rows: usize) -> Result<Vec<Tile
     let mut tiles = Vec::with_capacity(rows);
     for (i, line) in text.lines().enumerate() {
         let t: TileMeta = serde_json::from_str(line).map_err(|e| corrupt(&path, format!("line {}: {e}", i + 1)))?;
+        // The checksum only says the file is as written; a file edited with its checksum
+        // recomputed must still hold rows the writer would have accepted.
+        if let Some(reason) = t.problem() {
+            return Err(corrupt(&path, format!("line {}: {reason}", i + 1)));
+        }
         tiles.push(t);
     }
     if tiles.len() != rows {

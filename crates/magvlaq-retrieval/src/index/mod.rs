@@ -142,6 +142,16 @@ fn corrupt(path: &Path, reason: impl Into<String>) -> RetrievalError {
 /// Progress callback: `(done, total)` rows.
 pub type Progress<'a> = &'a (dyn Fn(usize, usize) + Sync);
 
+/// The bytes of `dir/schema.json`; `None` when the folder has none.
+fn read_schema_bytes(dir: &Path) -> Result<Option<Vec<u8>>> {
+    let path = dir.join(SCHEMA_FILE);
+    match std::fs::read(&path) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(RetrievalError::Io { path, source: e }),
+    }
+}
+
 impl Index {
     /// Creates an index in `dir` (created if missing; refused if it already holds an
     /// index) from `rows` (`[n, dim]` f32, L2-normalised descriptors) and one tile per row.
@@ -194,14 +204,13 @@ impl Index {
     /// generation it is reading, and then the open is retried on the new one (a file that
     /// is missing or damaged while `schema.json` stays the same is an error at once).
     pub fn open(dir: &Path) -> Result<Self> {
-        let schema_path = dir.join(SCHEMA_FILE);
         let mut attempts = 0;
         loop {
-            let before = std::fs::read(&schema_path).ok();
-            match Self::open_once(dir) {
+            let schema = read_schema_bytes(dir)?;
+            match Self::open_once(dir, schema.as_deref()) {
                 Err(e @ RetrievalError::IndexCorrupt { .. }) => {
                     attempts += 1;
-                    if attempts >= OPEN_ATTEMPTS || std::fs::read(&schema_path).ok() == before {
+                    if attempts >= OPEN_ATTEMPTS || read_schema_bytes(dir).ok().flatten() == schema {
                         return Err(e);
                     }
                 }
@@ -210,20 +219,19 @@ impl Index {
         }
     }
 
-    fn open_once(dir: &Path) -> Result<Self> {
+    /// Opens the generation that `schema` (the bytes of `schema.json`, `None` when there is
+    /// none) describes.
+    fn open_once(dir: &Path, schema: Option<&[u8]>) -> Result<Self> {
         let schema_path = dir.join(SCHEMA_FILE);
-        let text = match std::fs::read_to_string(&schema_path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(RetrievalError::IndexCorrupt {
-                    path: dir.to_path_buf(),
-                    reason: format!("no {SCHEMA_FILE}: not a magvlaq index (build one with `magvlaq index build`)"),
-                })
-            }
-            Err(e) => return Err(RetrievalError::Io { path: schema_path, source: e }),
+        let Some(bytes) = schema else {
+            return Err(RetrievalError::IndexCorrupt {
+                path: dir.to_path_buf(),
+                reason: format!("no {SCHEMA_FILE}: not a magvlaq index (build one with `magvlaq index build`)"),
+            });
         };
+        let text = std::str::from_utf8(bytes).map_err(|e| corrupt(&schema_path, format!("not UTF-8: {e}")))?;
         let value: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| corrupt(&schema_path, format!("not valid JSON: {e}")))?;
+            serde_json::from_str(text).map_err(|e| corrupt(&schema_path, format!("not valid JSON: {e}")))?;
         let format = value.get("format").and_then(|v| v.as_str()).unwrap_or_default();
         if format != INDEX_FORMAT {
             return Err(RetrievalError::IndexMismatch {
@@ -424,13 +432,12 @@ impl Index {
         let io = |e| RetrievalError::Io { path: path.clone(), source: e };
         let file = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&path).map_err(io)?;
         file.lock().map_err(io)?;
-        let on_disk = match std::fs::read(self.dir.join(SCHEMA_FILE)) {
-            Ok(bytes) => serde_json::from_slice::<serde_json::Value>(&bytes)
+        let on_disk = match read_schema_bytes(&self.dir)? {
+            Some(bytes) => serde_json::from_slice::<serde_json::Value>(&bytes)
                 .ok()
                 .and_then(|v| v.get("generation").and_then(|g| g.as_u64()))
                 .ok_or_else(|| corrupt(&self.dir.join(SCHEMA_FILE), "no generation"))?,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
-            Err(e) => return Err(RetrievalError::Io { path: self.dir.join(SCHEMA_FILE), source: e }),
+            None => 0,
         };
         if on_disk != self.schema.generation {
             return Err(RetrievalError::IndexChanged {

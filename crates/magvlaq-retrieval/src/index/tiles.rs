@@ -3,6 +3,9 @@
 use magvlaq_geo::UtmZone;
 use serde::{Deserialize, Serialize};
 
+/// The UTM zone numbers.
+const UTM_ZONES: std::ops::RangeInclusive<u8> = 1..=60;
+
 /// One aerial tile of the index (row metadata, one JSON line each in `tiles-*.jsonl`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TileMeta {
@@ -21,7 +24,8 @@ pub struct TileMeta {
 }
 
 impl TileMeta {
-    /// Why the row cannot be stored, if anything: empty id, non-finite position.
+    /// Why the row cannot be stored (or, read back, trusted), if anything: empty id,
+    /// non-finite position, latitude or longitude out of range, a UTM zone outside 1..=60.
     pub(crate) fn problem(&self) -> Option<String> {
         if self.id.is_empty() {
             return Some("empty tile id".into());
@@ -36,6 +40,9 @@ impl TileMeta {
         }
         if !(-90.0..=90.0).contains(&self.lat) || !(-180.0..=180.0).contains(&self.lon) {
             return Some(format!("tile {:?}: lat/lon ({}, {}) out of range", self.id, self.lat, self.lon));
+        }
+        if !UTM_ZONES.contains(&self.zone.number) {
+            return Some(format!("tile {:?}: UTM zone {} is outside 1..=60", self.id, self.zone.number));
         }
         None
     }

@@ -33,7 +33,10 @@ use magvlaq_retrieval::Descriptors;
 
 pub use estimate::{estimate_position, DEFAULT_CONSENSUS_RADIUS_M, DEFAULT_WEIGHT_TEMPERATURE};
 pub use model::{checkpoint_stamp, resolve_checkpoint, TrainedModel};
-pub use types::{Hit, Localization, LocalizeError, PositionEstimate, QueryInput, Timing};
+pub use types::{
+    DecodeLimits, Hit, Localization, LocalizeError, PositionEstimate, QueryInput, Timing, DEFAULT_MAX_IMAGES,
+    DEFAULT_MAX_PIXELS,
+};
 
 use crate::error::{Result, TrainError};
 
