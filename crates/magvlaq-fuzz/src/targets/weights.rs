@@ -4,7 +4,11 @@ use std::path::{Path, PathBuf};
 
 use magvlaq_model::checkpoint::canonical_safetensors;
 use magvlaq_model::weights::import_onnx::backbone_state_dict;
-use magvlaq_model::weights::onnx::parse_model;
+use magvlaq_model::weights::onnx::write::{len_field, varint};
+use magvlaq_model::weights::onnx::{
+    parse_model, GRAPH_INITIALIZER, GRAPH_NODE, MODEL_GRAPH, NODE_INPUT, NODE_NAME, NODE_OP_TYPE, NODE_OUTPUT,
+    ONNX_FLOAT, TENSOR_DATA_TYPE, TENSOR_DIMS, TENSOR_NAME, TENSOR_RAW_DATA,
+};
 use magvlaq_model::weights::state_dict::{read_pth, read_safetensors};
 use magvlaq_model::weights::{write_safetensors, RawTensor, StateDict};
 
@@ -96,42 +100,8 @@ impl Target for Pth {
 /// ONNX protobuf parsing and the DINOv2 backbone mapping of `weights import-onnx`.
 pub struct Onnx;
 
-/// Protobuf wire type of length-delimited fields.
-const WIRE_LEN: u64 = 2;
-/// ONNX field numbers (onnx.proto): ModelProto.graph, GraphProto.node / .initializer,
-/// NodeProto.input / .output / .name / .op_type, TensorProto.dims / .data_type / .name /
-/// .raw_data.
-const MODEL_GRAPH: u64 = 7;
-const GRAPH_NODE: u64 = 1;
-const GRAPH_INITIALIZER: u64 = 5;
-const NODE_INPUT: u64 = 1;
-const NODE_OUTPUT: u64 = 2;
-const NODE_NAME: u64 = 3;
-const NODE_OP_TYPE: u64 = 4;
-const TENSOR_DIMS: u64 = 1;
-const TENSOR_DATA_TYPE: u64 = 2;
-const TENSOR_NAME: u64 = 8;
-const TENSOR_RAW_DATA: u64 = 9;
-/// TensorProto.DataType FLOAT.
-const ONNX_FLOAT: u64 = 1;
-
-fn varint(mut v: u64, out: &mut Vec<u8>) {
-    loop {
-        let byte = (v & 0x7f) as u8;
-        v >>= 7;
-        if v == 0 {
-            out.push(byte);
-            return;
-        }
-        out.push(byte | 0x80);
-    }
-}
-
-fn len_field(field: u64, payload: &[u8], out: &mut Vec<u8>) {
-    varint(field << 3 | WIRE_LEN, out);
-    varint(payload.len() as u64, out);
-    out.extend_from_slice(payload);
-}
+/// `TensorProto.DataType.FLOAT` as written.
+const FLOAT: u64 = ONNX_FLOAT as u64;
 
 /// A float initializer `name` of `dims`.
 fn tensor(name: &str, dims: &[u64]) -> Vec<u8> {
@@ -141,7 +111,7 @@ fn tensor(name: &str, dims: &[u64]) -> Vec<u8> {
         varint(*d, &mut t);
     }
     varint(TENSOR_DATA_TYPE << 3, &mut t);
-    varint(ONNX_FLOAT, &mut t);
+    varint(FLOAT, &mut t);
     len_field(TENSOR_NAME, name.as_bytes(), &mut t);
     let n: u64 = dims.iter().product();
     let raw: Vec<u8> = (0..n).flat_map(|i| (i as f32 * 0.25).to_le_bytes()).collect();

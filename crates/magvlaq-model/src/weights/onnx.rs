@@ -6,25 +6,26 @@ use std::collections::BTreeMap;
 /// Wire types of the protobuf encoding.
 const WIRE_VARINT: u64 = 0;
 const WIRE_FIXED64: u64 = 1;
-const WIRE_LEN: u64 = 2;
+/// Wire type of length-delimited fields.
+pub const WIRE_LEN: u64 = 2;
 const WIRE_FIXED32: u64 = 5;
 
 /// `ModelProto.graph`.
-const MODEL_GRAPH: u64 = 7;
+pub const MODEL_GRAPH: u64 = 7;
 /// `GraphProto` fields.
-const GRAPH_NODE: u64 = 1;
-const GRAPH_INITIALIZER: u64 = 5;
+pub const GRAPH_NODE: u64 = 1;
+pub const GRAPH_INITIALIZER: u64 = 5;
 /// `NodeProto` fields.
-const NODE_INPUT: u64 = 1;
-const NODE_OUTPUT: u64 = 2;
-const NODE_NAME: u64 = 3;
-const NODE_OP_TYPE: u64 = 4;
+pub const NODE_INPUT: u64 = 1;
+pub const NODE_OUTPUT: u64 = 2;
+pub const NODE_NAME: u64 = 3;
+pub const NODE_OP_TYPE: u64 = 4;
 /// `TensorProto` fields.
-const TENSOR_DIMS: u64 = 1;
-const TENSOR_DATA_TYPE: u64 = 2;
+pub const TENSOR_DIMS: u64 = 1;
+pub const TENSOR_DATA_TYPE: u64 = 2;
 const TENSOR_FLOAT_DATA: u64 = 4;
-const TENSOR_NAME: u64 = 8;
-const TENSOR_RAW_DATA: u64 = 9;
+pub const TENSOR_NAME: u64 = 8;
+pub const TENSOR_RAW_DATA: u64 = 9;
 const TENSOR_DATA_LOCATION: u64 = 14;
 /// `TensorProto.DataType.FLOAT`.
 pub const ONNX_FLOAT: i64 = 1;
@@ -227,11 +228,12 @@ pub fn parse_model(bytes: &[u8]) -> Result<OnnxGraph, ProtoError> {
     Ok(graph)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+/// Protobuf writing, for hand-built models in tests and fuzz seeds.
+pub mod write {
+    use super::WIRE_LEN;
 
-    fn varint(mut v: u64, out: &mut Vec<u8>) {
+    /// Appends `v` as a base-128 varint.
+    pub fn varint(mut v: u64, out: &mut Vec<u8>) {
         loop {
             let byte = (v & 0x7f) as u8;
             v >>= 7;
@@ -243,11 +245,18 @@ mod tests {
         }
     }
 
-    fn len_field(field: u64, payload: &[u8], out: &mut Vec<u8>) {
+    /// Appends a length-delimited field.
+    pub fn len_field(field: u64, payload: &[u8], out: &mut Vec<u8>) {
         varint(field << 3 | WIRE_LEN, out);
         varint(payload.len() as u64, out);
         out.extend_from_slice(payload);
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write::{len_field, varint};
+    use super::*;
 
     #[test]
     fn parses_a_hand_built_model() {
