@@ -143,7 +143,11 @@ pub fn ground_alpha(
                 return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
             }
             let stages = model.lidar.tokens(std::slice::from_ref(c), device)?;
-            let coord = stages.last().map(|s| coord_metres(&s.coord)).unwrap_or_default();
+            let coord = if model.head.ground_all_scales {
+                stages.iter().flat_map(|s| coord_metres(&s.coord)).collect()
+            } else {
+                stages.last().map(|s| coord_metres(&s.coord)).unwrap_or_default()
+            };
             let tokens = point_tokens(stages, model.head.lidar_position_octaves > 0)?;
             (Some(tokens), coord)
         }
@@ -179,10 +183,16 @@ pub fn ground_attention(
     if all.len() != n_image + ga.lidar_coord.len() {
         return Err(ModelError::shape(format!("{} tokens", n_image + ga.lidar_coord.len()), all.len()));
     }
-    if has_image && n_image != ga.grid.0 * ga.grid.1 {
+    let patches = ga.grid.0 * ga.grid.1;
+    if has_image && (patches == 0 || n_image % patches != 0) {
         return Err(ModelError::shape(format!("{} x {} image tokens", ga.grid.0, ga.grid.1), n_image));
     }
     let lidar_part = all.split_off(n_image);
+    // Every scale's tokens (`head.ground_all_scales`): summed per patch.
+    if has_image && n_image > patches {
+        let per_scale = all.clone();
+        all = (0..patches).map(|p| per_scale.iter().skip(p).step_by(patches).sum()).collect();
+    }
     Ok(GroundAttention {
         image: has_image.then_some(all),
         grid: ga.grid,

@@ -198,3 +198,32 @@ fn pooling_heads_have_no_attention() {
     assert!(err.to_string().contains("VLAQ"), "{err}");
     assert!(aerial_attention(&model, &[image(3, &dev)]).is_err());
 }
+
+#[test]
+fn all_scales_fold_the_image_importance_per_patch_and_still_rebuild() {
+    let dev = Device::flex();
+    let model = MagVlaq::new(&tiny_config(&["head.ground_all_scales=true"]), None, &dev).unwrap();
+    let vlaq = vlaq_of(&model).unwrap();
+    let c = cloud();
+    let ga = ground_alpha(&model, Some(image(1, &dev)), Some(&c), &dev).unwrap();
+    let scales = model.head.lidar_proj.len();
+    assert!(scales > 1, "the tiny preset has several scales");
+    assert_eq!(ga.tokens.n_image, 4 * scales, "2 x 2 patches at every scale");
+    let rebuilt = vec_of(rebuild(vlaq, ga.tokens.tokens.clone(), ga.alpha.clone(), ga.tokens.query_shift.clone()));
+    let reference =
+        vec_of(model.ground(Some(image(1, &dev)), Some(std::slice::from_ref(&c)), &dev).unwrap().descriptor);
+    assert!(max_abs_diff(&rebuilt, &reference) < DESC_TOL);
+
+    let att = ground_attention(&model, Some(image(1, &dev)), Some(&c), &dev).unwrap();
+    let img = att.image.as_ref().unwrap();
+    assert_eq!(img.len(), 4, "one importance per patch, summed over the scales");
+    let per_token = vec_of(ga.alpha.sum_dim(2));
+    for (p, got) in img.iter().enumerate() {
+        let want: f32 = (0..scales).map(|s| per_token[s * 4 + p]).sum();
+        assert!((got - want).abs() < 1e-6, "patch {p}: {got} against {want}");
+    }
+    let (coord, lid) = att.lidar.as_ref().unwrap();
+    assert_eq!((coord.len(), lid.len()), (ga.tokens.n_lidar, ga.tokens.n_lidar), "a coordinate per LiDAR token");
+    let total = att.image_total() + att.lidar_total();
+    assert!((total - TINY_QUERIES as f32).abs() < TOL, "importances total {total}");
+}

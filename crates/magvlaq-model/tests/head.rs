@@ -327,3 +327,32 @@ fn lidar_positions_widen_the_projector_and_move_the_descriptor() {
     let n = pts[0].feat.dims()[0];
     assert!(pts[0].clone().with_positions(Tensor::zeros([n, 2], &dev)).is_err());
 }
+
+#[test]
+fn all_scales_read_every_scales_tokens_on_the_ground_side_only() {
+    let dev = Device::flex();
+    let last = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let all = MagVlaqHead::new(&HeadConfig { ground_all_scales: true, ..cfg(AggregatorKind::OdecVlaq) }, &dev).unwrap();
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let t = all.ground_tokens(Some(&img), Some(&pts)).unwrap();
+    // 3 scales x 6 image tokens; 3 scales x 9 LiDAR slots (sample 1 padded from 4).
+    assert_eq!((t.n_image, t.n_lidar), (18, 27));
+    assert_eq!(vals(t.mask.clone().sum_dim(1)), vec![45.0, 30.0], "sample 1: 18 image + 3 x 4 LiDAR");
+    let t_last = last.ground_tokens(Some(&img), Some(&pts)).unwrap();
+    assert_eq!((t_last.n_image, t_last.n_lidar), (6, 9));
+    // A change at the first scale moves the all-scales descriptor, not the last-scale one.
+    let mut img2 = img.clone();
+    img2[0] = t3([2, 6, 8], 999, &dev);
+    let mut pts2 = pts.clone();
+    pts2[0] = points(&[9, 4], 5, 998, &dev);
+    let desc =
+        |h: &MagVlaqHead, i: &[Tensor<3>], p: &[PointTokens]| vals(h.ground(Some(i), Some(p)).unwrap().descriptor);
+    assert_eq!(desc(&last, &img, &pts), desc(&last, &img2, &pts2), "off: only the last scale is read");
+    assert_ne!(desc(&all, &img, &pts), desc(&all, &img2, &pts2), "on: the first scale is read");
+    assert_unit(&desc(&all, &img, &pts));
+    // Each sensor alone works too, and the aerial side is the same head's.
+    assert_eq!(all.ground_tokens(None, Some(&pts)).unwrap().n_lidar, 27);
+    assert_eq!(all.ground_tokens(Some(&img), None).unwrap().n_image, 18);
+    let tiles = [t3([3, 5, 10], 1, &dev), t3([3, 5, 10], 2, &dev)];
+    assert_eq!(vals(last.aerial(&tiles).unwrap()), vals(all.aerial(&tiles).unwrap()));
+}

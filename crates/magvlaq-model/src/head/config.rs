@@ -64,6 +64,11 @@ pub struct HeadConfig {
     pub lidar_position_octaves: usize,
     /// Longest wavelength of those features (m); octave k has `longest / 2^k`.
     pub lidar_position_wavelength_m: f64,
+    /// The ground aggregator reads the tokens of every scale (each projected by its own
+    /// projector), not only the last (ours; off = the reference; the aerial side always
+    /// reads the last scale). With `modality_balance` each scale of each sensor is one
+    /// token set of equal prior mass.
+    pub ground_all_scales: bool,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
     pub vlaq: VlaqConfig,
@@ -89,6 +94,7 @@ impl Default for HeadConfig {
             standardise_inputs: false,
             lidar_position_octaves: 0,
             lidar_position_wavelength_m: crate::head::positions::DEFAULT_LONGEST_WAVELENGTH_M,
+            ground_all_scales: false,
             aggregator: AggregatorKind::OdecVlaq,
             descriptor_dim: 512,
             vlaq: VlaqConfig::default(),

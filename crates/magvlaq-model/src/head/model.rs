@@ -47,14 +47,17 @@ pub struct GroundOutput {
 #[derive(Debug, Clone)]
 pub struct GroundTokens {
     /// LN(image tokens of the last scale) ++ LN(LiDAR tokens of the last stage), the
-    /// LiDAR part padded to the batch's largest cloud: `[B, N_img + N_pts, C]`.
+    /// LiDAR part padded to the batch's largest cloud: `[B, N_img + N_pts, C]`. With
+    /// [`HeadConfig::ground_all_scales`] every scale's image tokens (scale-major), then
+    /// every stage's padded LiDAR tokens.
     pub tokens: Tensor<3>,
     /// `[B, N_img + N_pts]`, 1 for real tokens, 0 for padding.
     pub mask: Tensor<2>,
     /// The query shift `[B, S, D]` (ODE-C VLAQ only).
     pub query_shift: Option<Tensor<3>>,
     /// `[B, N_img + N_pts]`, ln of each token's prior mass in the VLAQ softmax, `-ln N_m`
-    /// for a token of sensor m (`head.modality_balance` only; 0 on padding).
+    /// for a token of token set m: a sensor, or one scale of a sensor with
+    /// `head.ground_all_scales` (`head.modality_balance` only; 0 on padding).
     pub log_prior: Option<Tensor<2>>,
     /// Image tokens at the front of the token axis (0 without a camera).
     pub n_image: usize,
@@ -90,6 +93,8 @@ pub struct MagVlaqHead {
     pub lidar_only: Gem,
     pub shared_image_projection: bool,
     pub modality_balance: bool,
+    /// The ground aggregator reads every scale's tokens ([`HeadConfig::ground_all_scales`]).
+    pub ground_all_scales: bool,
     /// `head.lidar_position_octaves` and the longest wavelength (m).
     pub lidar_position_octaves: usize,
     pub lidar_position_wavelength_m: f64,
@@ -169,6 +174,7 @@ impl MagVlaqHead {
             lidar_only: only(*cfg.lidar_dims.last().unwrap_or(&cfg.token_dim), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
             shared_image_projection: cfg.share_image_projection,
             modality_balance: cfg.modality_balance,
+            ground_all_scales: cfg.ground_all_scales,
             lidar_position_octaves: cfg.lidar_position_octaves,
             lidar_position_wavelength_m: cfg.lidar_position_wavelength_m,
         })
@@ -311,21 +317,28 @@ impl MagVlaqHead {
             }
             _ => None,
         };
-        // Ground tokens of the last scale: LN(image) ++ LN(LiDAR), padded with a mask.
+        // Ground tokens of the last scale (or of every scale): LN(image) ++ LN(LiDAR),
+        // padded with a mask.
+        let scales: Vec<usize> = if self.ground_all_scales { (0..l).collect() } else { vec![l - 1] };
         let mut parts = Vec::new();
         let mut masks = Vec::new();
+        let mut n_image = 0;
         if let Some(z) = &z_img {
-            let t = Self::norm3(&self.image_norm, z[l - 1].clone());
-            let [tb, tn, _] = t.dims();
-            masks.push(Tensor::<2>::ones([tb, tn], &t.device()));
-            parts.push(t);
+            for &s in &scales {
+                let t = Self::norm3(&self.image_norm, z[s].clone());
+                let [tb, tn, _] = t.dims();
+                n_image += tn;
+                masks.push(Tensor::<2>::ones([tb, tn], &t.device()));
+                parts.push(t);
+            }
         }
         if let Some(z) = &z_pts {
-            let (t, m) = z[l - 1].padded();
-            parts.push(Self::norm3(&self.lidar_norm, t));
-            masks.push(m);
+            for &s in &scales {
+                let (t, m) = z[s].padded();
+                parts.push(Self::norm3(&self.lidar_norm, t));
+                masks.push(m);
+            }
         }
-        let n_image = z_img.as_ref().map_or(0, |z| z[l - 1].dims()[1]);
         let log_prior = self.modality_balance.then(|| Tensor::cat(masks.iter().map(log_inverse_count).collect(), 1));
         let tokens = Tensor::cat(parts, 1);
         let mask = Tensor::cat(masks, 1);
