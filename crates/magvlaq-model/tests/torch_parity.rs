@@ -154,3 +154,29 @@ fn weight_errors_list_missing_unexpected_and_misshaped_keys() {
         other => panic!("expected a weights error, got {other:?}"),
     }
 }
+
+#[test]
+fn transformers5_attention_names_load_the_same_model() {
+    let device = Device::flex();
+    let io = load("reg4.io.safetensors");
+    let hf = family_weights("reg4");
+    // transformers 5 writes attention.{q,k,v,o}_proj where older HF wrote
+    // attention.attention.{query,key,value} and attention.output.dense.
+    let mut renamed = StateDict::new();
+    for (k, t) in hf {
+        let k = k
+            .replace(".attention.attention.query.", ".attention.q_proj.")
+            .replace(".attention.attention.key.", ".attention.k_proj.")
+            .replace(".attention.attention.value.", ".attention.v_proj.")
+            .replace(".attention.output.dense.", ".attention.o_proj.");
+        renamed.insert(k, t);
+    }
+    assert!(renamed.keys().any(|k| k.ends_with("attention.o_proj.weight")));
+    let model = Dinov2::new(&tiny_config("reg4"), &device).expect("config");
+    let model = load_dinov2(model, renamed).expect("transformers 5 names load");
+    let x: Tensor<4> = tensor(&io["pixel_values"], &device);
+    let last = values(model.last_hidden_state(x.clone()).expect("forward"));
+    let reference = values(family_model("reg4", &device).last_hidden_state(x).expect("forward"));
+    assert_eq!(last, reference, "the same weights under either naming");
+    assert!(max_abs_diff(&last, &io["last_hidden_state"].data) < FORWARD_TOL);
+}

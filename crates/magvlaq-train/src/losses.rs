@@ -27,7 +27,7 @@ pub const PAIRWISE_EPS: f32 = 1e-6;
 pub const CDIST_TINY: f32 = 1e-12;
 /// Elements of the `[rows, M, D]` difference tensor [`cdist`] builds per chunk of rows.
 pub const CDIST_CHUNK_ELEMS: usize = 1 << 22;
-/// Triplet margin of the KITTI360-AG config (nuScenes-AG uses 0.2).
+/// Triplet margin of the KITTI360-AG config (nuScenes-AG uses 0.1 as well).
 pub const DEFAULT_TRIPLET_MARGIN: f32 = 0.1;
 /// Weight of each of the four distance-consistency terms in the reference.
 pub const DEFAULT_AUX_WEIGHT: f32 = 0.01;

@@ -1,4 +1,5 @@
-//! DINOv2 state dicts (HF `Dinov2Model` names or torch-hub names) onto [`Dinov2`].
+//! DINOv2 state dicts (HF `Dinov2Model` names, transformers 5's attention names, or
+//! torch-hub names) onto [`Dinov2`].
 
 use burn::module::Param;
 use burn::nn::Linear;
@@ -56,6 +57,30 @@ pub fn hub_to_hf(dict: StateDict) -> Result<StateDict> {
     Ok(out)
 }
 
+/// transformers 5's attention names (`attention.q_proj` / `k_proj` / `v_proj` /
+/// `o_proj`, also found under `attention.attention.`) -> the older HF names
+/// (`attention.attention.query` / `key` / `value`, `attention.output.dense`); every other
+/// key is kept as it is.
+pub fn transformers5_to_hf(dict: StateDict) -> StateDict {
+    const RENAMES: [(&str, &str); 8] = [
+        (".attention.attention.q_proj.", ".attention.attention.query."),
+        (".attention.attention.k_proj.", ".attention.attention.key."),
+        (".attention.attention.v_proj.", ".attention.attention.value."),
+        (".attention.attention.o_proj.", ".attention.output.dense."),
+        (".attention.q_proj.", ".attention.attention.query."),
+        (".attention.k_proj.", ".attention.attention.key."),
+        (".attention.v_proj.", ".attention.attention.value."),
+        (".attention.o_proj.", ".attention.output.dense."),
+    ];
+    dict.into_iter()
+        .map(|(key, t)| {
+            let renamed =
+                RENAMES.iter().find(|(from, _)| key.contains(from)).map(|(from, to)| key.replacen(from, to, 1));
+            (renamed.unwrap_or(key), t)
+        })
+        .collect()
+}
+
 /// Splits a tensor into `parts` equal chunks along its first axis.
 fn split_rows(t: &RawTensor, parts: usize) -> Result<Vec<RawTensor>> {
     let rows = t.shape.first().copied().unwrap_or(0);
@@ -96,11 +121,11 @@ impl Loader<'_> {
     }
 }
 
-/// Loads a DINOv2 state dict (HF or torch-hub names, optionally under `backbone.` /
-/// `model.`) into `model`, or fails listing every missing, unexpected and mis-shaped key.
+/// Loads a DINOv2 state dict (HF, transformers 5 or torch-hub names, optionally under
+/// `backbone.` / `model.`) into `model`, or fails listing every missing, unexpected and mis-shaped key.
 pub fn load_dinov2(model: Dinov2, dict: StateDict) -> Result<Dinov2> {
     let dict = strip_prefixes(dict, &STRIP_PREFIXES);
-    let dict = if is_hub_naming(&dict) { hub_to_hf(dict)? } else { dict };
+    let dict = if is_hub_naming(&dict) { hub_to_hf(dict)? } else { transformers5_to_hf(dict) };
     let mut model = model;
     let device = model.embeddings.cls_token.val().device();
     let mut l = Loader::new(&dict, device);
