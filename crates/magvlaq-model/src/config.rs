@@ -190,6 +190,13 @@ impl ModelConfig {
                 self.lidar.out_stages.len()
             )));
         }
+        if self.head.aerial_all_scales && self.aerial.out_blocks.len() != scales {
+            return Err(ModelError::Config(format!(
+                "head.aerial_all_scales reads every aerial scale: aerial.out_blocks ({}) must list head.lidar_dims' \
+                 {scales} scales",
+                self.aerial.out_blocks.len()
+            )));
+        }
         let dim = |p: Dinov2Preset| crate::encoders::dinov2::Dinov2Config::preset(p, false).dim;
         if dim(self.image.preset) != self.head.image_dim || dim(self.aerial.preset) != self.head.aerial_dim {
             return Err(ModelError::Config(format!(

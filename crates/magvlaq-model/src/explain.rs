@@ -25,7 +25,7 @@ use crate::aggregate::Vlaq;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::model::GroundTokens;
-use crate::magvlaq::{coord_metres, point_tokens, MagVlaq};
+use crate::magvlaq::{aerial_scales_of, coord_metres, point_tokens, MagVlaq};
 
 /// Observations one explanation covers (one query or one tile).
 const EXPLAIN_BATCH: usize = 1;
@@ -39,7 +39,8 @@ pub struct GroundAttention {
     /// The image patch grid `(gh, gw)` = `(H / 14, W / 14)` of the input (`(0, 0)` without
     /// a camera).
     pub grid: (usize, usize),
-    /// LiDAR tokens of the aggregated (last) Utonia stage: their coordinates in metres in
+    /// LiDAR tokens of the aggregated Utonia stage (the last; every stage, in order, with
+    /// `head.ground_all_scales`): their coordinates in metres in
     /// the sensor frame (Utonia's 0.2 input scale undone; pooled stages: the mean of the
     /// merged points) and their importances, `[N_pts]` each (None without a LiDAR).
     pub lidar: Option<(Vec<[f32; 3]>, Vec<f32>)>,
@@ -119,6 +120,19 @@ fn importance(alpha: Tensor<3>) -> Result<Vec<f32>> {
     to_vec(alpha.sum_dim(2))
 }
 
+/// Importances of tokens from several scales (scale-major, `patches` tokens each:
+/// `head.ground_all_scales` / `aerial_all_scales`) summed per patch.
+/// imp: [S_k * patches] -> [patches]
+fn fold_scales(imp: Vec<f32>, patches: usize) -> Result<Vec<f32>> {
+    if patches == 0 || imp.len() % patches != 0 {
+        return Err(ModelError::shape(format!("a multiple of {patches} patch tokens"), imp.len()));
+    }
+    if imp.len() == patches {
+        return Ok(imp);
+    }
+    Ok((0..patches).map(|p| imp.iter().skip(p).step_by(patches).sum()).collect())
+}
+
 /// The assignment weights of one ground observation, with the tokens they weigh.
 /// image: [1, 3, H, W] (None: camera failed); cloud: one Utonia input (None: LiDAR failed)
 /// -> alpha [1, N_img + N_pts, S]
@@ -183,44 +197,31 @@ pub fn ground_attention(
     if all.len() != n_image + ga.lidar_coord.len() {
         return Err(ModelError::shape(format!("{} tokens", n_image + ga.lidar_coord.len()), all.len()));
     }
-    let patches = ga.grid.0 * ga.grid.1;
-    if has_image && (patches == 0 || n_image % patches != 0) {
-        return Err(ModelError::shape(format!("{} x {} image tokens", ga.grid.0, ga.grid.1), n_image));
-    }
     let lidar_part = all.split_off(n_image);
-    // Every scale's tokens (`head.ground_all_scales`): summed per patch.
-    if has_image && n_image > patches {
-        let per_scale = all.clone();
-        all = (0..patches).map(|p| per_scale.iter().skip(p).step_by(patches).sum()).collect();
-    }
-    Ok(GroundAttention {
-        image: has_image.then_some(all),
-        grid: ga.grid,
-        lidar: cloud.map(|_| (ga.lidar_coord, lidar_part)),
-    })
+    let image = if has_image { Some(fold_scales(all, ga.grid.0 * ga.grid.1)?) } else { None };
+    Ok(GroundAttention { image, grid: ga.grid, lidar: cloud.map(|_| (ga.lidar_coord, lidar_part)) })
 }
 
 /// The assignment weights of one aerial tile, one entry per map type.
 /// tiles: one [1, 3, H, W] per map type -> T x alpha [1, N, S]
 pub fn aerial_alpha(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<TokenAlpha>> {
     let vlaq = vlaq_of(model)?;
-    let mut last = Vec::with_capacity(tiles.len());
+    let mut read = Vec::with_capacity(tiles.len() * model.head.aerial_scales);
     for t in tiles {
         check_single(t.dims(), "aerial tile")?;
-        let mut v = model.aerial.tokens(t.clone())?;
-        let top = v.pop().ok_or_else(|| ModelError::Config("the aerial encoder returned no tokens".into()))?;
-        last.push(top);
+        read.extend(aerial_scales_of(model.aerial.tokens(t.clone())?, model.head.aerial_scales)?);
     }
     model
         .head
-        .aerial_tokens(&last)?
+        .aerial_tokens(&read)?
         .into_iter()
         .map(|tokens| Ok(TokenAlpha { alpha: vlaq.attention(tokens.clone(), None, None)?, tokens }))
         .collect()
 }
 
 /// Patch importances (`sum_s alpha[n, s]`) of one aerial tile, averaged over the map
-/// types (each type's importances total S).
+/// types (each type's importances total S; with `head.aerial_all_scales` a patch's
+/// importance sums its scales).
 /// tiles: one [1, 3, H, W] per map type (same size) -> [gh * gw], row-major over the grid
 pub fn aerial_attention(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<f32>> {
     let dims: Vec<[usize; 4]> = tiles.iter().map(Tensor::dims).collect();
@@ -230,7 +231,8 @@ pub fn aerial_attention(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<f32>
     let per_type = aerial_alpha(model, tiles)?;
     let mut mean: Option<Vec<f32>> = None;
     for a in per_type {
-        let imp = importance(a.alpha)?;
+        let all = importance(a.alpha)?;
+        let imp = fold_scales(all.clone(), all.len() / model.head.aerial_scales.max(1))?;
         mean = Some(match mean {
             Some(m) => m.iter().zip(&imp).map(|(x, y)| x + y).collect(),
             None => imp,

@@ -106,6 +106,15 @@ fn image_branch(
     ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)
 }
 
+/// The aerial encoder's blocks the head reads: the last `scales` of them (the last one
+/// by default). blocks: [B, N, C] per out block -> `scales` of them
+pub(crate) fn aerial_scales_of(mut blocks: Vec<Tensor<3>>, scales: usize) -> Result<Vec<Tensor<3>>> {
+    if blocks.len() < scales.max(1) {
+        return Err(ModelError::shape(format!("at least {} aerial blocks", scales.max(1)), blocks.len()));
+    }
+    Ok(blocks.split_off(blocks.len() - scales.max(1)))
+}
+
 /// Utonia's scaled stage coordinates in metres (the scan's frame, sensor at the origin).
 pub(crate) fn coord_metres(coord: &[[f32; 3]]) -> Vec<[f32; 3]> {
     coord.iter().map(|p| p.map(|v| v / UTONIA_GLOBAL_SCALE)).collect()
@@ -187,13 +196,13 @@ impl MagVlaq {
     /// As [`aerial`](Self::aerial), the frozen DINOv2 blocks served from `cache`.
     /// tiles: one [B, 3, H, W] per map type -> [B, out]
     pub fn aerial_cached(&self, tiles: &[Tensor<4>], mut cache: Option<&mut PrefixCache>) -> Result<Tensor<2>> {
-        let mut tokens = Vec::with_capacity(tiles.len());
+        let mut tokens = Vec::with_capacity(tiles.len() * self.head.aerial_scales);
         for t in tiles {
-            let mut v = match cache.as_deref_mut() {
+            let v = match cache.as_deref_mut() {
                 Some(c) => self.aerial.tokens_cached(t.clone(), c)?,
                 None => self.aerial.tokens(t.clone())?,
             };
-            tokens.push(v.remove(v.len() - 1));
+            tokens.extend(aerial_scales_of(v, self.head.aerial_scales)?);
         }
         self.head.aerial(&tokens)
     }

@@ -227,3 +227,35 @@ fn all_scales_fold_the_image_importance_per_patch_and_still_rebuild() {
     let total = att.image_total() + att.lidar_total();
     assert!((total - TINY_QUERIES as f32).abs() < TOL, "importances total {total}");
 }
+
+#[test]
+fn aerial_all_scales_fold_per_patch_and_still_rebuild() {
+    let dev = Device::flex();
+    let model = MagVlaq::new(&tiny_config(&["head.aerial_all_scales=true"]), None, &dev).unwrap();
+    let vlaq = vlaq_of(&model).unwrap();
+    let scales = model.head.aerial_scales;
+    assert!(scales > 1);
+    let tiles = [image(3, &dev)];
+    let per_type = aerial_alpha(&model, &tiles).unwrap();
+    assert_eq!(per_type[0].alpha.dims(), [1, 4 * scales, TINY_QUERIES]);
+    let rebuilt = vec_of(rebuild(vlaq, per_type[0].tokens.clone(), per_type[0].alpha.clone(), None));
+    let reference = vec_of(model.aerial(&tiles).unwrap());
+    assert!(max_abs_diff(&rebuilt, &reference) < DESC_TOL);
+    let imp = aerial_attention(&model, &tiles).unwrap();
+    assert_eq!(imp.len(), 4, "one importance per patch");
+    let per_token = vec_of(per_type[0].alpha.clone().sum_dim(2));
+    for (p, got) in imp.iter().enumerate() {
+        let want: f32 = (0..scales).map(|s| per_token[s * 4 + p]).sum();
+        assert!((got - want).abs() < 1e-6, "patch {p}: {got} against {want}");
+    }
+    // The aerial encoder must give the head a block per scale.
+    let bad = ModelConfig::load(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml"),
+        &["head.aerial_all_scales=true".to_string(), "aerial.out_blocks=[1]".to_string()],
+    );
+    let err = match bad {
+        Ok(c) => MagVlaq::new(&c, None, &dev).map(|_| ()).unwrap_err(),
+        Err(e) => e,
+    };
+    assert!(err.to_string().contains("aerial_all_scales"), "{err}");
+}

@@ -356,3 +356,34 @@ fn all_scales_read_every_scales_tokens_on_the_ground_side_only() {
     let tiles = [t3([3, 5, 10], 1, &dev), t3([3, 5, 10], 2, &dev)];
     assert_eq!(vals(last.aerial(&tiles).unwrap()), vals(all.aerial(&tiles).unwrap()));
 }
+
+#[test]
+fn aerial_all_scales_join_each_map_types_scales() {
+    let dev = Device::flex();
+    let last = MagVlaqHead::new(&cfg(AggregatorKind::OdecVlaq), &dev).unwrap();
+    let all = MagVlaqHead::new(&HeadConfig { aerial_all_scales: true, ..cfg(AggregatorKind::OdecVlaq) }, &dev).unwrap();
+    assert_eq!((last.aerial_proj.len(), all.aerial_proj.len()), (2, 6), "2 map types x 3 scales");
+    // Type-major: map type 0's three scales, then map type 1's.
+    let tiles: Vec<Tensor<3>> = (0..6).map(|i| t3([3, 5, 10], 50 + i, &dev)).collect();
+    let sets = all.aerial_tokens(&tiles).unwrap();
+    assert_eq!(sets.len(), 2);
+    assert_eq!(sets[0].dims(), [3, 15, TOKEN], "3 scales x 5 tokens joined");
+    let d = vals(all.aerial(&tiles).unwrap());
+    assert_unit(&d);
+    // Every scale counts: a change at map type 1's first scale moves the descriptor.
+    let mut moved = tiles.clone();
+    moved[3] = t3([3, 5, 10], 77, &dev);
+    assert_ne!(vals(all.aerial(&moved).unwrap()), d);
+    // The projectors drawn first are the default head's, so the last-scale side of
+    // map type 0 is projected alike; a wrong count is an error naming types and scales.
+    assert_eq!(
+        vals(all.aerial_proj[0].weight.val().flatten::<1>(0, 1).unsqueeze_dim(0)),
+        vals(last.aerial_proj[0].weight.val().flatten::<1>(0, 1).unsqueeze_dim(0))
+    );
+    let err = all.aerial(&tiles[..2]).unwrap_err().to_string();
+    assert!(err.contains("2 map types x 3 scales"), "{err}");
+    // The ground side is unchanged by the aerial option.
+    let (img, pts) = inputs(&dev, &[9, 4]);
+    let g = |h: &MagVlaqHead| vals(h.ground(Some(&img), Some(&pts)).unwrap().descriptor);
+    assert_eq!(g(&last), g(&all));
+}

@@ -19,7 +19,7 @@ const STREAM_INPUT_STATS: u64 = 13;
 /// Training queries and tiles whose tokens give the statistics.
 pub const STATS_ITEMS: usize = 64;
 
-/// Token rows `[M, C]` gathered per head input: image scales, LiDAR stages, aerial map types.
+/// Token rows `[M, C]` gathered per head input: image scales, LiDAR stages, aerial map types (x scales, type-major, with `head.aerial_all_scales`).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct InputRows {
     pub image: Vec<Vec<f32>>,
@@ -34,7 +34,7 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
     let mut rows = InputRows {
         image: vec![Vec::new(); h.scales()],
         lidar: vec![Vec::new(); h.scales()],
-        aerial: vec![Vec::new(); h.map_types],
+        aerial: vec![Vec::new(); h.map_types * h.aerial_scales()],
     };
     for &q in &sample.queries {
         let (img, cloud) = sample.ground(view, q, device)?;
@@ -51,10 +51,17 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
             }
         }
     }
+    let per_type = h.aerial_scales();
     for &t in &sample.tiles {
-        for (acc, x) in rows.aerial.iter_mut().zip(sample.tile(view, t, device)?) {
-            let mut tokens = model.aerial.tokens(x)?;
-            acc.extend(rows_of(tokens.remove(tokens.len() - 1))?);
+        for (m, x) in sample.tile(view, t, device)?.into_iter().enumerate() {
+            let tokens = model.aerial.tokens(x)?;
+            // The scales the head reads, type-major like its projectors.
+            let read = tokens.len().saturating_sub(per_type);
+            for (s, block) in tokens.into_iter().skip(read).enumerate() {
+                if let Some(acc) = rows.aerial.get_mut(m * per_type + s) {
+                    acc.extend(rows_of(block)?);
+                }
+            }
         }
     }
     Ok(rows)

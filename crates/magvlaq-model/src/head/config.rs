@@ -65,10 +65,13 @@ pub struct HeadConfig {
     /// Longest wavelength of those features (m); octave k has `longest / 2^k`.
     pub lidar_position_wavelength_m: f64,
     /// The ground aggregator reads the tokens of every scale (each projected by its own
-    /// projector), not only the last (ours; off = the reference; the aerial side always
-    /// reads the last scale). With `modality_balance` each scale of each sensor is one
-    /// token set of equal prior mass.
+    /// projector), not only the last (ours; off = the reference). With
+    /// `modality_balance` each scale of each sensor is one token set of equal prior mass.
     pub ground_all_scales: bool,
+    /// The aerial aggregator reads the tokens of every scale (`aerial.out_blocks`, each
+    /// scale and map type projected by its own projector), not only the last (ours; off
+    /// = the reference).
+    pub aerial_all_scales: bool,
     pub aggregator: AggregatorKind,
     pub descriptor_dim: usize,
     pub vlaq: VlaqConfig,
@@ -95,6 +98,7 @@ impl Default for HeadConfig {
             lidar_position_octaves: 0,
             lidar_position_wavelength_m: crate::head::positions::DEFAULT_LONGEST_WAVELENGTH_M,
             ground_all_scales: false,
+            aerial_all_scales: false,
             aggregator: AggregatorKind::OdecVlaq,
             descriptor_dim: 512,
             vlaq: VlaqConfig::default(),
@@ -117,6 +121,16 @@ impl HeadConfig {
     /// Number of scales (LiDAR stages = image blocks).
     pub fn scales(&self) -> usize {
         self.lidar_dims.len()
+    }
+
+    /// Scales the aerial side reads per map type: all of them with
+    /// `aerial_all_scales`, else the last one.
+    pub fn aerial_scales(&self) -> usize {
+        if self.aerial_all_scales {
+            self.scales()
+        } else {
+            1
+        }
     }
 
     /// Checks the pieces agree with each other.

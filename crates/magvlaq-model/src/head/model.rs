@@ -78,7 +78,8 @@ pub struct MagVlaqHead {
     pub image_proj: Vec<Linear>,
     /// LiDAR projector per stage.
     pub lidar_proj: Vec<Linear>,
-    /// Aerial projector per map type.
+    /// Aerial projector per map type (and per scale with `head.aerial_all_scales`,
+    /// type-major).
     pub aerial_proj: Vec<Linear>,
     pub image_norm: Option<LayerNorm>,
     pub lidar_norm: Option<LayerNorm>,
@@ -95,6 +96,8 @@ pub struct MagVlaqHead {
     pub modality_balance: bool,
     /// The ground aggregator reads every scale's tokens ([`HeadConfig::ground_all_scales`]).
     pub ground_all_scales: bool,
+    /// Aerial scales read per map type ([`HeadConfig::aerial_scales`]).
+    pub aerial_scales: usize,
     /// `head.lidar_position_octaves` and the longest wavelength (m).
     pub lidar_position_octaves: usize,
     pub lidar_position_wavelength_m: f64,
@@ -109,7 +112,9 @@ impl MagVlaqHead {
         let image_proj = (0..n_img).map(|_| linear(cfg.image_dim, cfg.token_dim, &mut rng, device)).collect();
         let lidar_proj =
             (0..cfg.scales()).map(|i| linear(cfg.lidar_input_dim(i), cfg.token_dim, &mut rng, device)).collect();
-        let aerial_proj = (0..cfg.map_types).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
+        // One per map type and aerial scale, type-major (one per type by default).
+        let aerial_sets = cfg.map_types * cfg.aerial_scales();
+        let aerial_proj = (0..aerial_sets).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
         let norm =
             || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
         let uses_vlaq = matches!(cfg.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq);
@@ -158,7 +163,7 @@ impl MagVlaqHead {
         Ok(Self {
             image_input: inputs(vec![cfg.image_dim; cfg.scales()]),
             lidar_input: inputs(cfg.lidar_dims.clone()),
-            aerial_input: inputs(vec![cfg.aerial_dim; cfg.map_types]),
+            aerial_input: inputs(vec![cfg.aerial_dim; aerial_sets]),
             image_proj,
             lidar_proj,
             aerial_proj,
@@ -175,6 +180,7 @@ impl MagVlaqHead {
             shared_image_projection: cfg.share_image_projection,
             modality_balance: cfg.modality_balance,
             ground_all_scales: cfg.ground_all_scales,
+            aerial_scales: cfg.aerial_scales(),
             lidar_position_octaves: cfg.lidar_position_octaves,
             lidar_position_wavelength_m: cfg.lidar_position_wavelength_m,
         })
@@ -347,8 +353,10 @@ impl MagVlaqHead {
     }
 
     /// The aerial descriptor: one token set per map type, each projected by its own
-    /// layer, aggregated with the shared queries, averaged, L2-normalised.
-    /// tiles: T x [B, N, C_aer] -> [B, out]
+    /// layer, aggregated with the shared queries, averaged, L2-normalised. With
+    /// `head.aerial_all_scales` a map type's set is its scales' projected tokens joined.
+    /// tiles: T * S_a x [B, N, C_aer], type-major (S_a = [`aerial_scales`](Self::aerial_scales)
+    /// field, 1 by default: the last scale) -> [B, out]
     pub fn aerial(&self, tiles: &[Tensor<3>]) -> Result<Tensor<2>> {
         let mut sum: Option<Tensor<2>> = None;
         for z in self.aerial_tokens(tiles)? {
@@ -359,24 +367,30 @@ impl MagVlaqHead {
             });
         }
         let sum = sum.ok_or_else(|| ModelError::Config("no aerial map type".into()))?;
-        Ok(l2_normalize(sum.div_scalar(tiles.len() as f64)))
+        Ok(l2_normalize(sum.div_scalar((tiles.len() / self.aerial_scales.max(1)) as f64)))
     }
 
-    /// The aggregator's input on the aerial side, one token set per map type (its own
-    /// projection, then the norm); [`aerial`](Self::aerial) aggregates exactly these.
-    /// tiles: T x [B, N, C_aer] -> T x [B, N, C]
+    /// The aggregator's input on the aerial side, one token set per map type (each
+    /// scale's own projection, then the norm; the scales joined along the token axis,
+    /// scale-major); [`aerial`](Self::aerial) aggregates exactly these.
+    /// tiles: T * S_a x [B, N, C_aer] (type-major) -> T x [B, S_a * N, C]
     pub fn aerial_tokens(&self, tiles: &[Tensor<3>]) -> Result<Vec<Tensor<3>>> {
+        let per_type = self.aerial_scales.max(1);
         if tiles.len() != self.aerial_proj.len() {
-            return Err(ModelError::shape(format!("{} map types", self.aerial_proj.len()), tiles.len()));
+            return Err(ModelError::shape(
+                format!("{} map types x {per_type} scales", self.aerial_proj.len() / per_type),
+                tiles.len(),
+            ));
         }
-        Ok(tiles
+        let projected: Vec<Tensor<3>> = tiles
             .iter()
             .zip(&self.aerial_proj)
             .enumerate()
             .map(|(i, (t, proj))| {
                 Self::norm3(&self.aerial_norm, proj.forward(Self::standardise(&self.aerial_input, i, t.clone())))
             })
-            .collect())
+            .collect();
+        Ok(projected.chunks(per_type).map(|scales| Tensor::cat(scales.to_vec(), 1)).collect())
     }
 
     /// Image-only ground descriptor (GeM over the last scale's raw tokens).
