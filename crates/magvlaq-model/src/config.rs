@@ -10,7 +10,7 @@ use magvlaq_data::lidar::{UtoniaInputConfig, UTONIA_VOXEL_M};
 
 use crate::adapt::AdaptMode;
 use crate::encoders::dinov2::Dinov2Preset;
-use crate::encoders::utonia::{UtoniaAdapt, UtoniaPreset};
+use crate::encoders::utonia::{PatchRule, UtoniaAdapt, UtoniaPreset};
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
 
@@ -58,6 +58,11 @@ pub struct LidarBranchConfig {
     /// scan, the reference). See `UtoniaInputConfig::crop_m`.
     #[serde(default)]
     pub crop_m: f32,
+    /// How Utonia's patch size follows the clouds of a batch: `batch_min` (the default;
+    /// the reference without flash attention) or `per_cloud` (the official MAG-VLAQ, which
+    /// runs Utonia with flash attention: a cloud's tokens do not depend on its batch).
+    #[serde(default)]
+    pub patch_rule: PatchRule,
 }
 
 fn reference_voxel_m() -> f32 {

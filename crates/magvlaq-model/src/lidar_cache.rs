@@ -16,7 +16,7 @@ use magvlaq_data::lidar::UtoniaInput;
 use rayon::prelude::*;
 
 use crate::cache::{CacheStats, Fingerprint, SharedMap};
-use crate::encoders::utonia::{StageOutput, UtoniaEncoder};
+use crate::encoders::utonia::{PatchRule, StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
 use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
 
@@ -111,6 +111,11 @@ impl LidarCache {
         encoder.model.visit(&mut full);
         let mut h = full.hasher.unwrap_or_default();
         h.update(format!("{:?}", encoder.out_stages).as_bytes());
+        // Per-cloud patches give other tokens than the batch minimum (the default, whose
+        // entries keep their old keys).
+        if encoder.model.config.patch_rule != PatchRule::BatchMin {
+            h.update(format!("{:?}", encoder.model.config.patch_rule).as_bytes());
+        }
         self.context = h.finalize().to_hex().to_string();
         self.bound_ids = f.ids;
         self.stats.rebinds += 1;
@@ -316,6 +321,25 @@ mod tests {
         let mut fourth = LidarCache::on_disk(dir.path()).expect("cache");
         fourth.tokens(&enc, &clouds, &device).expect("from disk again");
         assert_eq!((fourth.stats.hits, fourth.stats.misses), (2, 0), "the torn files were rewritten");
+    }
+
+    #[test]
+    fn per_cloud_patches_are_other_entries_than_the_batch_minimum() {
+        let device = Device::flex();
+        let batch_min = encoder(&device);
+        let mut per_cloud = encoder(&device);
+        per_cloud.model.config.patch_rule = PatchRule::PerCloud;
+        // Beside a smaller cloud the batch minimum shrinks a cloud's patches and per-cloud
+        // patches do not, so one key for both rules could serve another rule's tokens.
+        let clouds = [cloud(0.0), cloud(0.35)];
+        let mut cache = LidarCache::new();
+        cache.tokens(&batch_min, &clouds, &device).expect("batch-min");
+        assert_eq!(cache.stats.misses, 2);
+        let got = values(cache.tokens(&per_cloud, &clouds, &device).expect("per-cloud"));
+        assert_eq!(cache.stats.misses, 4, "the patch rule is part of the key");
+        assert_eq!(got, values(per_cloud.tokens(&clouds, &device).expect("direct")));
+        cache.tokens(&batch_min, &clouds, &device).expect("batch-min again");
+        assert_eq!((cache.stats.hits, cache.stats.misses), (2, 4), "the old keys still hit");
     }
 
     #[test]

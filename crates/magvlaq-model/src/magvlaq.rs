@@ -152,7 +152,8 @@ impl MagVlaq {
         cfg.validate()?;
         let image = image_branch(&cfg.image, resolve, device)?;
         let aerial = image_branch(&cfg.aerial, resolve, device)?;
-        let mut utonia = Utonia::new(&UtoniaConfig::preset(cfg.lidar.preset), device)?;
+        let utonia_cfg = UtoniaConfig { patch_rule: cfg.lidar.patch_rule, ..UtoniaConfig::preset(cfg.lidar.preset) };
+        let mut utonia = Utonia::new(&utonia_cfg, device)?;
         if let (Some(name), Some(resolve)) = (&cfg.lidar.weights, resolve) {
             let path = resolve(name)?;
             utonia = load_utonia(utonia, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;

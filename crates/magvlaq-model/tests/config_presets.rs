@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::encoders::dinov2::Dinov2Preset;
+use magvlaq_model::encoders::utonia::PatchRule;
 use magvlaq_model::head::{AggregatorKind, MagVlaqHead};
 
 fn preset(name: &str) -> PathBuf {
@@ -17,6 +18,7 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.head.vlaq.n_queries, 64);
     assert_eq!(paper.head.fusion.step, 0.1);
     assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
+    assert_eq!(paper.lidar.patch_rule, PatchRule::PerCloud, "the official code's flash-attention patches");
     let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
     assert_eq!(demo.image.weights.as_deref(), Some("dinov2-small"));
     assert_eq!(demo.head.descriptor_dim, 256);
@@ -87,4 +89,16 @@ fn weights_can_be_set_on_a_preset_without_them() {
     // Other absent keys are still refused.
     let e = ModelConfig::load(&tiny, &["image.weight=\"x\"".into()]).unwrap_err();
     assert!(e.to_string().contains("weight"), "{e}");
+}
+
+#[test]
+fn the_patch_rule_reaches_the_model_and_defaults_to_the_batch_minimum() {
+    let tiny = ModelConfig::load(&preset("tiny"), &[]).unwrap();
+    assert_eq!(tiny.lidar.patch_rule, PatchRule::BatchMin);
+    let c = ModelConfig::load(&preset("tiny"), &["lidar.patch_rule=\"per_cloud\"".into()]).unwrap();
+    let dev = burn::tensor::Device::flex();
+    let model = magvlaq_model::magvlaq::MagVlaq::new(&c, None, &dev).unwrap();
+    assert_eq!(model.lidar.model.config.patch_rule, PatchRule::PerCloud);
+    let e = ModelConfig::load(&preset("tiny"), &["lidar.patch_rule=\"smallest\"".into()]).unwrap_err().to_string();
+    assert!(e.contains("patch_rule") || e.contains("smallest"), "{e}");
 }
