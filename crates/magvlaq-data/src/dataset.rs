@@ -73,6 +73,9 @@ pub struct SplitView {
     pub queries: Vec<QueryRecord>,
     pub tiles: Vec<TileRecord>,
     pub calib: Option<Kitti360Calib>,
+    /// Sequences under the root this view leaves out (KITTI360-AG: not among the paper's
+    /// seven; see [`KittiOptions::all_sequences`]); callers should say so.
+    pub skipped_sequences: Vec<String>,
 }
 
 impl SplitView {
@@ -94,17 +97,18 @@ impl SplitView {
         if !root.is_dir() {
             return Err(DataError::MissingDir { path: root.to_path_buf(), hint: "dataset root".into() });
         }
-        let (queries, tiles, calib) = match kind {
+        let (queries, tiles, calib, skipped_sequences) = match kind {
             DatasetKind::Kitti360Ag => {
+                let skipped = kitti360::sequence_choice(root, &config.kitti)?.skipped;
                 let (q, t) = kitti360::read_split(root, split, config.maps, &config.split, &config.kitti)?;
-                (q, t, kitti360::read_calibration(root)?)
+                (q, t, kitti360::read_calibration(root)?, skipped)
             }
             DatasetKind::NuscenesAg => {
                 let (q, t) = nuscenes::read_split(root, split, config.maps, &config.split, &config.nuscenes)?;
-                (q, t, None)
+                (q, t, None, Vec::new())
             }
         };
-        Ok(Self { kind, root: root.to_path_buf(), split, maps: config.maps, queries, tiles, calib })
+        Ok(Self { kind, root: root.to_path_buf(), split, maps: config.maps, queries, tiles, calib, skipped_sequences })
     }
 
     /// Query positions `[N][e, n]`.

@@ -68,6 +68,10 @@ pub struct InspectReport {
     pub root: PathBuf,
     pub coverage_radius_m: f64,
     pub calibration: bool,
+    /// Sequences found under the root but not read (KITTI360-AG: not among the paper's
+    /// seven, see `KittiOptions::all_sequences`).
+    #[serde(default)]
+    pub skipped_sequences: Vec<String>,
     pub splits: Vec<SplitStats>,
 }
 
@@ -120,6 +124,7 @@ pub fn inspect(kind: DatasetKind, root: &Path, config: &DatasetConfig) -> Result
             root: root.to_path_buf(),
             coverage_radius_m: COVERAGE_RADIUS_M,
             calibration,
+            skipped_sequences: views.first().map(|v| v.skipped_sequences.clone()).unwrap_or_default(),
             splits,
         },
         views,

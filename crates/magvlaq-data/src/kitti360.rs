@@ -57,15 +57,25 @@ pub enum KittiCamera {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct KittiOptions {
-    /// Sequences to read; empty means every sequence found under `data_poses`.
+    /// Sequences to read (`0003` or the full name); empty means the paper's seven
+    /// ([`REFERENCE_SEQUENCES`], as the official code reads) among those found under
+    /// `data_poses`.
     pub sequences: Vec<String>,
+    /// With `sequences` empty: every sequence found under `data_poses`, not only the
+    /// paper's seven.
+    pub all_sequences: bool,
     pub camera: KittiCamera,
     pub point_format: PointFormat,
 }
 
 impl Default for KittiOptions {
     fn default() -> Self {
-        Self { sequences: Vec::new(), camera: KittiCamera::Image00, point_format: PointFormat::Xyz }
+        Self {
+            sequences: Vec::new(),
+            all_sequences: false,
+            camera: KittiCamera::Image00,
+            point_format: PointFormat::Xyz,
+        }
     }
 }
 
@@ -93,19 +103,46 @@ pub fn aerial_dir(root: &Path, map: MapType, seq: &str) -> PathBuf {
 
 /// The sequences a reader will use.
 pub fn sequences(root: &Path, opts: &KittiOptions) -> Result<Vec<String>> {
+    Ok(sequence_choice(root, opts)?.used)
+}
+
+/// The sequences a reader uses and those found under `data_poses` that it leaves out
+/// (not among the paper's seven, read only when named or with `all_sequences`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SequenceChoice {
+    pub used: Vec<String>,
+    pub skipped: Vec<String>,
+}
+
+/// Which sequences of `root` a reader with `opts` reads, and which it leaves out.
+pub fn sequence_choice(root: &Path, opts: &KittiOptions) -> Result<SequenceChoice> {
     require_dir(root, "dataset root")?;
-    if opts.sequences.is_empty() {
-        let found = list_dirs(&root.join(POSES_DIR), "KITTI360-AG poses (data_poses/<seq>/oxts/data)")?;
-        if found.is_empty() {
-            return Err(DataError::MissingDir {
-                path: root.join(POSES_DIR).join("<sequence>"),
-                hint: "no sequence folders found".into(),
-            });
-        }
-        Ok(found)
-    } else {
-        Ok(opts.sequences.iter().map(|s| if s.len() == 4 { sequence_name(s) } else { s.clone() }).collect())
+    if !opts.sequences.is_empty() {
+        let used = opts.sequences.iter().map(|s| if s.len() == 4 { sequence_name(s) } else { s.clone() }).collect();
+        return Ok(SequenceChoice { used, skipped: Vec::new() });
     }
+    let found = list_dirs(&root.join(POSES_DIR), "KITTI360-AG poses (data_poses/<seq>/oxts/data)")?;
+    if found.is_empty() {
+        return Err(DataError::MissingDir {
+            path: root.join(POSES_DIR).join("<sequence>"),
+            hint: "no sequence folders found".into(),
+        });
+    }
+    if opts.all_sequences {
+        return Ok(SequenceChoice { used: found, skipped: Vec::new() });
+    }
+    let reference: Vec<String> = REFERENCE_SEQUENCES.iter().map(|d| sequence_name(d)).collect();
+    let (used, skipped): (Vec<String>, Vec<String>) = found.into_iter().partition(|s| reference.contains(s));
+    if used.is_empty() {
+        return Err(DataError::BadConfig(format!(
+            "{} holds none of the paper's KITTI360-AG sequences ({}), only {}: name them in \
+             data.kitti.sequences or set data.kitti.all_sequences = true",
+            root.join(POSES_DIR).display(),
+            REFERENCE_SEQUENCES.join(", "),
+            skipped.join(", ")
+        )));
+    }
+    Ok(SequenceChoice { used, skipped })
 }
 
 /// Sorted frame names of a sequence, checked to have a LiDAR file, a pose and the

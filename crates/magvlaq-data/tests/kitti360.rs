@@ -90,6 +90,7 @@ fn fisheye_camera_and_explicit_sequences() {
             sequences: vec!["0003".into()],
             camera: KittiCamera::Fisheye0203,
             point_format: PointFormat::Xyz,
+            ..Default::default()
         },
         ..Default::default()
     };
@@ -265,4 +266,38 @@ fn an_empty_point_file_is_named() {
     std::fs::write(&f, b"").unwrap();
     let e = open(dir.path(), Split::Test).unwrap_err().to_string();
     assert!(e.contains("holds no points") && e.contains("0000000034.bin"), "{e}");
+}
+
+#[test]
+fn the_papers_seven_sequences_are_read_by_default_and_others_when_asked() {
+    let dir = fixture(&KittiFixture { drives: vec!["0000".into(), "0002".into()], ..KittiFixture::default() });
+    // 0002 is not among the paper's sequences: left out, and said so.
+    let v = open(dir.path(), Split::Train).unwrap();
+    assert!(v.queries.iter().all(|q| q.sequence == sequence_name("0000")));
+    assert_eq!(v.skipped_sequences, vec![sequence_name("0002")]);
+    let cfg = |kitti: KittiOptions| DatasetConfig { kitti, ..DatasetConfig::default() };
+    let all = SplitView::open(
+        KITTI,
+        dir.path(),
+        Split::Train,
+        &cfg(KittiOptions { all_sequences: true, ..Default::default() }),
+    )
+    .unwrap();
+    assert_eq!(all.queries.len(), 2 * v.queries.len(), "both sequences with all_sequences");
+    assert!(all.skipped_sequences.is_empty());
+    let named = SplitView::open(
+        KITTI,
+        dir.path(),
+        Split::Train,
+        &cfg(KittiOptions { sequences: vec!["0002".into()], ..Default::default() }),
+    )
+    .unwrap();
+    assert!(named.queries.iter().all(|q| q.sequence == sequence_name("0002")), "a named sequence is read");
+    let (report, _) = inspect(KITTI, dir.path(), &DatasetConfig::default()).unwrap();
+    assert_eq!(report.skipped_sequences, vec![sequence_name("0002")]);
+
+    // A root with none of the paper's sequences is an error that says what to set.
+    let other = fixture(&KittiFixture { drives: vec!["0002".into()], ..KittiFixture::default() });
+    let err = open(other.path(), Split::Train).unwrap_err().to_string();
+    assert!(err.contains("2013_05_28_drive_0002_sync") && err.contains("all_sequences"), "{err}");
 }

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use magvlaq_data::kitti360::KittiOptions;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitConfig, SplitView};
 use serde::{Deserialize, Serialize};
 
@@ -18,28 +19,60 @@ pub struct DataSpec {
     /// every 4th training query, 10% validation).
     #[serde(default)]
     pub split: SplitConfig,
+    /// KITTI360-AG sequences to read; empty: the paper's seven among those found (the
+    /// official code's; see `KittiOptions`).
+    #[serde(default)]
+    pub sequences: Vec<String>,
+    /// With `sequences` empty: every KITTI360-AG sequence found.
+    #[serde(default)]
+    pub all_sequences: bool,
 }
 
 impl DataSpec {
     /// A dataset with the reference split.
     pub fn new(kind: DatasetKind, root: impl Into<PathBuf>, maps: MapSelection) -> Self {
-        Self { kind, root: root.into(), maps, split: SplitConfig::default() }
+        Self {
+            kind,
+            root: root.into(),
+            maps,
+            split: SplitConfig::default(),
+            sequences: Vec::new(),
+            all_sequences: false,
+        }
     }
 
     pub fn dataset_config(&self) -> DatasetConfig {
-        DatasetConfig { maps: self.maps, split: self.split, ..DatasetConfig::default() }
+        self.dataset_config_with_maps(self.maps)
+    }
+
+    fn dataset_config_with_maps(&self, maps: MapSelection) -> DatasetConfig {
+        let kitti =
+            KittiOptions { sequences: self.sequences.clone(), all_sequences: self.all_sequences, ..Default::default() };
+        DatasetConfig { maps, split: self.split, kitti, ..DatasetConfig::default() }
     }
 
     /// Opens one split with these maps.
     pub fn open(&self, split: Split) -> Result<SplitView> {
-        Ok(SplitView::open(self.kind, &self.root, split, &self.dataset_config())?)
+        self.open_with_maps(split, self.maps)
     }
 
     /// Opens one split with other maps (evaluation against road maps, say).
     pub fn open_with_maps(&self, split: Split, maps: MapSelection) -> Result<SplitView> {
-        let cfg = DatasetConfig { maps, split: self.split, ..DatasetConfig::default() };
-        Ok(SplitView::open(self.kind, &self.root, split, &cfg)?)
+        Ok(say_skipped(SplitView::open(self.kind, &self.root, split, &self.dataset_config_with_maps(maps))?))
     }
+}
+
+/// `view`, after a warning naming the sequences of its root it leaves out.
+fn say_skipped(view: SplitView) -> SplitView {
+    if !view.skipped_sequences.is_empty() {
+        tracing::warn!(
+            "{}: not reading {} (not among the paper's KITTI360-AG sequences; name them with --sequences or pass \
+             --all-sequences)",
+            view.root.display(),
+            view.skipped_sequences.join(", ")
+        );
+    }
+    view
 }
 
 /// Training and validation splits (the test split is opened once, at the end).
@@ -53,7 +86,7 @@ pub struct TrainData {
 impl TrainData {
     pub fn open(spec: &DataSpec) -> Result<Self> {
         let train = spec.open(Split::Train)?;
-        let val = SplitView::open_allow_empty(spec.kind, &spec.root, Split::Val, &spec.dataset_config())?;
+        let val = say_skipped(SplitView::open_allow_empty(spec.kind, &spec.root, Split::Val, &spec.dataset_config())?);
         let val = (!val.queries.is_empty() && !val.tiles.is_empty()).then_some(val);
         Ok(Self { train, val })
     }

@@ -29,9 +29,6 @@ pub struct InspectArgs {
     /// Map types: satellite, roadmap or both.
     #[arg(long, default_value = "satellite")]
     pub maps: MapSelection,
-    /// KITTI sequences to read (e.g. 0000,0003); default: all found.
-    #[arg(long, value_delimiter = ',')]
-    pub sequences: Vec<String>,
     /// KITTI ground camera: image00 or fisheye0203.
     #[arg(long, default_value = "image00")]
     pub camera: String,
@@ -61,7 +58,12 @@ impl InspectArgs {
         let mut cfg = DatasetConfig {
             maps: self.maps,
             split: self.split.config(),
-            kitti: KittiOptions { sequences: self.sequences.clone(), camera, point_format },
+            kitti: KittiOptions {
+                sequences: self.split.sequences.clone(),
+                all_sequences: self.split.all_sequences,
+                camera,
+                point_format,
+            },
             ..Default::default()
         };
         cfg.nuscenes.locations = self.locations.clone();
@@ -86,6 +88,15 @@ pub fn render_table(r: &InspectReport) -> String {
         "tiles",
         format!("no tile<{:.0}m", r.coverage_radius_m),
     );
+    if !r.skipped_sequences.is_empty() {
+        out.insert_str(
+            0,
+            &format!(
+                "not read: {} (not among the paper's sequences; --sequences or --all-sequences)\n",
+                r.skipped_sequences.join(", ")
+            ),
+        );
+    }
     for s in &r.splits {
         for (name, q) in &s.sequences {
             out.push_str(&format!(

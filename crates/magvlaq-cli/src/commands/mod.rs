@@ -27,6 +27,13 @@ pub struct SplitArgs {
     /// Fraction of each training part (from its end) used for validation.
     #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
     pub val_fraction: f64,
+    /// KITTI360-AG sequences to read (e.g. 0000,0003); default: the paper's seven
+    /// (0000, 0003-0007, 0010) among those found, as the official code reads.
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Vec<String>,
+    /// Read every KITTI360-AG sequence found, not only the paper's seven.
+    #[arg(long, conflicts_with = "sequences")]
+    pub all_sequences: bool,
 }
 
 /// Caches of the frozen encoders' outputs for `cfg`: on disk under `dir` when one is
