@@ -13,6 +13,7 @@ use crate::encoders::dinov2::Dinov2Preset;
 use crate::encoders::utonia::{PatchRule, UtoniaAdapt, UtoniaPreset};
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
+use crate::preprocess::{Normalization, Preprocess};
 
 /// The training table of a preset file, which the model config skips.
 pub const TRAIN_TABLE: &str = "train";
@@ -33,6 +34,22 @@ pub struct ImageBranchConfig {
     pub out_blocks: Vec<usize>,
     /// Square input size in pixels (a multiple of 14).
     pub input_size: usize,
+    /// Channel normalisation: `"ImageNet"` (the default) or `"MagVlaqLoader"` (mean 0.5,
+    /// std 0.22: the official KITTI360-AG loader, both branches).
+    #[serde(default)]
+    pub normalization: Normalization,
+    /// torchvision `CenterCrop` side in pixels before the resize; 0 = none (the default).
+    /// The official KITTI360-AG loader crops the 320 px tiles to 256.
+    #[serde(default)]
+    pub center_crop: usize,
+}
+
+impl ImageBranchConfig {
+    /// What this branch does to an image before DINOv2: centre crop, resize to
+    /// `input_size` squared, normalise. Every caller that feeds this branch uses it.
+    pub fn preprocess(&self) -> Preprocess {
+        Preprocess::square(self.input_size).with_normalization(self.normalization).with_center_crop(self.center_crop)
+    }
 }
 
 /// The Utonia branch.

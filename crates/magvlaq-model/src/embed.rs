@@ -230,8 +230,8 @@ pub fn embed_rows(
         return Err(ModelError::Config("batch must be >= 1".into()));
     }
     let (n, pre) = match side {
-        Side::Ground => (view.queries.len(), Preprocess::square(cfg.image.input_size)),
-        Side::Aerial => (view.tiles.len(), Preprocess::square(cfg.aerial.input_size)),
+        Side::Ground => (view.queries.len(), cfg.image.preprocess()),
+        Side::Aerial => (view.tiles.len(), cfg.aerial.preprocess()),
     };
     if let Some(&bad) = rows.iter().find(|&&r| r >= n) {
         return Err(ModelError::Config(format!("row {bad} out of range: the split has {n}")));

@@ -33,19 +33,23 @@ pub struct BranchCaches {
     pub aerial: PrefixCache,
     /// Tokens of a frozen Utonia (unused when it trains).
     pub lidar: LidarCache,
-    /// Input sizes (ground, aerial) the image caches were made for.
-    sizes: (usize, usize),
+    /// Preprocessing hashes (ground, aerial) the image caches were made for.
+    preprocess: (String, String),
+}
+
+/// The hashes of the two image branches' preprocessing (size, crop, normalisation).
+fn preprocess_hashes(cfg: &ModelConfig) -> (String, String) {
+    (cfg.image.preprocess().hash(), cfg.aerial.preprocess().hash())
 }
 
 impl BranchCaches {
     /// In-memory caches for the model's two preprocessings.
     pub fn in_memory(cfg: &ModelConfig) -> Self {
-        use crate::preprocess::Preprocess;
         Self {
-            image: PrefixCache::for_preprocess(&Preprocess::square(cfg.image.input_size)),
-            aerial: PrefixCache::for_preprocess(&Preprocess::square(cfg.aerial.input_size)),
+            image: PrefixCache::for_preprocess(&cfg.image.preprocess()),
+            aerial: PrefixCache::for_preprocess(&cfg.aerial.preprocess()),
             lidar: LidarCache::new(),
-            sizes: (cfg.image.input_size, cfg.aerial.input_size),
+            preprocess: preprocess_hashes(cfg),
         }
     }
 
@@ -54,12 +58,11 @@ impl BranchCaches {
     /// recomputing. Entries are keyed by content and weights: one directory can serve
     /// any number of configs and worlds.
     pub fn on_disk(cfg: &ModelConfig, dir: &std::path::Path) -> Result<Self> {
-        use crate::preprocess::Preprocess;
         Ok(Self {
-            image: PrefixCache::on_disk_for(&Preprocess::square(cfg.image.input_size), &dir.join("image"))?,
-            aerial: PrefixCache::on_disk_for(&Preprocess::square(cfg.aerial.input_size), &dir.join("aerial"))?,
+            image: PrefixCache::on_disk_for(&cfg.image.preprocess(), &dir.join("image"))?,
+            aerial: PrefixCache::on_disk_for(&cfg.aerial.preprocess(), &dir.join("aerial"))?,
             lidar: LidarCache::on_disk(&dir.join("lidar"))?,
-            sizes: (cfg.image.input_size, cfg.aerial.input_size),
+            preprocess: preprocess_hashes(cfg),
         })
     }
 
@@ -67,7 +70,7 @@ impl BranchCaches {
     /// by weights, so other weights simply miss), else fresh caches.
     pub fn reuse_or_new(previous: Option<Self>, cfg: &ModelConfig) -> Self {
         match previous {
-            Some(p) if p.sizes == (cfg.image.input_size, cfg.aerial.input_size) => p,
+            Some(p) if p.preprocess == preprocess_hashes(cfg) => p,
             _ => Self::in_memory(cfg),
         }
     }

@@ -72,7 +72,8 @@ impl Normalization {
     }
 }
 
-/// Resize + normalise settings. `Default` is 224 x 224 with ImageNet mean/std.
+/// Crop + resize + normalise settings. `Default` is 224 x 224 with ImageNet mean/std and
+/// no crop.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Preprocess {
     /// Output height in pixels (DINOv2 needs a multiple of 14).
@@ -81,6 +82,10 @@ pub struct Preprocess {
     pub width: usize,
     /// Channel normalisation.
     pub normalization: Normalization,
+    /// torchvision's `CenterCrop(c)` before the resize (None: the whole image). The
+    /// official KITTI360-AG loader crops its 320 px tiles to 256.
+    #[serde(default)]
+    pub center_crop: Option<usize>,
 }
 
 impl Default for Preprocess {
@@ -92,7 +97,13 @@ impl Default for Preprocess {
 impl Preprocess {
     /// `size x size` with ImageNet normalisation.
     pub fn square(size: usize) -> Self {
-        Self { height: size, width: size, normalization: Normalization::ImageNet }
+        Self { height: size, width: size, normalization: Normalization::ImageNet, center_crop: None }
+    }
+
+    /// The same settings with a centre crop of `side` pixels before the resize (0: none).
+    pub fn with_center_crop(mut self, side: usize) -> Self {
+        self.center_crop = (side > 0).then_some(side);
+        self
     }
 
     /// The same settings with another normalisation.
@@ -118,14 +129,22 @@ impl Preprocess {
     pub fn hash(&self) -> String {
         let (mean, std) = self.normalization.mean_std();
         let bits = |v: [f32; 3]| v.map(|x| format!("{:08x}", x.to_bits())).join(",");
-        let text = format!("{HASH_VERSION}|{}x{}|mean={}|std={}", self.height, self.width, bits(mean), bits(std));
+        let mut text = format!("{HASH_VERSION}|{}x{}|mean={}|std={}", self.height, self.width, bits(mean), bits(std));
+        // Only a crop adds to the text, so the hashes (cache keys) without one stay.
+        if let Some(c) = self.center_crop {
+            text.push_str(&format!("|center_crop={c}"));
+        }
         Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
     }
 
-    /// Resizes to `height x width` exactly as PIL's bilinear `Image.resize` does.
+    /// Centre-crops (when set) and resizes to `height x width` exactly as torchvision's
+    /// `CenterCrop` and PIL's bilinear `Image.resize` do.
     pub fn resize(&self, image: &RgbImage) -> Result<RgbImage> {
         self.validate()?;
-        resize_bilinear_pil(image, self.width, self.height)
+        match self.center_crop {
+            Some(side) => resize_bilinear_pil(&center_crop(image, side)?, self.width, self.height),
+            None => resize_bilinear_pil(image, self.width, self.height),
+        }
     }
 
     /// One image -> [1, 3, height, width], resized and normalised.
@@ -161,6 +180,18 @@ impl Preprocess {
         }
         out
     }
+}
+
+/// torchvision's `CenterCrop(side)` of a PIL image no smaller than `side`: the box at
+/// `round((w - side) / 2)`, `round((h - side) / 2)` (Python rounds halves to even).
+pub fn center_crop(image: &RgbImage, side: usize) -> Result<RgbImage> {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    if side == 0 || side > w || side > h {
+        return Err(ModelError::shape(format!("an image of at least {side} x {side} pixels"), format!("{w} x {h}")));
+    }
+    let offset = |extra: usize| ((extra as f64) / 2.0).round_ties_even() as u32;
+    let (left, top) = (offset(w - side), offset(h - side));
+    Ok(image::imageops::crop_imm(image, left, top, side as u32, side as u32).to_image())
 }
 
 /// One output pixel's source window and its fixed-point weights.
@@ -303,5 +334,31 @@ mod tests {
         let flat = RgbImage::from_pixel(9, 7, image::Rgb([200, 13, 255]));
         let out = resize_bilinear_pil(&flat, 4, 11).expect("resize");
         assert!(out.pixels().all(|p| p.0 == [200, 13, 255]));
+    }
+
+    #[test]
+    fn center_crop_takes_torchvisions_box_and_enters_the_hash() {
+        // A 7 x 5 image whose pixel (x, y) is (x, y, 0): CenterCrop(4) starts at
+        // round(1.5) = 2 and round(0.5) = 0 (Python rounds halves to even).
+        let img = RgbImage::from_fn(7, 5, |x, y| image::Rgb([x as u8, y as u8, 0]));
+        let c = center_crop(&img, 4).unwrap();
+        assert_eq!((c.width(), c.height()), (4, 4));
+        assert_eq!(c.get_pixel(0, 0).0, [2, 0, 0]);
+        assert_eq!(c.get_pixel(3, 3).0, [5, 3, 0]);
+        // 320 -> 256: the box at 32, 32.
+        let tile = RgbImage::from_fn(320, 320, |x, y| image::Rgb([(x % 251) as u8, (y % 251) as u8, 7]));
+        let t = center_crop(&tile, 256).unwrap();
+        assert_eq!(t.get_pixel(0, 0).0, [32, 32, 7]);
+        assert!(center_crop(&img, 6).is_err(), "larger than the image");
+        assert!(center_crop(&img, 0).is_err());
+        // The crop happens before the resize, and only a crop changes the hash.
+        let plain = Preprocess::square(14);
+        let cropped = plain.with_center_crop(256);
+        assert_eq!(plain.with_center_crop(0), plain);
+        assert_ne!(plain.hash(), cropped.hash());
+        assert_eq!(plain.hash(), Preprocess::square(14).hash());
+        let direct = resize_bilinear_pil(&t, 14, 14).unwrap();
+        assert_eq!(cropped.resize(&tile).unwrap(), direct);
+        assert!(cropped.resize(&img).is_err(), "an image smaller than the crop is an error");
     }
 }

@@ -6,6 +6,7 @@ use magvlaq_model::config::ModelConfig;
 use magvlaq_model::encoders::dinov2::Dinov2Preset;
 use magvlaq_model::encoders::utonia::PatchRule;
 use magvlaq_model::head::{AggregatorKind, MagVlaqHead};
+use magvlaq_model::preprocess::{Normalization, Preprocess};
 
 fn preset(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(format!("{name}.toml"))
@@ -19,6 +20,13 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.head.fusion.step, 0.1);
     assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
     assert_eq!(paper.lidar.patch_rule, PatchRule::PerCloud, "the official code's flash-attention patches");
+    // The official KITTI360-AG loader: mean 0.5 / std 0.22 on both branches, tiles
+    // centre-cropped to 256 before the resize to 224.
+    let kitti = Preprocess::square(224).with_normalization(Normalization::MagVlaqLoader);
+    assert_eq!(paper.image.preprocess(), kitti);
+    assert_eq!(paper.aerial.preprocess(), kitti.with_center_crop(256));
+    let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
+    assert_eq!(demo.aerial.preprocess(), Preprocess::square(112), "the demo keeps ImageNet, no crop");
     let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
     assert_eq!(demo.image.weights.as_deref(), Some("dinov2-small"));
     assert_eq!(demo.head.descriptor_dim, 256);

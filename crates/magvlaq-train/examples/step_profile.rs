@@ -7,7 +7,6 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::Split;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch};
 use magvlaq_model::magvlaq::BranchCaches;
-use magvlaq_model::preprocess::Preprocess;
 use magvlaq_model::weights::fetch::get_weights;
 use magvlaq_train::{DataSpec, RunConfig};
 
@@ -24,8 +23,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let resolve = |n: &str| get_weights(n, &mut |_| {});
     let model = magvlaq_train::trainer::build_model(&cfg, Some(&resolve), None, &device)?;
     let mut caches = BranchCaches::in_memory(&cfg.model);
-    let gpre = Preprocess::square(cfg.model.image.input_size);
-    let apre = Preprocess::square(cfg.model.aerial.input_size);
+    let gpre = cfg.model.image.preprocess();
+    let apre = cfg.model.aerial.preprocess();
     let b = cfg.train.batch;
     let nt = b * (1 + cfg.train.negs_per_query);
     let tiles: Vec<usize> = (0..nt).collect();

@@ -13,7 +13,6 @@ use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, Drop};
 use magvlaq_model::explain::{ground_attention, vlaq_of};
 use magvlaq_model::magvlaq::MagVlaq;
-use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::CollapseReport;
 use serde::{Deserialize, Serialize};
 
@@ -70,7 +69,7 @@ pub fn sensor_mass(
     if vlaq_of(model).is_err() || view.queries.is_empty() {
         return Ok(None);
     }
-    let pre = Preprocess::square(cfg.image.input_size);
+    let pre = cfg.image.preprocess();
     let lidar_cfg = cfg.lidar.input_config(Default::default());
     let picks = pick(view.queries.len(), n);
     let (mut image, mut lidar, mut n_img, mut n_pts) = (0.0, 0.0, 0.0, 0.0);

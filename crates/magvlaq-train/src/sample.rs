@@ -37,8 +37,8 @@ impl Sample {
             queries,
             tiles,
             drop: cfg.train.sensors.dropped(),
-            ground: Preprocess::square(cfg.model.image.input_size),
-            aerial: Preprocess::square(cfg.model.aerial.input_size),
+            ground: cfg.model.image.preprocess(),
+            aerial: cfg.model.aerial.preprocess(),
             lidar: cfg.model.lidar.input_config(Default::default()),
         }
     }

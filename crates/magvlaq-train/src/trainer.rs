@@ -12,7 +12,6 @@ use magvlaq_geo::MiningRadii;
 use magvlaq_model::checkpoint;
 use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
-use magvlaq_model::preprocess::Preprocess;
 use serde_json::json;
 
 use crate::config::RunConfig;
@@ -304,8 +303,8 @@ pub fn train(
         cfg: &cfg,
         view: &ctx_view,
         device: &device,
-        ground_pre: Preprocess::square(cfg.model.image.input_size),
-        aerial_pre: Preprocess::square(cfg.model.aerial.input_size),
+        ground_pre: cfg.model.image.preprocess(),
+        aerial_pre: cfg.model.aerial.preprocess(),
         lidar: cfg.model.lidar.input_config(UtoniaInputConfig::default()),
     };
 

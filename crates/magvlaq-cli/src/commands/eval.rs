@@ -116,8 +116,8 @@ pub fn heatmaps(
     device: &Device,
     dir: &Path,
 ) -> Result<Vec<PathBuf>> {
-    let gpre = Preprocess::square(cfg.model.image.input_size);
-    let apre = Preprocess::square(cfg.model.aerial.input_size);
+    let gpre = cfg.model.image.preprocess();
+    let apre = cfg.model.aerial.preprocess();
     let mut written = Vec::new();
     for q in pick(view.queries.len(), n) {
         let raw = load_ground_raw(view, q, drop, true)?;

@@ -8,7 +8,6 @@ use magvlaq_data::imageio::read_rgb;
 use magvlaq_data::tiles::parse_tile_name;
 use magvlaq_data::{MapSelection, MapType, SplitView};
 use magvlaq_geo::UtmZone;
-use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::hnsw::HnswParams;
 use magvlaq_retrieval::index::{Dtype, HnswPolicy, Index, IndexSpec, TileMeta};
 
@@ -171,7 +170,7 @@ pub fn embed_tiles(
             cfg.head.map_types
         )));
     }
-    let pre = Preprocess::square(cfg.aerial.input_size);
+    let pre = cfg.aerial.preprocess();
     let mut out = Vec::with_capacity(tiles.len() * cfg.head.descriptor_dim);
     let mut done = 0;
     progress("embed", 0, tiles.len());

@@ -27,7 +27,6 @@ use magvlaq_data::imageio::hconcat;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_geo::{utm_to_latlon, Utm};
 use magvlaq_model::embed::{colour_from_camera, scan_input};
-use magvlaq_model::preprocess::Preprocess;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
 
@@ -159,7 +158,7 @@ impl Localizer {
         };
         let images = match &image {
             Some(img) => {
-                let pre = Preprocess::square(cfg.image.input_size);
+                let pre = cfg.image.preprocess();
                 Some(pre.batch(std::slice::from_ref(img), device).map_err(internal)?)
             }
             None => None,
