@@ -33,9 +33,11 @@ const EXPLAIN_BATCH: usize = 1;
 /// Token importances of one ground observation (plain data, for plotting).
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundAttention {
-    /// Importance of each image patch token, row-major over `grid`, `[gh * gw]`
-    /// (None without a camera).
+    /// Importance of each image patch, row-major over `grid`, `[gh * gw]` (summed over
+    /// the scales with `head.ground_all_scales`; None without a camera).
     pub image: Option<Vec<f32>>,
+    /// Image tokens the aggregator weighed (`gh * gw` per scale read; 0 without a camera).
+    pub image_tokens: usize,
     /// The image patch grid `(gh, gw)` = `(H / 14, W / 14)` of the input (`(0, 0)` without
     /// a camera).
     pub grid: (usize, usize),
@@ -124,7 +126,7 @@ fn importance(alpha: Tensor<3>) -> Result<Vec<f32>> {
 /// `head.ground_all_scales` / `aerial_all_scales`) summed per patch.
 /// imp: [S_k * patches] -> [patches]
 fn fold_scales(imp: Vec<f32>, patches: usize) -> Result<Vec<f32>> {
-    if patches == 0 || imp.len() % patches != 0 {
+    if patches == 0 || !imp.len().is_multiple_of(patches) {
         return Err(ModelError::shape(format!("a multiple of {patches} patch tokens"), imp.len()));
     }
     if imp.len() == patches {
@@ -199,7 +201,12 @@ pub fn ground_attention(
     }
     let lidar_part = all.split_off(n_image);
     let image = if has_image { Some(fold_scales(all, ga.grid.0 * ga.grid.1)?) } else { None };
-    Ok(GroundAttention { image, grid: ga.grid, lidar: cloud.map(|_| (ga.lidar_coord, lidar_part)) })
+    Ok(GroundAttention {
+        image,
+        image_tokens: n_image,
+        grid: ga.grid,
+        lidar: cloud.map(|_| (ga.lidar_coord, lidar_part)),
+    })
 }
 
 /// The assignment weights of one aerial tile, one entry per map type.

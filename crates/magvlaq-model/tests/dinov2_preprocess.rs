@@ -51,7 +51,7 @@ fn normalised_tensor_matches_torchvision() {
     let img = rgb(&st, "image");
     let device = Device::flex();
     for (norm, key) in [(Normalization::ImageNet, "imagenet_42x56"), (Normalization::MagVlaqLoader, "magvlaq_42x56")] {
-        let pre = Preprocess { height: 42, width: 56, normalization: norm };
+        let pre = Preprocess { height: 42, width: 56, normalization: norm, center_crop: None };
         let t = pre.batch(&[img.clone(), img.clone()], &device).expect("batch");
         assert_eq!(t.dims(), [2, 3, 42, 56]);
         let got = values(t);

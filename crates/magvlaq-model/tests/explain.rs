@@ -217,6 +217,7 @@ fn all_scales_fold_the_image_importance_per_patch_and_still_rebuild() {
     let att = ground_attention(&model, Some(image(1, &dev)), Some(&c), &dev).unwrap();
     let img = att.image.as_ref().unwrap();
     assert_eq!(img.len(), 4, "one importance per patch, summed over the scales");
+    assert_eq!(att.image_tokens, 4 * scales, "the tokens weighed, before the fold");
     let per_token = vec_of(ga.alpha.sum_dim(2));
     for (p, got) in img.iter().enumerate() {
         let want: f32 = (0..scales).map(|s| per_token[s * 4 + p]).sum();

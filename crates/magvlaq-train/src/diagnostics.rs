@@ -30,9 +30,9 @@ pub struct SensorMass {
     pub image: f64,
     /// Mean share of the LiDAR tokens, in [0, 1] (`1 - image` when both are present).
     pub lidar: f64,
-    /// Mean LiDAR tokens per query at the aggregated stage.
+    /// Mean LiDAR tokens per query at the aggregated stage(s).
     pub lidar_tokens: f64,
-    /// Mean image tokens per query.
+    /// Mean image tokens per query (every scale's with `head.ground_all_scales`).
     pub image_tokens: f64,
 }
 
@@ -82,7 +82,7 @@ pub fn sensor_mass(
         let total = (i + l).max(f64::MIN_POSITIVE);
         image += i / total;
         lidar += l / total;
-        n_img += att.image.as_ref().map_or(0, Vec::len) as f64;
+        n_img += att.image_tokens as f64;
         n_pts += att.lidar.as_ref().map_or(0, |(c, _)| c.len()) as f64;
     }
     let m = picks.len() as f64;

@@ -37,12 +37,15 @@ const CACHE_REFRESH: usize = 200;
 /// AVX2): untrained 12.2/32.2/62.2, trained 21.1/50.0/58.9 (R@1 +8.9 and 1.8x
 /// chance, R@5 +17.8). With random negatives (the preset since 2026-12-20, README
 /// training finding 41; measured AVX2): untrained 12.2/32.2/62.2, trained 18.9/42.2/56.7
-/// (R@1 +6.7 and 1.6x chance, R@5 +10.0). R@10 is not asserted: at
-/// 91 tiles its chance is 72.6% and both models sit below it, so it cannot tell them
-/// apart. One query is 1.1 points here; the bars are about half the measured gaps.
-const MARGIN_R1: f64 = 5.0;
-const MARGIN_R5: f64 = 3.0;
-const MIN_R1_OVER_CHANCE: f64 = 1.5;
+/// (R@1 +6.7 and 1.6x chance, R@5 +10.0). With every scale read on both sides (the
+/// preset since 2026-12-21, README training findings 44-45; measured AVX-512): untrained
+/// 14.4/28.9/50.0, trained 30.0/52.2/63.3 (R@1 +15.6 and 2.6x chance, R@5 +23.3); the
+/// bars were raised to about half these gaps. R@10 is not asserted: at 91 tiles its
+/// chance is 72.6% and both models sit below it, so it cannot tell them apart. One query
+/// is 1.1 points here.
+const MARGIN_R1: f64 = 7.0;
+const MARGIN_R5: f64 = 10.0;
+const MIN_R1_OVER_CHANCE: f64 = 1.8;
 
 fn resolve(name: &str) -> magvlaq_model::Result<std::path::PathBuf> {
     resolve_weights(name, &mut |_| {})

@@ -12,7 +12,6 @@ use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::embed::{load_ground_raw, tile_batch, Drop};
 use magvlaq_model::explain::{aerial_attention, ground_attention};
 use magvlaq_model::magvlaq::MagVlaq;
-use magvlaq_model::preprocess::Preprocess;
 use magvlaq_train::eval::{evaluate_run, EvalSetting, Evaluation};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{RunConfig, RunDir};
