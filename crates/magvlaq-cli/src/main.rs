@@ -73,3 +73,78 @@ fn main() -> anyhow::Result<()> {
         Command::Doctor(a) => commands::doctor::run(a),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The sequence choice of every command that opens a dataset root, parsed from `args`.
+    fn sequences_of(args: &[&str]) -> commands::SequenceArgs {
+        let cli = Cli::try_parse_from(args).unwrap_or_else(|e| panic!("{args:?}: {e}"));
+        match cli.command {
+            Command::Embed(a) => a.sequences,
+            Command::Train(a) => a.split.sequences,
+            Command::Inspect(a) => a.split.sequences,
+            Command::Index(commands::index::IndexCommand::Build(a)) => a.sequences,
+            Command::Localize(a) => a.sequences,
+            other => panic!("{other:?} opens no dataset"),
+        }
+    }
+
+    #[test]
+    fn every_command_that_opens_a_dataset_takes_the_sequence_choice() {
+        let commands: [&[&str]; 5] = [
+            &[
+                "magvlaq",
+                "embed",
+                "--config",
+                "c.toml",
+                "--dataset",
+                "kitti360-ag",
+                "--root",
+                "r",
+                "--side",
+                "ground",
+                "--out",
+                "o.npy",
+            ],
+            &["magvlaq", "train", "--config", "c.toml", "--dataset", "kitti360-ag", "--root", "r", "--run", "run"],
+            &["magvlaq", "inspect", "--dataset", "kitti360-ag", "--root", "r"],
+            &[
+                "magvlaq",
+                "index",
+                "build",
+                "--checkpoint",
+                "run",
+                "--dataset",
+                "kitti360-ag",
+                "--root",
+                "r",
+                "--out",
+                "idx",
+            ],
+            &[
+                "magvlaq",
+                "localize",
+                "--index",
+                "idx",
+                "--checkpoint",
+                "run",
+                "--dataset",
+                "kitti360-ag",
+                "--root",
+                "r",
+            ],
+        ];
+        for base in commands {
+            let default = sequences_of(base);
+            assert!(default.sequences.is_empty() && !default.all_sequences, "{base:?}: the paper's seven by default");
+            let named = sequences_of(&[base, &["--sequences", "0002,0009"]].concat());
+            assert_eq!(named.kitti().sequences, vec!["0002".to_string(), "0009".to_string()], "{base:?}");
+            let all = sequences_of(&[base, &["--all-sequences"]].concat());
+            assert!(all.kitti().all_sequences, "{base:?}");
+            let both = Cli::try_parse_from([base, &["--all-sequences", "--sequences", "0002"]].concat());
+            assert!(both.is_err(), "{base:?}: --sequences and --all-sequences conflict");
+        }
+    }
+}

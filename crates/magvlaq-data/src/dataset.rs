@@ -99,9 +99,8 @@ impl SplitView {
         }
         let (queries, tiles, calib, skipped_sequences) = match kind {
             DatasetKind::Kitti360Ag => {
-                let skipped = kitti360::sequence_choice(root, &config.kitti)?.skipped;
-                let (q, t) = kitti360::read_split(root, split, config.maps, &config.split, &config.kitti)?;
-                (q, t, kitti360::read_calibration(root)?, skipped)
+                let s = kitti360::read_split(root, split, config.maps, &config.split, &config.kitti)?;
+                (s.queries, s.tiles, kitti360::read_calibration(root)?, s.skipped_sequences)
             }
             DatasetKind::NuscenesAg => {
                 let (q, t) = nuscenes::read_split(root, split, config.maps, &config.split, &config.nuscenes)?;

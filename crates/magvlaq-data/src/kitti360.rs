@@ -101,11 +101,6 @@ pub fn aerial_dir(root: &Path, map: MapType, seq: &str) -> PathBuf {
     root.join(format!("{AERIAL_PREFIX}{}", map.suffix())).join(seq)
 }
 
-/// The sequences a reader will use.
-pub fn sequences(root: &Path, opts: &KittiOptions) -> Result<Vec<String>> {
-    Ok(sequence_choice(root, opts)?.used)
-}
-
 /// The sequences a reader uses and those found under `data_poses` that it leaves out
 /// (not among the paper's seven, read only when named or with `all_sequences`).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -197,6 +192,15 @@ fn frames(seq: &str, d: &SeqDirs, camera: KittiCamera) -> Result<Vec<String>> {
     Ok(names)
 }
 
+/// One split of a KITTI360-AG root as read: its queries and tiles, and the sequences
+/// found under the root that the options left out.
+#[derive(Debug, Clone)]
+pub struct KittiSplit {
+    pub queries: Vec<QueryRecord>,
+    pub tiles: Vec<TileRecord>,
+    pub skipped_sequences: Vec<String>,
+}
+
 /// Reads one split of a KITTI360-AG root. `zone` is decided by the first query.
 pub fn read_split(
     root: &Path,
@@ -204,12 +208,13 @@ pub fn read_split(
     maps: MapSelection,
     split_cfg: &SplitConfig,
     opts: &KittiOptions,
-) -> Result<(Vec<QueryRecord>, Vec<TileRecord>)> {
+) -> Result<KittiSplit> {
     split_cfg.validate()?;
     let mut queries = Vec::new();
     let mut tiles = Vec::new();
     let mut zone: Option<UtmZone> = None;
-    for seq in sequences(root, opts)? {
+    let choice = sequence_choice(root, opts)?;
+    for seq in choice.used {
         let d = seq_dirs(root, &seq);
         for dir in [&d.lidar, &d.poses] {
             require_dir(dir, &format!("sequence {seq}"))?;
@@ -258,7 +263,7 @@ pub fn read_split(
         }
         tiles.extend(read_tiles(root, &seq, split, maps, split_cfg, zone)?);
     }
-    Ok((queries, tiles))
+    Ok(KittiSplit { queries, tiles, skipped_sequences: choice.skipped })
 }
 
 /// The tiles of one sequence and split. Names come from the first selected map type's

@@ -159,11 +159,8 @@ pub fn ground_alpha(
                 return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
             }
             let stages = model.lidar.tokens(std::slice::from_ref(c), device)?;
-            let coord = if model.head.ground_all_scales {
-                stages.iter().flat_map(|s| coord_metres(&s.coord)).collect()
-            } else {
-                stages.last().map(|s| coord_metres(&s.coord)).unwrap_or_default()
-            };
+            let read = model.head.ground_scales(stages.len());
+            let coord = stages[read].iter().flat_map(|s| coord_metres(&s.coord)).collect();
             let tokens = point_tokens(stages, model.head.lidar_position_octaves > 0)?;
             (Some(tokens), coord)
         }

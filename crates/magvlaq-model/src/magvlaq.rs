@@ -111,7 +111,7 @@ fn image_branch(
 
 /// The aerial encoder's blocks the head reads: the last `scales` of them (the last one
 /// by default). blocks: [B, N, C] per out block -> `scales` of them
-pub(crate) fn aerial_scales_of(mut blocks: Vec<Tensor<3>>, scales: usize) -> Result<Vec<Tensor<3>>> {
+pub fn aerial_scales_of(mut blocks: Vec<Tensor<3>>, scales: usize) -> Result<Vec<Tensor<3>>> {
     if blocks.len() < scales.max(1) {
         return Err(ModelError::shape(format!("at least {} aerial blocks", scales.max(1)), blocks.len()));
     }

@@ -62,9 +62,26 @@ impl DataSpec {
     }
 }
 
-/// `view`, after a warning naming the sequences of its root it leaves out.
-fn say_skipped(view: SplitView) -> SplitView {
-    if !view.skipped_sequences.is_empty() {
+/// Roots whose left-out sequences were already named in this process.
+static WARNED_ROOTS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Warns once per root (per process) that `view` leaves sequences of its root out;
+/// true when it warned now. Every command that opens a dataset calls it, so the choice
+/// of the paper's seven KITTI360-AG sequences is never silent.
+pub fn warn_skipped(view: &SplitView) -> bool {
+    if view.skipped_sequences.is_empty() {
+        return false;
+    }
+    // A poisoned lock only means another thread panicked while warning: warn again.
+    let first = match WARNED_ROOTS.lock() {
+        Ok(roots) if roots.contains(&view.root) => false,
+        Ok(mut roots) => {
+            roots.push(view.root.clone());
+            true
+        }
+        Err(_) => true,
+    };
+    if first {
         tracing::warn!(
             "{}: not reading {} (not among the paper's KITTI360-AG sequences; name them with --sequences or pass \
              --all-sequences)",
@@ -72,6 +89,11 @@ fn say_skipped(view: SplitView) -> SplitView {
             view.skipped_sequences.join(", ")
         );
     }
+    first
+}
+
+fn say_skipped(view: SplitView) -> SplitView {
+    warn_skipped(&view);
     view
 }
 
@@ -95,6 +117,24 @@ impl TrainData {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn left_out_sequences_are_named_once_per_root() {
+        let view = |root: &str, skipped: &[&str]| SplitView {
+            kind: DatasetKind::Kitti360Ag,
+            root: PathBuf::from(root),
+            split: Split::Test,
+            maps: MapSelection::Satellite,
+            queries: Vec::new(),
+            tiles: Vec::new(),
+            calib: None,
+            skipped_sequences: skipped.iter().map(|s| s.to_string()).collect(),
+        };
+        assert!(!warn_skipped(&view("/warn-test/a", &[])), "nothing left out: no warning");
+        assert!(warn_skipped(&view("/warn-test/a", &["2013_05_28_drive_0002_sync"])));
+        assert!(!warn_skipped(&view("/warn-test/a", &["2013_05_28_drive_0002_sync"])), "the same root again");
+        assert!(warn_skipped(&view("/warn-test/b", &["2013_05_28_drive_0002_sync"])), "another root");
+    }
 
     #[test]
     fn a_spec_without_a_split_reads_as_the_reference_split() {

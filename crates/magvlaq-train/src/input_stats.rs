@@ -8,10 +8,10 @@ use burn::tensor::Device;
 use magvlaq_data::SplitView;
 use magvlaq_model::head::input_norm::channel_stats;
 use magvlaq_model::head::InputNorm;
-use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_model::magvlaq::{aerial_scales_of, MagVlaq};
 
 use crate::config::RunConfig;
-use crate::error::Result;
+use crate::error::{Result, TrainError};
 use crate::sample::{rows_of, Sample};
 
 /// Random stream of the sample.
@@ -54,13 +54,13 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
     let per_type = h.aerial_scales();
     for &t in &sample.tiles {
         for (m, x) in sample.tile(view, t, device)?.into_iter().enumerate() {
-            let tokens = model.aerial.tokens(x)?;
             // The scales the head reads, type-major like its projectors.
-            let read = tokens.len().saturating_sub(per_type);
-            for (s, block) in tokens.into_iter().skip(read).enumerate() {
-                if let Some(acc) = rows.aerial.get_mut(m * per_type + s) {
-                    acc.extend(rows_of(block)?);
-                }
+            let read = aerial_scales_of(model.aerial.tokens(x)?, per_type)?;
+            for (s, block) in read.into_iter().enumerate() {
+                let acc = rows.aerial.get_mut(m * per_type + s).ok_or_else(|| {
+                    TrainError::Invalid(format!("tile {t} has map type {m}; the head reads {} map types", h.map_types))
+                })?;
+                acc.extend(rows_of(block)?);
             }
         }
     }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{embed_split, EmbedOptions, Side};
@@ -37,6 +37,8 @@ pub struct EmbedArgs {
     pub side: String,
     #[arg(long, default_value = "satellite")]
     pub maps: MapSelection,
+    #[command(flatten)]
+    pub sequences: super::SequenceArgs,
     /// Drop a sensor at test time: camera or lidar.
     #[arg(long)]
     pub drop: Option<String>,
@@ -106,9 +108,8 @@ pub fn run(args: &EmbedArgs) -> Result<()> {
         other => anyhow::bail!("--side {other:?}: ground or aerial"),
     };
     let drop = super::eval::parse_drop(args.drop.as_deref())?;
-    let data_cfg = DatasetConfig { maps: args.maps, ..Default::default() };
-    let view = SplitView::open(args.dataset, &args.root, args.split, &data_cfg)
-        .with_context(|| format!("opening the {} split of {}", args.split, args.root.display()))?;
+    let data_cfg = DatasetConfig { maps: args.maps, kitti: args.sequences.kitti(), ..Default::default() };
+    let view = super::open_split(args.dataset, &args.root, args.split, &data_cfg, false)?;
     let device = Device::flex();
     let model = load_model(&cfg, args.checkpoint.as_deref(), &device)?;
     let n = if side == Side::Ground { view.queries.len() } else { view.tiles.len() };

@@ -5,7 +5,7 @@ use std::sync::Mutex;
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_retrieval::hnsw::HnswParams;
 use magvlaq_retrieval::index::{Dtype, HnswPolicy, Index, StatsOptions};
@@ -40,6 +40,8 @@ pub struct BuildArgs {
     pub split: Split,
     #[arg(long, default_value = "satellite")]
     pub maps: MapSelection,
+    #[command(flatten)]
+    pub sequences: super::SequenceArgs,
     /// Index folder to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -125,9 +127,8 @@ fn build(a: &BuildArgs) -> Result<()> {
             tiles_of_folder(dir, a.maps).with_context(|| format!("reading tiles from {}", dir.display()))?
         }
         (None, Some(kind), Some(root)) => {
-            let cfg = DatasetConfig { maps: a.maps, ..Default::default() };
-            let view = SplitView::open_allow_empty(kind, root, a.split, &cfg)
-                .with_context(|| format!("opening the {} split of {}", a.split, root.display()))?;
+            let cfg = DatasetConfig { maps: a.maps, kitti: a.sequences.kitti(), ..Default::default() };
+            let view = super::open_split(kind, root, a.split, &cfg, true)?;
             tiles_of_view(&view)
         }
         _ => bail!("give the tiles: --tiles DIR, or --dataset D --root R [--split S]"),

@@ -58,12 +58,7 @@ impl InspectArgs {
         let mut cfg = DatasetConfig {
             maps: self.maps,
             split: self.split.config(),
-            kitti: KittiOptions {
-                sequences: self.split.sequences.clone(),
-                all_sequences: self.split.all_sequences,
-                camera,
-                point_format,
-            },
+            kitti: KittiOptions { camera, point_format, ..self.split.sequences.kitti() },
             ..Default::default()
         };
         cfg.nuscenes.locations = self.locations.clone();

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
 use magvlaq_retrieval::index::SearchMode;
 use magvlaq_train::localize::evaluate::localize_split;
 use magvlaq_train::localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
@@ -101,6 +101,8 @@ pub struct LocalizeArgs {
     pub root: Option<PathBuf>,
     #[arg(long, default_value = "test")]
     pub split: Split,
+    #[command(flatten)]
+    pub sequences: super::SequenceArgs,
     /// With --dataset: drop a sensor (camera or lidar).
     #[arg(long)]
     pub drop: Option<String>,
@@ -163,8 +165,8 @@ fn run_split(a: &LocalizeArgs, kind: DatasetKind, root: &Path) -> Result<()> {
         ["satellite", "roadmap"] => MapSelection::Both,
         _ => MapSelection::Satellite,
     };
-    let view = SplitView::open_allow_empty(kind, root, a.split, &DatasetConfig { maps, ..Default::default() })
-        .with_context(|| format!("opening the {} split of {}", a.split, root.display()))?;
+    let cfg = DatasetConfig { maps, kitti: a.sequences.kitti(), ..Default::default() };
+    let view = super::open_split(kind, root, a.split, &cfg, true)?;
     let bar = ProgressBar::new(view.queries.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("localize [{bar:30}] {pos}/{len} {per_sec} eta {eta}")

@@ -27,6 +27,14 @@ pub struct SplitArgs {
     /// Fraction of each training part (from its end) used for validation.
     #[arg(long, default_value_t = magvlaq_data::split::DEFAULT_VAL_FRACTION)]
     pub val_fraction: f64,
+    #[command(flatten)]
+    pub sequences: SequenceArgs,
+}
+
+/// Which KITTI360-AG sequences a command reads: every command that opens a dataset root
+/// takes these flags.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SequenceArgs {
     /// KITTI360-AG sequences to read (e.g. 0000,0003); default: the paper's seven
     /// (0000, 0003-0007, 0010) among those found, as the official code reads.
     #[arg(long, value_delimiter = ',')]
@@ -34,6 +42,37 @@ pub struct SplitArgs {
     /// Read every KITTI360-AG sequence found, not only the paper's seven.
     #[arg(long, conflicts_with = "sequences")]
     pub all_sequences: bool,
+}
+
+impl SequenceArgs {
+    /// The KITTI reader's options with this choice (camera and point format: defaults).
+    pub fn kitti(&self) -> magvlaq_data::kitti360::KittiOptions {
+        magvlaq_data::kitti360::KittiOptions {
+            sequences: self.sequences.clone(),
+            all_sequences: self.all_sequences,
+            ..Default::default()
+        }
+    }
+}
+
+/// Opens one split of `root` (an empty one only with `allow_empty`), naming the split and
+/// root on failure, and warns once per root about sequences the choice leaves out.
+pub fn open_split(
+    kind: magvlaq_data::DatasetKind,
+    root: &std::path::Path,
+    split: magvlaq_data::Split,
+    cfg: &magvlaq_data::DatasetConfig,
+    allow_empty: bool,
+) -> anyhow::Result<magvlaq_data::SplitView> {
+    use anyhow::Context;
+    let view = if allow_empty {
+        magvlaq_data::SplitView::open_allow_empty(kind, root, split, cfg)
+    } else {
+        magvlaq_data::SplitView::open(kind, root, split, cfg)
+    }
+    .with_context(|| format!("opening the {split} split of {}", root.display()))?;
+    magvlaq_train::data::warn_skipped(&view);
+    Ok(view)
 }
 
 /// Caches of the frozen encoders' outputs for `cfg`: on disk under `dir` when one is

@@ -153,7 +153,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         let root = args.root.clone().context("--root is required for a new run")?;
         let split = args.split.config();
         split.validate().context("the split options")?;
-        let (sequences, all_sequences) = (args.split.sequences.clone(), args.split.all_sequences);
+        let (sequences, all_sequences) = (args.split.sequences.sequences.clone(), args.split.sequences.all_sequences);
         Some((cfg, DataSpec { split, sequences, all_sequences, ..DataSpec::new(kind, root, args.maps) }))
     };
     let caches = match &args.feature_cache {

@@ -263,6 +263,16 @@ impl MagVlaqHead {
         Ok(GroundOutput { descriptor, query_shift: t.query_shift })
     }
 
+    /// The scales (of `n_scales`) the ground aggregator reads: the last one, or every one
+    /// with [`HeadConfig::ground_all_scales`].
+    pub fn ground_scales(&self, n_scales: usize) -> std::ops::Range<usize> {
+        if self.ground_all_scales {
+            0..n_scales
+        } else {
+            n_scales.saturating_sub(1)..n_scales
+        }
+    }
+
     /// The aggregator's input on the ground side: projected, normalised last-scale tokens
     /// of the available modalities (image first, then LiDAR), their mask and the query
     /// shift; [`ground`](Self::ground) aggregates exactly these.
@@ -325,12 +335,12 @@ impl MagVlaqHead {
         };
         // Ground tokens of the last scale (or of every scale): LN(image) ++ LN(LiDAR),
         // padded with a mask.
-        let scales: Vec<usize> = if self.ground_all_scales { (0..l).collect() } else { vec![l - 1] };
+        let scales = self.ground_scales(l);
         let mut parts = Vec::new();
         let mut masks = Vec::new();
         let mut n_image = 0;
         if let Some(z) = &z_img {
-            for &s in &scales {
+            for s in scales.clone() {
                 let t = Self::norm3(&self.image_norm, z[s].clone());
                 let [tb, tn, _] = t.dims();
                 n_image += tn;
@@ -339,7 +349,7 @@ impl MagVlaqHead {
             }
         }
         if let Some(z) = &z_pts {
-            for &s in &scales {
+            for s in scales.clone() {
                 let (t, m) = z[s].padded();
                 parts.push(Self::norm3(&self.lidar_norm, t));
                 masks.push(m);
