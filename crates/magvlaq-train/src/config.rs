@@ -2,6 +2,7 @@
 //! `[train]`) plus the training settings (`[train]`), from one TOML preset. Overrides
 //! (`key.path=value`, the CLI's `--set`) address either part; unknown keys are errors.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use magvlaq_data::lidar::augment::LidarAugment;
@@ -11,6 +12,7 @@ use magvlaq_model::embed::Drop;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::run::EpochRecord;
 
 /// Temperature of the contrastive term: 0.07, MoCo's and SupCon's default.
 pub const DEFAULT_TEMPERATURE: f32 = 0.07;
@@ -46,28 +48,87 @@ pub struct GroupLrs {
     pub aerial: f64,
     /// Utonia.
     pub lidar: f64,
-    /// Projectors, fusion, aggregation, DeltaQ (everything in the head).
+    /// Projectors, fusion, aggregation (everything in the head not in a group below).
     pub head: f64,
+    /// DeltaQ and its alpha (`head.deltaq`); None: the head's rate. The official code
+    /// trains it at 1e-4 (`lrodecq`, `lit/module.py`), ten times the head's.
+    pub deltaq: Option<f64>,
+    /// The head's LiDAR side: its projectors, token LayerNorm and the LiDAR-only head
+    /// (`head.lidar_proj`, `head.lidar_norm`, `head.lidar_only`); None: the head's rate.
+    /// The official code trains the LiDAR projectors, charts and LiDAR-only head at 1e-4
+    /// (`lrpc`).
+    pub lidar_head: Option<f64>,
+}
+
+impl GroupLrs {
+    /// The module paths of the head's LiDAR side (the `lidar_head` group).
+    pub const LIDAR_HEAD_PREFIXES: [&'static str; 3] = ["head.lidar_proj", "head.lidar_norm", "head.lidar_only"];
+    /// The module path of DeltaQ (the `deltaq` group).
+    pub const DELTAQ_PREFIX: &'static str = "head.deltaq";
 }
 
 impl Default for GroupLrs {
-    /// MAG-VLAQ: 1e-6 for the trainable DINOv2 blocks and Utonia; 1e-5 for the rest (AGPlace's `lr`).
+    /// MAG-VLAQ: 1e-6 for the trainable DINOv2 blocks and Utonia; 1e-5 for the rest (AGPlace's
+    /// `lr`); DeltaQ and the LiDAR side at the head's rate unless set (the paper preset
+    /// sets the official 1e-4).
     fn default() -> Self {
-        Self { image: 1e-6, aerial: 1e-6, lidar: 1e-6, head: 1e-5 }
+        Self { image: 1e-6, aerial: 1e-6, lidar: 1e-6, head: 1e-5, deltaq: None, lidar_head: None }
     }
 }
 
-/// ReduceLROnPlateau on the validation score (R@1 + R@5 + R@10).
+/// The validation number the LR plateau watches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlateauMonitor {
+    /// R@1 + R@5 + R@10, the model-selection score (ours; the default).
+    #[default]
+    Score,
+    /// R@1 alone (the official code's `val/R@1`).
+    R1,
+}
+
+impl PlateauMonitor {
+    /// The monitored number of one epoch's validation recall (percent per K, keyed "1",
+    /// "5", ...) and selection score.
+    pub fn of(self, recall: Option<&BTreeMap<String, f64>>, score: Option<f64>) -> Option<f64> {
+        match self {
+            PlateauMonitor::Score => score,
+            PlateauMonitor::R1 => recall.and_then(|r| r.get("1").copied()),
+        }
+    }
+}
+
+/// ReduceLROnPlateau on a validation number (mode max).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PlateauConfig {
     pub factor: f64,
     pub patience: usize,
+    /// What it watches: `"score"` (R@1 + R@5 + R@10) or `"r1"` (the official code).
+    pub monitor: PlateauMonitor,
+    /// The scheduler steps only from the first epoch whose monitored number reached
+    /// this (0: from the first epoch). The official code waits for R@1 >= 50
+    /// (`r1_schedule_threshold`, `lit/module.py`).
+    pub start_at: f64,
+    /// No group's rate falls below this (official: 1e-7; torch's default 0).
+    pub min_lr: f64,
 }
 
 impl Default for PlateauConfig {
     fn default() -> Self {
-        Self { factor: 0.5, patience: 3 }
+        Self { factor: 0.5, patience: 3, monitor: PlateauMonitor::Score, start_at: 0.0, min_lr: 0.0 }
+    }
+}
+
+impl PlateauConfig {
+    /// The number the scheduler steps on after the epoch `current` (None: no validation,
+    /// or the monitored number has not yet reached `start_at` in this or an earlier epoch
+    /// of `history`).
+    pub fn metric(&self, history: &[EpochRecord], current: &EpochRecord) -> Option<f64> {
+        let of = |r: &EpochRecord| self.monitor.of(r.val.as_ref(), r.score);
+        let now = of(current)?;
+        let started = history.iter().chain(std::iter::once(current)).filter_map(of).any(|m| m >= self.start_at);
+        started.then_some(now)
     }
 }
 
@@ -212,6 +273,20 @@ impl TrainConfig {
         if [w.triplet, w.aux, w.query_shift, w.contrastive].iter().any(|x| !(*x >= 0.0 && x.is_finite())) {
             return bad(format!("train.weights must be finite and >= 0: {w:?}"));
         }
+        let l = &self.lr;
+        let rates = [
+            ("image", Some(l.image)),
+            ("aerial", Some(l.aerial)),
+            ("lidar", Some(l.lidar)),
+            ("head", Some(l.head)),
+            ("deltaq", l.deltaq),
+            ("lidar_head", l.lidar_head),
+        ];
+        if let Some((name, x)) =
+            rates.iter().find_map(|(n, x)| x.filter(|x| !(*x >= 0.0 && x.is_finite())).map(|x| (n, x)))
+        {
+            return bad(format!("train.lr.{name} {x} must be finite and >= 0"));
+        }
         if self.grad_clip < 0.0 || !self.grad_clip.is_finite() {
             return bad(format!("train.grad_clip {} must be >= 0", self.grad_clip));
         }
@@ -227,7 +302,28 @@ impl TrainConfig {
         if !(self.plateau.factor > 0.0 && self.plateau.factor < 1.0) {
             return bad(format!("train.plateau.factor {} must be in (0, 1)", self.plateau.factor));
         }
+        for (name, x) in [("start_at", self.plateau.start_at), ("min_lr", self.plateau.min_lr)] {
+            if !(x >= 0.0 && x.is_finite()) {
+                return bad(format!("train.plateau.{name} {x} must be finite and >= 0"));
+            }
+        }
         Ok(())
+    }
+}
+
+/// `[train]` keys that are absent when unset (None), so the defaults do not list them;
+/// an override may still set them.
+const OPTIONAL_TRAIN_KEYS: [(&str, &str); 2] = [("lr", "deltaq"), ("lr", "lidar_head")];
+
+/// A placeholder for an optional key that the override `assignment` (`key = value`
+/// inside `[train]`) sets, so that the override finds it.
+fn allow_optional_key(train: &mut toml::Table, assignment: &str) {
+    let key = assignment.split_once('=').map_or(assignment, |(k, _)| k).trim();
+    let Some((table, name)) = key.split_once('.') else { return };
+    if OPTIONAL_TRAIN_KEYS.contains(&(table, name)) {
+        if let Some(toml::Value::Table(t)) = train.get_mut(table) {
+            t.entry(name).or_insert(toml::Value::Float(0.0));
+        }
     }
 }
 
@@ -256,6 +352,7 @@ impl RunConfig {
         for o in overrides {
             match o.trim_start().strip_prefix("train.") {
                 Some(rest) => {
+                    allow_optional_key(&mut train, rest);
                     let mut wrapper = toml::Table::new();
                     wrapper.insert(TRAIN_TABLE.into(), toml::Value::Table(std::mem::take(&mut train)));
                     let r = set_key(&mut wrapper, &format!("{TRAIN_TABLE}.{rest}"));
@@ -296,6 +393,42 @@ mod tests {
     use super::*;
 
     const TINY: &str = include_str!("../../../configs/tiny.toml");
+
+    fn epoch(r1: f64, score: f64) -> EpochRecord {
+        let val = [("1".to_string(), r1), ("5".to_string(), score - r1)].into_iter().collect();
+        EpochRecord { epoch: 0, train_loss: 0.0, val: Some(val), score: Some(score), val_diagnostics: None }
+    }
+
+    #[test]
+    fn the_plateau_watches_r1_only_once_it_reached_the_start() {
+        // The official gate: R@1, stepping from the first epoch with R@1 >= 50 on.
+        let official = PlateauConfig { monitor: PlateauMonitor::R1, start_at: 50.0, ..PlateauConfig::default() };
+        let (a, b, c) = (epoch(10.0, 90.0), epoch(55.0, 150.0), epoch(40.0, 120.0));
+        assert_eq!(official.metric(&[], &a), None, "R@1 10 < 50: not yet");
+        assert_eq!(official.metric(std::slice::from_ref(&a), &b), Some(55.0), "crossed: steps on R@1");
+        assert_eq!(official.metric(&[a.clone(), b.clone()], &c), Some(40.0), "stays on once started");
+        // The default: the selection score, from the first epoch.
+        let ours = PlateauConfig::default();
+        assert_eq!(ours.metric(&[], &a), Some(90.0));
+        let no_val = EpochRecord { val: None, score: None, ..a };
+        assert_eq!(official.metric(&[b], &no_val), None, "no validation, no step");
+        let bad = RunConfig::from_toml(TINY, "tiny.toml", &["train.plateau.min_lr=-1".into()]);
+        assert!(format!("{:?}", bad.err()).contains("train.plateau.min_lr"));
+    }
+
+    #[test]
+    fn the_paper_preset_trains_as_the_official_code() {
+        let cfg = RunConfig::from_toml(include_str!("../../../configs/paper.toml"), "paper.toml", &[]).expect("paper");
+        let t = &cfg.train;
+        assert_eq!((t.lr.image, t.lr.aerial, t.lr.lidar, t.lr.head), (1e-6, 1e-6, 1e-6, 1e-5));
+        assert_eq!((t.lr.deltaq, t.lr.lidar_head), (Some(1e-4), Some(1e-4)));
+        assert_eq!((t.plateau.monitor, t.plateau.start_at, t.plateau.min_lr), (PlateauMonitor::R1, 50.0, 1e-7));
+        assert_eq!((t.plateau.factor, t.plateau.patience, t.early_stop), (0.5, 3, 0));
+        assert_eq!((t.batch, t.queries_per_epoch, t.cache_refresh, t.negs_per_query), (3, 16000, 4000, 10));
+        // The resolved config keeps them (saved beside every run, read on resume).
+        let back = RunConfig::from_toml(&cfg.to_toml().expect("toml"), "round trip", &[]).expect("back");
+        assert_eq!(back, cfg);
+    }
 
     #[test]
     fn train_table_defaults_overrides_and_round_trip() {

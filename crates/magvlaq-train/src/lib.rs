@@ -26,4 +26,4 @@ pub use data::{DataSpec, TrainData};
 pub use error::{Result, TrainError};
 pub use eval::{evaluate, EvalSetting, Evaluation};
 pub use run::RunDir;
-pub use trainer::{build_model, train, Event, Hooks, TrainOutcome};
+pub use trainer::{build_model, param_groups, train, Event, Hooks, TrainOutcome};

@@ -14,12 +14,12 @@ use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
 use serde_json::json;
 
-use crate::config::RunConfig;
+use crate::config::{GroupLrs, RunConfig};
 use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
 use crate::mining::{random_triplets, select_triplets, tiles_to_embed, MiningPlan, NegativeMining, Rows, Triplet};
-use crate::optim::{GroupedAdam, ParamGroup, ReduceLrOnPlateau, WeightEma};
+use crate::optim::{GroupedAdam, ParamGroup, PlateauSettings, ReduceLrOnPlateau, WeightEma};
 use crate::rng::Rng;
 use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
 use crate::step::{train_step, StepContext};
@@ -69,16 +69,21 @@ pub struct TrainOutcome {
     pub caches: BranchCaches,
 }
 
-/// The parameter groups of MAG-VLAQ, by module path.
+/// The parameter groups of MAG-VLAQ, by module path: the three encoders, then DeltaQ
+/// and the head's LiDAR side when they have their own rates, then the rest of the head.
 pub fn param_groups(cfg: &RunConfig) -> Vec<ParamGroup> {
     let lr = &cfg.train.lr;
     let g = |name: &str, prefix: &str, lr: f64| ParamGroup::new(name, [prefix], lr);
-    vec![
-        g("image", "image.", lr.image),
-        g("aerial", "aerial.", lr.aerial),
-        g("lidar", "lidar.", lr.lidar),
-        g("head", "", lr.head),
-    ]
+    let mut groups =
+        vec![g("image", "image.", lr.image), g("aerial", "aerial.", lr.aerial), g("lidar", "lidar.", lr.lidar)];
+    if let Some(r) = lr.deltaq {
+        groups.push(g("deltaq", GroupLrs::DELTAQ_PREFIX, r));
+    }
+    if let Some(r) = lr.lidar_head {
+        groups.push(ParamGroup::new("lidar_head", GroupLrs::LIDAR_HEAD_PREFIXES, r));
+    }
+    groups.push(g("head", "", lr.head));
+    groups
 }
 
 fn lr_json(adam: &GroupedAdam) -> serde_json::Value {
@@ -284,7 +289,12 @@ pub fn train(
                 best_score: None,
                 best_epoch: None,
                 epochs_since_best: 0,
-                plateau: ReduceLrOnPlateau::new(t.plateau.factor, t.plateau.patience)?,
+                plateau: ReduceLrOnPlateau::with_settings(PlateauSettings {
+                    factor: t.plateau.factor,
+                    patience: t.plateau.patience,
+                    min_lr: t.plateau.min_lr,
+                    ..PlateauSettings::default()
+                })?,
                 history: Vec::new(),
                 finished: false,
                 stop_reason: None,
@@ -378,11 +388,6 @@ pub fn train(
         } else {
             state.epochs_since_best += 1;
         }
-        if let Some(s) = score {
-            if state.plateau.step_adam(s, &mut adam)? {
-                (hooks.event)(&Event::Note(format!("validation plateau: learning rates x{}", t.plateau.factor)));
-            }
-        }
         let record = EpochRecord {
             epoch,
             train_loss,
@@ -390,6 +395,11 @@ pub fn train(
             score,
             val_diagnostics: val.as_ref().map(|e| e.diagnostics.clone()),
         };
+        if let Some(m) = t.plateau.metric(&state.history, &record) {
+            if state.plateau.step_adam(m, &mut adam)? {
+                (hooks.event)(&Event::Note(format!("validation plateau: learning rates x{}", t.plateau.factor)));
+            }
+        }
         metrics.write(&json!({
             "kind": "epoch", "epoch": epoch, "train_loss": train_loss, "val": record.val, "score": score,
             "val_diagnostics": record.val_diagnostics,
