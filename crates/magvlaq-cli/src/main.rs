@@ -29,6 +29,9 @@ enum Command {
     Weights(commands::weights::WeightsCommand),
     /// Descriptors of a dataset split (ground or aerial) as .npy with ids beside them.
     Embed(commands::embed::EmbedArgs),
+    /// Exactly what the model receives for one sample (image, aerial and point tensors,
+    /// positives and negatives) as safetensors, to check a pipeline against another.
+    Preprocess(commands::preprocess::PreprocessArgs),
     /// Train a preset on a dataset into a run directory (or --resume one).
     Train(commands::train::TrainArgs),
     /// Recall@K of a trained run (results.json/md, curves, strips, heatmaps).
@@ -64,6 +67,7 @@ fn main() -> anyhow::Result<()> {
         Command::Inspect(a) => commands::inspect::run(a),
         Command::Weights(c) => commands::weights::run(c),
         Command::Embed(a) => commands::embed::run(a),
+        Command::Preprocess(a) => commands::preprocess::run(a),
         Command::Train(a) => commands::train::run(a),
         Command::Eval(a) => commands::eval::run(a),
         Command::Demo(a) => commands::demo::run(a),
@@ -87,13 +91,28 @@ mod tests {
             Command::Inspect(a) => a.split.sequences,
             Command::Index(commands::index::IndexCommand::Build(a)) => a.sequences,
             Command::Localize(a) => a.sequences,
+            Command::Preprocess(a) => a.sequences,
             other => panic!("{other:?} opens no dataset"),
         }
     }
 
     #[test]
     fn every_command_that_opens_a_dataset_takes_the_sequence_choice() {
-        let commands: [&[&str]; 5] = [
+        let commands: [&[&str]; 6] = [
+            &[
+                "magvlaq",
+                "preprocess",
+                "--config",
+                "c.toml",
+                "--dataset",
+                "kitti360-ag",
+                "--root",
+                "r",
+                "--index",
+                "0",
+                "--out",
+                "x.safetensors",
+            ],
             &[
                 "magvlaq",
                 "embed",

@@ -10,6 +10,7 @@ pub mod eval;
 pub mod index;
 pub mod inspect;
 pub mod localize;
+pub mod preprocess;
 pub mod serve;
 pub mod synth;
 pub mod train;
