@@ -162,8 +162,12 @@ impl Sensors {
 pub struct TrainConfig {
     pub seed: u64,
     pub epochs: usize,
-    /// Queries per optimisation step.
+    /// Queries per forward pass (a micro-batch: its losses are computed over it alone).
     pub batch: usize,
+    /// Micro-batches whose gradients are averaged into one optimiser step: the effective
+    /// batch is `batch * accumulate` (the official code: 3 queries per GPU on 4 GPUs, each
+    /// GPU's losses over its own 3, gradients averaged: batch 3, accumulate 4).
+    pub accumulate: usize,
     /// Queries drawn per epoch (capped at the training queries).
     pub queries_per_epoch: usize,
     /// Mining cache refreshed every this many queries.
@@ -217,6 +221,7 @@ impl Default for TrainConfig {
             seed: 0,
             epochs: 40,
             batch: 3,
+            accumulate: 1,
             queries_per_epoch: 16000,
             cache_refresh: 4000,
             neg_samples: 1000,
@@ -251,8 +256,13 @@ impl TrainConfig {
             // best/model.json.
             return bad("train.epochs is 0: a run trains at least one epoch".into());
         }
-        if self.batch == 0 || self.cache_refresh == 0 || self.eval_batch == 0 || self.queries_per_epoch == 0 {
-            return bad("train.batch, cache_refresh, eval_batch and queries_per_epoch must be >= 1".into());
+        if self.batch == 0
+            || self.accumulate == 0
+            || self.cache_refresh == 0
+            || self.eval_batch == 0
+            || self.queries_per_epoch == 0
+        {
+            return bad("train.batch, accumulate, cache_refresh, eval_batch and queries_per_epoch must be >= 1".into());
         }
         if self.negs_per_query == 0 || self.neg_samples < self.negs_per_query {
             return bad(format!(
@@ -424,7 +434,10 @@ mod tests {
         assert_eq!((t.lr.deltaq, t.lr.lidar_head), (Some(1e-4), Some(1e-4)));
         assert_eq!((t.plateau.monitor, t.plateau.start_at, t.plateau.min_lr), (PlateauMonitor::R1, 50.0, 1e-7));
         assert_eq!((t.plateau.factor, t.plateau.patience, t.early_stop), (0.5, 3, 0));
-        assert_eq!((t.batch, t.queries_per_epoch, t.cache_refresh, t.negs_per_query), (3, 16000, 4000, 10));
+        assert_eq!(
+            (t.batch, t.accumulate, t.queries_per_epoch, t.cache_refresh, t.negs_per_query),
+            (3, 4, 16000, 4000, 10)
+        );
         // The resolved config keeps them (saved beside every run, read on resume).
         let back = RunConfig::from_toml(&cfg.to_toml().expect("toml"), "round trip", &[]).expect("back");
         assert_eq!(back, cfg);

@@ -17,7 +17,7 @@ use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
 use crate::losses::{contrastive_loss, multi_domain_consistency, query_shift_penalty, triplet_loss, AuxInputs};
 use crate::mining::Triplet;
-use crate::optim::{clip_grad_norm, GroupedAdam};
+use crate::optim::{add_grads, clip_grad_norm, scale_grads, GroupedAdam};
 use crate::rng::Rng;
 
 /// Stream tags of [`Rng::derive`].
@@ -71,7 +71,10 @@ pub struct StepContext<'a> {
     pub lidar: UtoniaInputConfig,
 }
 
-/// Runs one step on `batch` and returns the updated model.
+/// Runs one optimiser step on `batch` and returns the updated model. The batch is cut
+/// into micro-batches of `train.batch` queries (more than one with `train.accumulate`),
+/// each with its own losses (as each GPU of a data-parallel run has); their gradients are
+/// averaged before clipping and the update, and the logged terms are their means.
 #[allow(clippy::too_many_arguments)]
 pub fn train_step(
     ctx: &StepContext<'_>,
@@ -87,6 +90,48 @@ pub fn train_step(
     let drop = t.sensors.dropped().or_else(|| modality_drop(t.modality_dropout, seed, epoch, step));
     // Dropout layers draw from the device RNG: seed it per step, so a resumed run draws the same.
     ctx.device.seed(Rng::derive(seed, &[STREAM_DEVICE, epoch as u64, step]).next_u64());
+    let micro = t.batch.max(1);
+    let parts = batch.len().div_ceil(micro);
+    let mut out = StepTerms { dropped: drop, ..StepTerms::default() };
+    let mut grads: Option<GradientsParams> = None;
+    for (m, part) in batch.chunks(micro).enumerate() {
+        let (g, terms) = micro_grads(ctx, &model, caches, part, drop, (epoch, step), m * micro)?;
+        grads = Some(match grads {
+            None => g,
+            Some(mut acc) => {
+                add_grads(&model, &mut acc, g);
+                acc
+            }
+        });
+        out.loss += terms.loss / parts as f64;
+        for (k, v) in terms.terms {
+            *out.terms.entry(k).or_default() += v / parts as f64;
+        }
+    }
+    let mut grads = grads.ok_or_else(|| TrainError::Invalid(format!("epoch {epoch} step {step}: an empty batch")))?;
+    if parts > 1 {
+        scale_grads(&model, &mut grads, 1.0 / parts as f32);
+    }
+    if t.grad_clip > 0.0 {
+        out.grad_norm = Some(clip_grad_norm(&model, &mut grads, t.grad_clip)?);
+    }
+    let model = adam.step(model, grads)?;
+    Ok((model, out))
+}
+
+/// The gradients and loss terms of one micro-batch; `first` is its first query's index
+/// in the step (the augmentation streams follow it).
+fn micro_grads(
+    ctx: &StepContext<'_>,
+    model: &MagVlaq,
+    caches: &mut BranchCaches,
+    batch: &[Triplet],
+    drop: Option<Drop>,
+    (epoch, step): (usize, u64),
+    first: usize,
+) -> Result<(GradientsParams, StepTerms)> {
+    let t = &ctx.cfg.train;
+    let seed = t.seed;
 
     // Ground inputs, augmented.
     // Read and preprocessed in parallel; each sample's augmentation is drawn from its own
@@ -96,7 +141,8 @@ pub fn train_step(
         .enumerate()
         .map(|(i, tr)| {
             let mut raw = load_ground_raw(ctx.view, tr.query, drop, true)?;
-            let draw = t.augment.draw(Rng::derive(seed, &[STREAM_AUGMENT, epoch as u64, step, i as u64]).next_u64());
+            let stream = [STREAM_AUGMENT, epoch as u64, step, (first + i) as u64];
+            let draw = t.augment.draw(Rng::derive(seed, &stream).next_u64());
             let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
             if let Some(xyz) = raw.xyz.as_mut() {
                 *xyz = LidarAugment::apply(&draw, xyz);
@@ -197,10 +243,5 @@ pub fn train_step(
         return Err(TrainError::Invalid(format!("epoch {epoch} step {step}: the loss is {} (diverged)", out.loss)));
     }
     let grads = total.backward();
-    let mut grads = GradientsParams::from_grads(grads, &model);
-    if t.grad_clip > 0.0 {
-        out.grad_norm = Some(clip_grad_norm(&model, &mut grads, t.grad_clip)?);
-    }
-    let model = adam.step(model, grads)?;
-    Ok((model, out))
+    Ok((GradientsParams::from_grads(grads, model), out))
 }

@@ -324,7 +324,9 @@ pub fn train(
         let mut order: Vec<usize> = (0..lp.plan.queries.len()).collect();
         Rng::derive(t.seed, &[STREAM_ORDER, epoch as u64]).shuffle(&mut order);
         order.truncate(t.queries_per_epoch);
-        let steps_in_epoch: usize = order.chunks(t.cache_refresh).map(|c| c.len().div_ceil(t.batch)).sum();
+        // One optimiser step per `batch * accumulate` queries (micro-batches of `batch`).
+        let per_step = t.batch * t.accumulate;
+        let steps_in_epoch: usize = order.chunks(t.cache_refresh).map(|c| c.len().div_ceil(per_step)).sum();
         let mut step_in_epoch = 0;
         let mut loss_sum = 0.0;
         let mut steps = 0usize;
@@ -333,7 +335,7 @@ pub fn train(
             let t_mine = Instant::now();
             let triplets = lp.mine(&model, chunk, epoch, chunk_no)?;
             mining_s += t_mine.elapsed().as_secs_f64();
-            for batch in triplets.chunks(t.batch) {
+            for batch in triplets.chunks(per_step) {
                 if (hooks.interrupt)(epoch, step_in_epoch) {
                     return Ok(TrainOutcome { state, test: None, interrupted: true, caches: lp.caches });
                 }

@@ -8,8 +8,8 @@ use burn::optim::GradientsParams;
 use burn::store::{ModuleSnapshot, ModuleStore, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
 use magvlaq_train::optim::{
-    clip_grad_norm, param_paths, path_matches_prefix, AdamSettings, GroupedAdam, ParamGroup, PlateauMode,
-    PlateauSettings, ReduceLrOnPlateau,
+    add_grads, clip_grad_norm, param_paths, path_matches_prefix, scale_grads, AdamSettings, GroupedAdam, ParamGroup,
+    PlateauMode, PlateauSettings, ReduceLrOnPlateau,
 };
 use magvlaq_train::TrainError;
 
@@ -107,6 +107,31 @@ fn adam_reference(p0: &[f32], grads: &[Vec<f32>], lr: f64, s: &AdamSettings) -> 
         out.push(p.clone());
     }
     out
+}
+
+#[test]
+fn accumulated_gradients_are_summed_then_averaged() {
+    let dev = Device::flex();
+    let m = tiny(&dev);
+    let mut acc = grads_for(&m, 0, &dev);
+    add_grads(&m, &mut acc, grads_for(&m, 1, &dev));
+    scale_grads(&m, &mut acc, 0.5);
+    let got =
+        |g: &GradientsParams, p: &Param<Tensor<2>>| g.get::<2>(p.id).unwrap().into_data().try_to_vec::<f32>().unwrap();
+    for (p, salt) in [(&m.enc.w, 0.0), (&m.head.w, 2.0)] {
+        let want: Vec<f32> =
+            grad_values(6, 0, salt).iter().zip(grad_values(6, 1, salt)).map(|(a, b)| (a + b) * 0.5).collect();
+        let g = got(&acc, p);
+        assert!(g.iter().zip(&want).all(|(x, y)| (x - y).abs() < 1e-6), "{g:?} vs {want:?}");
+    }
+    assert!(acc.get::<1>(m.frozen.id).is_none(), "no gradient appears for a parameter without one");
+    // A parameter with a gradient in only one of the two keeps it.
+    let mut only_enc = GradientsParams::new();
+    only_enc.register::<2>(m.enc.w.id, Tensor::from_data(TensorData::new(vec![1.0f32; 6], [2, 3]), &dev));
+    add_grads(&m, &mut only_enc, grads_for(&m, 1, &dev));
+    assert_eq!(got(&only_enc, &m.head.w), grad_values(6, 1, 2.0));
+    let enc: Vec<f32> = grad_values(6, 1, 0.0).iter().map(|x| x + 1.0).collect();
+    assert!(got(&only_enc, &m.enc.w).iter().zip(&enc).all(|(x, y)| (x - y).abs() < 1e-6));
 }
 
 #[test]

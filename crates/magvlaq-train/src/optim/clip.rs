@@ -52,6 +52,39 @@ impl ModuleVisitor for Scale<'_> {
     }
 }
 
+/// Multiplies every gradient of `module`'s float parameters in `grads` by `factor`.
+pub fn scale_grads<M: Module>(module: &M, grads: &mut GradientsParams, factor: f32) {
+    module.visit(&mut Scale { grads, seen: HashSet::new(), factor });
+}
+
+struct Add<'a> {
+    into: &'a mut GradientsParams,
+    from: GradientsParams,
+    seen: HashSet<ParamId>,
+}
+
+impl ModuleVisitor for Add<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !self.seen.insert(param.id) {
+            return;
+        }
+        let Some(g) = self.from.remove::<D>(param.id) else {
+            return;
+        };
+        let sum = match self.into.remove::<D>(param.id) {
+            Some(acc) => acc + g,
+            None => g,
+        };
+        self.into.register::<D>(param.id, sum);
+    }
+}
+
+/// Adds the gradients `from` of `module`'s float parameters to `into` (a parameter with a
+/// gradient in only one of them keeps that one): gradient accumulation.
+pub fn add_grads<M: Module>(module: &M, into: &mut GradientsParams, from: GradientsParams) {
+    module.visit(&mut Add { into, from, seen: HashSet::new() });
+}
+
 /// Clips the gradients of `module`'s float parameters in place so that their global L2
 /// norm is at most `max_norm`, as torch does: with `norm` the norm over all gradients
 /// (accumulated in f64), every gradient is scaled by `max_norm / (norm + 1e-6)` when that
@@ -73,7 +106,7 @@ pub fn clip_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_no
     }
     let coef = max_norm / (norm + CLIP_NORM_EPS);
     if coef < 1.0 {
-        module.visit(&mut Scale { grads, seen: HashSet::new(), factor: coef as f32 });
+        scale_grads(module, grads, coef as f32);
     }
     Ok(norm)
 }

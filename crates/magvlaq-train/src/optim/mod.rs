@@ -14,7 +14,7 @@ mod plateau;
 mod state;
 
 pub use adam::{AdamSettings, GroupedAdam, ParamGroup};
-pub use clip::{clip_grad_norm, CLIP_NORM_EPS};
+pub use clip::{add_grads, clip_grad_norm, scale_grads, CLIP_NORM_EPS};
 pub use ema::{WeightEma, EMA_FORMAT};
 pub use paths::{param_paths, path_matches_prefix, ParamInfo};
 pub use plateau::{PlateauMode, PlateauSettings, ReduceLrOnPlateau};
