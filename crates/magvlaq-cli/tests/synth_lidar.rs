@@ -41,3 +41,40 @@ fn synthetic_scan_becomes_utonia_input() {
     }
     assert!(x.grid.iter().all(|g| g.iter().all(|v| *v >= 0)));
 }
+
+#[test]
+fn points_take_their_colours_from_the_fisheye_pair_when_asked() {
+    use magvlaq_data::lidar::colour::PointColours;
+    use magvlaq_model::embed::load_ground_raw;
+    let dir = tempfile::tempdir().unwrap();
+    generate(&SynthConfig::preset(Preset::Tiny, 5), dir.path(), &|_| {}).unwrap();
+    let view = SplitView::open(DatasetKind::Kitti360Ag, dir.path(), Split::Test, &DatasetConfig::default()).unwrap();
+    let calib = view.calib.clone().expect("calibration");
+    let q = &view.queries[0];
+    let pair_path = q.fisheye_pair.clone().expect("the synthetic root has the fisheye pair");
+    let lit = |c: &[[f32; 3]]| c.iter().filter(|c| c.iter().any(|v| *v > 0.0)).count();
+
+    // The ground camera stays image_00; the colours come from the pair, exactly as
+    // colouring through the fisheye model does.
+    let raw = load_ground_raw(&view, 0, None, Some(PointColours::FisheyePair)).unwrap();
+    let pair = image::open(&pair_path).unwrap().to_rgb8();
+    let (left, right) = split_fisheye_pair(&pair);
+    let xyz = raw.xyz.clone().unwrap();
+    let want = colour_points(&xyz, ColourSource::FisheyePair { left: &left, right: &right }, &calib).unwrap();
+    assert_eq!(raw.colours.as_deref(), Some(&want[..]));
+    assert_eq!(
+        raw.image.as_ref().map(|i| i.dimensions()),
+        Some(image::open(&q.images[0]).unwrap().to_rgb8().dimensions())
+    );
+    let ground = load_ground_raw(&view, 0, None, Some(PointColours::GroundCamera)).unwrap();
+    let ground_cols = ground.colours.unwrap();
+    assert!(lit(&want) > lit(&ground_cols), "the pair sees more of the scan: {} vs {}", lit(&want), lit(&ground_cols));
+    assert!(load_ground_raw(&view, 0, None, None).unwrap().colours.is_none(), "no colours when not asked");
+
+    // Without the fisheye folder the choice is refused, naming it.
+    std::fs::remove_dir_all(dir.path().join("data_2d_cat0203")).unwrap();
+    let view = SplitView::open(DatasetKind::Kitti360Ag, dir.path(), Split::Test, &DatasetConfig::default()).unwrap();
+    let e = load_ground_raw(&view, 0, None, Some(PointColours::FisheyePair)).unwrap_err().to_string();
+    assert!(e.contains("fisheye_pair") && e.contains("data_2d_cat0203"), "{e}");
+    assert!(load_ground_raw(&view, 0, None, Some(PointColours::GroundCamera)).unwrap().colours.is_some());
+}

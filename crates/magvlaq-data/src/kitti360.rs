@@ -259,6 +259,8 @@ pub fn read_split(
                 lidar,
                 point_format: opts.point_format,
                 pose_source: pose_path,
+                // `frames` checked the folder's frames against the others when it exists.
+                fisheye_pair: d.fisheye.is_dir().then(|| d.fisheye.join(format!("{frame}.png"))),
             });
         }
         tiles.extend(read_tiles(root, &seq, split, maps, split_cfg, zone)?);

@@ -244,6 +244,7 @@ pub fn read_split(
             lidar,
             point_format: PointFormat::NuScenes5,
             pose_source: tdir.join("ego_pose.json"),
+            fisheye_pair: None,
         });
     }
     let mut tiles = Vec::new();

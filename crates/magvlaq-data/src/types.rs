@@ -169,6 +169,11 @@ pub struct QueryRecord {
     pub point_format: PointFormat,
     /// The pose file (KITTI oxts) or the devkit table the pose came from.
     pub pose_source: PathBuf,
+    /// KITTI360-AG's fisheye pair image of this frame (02 and 03 side by side), when the
+    /// root has the fisheye folder: the points can be coloured from it
+    /// ([`crate::lidar::colour::PointColours::FisheyePair`]).
+    #[serde(default)]
+    pub fisheye_pair: Option<PathBuf>,
 }
 
 /// One aerial tile of a split.

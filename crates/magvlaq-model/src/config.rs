@@ -80,6 +80,10 @@ pub struct LidarBranchConfig {
     /// runs Utonia with flash attention: a cloud's tokens do not depend on its batch).
     #[serde(default)]
     pub patch_rule: PatchRule,
+    /// Which camera colours the points: `ground_camera` (the default) or `fisheye_pair`
+    /// (KITTI360-AG's fisheye 02 + 03, the official loader's; the paper preset's).
+    #[serde(default)]
+    pub colours: magvlaq_data::lidar::colour::PointColours,
 }
 
 fn reference_voxel_m() -> f32 {

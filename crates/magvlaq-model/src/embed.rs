@@ -5,7 +5,7 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::{hconcat, RgbImage};
 use magvlaq_data::kitti360::FISHEYE_SUBDIR;
-use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSource};
+use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSource, PointColours};
 use magvlaq_data::lidar::{utonia_input, UtoniaInput, UtoniaInputConfig};
 use magvlaq_data::{DatasetKind, Modalities, SplitView};
 use magvlaq_geo::UtmZone;
@@ -84,24 +84,44 @@ pub struct GroundRaw {
     pub heading: std::result::Result<f64, String>,
 }
 
-/// Reads query `i` of `view` without the `drop`ped sensor; points are coloured from the
-/// ground camera (perspective or fisheye pair) when `colour`, the camera and the
-/// calibration allow.
-pub fn load_ground_raw(view: &SplitView, i: usize, drop: Option<Drop>, colour: bool) -> Result<GroundRaw> {
+/// Reads query `i` of `view` without the `drop`ped sensor; with `colour` the points are
+/// coloured from that camera (the ground camera: perspective or fisheye pair; or the
+/// fisheye pair whatever the ground camera) when the camera and the calibration allow.
+pub fn load_ground_raw(
+    view: &SplitView,
+    i: usize,
+    drop: Option<Drop>,
+    colour: Option<PointColours>,
+) -> Result<GroundRaw> {
     let modalities = Modalities { camera: drop != Some(Drop::Camera), lidar: drop != Some(Drop::Lidar) };
     // A failed camera gives no point colours either (the RGB channels are zeros).
-    let want_colour = colour && modalities.lidar && modalities.camera && view.calib.is_some();
+    let want_colour = colour.filter(|_| modalities.lidar && modalities.camera && view.calib.is_some());
     let obs = view.load_query(i, modalities).map_err(data_err)?;
     let image = if obs.images.is_empty() {
         None
     } else {
         Some(if obs.images.len() == 1 { obs.images[0].clone() } else { hconcat(&obs.images) })
     };
-    let colours = match (&view.calib, &image, &obs.points) {
-        (Some(calib), Some(img), Some(p)) if want_colour && view.kind == DatasetKind::Kitti360Ag => {
-            let fisheye = view.queries[i].images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
-            Some(colour_from_camera(&p.xyz, img, calib, fisheye)?)
-        }
+    let q = &view.queries[i];
+    let ground_is_fisheye = q.images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
+    let colours = match (&view.calib, &image, &obs.points, want_colour) {
+        (Some(calib), Some(img), Some(p), Some(source)) if view.kind == DatasetKind::Kitti360Ag => match source {
+            PointColours::GroundCamera => Some(colour_from_camera(&p.xyz, img, calib, ground_is_fisheye)?),
+            PointColours::FisheyePair if ground_is_fisheye => Some(colour_from_camera(&p.xyz, img, calib, true)?),
+            PointColours::FisheyePair => {
+                let path = q.fisheye_pair.as_ref().ok_or_else(|| {
+                    ModelError::Config(format!(
+                        "lidar.colours = \"fisheye_pair\": frame {} of {} has no fisheye pair image \
+                         (data_2d_cat0203 missing under {})",
+                        q.frame,
+                        q.sequence,
+                        view.root.display()
+                    ))
+                })?;
+                let pair = magvlaq_data::imageio::read_rgb(path).map_err(data_err)?;
+                Some(colour_from_camera(&p.xyz, &pair, calib, true)?)
+            }
+        },
         _ => None,
     };
     let heading = heading_of(view, i);
@@ -174,7 +194,7 @@ pub fn load_ground_batch(
     view: &SplitView,
     rows: &[usize],
     drop: Option<Drop>,
-    colour: bool,
+    colour: Option<PointColours>,
     lidar: &UtoniaInputConfig,
 ) -> Result<(Vec<RgbImage>, Vec<UtoniaInput>)> {
     let samples = rows
@@ -255,7 +275,13 @@ pub fn embed_rows(
     for (chunk_no, chunk) in rows.chunks(opts.batch).enumerate() {
         let desc = match side {
             Side::Ground => {
-                let (images, clouds) = load_ground_batch(view, chunk, opts.drop, opts.colour_points, &lidar_cfg)?;
+                let (images, clouds) = load_ground_batch(
+                    view,
+                    chunk,
+                    opts.drop,
+                    opts.colour_points.then_some(cfg.lidar.colours),
+                    &lidar_cfg,
+                )?;
                 let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
                 let clouds = if clouds.is_empty() { None } else { Some(clouds) };
                 model.ground_forward(images, clouds.as_deref(), caches.as_deref_mut(), false, device)?.output.descriptor

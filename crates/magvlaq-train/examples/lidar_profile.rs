@@ -15,7 +15,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let view = spec.open(Split::Train)?;
     let device = Device::flex();
     let model = magvlaq_train::trainer::build_model(&cfg, None, None, &device)?;
-    let raw = load_ground_raw(&view, 0, None, true)?;
+    let raw = load_ground_raw(&view, 0, None, Some(Default::default()))?;
     let cloud = cloud_of(&raw, &Default::default())?.ok_or("no cloud")?;
     println!("{} points", cloud.len());
     for _ in 0..reps {

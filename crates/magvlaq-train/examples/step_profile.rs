@@ -33,7 +33,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut images = Vec::new();
         let mut clouds = Vec::new();
         for q in 0..b {
-            let raw = load_ground_raw(&view, q, None, true)?;
+            let raw = load_ground_raw(&view, q, None, Some(cfg.model.lidar.colours))?;
             clouds.extend(cloud_of(&raw, &Default::default())?);
             images.extend(raw.image);
         }

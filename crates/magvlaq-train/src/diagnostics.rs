@@ -74,7 +74,7 @@ pub fn sensor_mass(
     let picks = pick(view.queries.len(), n);
     let (mut image, mut lidar, mut n_img, mut n_pts) = (0.0, 0.0, 0.0, 0.0);
     for &q in &picks {
-        let raw = load_ground_raw(view, q, drop, true)?;
+        let raw = load_ground_raw(view, q, drop, Some(cfg.lidar.colours))?;
         let img = raw.image.as_ref().map(|i| pre.image(i, device)).transpose()?;
         let cloud = cloud_of(&raw, &lidar_cfg)?;
         let att = ground_attention(model, img, cloud.as_ref(), device)?;

@@ -3,6 +3,7 @@
 //! ([`crate::input_stats`]) run the encoders on before the first step.
 
 use burn::tensor::{Device, Tensor};
+use magvlaq_data::lidar::colour::PointColours;
 use magvlaq_data::lidar::{UtoniaInput, UtoniaInputConfig};
 use magvlaq_data::SplitView;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
@@ -26,6 +27,7 @@ pub(crate) struct Sample {
     ground: Preprocess,
     aerial: Preprocess,
     lidar: UtoniaInputConfig,
+    colours: PointColours,
 }
 
 impl Sample {
@@ -40,6 +42,7 @@ impl Sample {
             ground: cfg.model.image.preprocess(),
             aerial: cfg.model.aerial.preprocess(),
             lidar: cfg.model.lidar.input_config(Default::default()),
+            colours: cfg.model.lidar.colours,
         }
     }
 
@@ -51,7 +54,7 @@ impl Sample {
         q: usize,
         device: &Device,
     ) -> Result<(Option<Tensor<4>>, Option<UtoniaInput>)> {
-        let raw = load_ground_raw(view, q, self.drop, true)?;
+        let raw = load_ground_raw(view, q, self.drop, Some(self.colours))?;
         let img = raw.image.as_ref().map(|i| self.ground.image(i, device)).transpose()?;
         Ok((img, cloud_of(&raw, &self.lidar)?))
     }

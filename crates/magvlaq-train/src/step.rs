@@ -140,7 +140,7 @@ fn micro_grads(
         .par_iter()
         .enumerate()
         .map(|(i, tr)| {
-            let mut raw = load_ground_raw(ctx.view, tr.query, drop, true)?;
+            let mut raw = load_ground_raw(ctx.view, tr.query, drop, Some(ctx.cfg.model.lidar.colours))?;
             let stream = [STREAM_AUGMENT, epoch as u64, step, (first + i) as u64];
             let draw = t.augment.draw(Rng::derive(seed, &stream).next_u64());
             let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);

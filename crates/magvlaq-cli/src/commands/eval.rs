@@ -89,7 +89,7 @@ fn tile_image(view: &SplitView, i: usize) -> Result<magvlaq_data::imageio::RgbIm
 pub fn strips(view: &SplitView, e: &Evaluation, n: usize, k: usize, radius: f64, out: &Path) -> Result<()> {
     let mut rows = Vec::new();
     for q in pick(view.queries.len(), n) {
-        let raw = load_ground_raw(view, q, e.setting.drop, false)?;
+        let raw = load_ground_raw(view, q, e.setting.drop, None)?;
         let qpos = view.queries[q].utm;
         let target = (0..view.tiles.len())
             .min_by(|&a, &b| dist(qpos, view.tiles[a].utm).total_cmp(&dist(qpos, view.tiles[b].utm)));
@@ -119,7 +119,7 @@ pub fn heatmaps(
     let apre = cfg.model.aerial.preprocess();
     let mut written = Vec::new();
     for q in pick(view.queries.len(), n) {
-        let raw = load_ground_raw(view, q, drop, true)?;
+        let raw = load_ground_raw(view, q, drop, Some(cfg.model.lidar.colours))?;
         let image = raw.image.as_ref().map(|img| gpre.image(img, device)).transpose()?;
         let cloud = magvlaq_model::embed::cloud_of(&raw, &cfg.model.lidar.input_config(Default::default()))?;
         let att = ground_attention(model, image, cloud.as_ref(), device)?;

@@ -162,7 +162,8 @@ fn sample_tensors(
     let aerial_pre = cfg.model.aerial.preprocess();
     let lidar_cfg = cfg.model.lidar.input_config(Default::default());
     let query = &view.queries[q];
-    let raw = load_ground_raw(view, q, drop, true).with_context(|| format!("reading query {q} ({})", query.frame))?;
+    let raw = load_ground_raw(view, q, drop, Some(cfg.model.lidar.colours))
+        .with_context(|| format!("reading query {q} ({})", query.frame))?;
     let mut out = Vec::new();
     if let Some(img) = &raw.image {
         out.push(Named::tensor("ground.image", ground_pre.image(img, &device)?)?);

@@ -11,6 +11,19 @@ use image::RgbImage;
 use crate::calib::Kitti360Calib;
 use crate::error::{DataError, Result};
 
+/// Which camera a model's points take their colours from (`lidar.colours`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointColours {
+    /// The query's ground camera (KITTI360-AG image_00, or the fisheye pair when that is
+    /// the ground camera); the default.
+    #[default]
+    GroundCamera,
+    /// KITTI360-AG's fisheye pair 02 + 03 whatever the ground camera (the official
+    /// loader's, `datasets_ws_kitti360.py`): a wider view colours more points.
+    FisheyePair,
+}
+
 /// Which camera images colour the points.
 #[derive(Debug, Clone, Copy)]
 pub enum ColourSource<'a> {

@@ -73,7 +73,7 @@ pub fn localize_split(
     let mut outcomes = Vec::with_capacity(view.queries.len());
     for (i, q) in view.queries.iter().enumerate() {
         // Colours come from the localiser (as for a live query), not from the loader.
-        let raw = load_ground_raw(view, i, drop, false)?;
+        let raw = load_ground_raw(view, i, drop, None)?;
         let input = QueryInput { images: raw.image.into_iter().collect(), points: raw.xyz, heading: raw.heading.ok() };
         let answer = loc.localize(&input, k).map_err(|e| TrainError::Invalid(format!("query {i}: {e}")))?;
         let err = |e: f64, n: f64| (e - q.utm[0]).hypot(n - q.utm[1]);
