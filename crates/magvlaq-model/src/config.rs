@@ -42,6 +42,11 @@ pub struct ImageBranchConfig {
     /// The official KITTI360-AG loader crops the 320 px tiles to 256.
     #[serde(default)]
     pub center_crop: usize,
+    /// Which output blocks pass DINOv2's final LayerNorm: `every_block` (the default;
+    /// torch-hub, HF `Dinov2Backbone`) or `last_block` (the official MAG-VLAQ: the
+    /// shallower blocks enter the fusion as the raw residual stream).
+    #[serde(default)]
+    pub final_norm: crate::encoders::dinov2::FinalNorm,
 }
 
 impl ImageBranchConfig {

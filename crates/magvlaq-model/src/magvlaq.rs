@@ -106,7 +106,7 @@ fn image_branch(
         let path = resolve(name)?;
         vit = load_dinov2(vit, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
     }
-    ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)
+    Ok(ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)?.with_final_norm(cfg.final_norm))
 }
 
 /// The aerial encoder's blocks the head reads: the last `scales` of them (the last one

@@ -160,3 +160,35 @@ fn batch_keys_equal_single_image_keys() {
     let other_keys = other.keys(x.into_data()).expect("keys");
     assert!(keys.iter().zip(&other_keys).all(|(a, b)| a != b));
 }
+
+#[test]
+fn only_the_deepest_block_is_final_normed_when_asked() {
+    use magvlaq_model::encoders::dinov2::FinalNorm;
+    let device = Device::flex();
+    let x = structured_batch(2, 28, 42, &device);
+    let every = ImageEncoder::new(random_model(4, &device), AdaptMode::LastK(2), Some(vec![0, 2, 3]), &device)
+        .expect("encoder");
+    let last = every.clone().with_final_norm(FinalNorm::LastBlock);
+    let normed: Vec<Vec<f32>> = every.tokens(x.clone()).expect("tokens").into_iter().map(values).collect();
+    let raw: Vec<Vec<f32>> = last.tokens(x.clone()).expect("tokens").into_iter().map(values).collect();
+    // The deepest block is the same; the shallower ones are the raw residual stream: not
+    // unit-variance rows, and their LayerNorm is the normed tokens.
+    assert!(max_abs_diff(&normed[2], &raw[2]) < 1e-6, "the deepest block is normed either way");
+    let c = 16;
+    for s in 0..2 {
+        assert!(max_abs_diff(&normed[s], &raw[s]) > 1e-2, "block {s} differs");
+        for (row_n, row_r) in normed[s].chunks(c).zip(raw[s].chunks(c)).take(5) {
+            let mean = row_r.iter().sum::<f32>() / c as f32;
+            let var = row_r.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / c as f32;
+            let ln: Vec<f32> = row_r.iter().map(|v| (v - mean) / (var + 1e-6).sqrt()).collect();
+            // The random model's final LayerNorm has unit weight and zero bias.
+            assert!(max_abs_diff(&ln, row_n) < 1e-3, "block {s}: LN(raw) is the normed row");
+        }
+    }
+    // The frozen-prefix cache (raw blocks stored, normed on the way out) serves the same.
+    let mut cache = PrefixCache::in_memory("pre-v1");
+    let cached: Vec<Vec<f32>> = last.tokens_cached(x, &mut cache).expect("cached").into_iter().map(values).collect();
+    for (a, b) in raw.iter().zip(&cached) {
+        assert!(max_abs_diff(a, b) < 1e-5);
+    }
+}

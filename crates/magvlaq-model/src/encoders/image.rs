@@ -4,7 +4,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::dinov2::{Dinov2, TokenGrid};
+use super::dinov2::{Dinov2, FinalNorm, TokenGrid};
 use crate::adapt::AdaptMode;
 use crate::cache::{CachedPrefix, PrefixCache};
 use crate::error::{ModelError, Result};
@@ -20,6 +20,9 @@ pub struct ImageEncoder {
     /// The adaptation mode that was applied.
     #[module(skip)]
     pub mode: AdaptMode,
+    /// Which output blocks are final-normed (every one by default).
+    #[module(skip)]
+    pub final_norm: FinalNorm,
 }
 
 fn to_f32(t: Tensor<3>) -> Result<Vec<f32>> {
@@ -35,7 +38,13 @@ impl ImageEncoder {
         let out_blocks = out_blocks.unwrap_or_else(|| vit.config.default_out_blocks());
         vit.check_blocks(&out_blocks)?;
         let vit = mode.apply(vit, device)?;
-        Ok(Self { vit, out_blocks, mode })
+        Ok(Self { vit, out_blocks, mode, final_norm: FinalNorm::default() })
+    }
+
+    /// The encoder with `norm` choosing which output blocks pass the final LayerNorm.
+    pub fn with_final_norm(mut self, norm: FinalNorm) -> Self {
+        self.final_norm = norm;
+        self
     }
 
     /// Blocks `0..frozen_prefix()` have no trainable parameters and are cacheable.
@@ -44,10 +53,11 @@ impl ImageEncoder {
         self.mode.first_trainable_block(self.vit.blocks.len()).min(last + 1)
     }
 
-    /// Patch tokens of each output block, final-normed, CLS and registers dropped.
+    /// Patch tokens of each output block, final-normed (all, or the deepest only with
+    /// [`FinalNorm::LastBlock`]), CLS and registers dropped.
     /// images: [B, 3, H, W] -> one [B, N, C] per output block, N = (H/14)(W/14)
     pub fn tokens(&self, images: Tensor<4>) -> Result<Vec<Tensor<3>>> {
-        self.vit.tokens(images, &self.out_blocks)
+        self.vit.tokens_with(images, &self.out_blocks, self.final_norm)
     }
 
     /// As [`tokens`](Self::tokens), but the frozen prefix of each image comes from
@@ -113,6 +123,6 @@ impl ImageEncoder {
         }
         let last = self.out_blocks.iter().copied().max().unwrap_or(0);
         self.vit.run_blocks(hidden, grid, prefix..last + 1, &self.out_blocks, &mut kept);
-        Ok(self.vit.select(kept, grid, &self.out_blocks))
+        Ok(self.vit.select_with(kept, grid, &self.out_blocks, self.final_norm))
     }
 }

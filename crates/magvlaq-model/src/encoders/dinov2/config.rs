@@ -164,3 +164,16 @@ mod tests {
         assert!(Dinov2Config::custom(10, 1, 3, FfnKind::Mlp).validate().is_err());
     }
 }
+
+/// Which kept blocks pass through the final LayerNorm before they leave the encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FinalNorm {
+    /// Every kept block (torch-hub `get_intermediate_layers(norm=True)`, HF
+    /// `Dinov2Backbone`); the default.
+    #[default]
+    EveryBlock,
+    /// Only the deepest kept block; the shallower ones are the raw residual stream (the
+    /// official MAG-VLAQ `network_mm/image_fe.py`).
+    LastBlock,
+}

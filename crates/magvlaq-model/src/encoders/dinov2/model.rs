@@ -5,7 +5,7 @@ use burn::nn::{LayerNorm, LayerNormConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::block::Block;
-use super::config::Dinov2Config;
+use super::config::{Dinov2Config, FinalNorm};
 use super::embed::Embeddings;
 use super::fast::{FastBlock, Workspace};
 use super::train_op;
@@ -142,20 +142,42 @@ impl Dinov2 {
     /// HF `Dinov2Backbone` do), in the order of `out_blocks`.
     /// images: [B, 3, H, W] -> one [B, N, C] per entry, N = (H/14)(W/14)
     pub fn tokens(&self, images: Tensor<4>, out_blocks: &[usize]) -> Result<Vec<Tensor<3>>> {
+        self.tokens_with(images, out_blocks, FinalNorm::EveryBlock)
+    }
+
+    /// As [`tokens`](Self::tokens), with `norm` choosing which blocks are final-normed.
+    /// images: [B, 3, H, W] -> one [B, N, C] per entry
+    pub fn tokens_with(&self, images: Tensor<4>, out_blocks: &[usize], norm: FinalNorm) -> Result<Vec<Tensor<3>>> {
         self.check_blocks(out_blocks)?;
         let (x, grid) = self.embed(images)?;
         let last = out_blocks.iter().copied().max().unwrap_or(0);
         let mut kept = Vec::new();
         self.run_blocks(x, grid, 0..last + 1, out_blocks, &mut kept);
-        Ok(self.select(kept, grid, out_blocks))
+        Ok(self.select_with(kept, grid, out_blocks, norm))
     }
 
     /// Orders and normalises kept raw block outputs.
     pub fn select(&self, kept: Vec<(usize, Tensor<3>)>, grid: TokenGrid, out_blocks: &[usize]) -> Vec<Tensor<3>> {
+        self.select_with(kept, grid, out_blocks, FinalNorm::EveryBlock)
+    }
+
+    /// Orders kept raw block outputs and drops CLS and registers; `norm` says which pass
+    /// through the final LayerNorm (every one, or only the deepest of `out_blocks`).
+    pub fn select_with(
+        &self,
+        kept: Vec<(usize, Tensor<3>)>,
+        grid: TokenGrid,
+        out_blocks: &[usize],
+        norm: FinalNorm,
+    ) -> Vec<Tensor<3>> {
+        let deepest = out_blocks.iter().copied().max();
         out_blocks
             .iter()
             .filter_map(|b| kept.iter().find(|(i, _)| i == b))
-            .map(|(_, x)| self.patch_tokens(x.clone(), grid))
+            .map(|(b, x)| match norm {
+                FinalNorm::LastBlock if Some(*b) != deepest => x.clone().narrow(1, grid.prefix, grid.h * grid.w),
+                _ => self.patch_tokens(x.clone(), grid),
+            })
             .collect()
     }
 
