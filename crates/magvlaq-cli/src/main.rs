@@ -86,76 +86,29 @@ mod tests {
     fn sequences_of(args: &[&str]) -> commands::SequenceArgs {
         let cli = Cli::try_parse_from(args).unwrap_or_else(|e| panic!("{args:?}: {e}"));
         match cli.command {
-            Command::Embed(a) => a.sequences,
+            Command::Embed(a) => a.source.sequences,
             Command::Train(a) => a.split.sequences,
             Command::Inspect(a) => a.split.sequences,
             Command::Index(commands::index::IndexCommand::Build(a)) => a.sequences,
             Command::Localize(a) => a.sequences,
-            Command::Preprocess(a) => a.sequences,
+            Command::Preprocess(a) => a.source.sequences,
             other => panic!("{other:?} opens no dataset"),
         }
     }
 
     #[test]
     fn every_command_that_opens_a_dataset_takes_the_sequence_choice() {
-        let commands: [&[&str]; 6] = [
-            &[
-                "magvlaq",
-                "preprocess",
-                "--config",
-                "c.toml",
-                "--dataset",
-                "kitti360-ag",
-                "--root",
-                "r",
-                "--index",
-                "0",
-                "--out",
-                "x.safetensors",
-            ],
-            &[
-                "magvlaq",
-                "embed",
-                "--config",
-                "c.toml",
-                "--dataset",
-                "kitti360-ag",
-                "--root",
-                "r",
-                "--side",
-                "ground",
-                "--out",
-                "o.npy",
-            ],
-            &["magvlaq", "train", "--config", "c.toml", "--dataset", "kitti360-ag", "--root", "r", "--run", "run"],
-            &["magvlaq", "inspect", "--dataset", "kitti360-ag", "--root", "r"],
-            &[
-                "magvlaq",
-                "index",
-                "build",
-                "--checkpoint",
-                "run",
-                "--dataset",
-                "kitti360-ag",
-                "--root",
-                "r",
-                "--out",
-                "idx",
-            ],
-            &[
-                "magvlaq",
-                "localize",
-                "--index",
-                "idx",
-                "--checkpoint",
-                "run",
-                "--dataset",
-                "kitti360-ag",
-                "--root",
-                "r",
-            ],
+        let commands = [
+            "magvlaq preprocess --config c.toml --dataset kitti360-ag --root r --index 0 --out x.safetensors",
+            "magvlaq embed --config c.toml --dataset kitti360-ag --root r --side ground --out o.npy",
+            "magvlaq train --config c.toml --dataset kitti360-ag --root r --run run",
+            "magvlaq inspect --dataset kitti360-ag --root r",
+            "magvlaq index build --checkpoint run --dataset kitti360-ag --root r --out idx",
+            "magvlaq localize --index idx --checkpoint run --dataset kitti360-ag --root r",
         ];
-        for base in commands {
+        for line in commands {
+            let base: Vec<&str> = line.split_whitespace().collect();
+            let base = base.as_slice();
             let default = sequences_of(base);
             assert!(default.sequences.is_empty() && !default.all_sequences, "{base:?}: the paper's seven by default");
             let named = sequences_of(&[base, &["--sequences", "0002,0009"]].concat());

@@ -60,7 +60,12 @@ fn the_demo_preset_beats_its_untrained_self_on_held_out_drives() {
     synth.frames_per_sequence = FRAMES;
     generate(&synth, &world, &|_| {}).expect("world");
 
-    let overrides = [format!("train.queries_per_epoch={QUERIES}"), format!("train.cache_refresh={CACHE_REFRESH}")];
+    // One epoch, as the bars were measured (the demo preset trains two since finding 46).
+    let overrides = [
+        "train.epochs=1".to_string(),
+        format!("train.queries_per_epoch={QUERIES}"),
+        format!("train.cache_refresh={CACHE_REFRESH}"),
+    ];
     let cfg = RunConfig::from_toml(DEMO, "configs/demo.toml", &overrides).expect("config");
     let spec = DataSpec {
         split: SplitConfig { train_downsample: 1, ..SplitConfig::default() },

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
+use magvlaq_data::{DatasetKind, Split};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{embed_split, EmbedOptions, Side};
@@ -26,19 +26,11 @@ pub struct EmbedArgs {
     /// encoders use the pretrained weights the config names and the head is untrained.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    #[arg(long)]
-    pub dataset: DatasetKind,
-    #[arg(long)]
-    pub root: PathBuf,
-    #[arg(long, default_value = "test")]
-    pub split: Split,
+    #[command(flatten)]
+    pub source: super::SplitSource,
     /// ground (queries) or aerial (tiles).
     #[arg(long)]
     pub side: String,
-    #[arg(long, default_value = "satellite")]
-    pub maps: MapSelection,
-    #[command(flatten)]
-    pub sequences: super::SequenceArgs,
     /// Drop a sensor at test time: camera or lidar.
     #[arg(long)]
     pub drop: Option<String>,
@@ -108,8 +100,7 @@ pub fn run(args: &EmbedArgs) -> Result<()> {
         other => anyhow::bail!("--side {other:?}: ground or aerial"),
     };
     let drop = super::eval::parse_drop(args.drop.as_deref())?;
-    let data_cfg = DatasetConfig { maps: args.maps, kitti: args.sequences.kitti(), ..Default::default() };
-    let view = super::open_split(args.dataset, &args.root, args.split, &data_cfg, false)?;
+    let view = args.source.open()?;
     let device = Device::flex();
     let model = load_model(&cfg, args.checkpoint.as_deref(), &device)?;
     let n = if side == Side::Ground { view.queries.len() } else { view.tiles.len() };
@@ -124,7 +115,14 @@ pub fn run(args: &EmbedArgs) -> Result<()> {
     bar.finish_and_clear();
     magvlaq_retrieval::npy::write_npy(&args.out, &emb.data, emb.ids.len(), emb.dim)
         .with_context(|| format!("writing {}", args.out.display()))?;
-    let rows = Rows { side, split: args.split, dataset: args.dataset, ids: &emb.ids, utm: &emb.utm, zones: &emb.zones };
+    let rows = Rows {
+        side,
+        split: args.source.split,
+        dataset: args.source.dataset,
+        ids: &emb.ids,
+        utm: &emb.utm,
+        zones: &emb.zones,
+    };
     let ids = ids_path(&args.out);
     magvlaq_data::atomic::write_atomic(&ids, &serde_json::to_vec_pretty(&rows)?)
         .with_context(|| format!("writing {}", ids.display()))?;

@@ -56,6 +56,32 @@ impl SequenceArgs {
     }
 }
 
+/// One split of a dataset root, as the commands that read a split name it.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SplitSource {
+    /// Dataset layout: kitti360-ag or nuscenes-ag.
+    #[arg(long)]
+    pub dataset: magvlaq_data::DatasetKind,
+    /// Dataset root folder.
+    #[arg(long)]
+    pub root: std::path::PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: magvlaq_data::Split,
+    /// Map types: satellite, roadmap or both.
+    #[arg(long, default_value = "satellite")]
+    pub maps: magvlaq_data::MapSelection,
+    #[command(flatten)]
+    pub sequences: SequenceArgs,
+}
+
+impl SplitSource {
+    /// Opens the split (an empty one is an error), warning about left-out sequences.
+    pub fn open(&self) -> anyhow::Result<magvlaq_data::SplitView> {
+        let cfg = magvlaq_data::DatasetConfig { maps: self.maps, kitti: self.sequences.kitti(), ..Default::default() };
+        open_split(self.dataset, &self.root, self.split, &cfg, false)
+    }
+}
+
 /// Opens one split of `root` (an empty one only with `allow_empty`), naming the split and
 /// root on failure, and warns once per root about sequences the choice leaves out.
 pub fn open_split(

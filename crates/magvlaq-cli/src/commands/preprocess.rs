@@ -24,7 +24,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use magvlaq_data::lidar::features::UTONIA_IN_CHANNELS;
-use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split, SplitView};
+use magvlaq_data::{Split, SplitView};
 use magvlaq_model::burn::tensor::{Device, Tensor};
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch};
 use magvlaq_train::RunConfig;
@@ -45,19 +45,11 @@ pub struct PreprocessArgs {
     /// Config overrides, key=value (repeatable).
     #[arg(long = "set")]
     pub set: Vec<String>,
-    #[arg(long)]
-    pub dataset: DatasetKind,
-    #[arg(long)]
-    pub root: PathBuf,
-    #[arg(long, default_value = "test")]
-    pub split: Split,
+    #[command(flatten)]
+    pub source: super::SplitSource,
     /// The query's row in the split (0-based, in `inspect`'s order).
     #[arg(long)]
     pub index: usize,
-    #[arg(long, default_value = "satellite")]
-    pub maps: MapSelection,
-    #[command(flatten)]
-    pub sequences: super::SequenceArgs,
     /// Drop a sensor as at test time: camera or lidar.
     #[arg(long)]
     pub drop: Option<String>,
@@ -124,14 +116,13 @@ fn tiles_by_distance(view: &SplitView, q: usize) -> Vec<(usize, f64)> {
 pub fn run(a: &PreprocessArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set).with_context(|| format!("reading {}", a.config.display()))?;
     let drop = super::eval::parse_drop(a.drop.as_deref())?;
-    let data_cfg = DatasetConfig { maps: a.maps, kitti: a.sequences.kitti(), ..Default::default() };
-    let view = super::open_split(a.dataset, &a.root, a.split, &data_cfg, false)?;
+    let view = a.source.open()?;
     if a.index >= view.queries.len() {
         bail!(
             "--index {}: the {} split of {} has {} queries (0..{})",
             a.index,
-            a.split,
-            a.root.display(),
+            a.source.split,
+            a.source.root.display(),
             view.queries.len(),
             view.queries.len()
         );
