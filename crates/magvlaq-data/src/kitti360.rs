@@ -220,6 +220,8 @@ pub fn read_split(
             require_dir(dir, &format!("sequence {seq}"))?;
         }
         let names = frames(&seq, &d, opts.camera)?;
+        // `frames` checked the fisheye folder's frames against the others when it exists.
+        let has_fisheye = d.fisheye.is_dir();
         let mut poses = Vec::new();
         for i in split_cfg.indices(names.len(), split) {
             let pose_path = d.poses.join(format!("{}.txt", names[i]));
@@ -259,8 +261,7 @@ pub fn read_split(
                 lidar,
                 point_format: opts.point_format,
                 pose_source: pose_path,
-                // `frames` checked the folder's frames against the others when it exists.
-                fisheye_pair: d.fisheye.is_dir().then(|| d.fisheye.join(format!("{frame}.png"))),
+                fisheye_pair: has_fisheye.then(|| d.fisheye.join(format!("{frame}.png"))),
             });
         }
         tiles.extend(read_tiles(root, &seq, split, maps, split_cfg, zone)?);
