@@ -299,6 +299,28 @@ fn tiny_demo_prints_the_table() {
     let parsed: serde_json::Value = serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
     assert_eq!(parsed["rows"].as_array().map(Vec::len), Some(11));
     assert!(err.trim().is_empty(), "--quiet wrote to stderr:\n{err}");
+    // The finished runs were reused, and the rows computed again (chance, the untrained
+    // model, the unseen world) came out the same: every random weight follows the seed.
+    let recall = |j: &serde_json::Value| -> Vec<serde_json::Value> {
+        j["rows"].as_array().expect("rows").iter().map(|r| r["recall_at"].clone()).collect()
+    };
+    assert_eq!(recall(&parsed), recall(&j), "a rerun of the demo changed its numbers");
+    for key in ["gem", "vlaq", "odec"] {
+        assert!(dir.path().join(format!("runs/{key}-seed0/demo-run.json")).is_file(), "{key}: no record");
+    }
+
+    // A run whose record no longer matches is trained again, saying why; the others are
+    // reused; retraining with the same seed gives the same numbers in a new process.
+    let record = dir.path().join("runs/gem-seed0/demo-run.json");
+    let mut r = read_json(&record);
+    r["config"] = serde_json::Value::String("edited".into());
+    std::fs::write(&record, serde_json::to_vec(&r).expect("json")).expect("write");
+    let o = magvlaq().args(["demo", "--preset", "tiny", "--out"]).arg(dir.path()).output().expect("demo");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    let _ = ok(o, "demo, resumed");
+    assert!(err.contains("gem-seed0: not reused (its config differs); training again"), "{err}");
+    assert!(err.contains("training odec seed 0: reused"), "{err}");
+    assert_eq!(recall(&read_json(&dir.path().join("demo.json"))), recall(&j), "retraining changed the numbers");
 
     // A world folder of another seed is refused, not silently reused.
     std::fs::remove_dir_all(dir.path().join("world-tiny")).expect("rm");

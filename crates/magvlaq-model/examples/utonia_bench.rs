@@ -168,7 +168,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let stages = config.stages();
     let device = if backward { Device::flex().autodiff() } else { Device::flex() };
     let t = Instant::now();
-    let model = Utonia::new(&config, &device)?;
+    let model = Utonia::new(&config, 0, &device)?;
     let mode = if backward { UtoniaAdapt::LastStages(1) } else { UtoniaAdapt::Frozen };
     let encoder = UtoniaEncoder::new(model, mode, Some(vec![stages - 1]))?;
     encoder.visit(&mut Materialise);

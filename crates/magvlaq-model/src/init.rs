@@ -53,13 +53,31 @@ pub fn linear(d_in: usize, d_out: usize, rng: &mut SeededRng, device: &Device) -
     linear_with(d_in, d_out, bound, Some(bound), rng, device)
 }
 
+/// A Linear layer `[d_in, d_out]` with PyTorch's default init, without a bias when `bias`
+/// is false.
+pub fn linear_bias(d_in: usize, d_out: usize, bias: bool, rng: &mut SeededRng, device: &Device) -> Linear {
+    let mut l = linear(d_in, d_out, rng, device);
+    if !bias {
+        l.bias = None;
+    }
+    l
+}
+
+/// N(0, std^2) values as a tensor of `shape`.
+pub fn normal_tensor<const D: usize>(shape: [usize; D], std: f64, rng: &mut SeededRng, device: &Device) -> Tensor<D> {
+    let n = shape.iter().product();
+    tensor((0..n).map(|_| rng.normal() * std).collect(), shape, device)
+}
+
 /// A Linear layer with Xavier-uniform weights and zero bias (the reference's DeltaQ init).
 pub fn linear_xavier_zero_bias(d_in: usize, d_out: usize, rng: &mut SeededRng, device: &Device) -> Linear {
     let bound = (6.0 / (d_in + d_out) as f64).sqrt();
     linear_with(d_in, d_out, bound, None, rng, device)
 }
 
-fn linear_with(
+/// A Linear layer `[d_in, d_out]` with U(-w_bound, w_bound) weights and U(-b, b) bias
+/// (zero bias for None).
+pub fn linear_with(
     d_in: usize,
     d_out: usize,
     w_bound: f64,

@@ -96,17 +96,28 @@ pub struct MagVlaq {
     pub head: MagVlaqHead,
 }
 
+/// Seed offsets (from `head.seed`) of the random weights of each branch: the image
+/// branches' ViTs (overwritten when weights load) and Utonia.
+const SEED_IMAGE: u64 = 0x1A;
+const SEED_AERIAL: u64 = 0x2A;
+const SEED_UTONIA: u64 = 0x3A;
+/// Seed offset of an image branch's new adaptation weights (LoRA, adapters) from its
+/// branch seed.
+const SEED_ADAPT: u64 = 0x100;
+
 fn image_branch(
     cfg: &ImageBranchConfig,
     resolve: Option<WeightsResolver<'_>>,
+    seed: u64,
     device: &Device,
 ) -> Result<ImageEncoder> {
-    let mut vit = Dinov2::new(&Dinov2Config::preset(cfg.preset, cfg.registers), device)?;
+    let mut vit = Dinov2::new(&Dinov2Config::preset(cfg.preset, cfg.registers), seed, device)?;
     if let (Some(name), Some(resolve)) = (&cfg.weights, resolve) {
         let path = resolve(name)?;
         vit = load_dinov2(vit, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
     }
-    Ok(ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), device)?.with_final_norm(cfg.final_norm))
+    Ok(ImageEncoder::new(vit, cfg.adapt.clone(), Some(cfg.out_blocks.clone()), seed.wrapping_add(SEED_ADAPT), device)?
+        .with_final_norm(cfg.final_norm))
 }
 
 /// The aerial encoder's blocks the head reads: the last `scales` of them (the last one
@@ -153,10 +164,10 @@ impl MagVlaq {
     /// them; without one, all weights are random (tests, from-scratch training).
     pub fn new(cfg: &ModelConfig, resolve: Option<WeightsResolver<'_>>, device: &Device) -> Result<Self> {
         cfg.validate()?;
-        let image = image_branch(&cfg.image, resolve, device)?;
-        let aerial = image_branch(&cfg.aerial, resolve, device)?;
+        let image = image_branch(&cfg.image, resolve, cfg.head.seed.wrapping_add(SEED_IMAGE), device)?;
+        let aerial = image_branch(&cfg.aerial, resolve, cfg.head.seed.wrapping_add(SEED_AERIAL), device)?;
         let utonia_cfg = UtoniaConfig { patch_rule: cfg.lidar.patch_rule, ..UtoniaConfig::preset(cfg.lidar.preset) };
-        let mut utonia = Utonia::new(&utonia_cfg, device)?;
+        let mut utonia = Utonia::new(&utonia_cfg, cfg.head.seed.wrapping_add(SEED_UTONIA), device)?;
         if let (Some(name), Some(resolve)) = (&cfg.lidar.weights, resolve) {
             let path = resolve(name)?;
             utonia = load_utonia(utonia, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;

@@ -54,15 +54,15 @@ fn check_fd(enc: &ImageEncoder, x: Tensor<4>, get: impl Fn(&mut ImageEncoder) ->
 fn trainable_blocks_and_lora_pass_finite_differences() {
     let device = Device::flex().autodiff();
     let x = structured_batch(1, 28, 28, &device);
-    let enc =
-        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(2), Some(vec![1, 2]), &device).expect("encoder");
+    let enc = ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(2), Some(vec![1, 2]), 0, &device)
+        .expect("encoder");
     check_fd(&enc, x.clone(), |e| &mut e.vit.blocks[2].mlp.fc1.base.weight, "last block fc1");
     check_fd(&enc, x.clone(), |e| &mut e.vit.blocks[1].attn.qkv.base.weight, "block 1 qkv");
     let grads = loss(&enc, x.clone()).backward();
     assert!(enc.vit.blocks[0].attn.qkv.base.weight.val().grad(&grads).is_none());
 
     let lora = LoraConfig { rank: 2, alpha: 4.0, blocks: vec![1, 2] };
-    let mut enc = ImageEncoder::new(random_model(3, &device), AdaptMode::Lora(lora), None, &device).expect("lora");
+    let mut enc = ImageEncoder::new(random_model(3, &device), AdaptMode::Lora(lora), None, 0, &device).expect("lora");
     // B starts at zero; give it values so that A's gradient is not trivially zero.
     for b in &mut enc.vit.blocks[1..] {
         if let Some(l) = b.attn.qkv.lora.as_mut() {
@@ -77,7 +77,8 @@ fn trainable_blocks_and_lora_pass_finite_differences() {
 
     for kind in [AdapterKind::Mlp, AdapterKind::MultiConv] {
         let cfg = AdapterConfig { kind, bottleneck: 4, blocks: vec![2] };
-        let enc = ImageEncoder::new(random_model(3, &device), AdaptMode::Adapter(cfg), None, &device).expect("adapter");
+        let enc =
+            ImageEncoder::new(random_model(3, &device), AdaptMode::Adapter(cfg), None, 0, &device).expect("adapter");
         let grads = loss(&enc, x.clone()).backward();
         let b = &enc.vit.blocks[2];
         let up = match kind {
@@ -88,7 +89,7 @@ fn trainable_blocks_and_lora_pass_finite_differences() {
         assert!(b.mlp.fc1.base.weight.val().grad(&grads).is_none(), "{kind:?} backbone frozen");
     }
 
-    let frozen = ImageEncoder::new(random_model(3, &device), AdaptMode::Frozen, None, &device).expect("frozen");
+    let frozen = ImageEncoder::new(random_model(3, &device), AdaptMode::Frozen, None, 0, &device).expect("frozen");
     let grads = loss(&frozen, x.clone().require_grad()).backward();
     assert!(frozen.vit.blocks[2].mlp.fc1.base.weight.val().grad(&grads).is_none());
 }
@@ -97,7 +98,7 @@ fn trainable_blocks_and_lora_pass_finite_differences() {
 fn prefix_cache_serves_the_same_tokens_and_invalidates() {
     let device = Device::flex();
     let x = structured_batch(2, 28, 42, &device);
-    let enc = ImageEncoder::new(random_model(4, &device), AdaptMode::LastK(2), Some(vec![0, 2, 3]), &device)
+    let enc = ImageEncoder::new(random_model(4, &device), AdaptMode::LastK(2), Some(vec![0, 2, 3]), 0, &device)
         .expect("encoder");
     assert_eq!(enc.frozen_prefix(), 2);
     let plain: Vec<Vec<f32>> = enc.tokens(x.clone()).expect("tokens").into_iter().map(values).collect();
@@ -144,7 +145,7 @@ fn batch_keys_equal_single_image_keys() {
     let device = Device::flex();
     let x = structured_batch(3, 28, 42, &device);
     let enc =
-        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), &device).expect("encoder");
+        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), 0, &device).expect("encoder");
     let mut cache = PrefixCache::in_memory("pre-v1");
     enc.tokens_cached(x.clone(), &mut cache).expect("bind");
     let keys = cache.keys(x.clone().into_data()).expect("keys");
@@ -166,7 +167,7 @@ fn only_the_deepest_block_is_final_normed_when_asked() {
     use magvlaq_model::encoders::dinov2::FinalNorm;
     let device = Device::flex();
     let x = structured_batch(2, 28, 42, &device);
-    let every = ImageEncoder::new(random_model(4, &device), AdaptMode::LastK(2), Some(vec![0, 2, 3]), &device)
+    let every = ImageEncoder::new(random_model(4, &device), AdaptMode::LastK(2), Some(vec![0, 2, 3]), 0, &device)
         .expect("encoder");
     let last = every.clone().with_final_norm(FinalNorm::LastBlock);
     let normed: Vec<Vec<f32>> = every.tokens(x.clone()).expect("tokens").into_iter().map(values).collect();

@@ -25,14 +25,14 @@ fn unit_descriptors_invariant_to_order_and_padding() {
     let dev = Device::flex();
     let boq = Boq::new(&cfg(), 1, &dev).unwrap();
     let x = rand3([2, 7, 12], 2, &dev);
-    let d = vals(boq.forward(x.clone(), None));
+    let d = vals(boq.forward(x.clone(), None).unwrap());
     assert_eq!(d.len(), 2 * 128);
     for row in d.chunks(128) {
         assert!((row.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4);
     }
     // Reverse the token order: same descriptor.
     let idx = Tensor::<1, burn::tensor::Int>::from_ints([6, 5, 4, 3, 2, 1, 0], &dev);
-    let rev = vals(boq.forward(x.clone().select(1, idx), None));
+    let rev = vals(boq.forward(x.clone().select(1, idx), None).unwrap());
     for (a, b) in d.iter().zip(&rev) {
         assert!((a - b).abs() < 1e-4, "{a} vs {b}");
     }
@@ -40,8 +40,8 @@ fn unit_descriptors_invariant_to_order_and_padding() {
     let x0 = x.clone().narrow(0, 0, 1);
     let padded = Tensor::cat(vec![x0.clone(), rand3([1, 3, 12], 9, &dev)], 1);
     let mask = Tensor::<2>::from_data(TensorData::new(vec![1f32, 1., 1., 1., 1., 1., 1., 0., 0., 0.], [1, 10]), &dev);
-    let a = vals(boq.forward(x0, None));
-    let b = vals(boq.forward(padded, Some(mask)));
+    let a = vals(boq.forward(x0, None).unwrap());
+    let b = vals(boq.forward(padded, Some(mask)).unwrap());
     for (p, q) in a.iter().zip(&b) {
         assert!((p - q).abs() < 1e-4, "{p} vs {q}");
     }

@@ -71,7 +71,7 @@ fn boq_matches_the_official_module() {
     // [B, C, H, W] -> tokens [B, H*W, C], row-major over the grid as torch's flatten(2).
     let x: Tensor<4> = get(&sd, "x", &dev);
     let tokens = x.reshape([2, 12, 6]).swap_dims(1, 2);
-    let got = boq.forward(tokens, None).into_data().try_to_vec::<f32>().unwrap();
+    let got = boq.forward(tokens, None).unwrap().into_data().try_to_vec::<f32>().unwrap();
     let want = get::<2>(&sd, "out", &dev).into_data().try_to_vec::<f32>().unwrap();
     assert_eq!(got.len(), want.len());
     let err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);

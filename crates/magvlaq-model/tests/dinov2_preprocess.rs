@@ -70,7 +70,7 @@ fn cache_is_keyed_by_the_preprocessing_hash() {
     let pre = Preprocess::square(28);
     let x = pre.image(&img, &device).expect("pre");
     let enc =
-        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), &device).expect("encoder");
+        ImageEncoder::new(random_model(3, &device), AdaptMode::LastK(1), Some(vec![2]), 0, &device).expect("encoder");
     let dir = tempfile::tempdir().expect("tmp");
     let mut cache = PrefixCache::on_disk_for(&pre, dir.path()).expect("cache");
     enc.tokens_cached(x.clone(), &mut cache).expect("fill");

@@ -37,7 +37,7 @@ fn fused_block_gradients_with_an_untracked_input_equal_burn_gradients() {
 fn check_block_gradients(input_grad: bool) {
     let device = Device::flex().autodiff();
     device.seed(11);
-    let mut vit = Dinov2::new(&tiny_config("mlp"), &device).expect("config");
+    let mut vit = Dinov2::new(&tiny_config("mlp"), 0, &device).expect("config");
     let block = &mut vit.blocks[1];
     randomise(&mut block.ls1, 0.5, &device);
     randomise(&mut block.ls2, 0.5, &device);
@@ -106,12 +106,12 @@ fn check_block_gradients(input_grad: bool) {
 fn the_fused_op_declines_what_it_does_not_implement() {
     // No autodiff: the inference path handles it, the op declines.
     let device = Device::flex();
-    let vit = Dinov2::new(&tiny_config("mlp"), &device).expect("config");
+    let vit = Dinov2::new(&tiny_config("mlp"), 0, &device).expect("config");
     let (x, _) = vit.embed(structured_batch(1, 28, 28, &device)).expect("embed");
     assert!(forward_fused(&vit.blocks[0], x, vit.config.layer_norm_eps).is_none());
     // SwiGLU feed-forward: burn's composed operations.
     let device = Device::flex().autodiff();
-    let vit = Dinov2::new(&tiny_config("swiglu"), &device).expect("config");
+    let vit = Dinov2::new(&tiny_config("swiglu"), 0, &device).expect("config");
     let (x, _) = vit.embed(structured_batch(1, 28, 28, &device)).expect("embed");
     assert!(forward_fused(&vit.blocks[0], x, vit.config.layer_norm_eps).is_none());
 }

@@ -46,7 +46,7 @@ fn dinov2_fused_blocks_equal_the_burn_blocks() {
     let device = Device::flex();
     device.seed(3);
     for family in ["mlp", "swiglu", "reg4"] {
-        let mut vit = Dinov2::new(&tiny_config(family), &device).expect("config");
+        let mut vit = Dinov2::new(&tiny_config(family), 0, &device).expect("config");
         perturb(&mut vit, &device);
         let (x, grid) = vit.embed(structured_batch(3, 42, 28, &device)).expect("embed");
         let [b, t, _] = x.dims();
@@ -76,8 +76,8 @@ fn dinov2_run_blocks_takes_the_fused_path_and_keeps_outputs() {
         .enumerate()
         .map(|(i, mut blk)| {
             if lora.blocks.contains(&i) {
-                blk.attn.qkv = blk.attn.qkv.with_lora(&lora, &device);
-                blk.mlp.fc2 = blk.mlp.fc2.with_lora(&lora, &device);
+                blk.attn.qkv = blk.attn.qkv.with_lora(&lora, &mut magvlaq_model::init::SeededRng::new(0), &device);
+                blk.mlp.fc2 = blk.mlp.fc2.with_lora(&lora, &mut magvlaq_model::init::SeededRng::new(0), &device);
                 for p in [&mut blk.attn.qkv, &mut blk.mlp.fc2] {
                     if let Some(l) = p.lora.as_mut() {
                         randomise(&mut l.b, 0.2, &device);
@@ -156,7 +156,7 @@ fn utonia_fused_stages_equal_the_burn_blocks() {
     let device = Device::flex();
     device.seed(5);
     let config = UtoniaConfig::preset(UtoniaPreset::Tiny);
-    let model = Utonia::new(&config, &device).expect("config");
+    let model = Utonia::new(&config, 0, &device).expect("config");
     let inputs = [cloud(1, 700), cloud(2, 450)];
     let batch = UtoniaBatch::new(&inputs, &config, config.stages(), &device).expect("batch");
     let mut x = model.embedding.forward(batch.feat.clone());

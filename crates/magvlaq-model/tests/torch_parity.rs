@@ -45,7 +45,7 @@ fn family_weights(family: &str) -> StateDict {
 }
 
 fn family_model(family: &str, device: &Device) -> Dinov2 {
-    let model = Dinov2::new(&tiny_config(family), device).expect("config");
+    let model = Dinov2::new(&tiny_config(family), 0, device).expect("config");
     load_dinov2(model, family_weights(family)).expect("weights fit")
 }
 
@@ -96,7 +96,7 @@ fn last_two_block_gradients_match_torch() {
     for family in ["mlp", "swiglu"] {
         let io = load(&format!("{family}.io.safetensors"));
         let model = family_model(family, &device);
-        let model = AdaptMode::LastK(2).apply(model, &device).expect("adapt");
+        let model = AdaptMode::LastK(2).apply(model, 0, &device).expect("adapt");
         let x: Tensor<4> = tensor(&io["pixel_values"], &device);
         let r: Tensor<3> = tensor(&io["loss_weights"], &device);
         let loss = (model.last_hidden_state(x).expect("forward") * r).sum();
@@ -143,7 +143,7 @@ fn weight_errors_list_missing_unexpected_and_misshaped_keys() {
     let mut bad = dict["encoder.layer.0.norm1.weight"].clone();
     bad.shape = vec![2, 12];
     dict.insert("encoder.layer.0.norm1.weight".into(), bad);
-    let model = Dinov2::new(&tiny_config("swiglu"), &device).expect("config");
+    let model = Dinov2::new(&tiny_config("swiglu"), 0, &device).expect("config");
     match load_dinov2(model, dict) {
         Err(ModelError::Weights { missing, unexpected, mismatched }) => {
             assert_eq!(missing, vec!["layernorm.bias".to_string()]);
@@ -172,7 +172,7 @@ fn transformers5_attention_names_load_the_same_model() {
         renamed.insert(k, t);
     }
     assert!(renamed.keys().any(|k| k.ends_with("attention.o_proj.weight")));
-    let model = Dinov2::new(&tiny_config("reg4"), &device).expect("config");
+    let model = Dinov2::new(&tiny_config("reg4"), 0, &device).expect("config");
     let model = load_dinov2(model, renamed).expect("transformers 5 names load");
     let x: Tensor<4> = tensor(&io["pixel_values"], &device);
     let last = values(model.last_hidden_state(x.clone()).expect("forward"));

@@ -64,7 +64,7 @@ fn sparse_conv_matches_dense_conv3d_forward_and_gradients() {
     let config = UtoniaConfig::preset(UtoniaPreset::Tiny);
     let coord: Vec<[f32; 3]> = voxels.iter().map(|g| g.map(|v| v as f32 * 0.01)).collect();
     let geo = StageGeometry::new(voxels.clone(), coord, vec![n], 0, None, &config, &device).expect("geometry");
-    let mut conv = SubMConv3d::new(C_IN, C_OUT, &device);
+    let mut conv = SubMConv3d::new(C_IN, C_OUT, &mut magvlaq_model::init::SeededRng::new(0), &device);
     conv.weight = Param::from_tensor(Tensor::random([27, C_IN, C_OUT], Distribution::Normal(0.0, 1.0), &device));
     conv.bias = Param::from_tensor(Tensor::random([C_OUT], Distribution::Normal(0.0, 1.0), &device));
     let x = Tensor::<2>::random([n, C_IN], Distribution::Normal(0.0, 1.0), &device).require_grad();

@@ -63,7 +63,7 @@ fn clouds(io: &StateDict) -> Vec<UtoniaInput> {
 }
 
 fn tiny(device: &Device) -> Utonia {
-    let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), device).expect("config");
+    let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 0, device).expect("config");
     load_utonia(model, weights()).expect("weights fit")
 }
 
@@ -211,7 +211,7 @@ fn safetensors_round_trip_and_key_errors() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("tiny.safetensors");
     write_safetensors(&path, &dict).expect("write");
-    let fresh = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), &device).expect("config");
+    let fresh = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 0, &device).expect("config");
     let reloaded = load_utonia(fresh, read_utonia_state_dict(&path).expect("read")).expect("load");
     let a = run(&model, &clouds(&io), &device);
     let b = run(&reloaded, &clouds(&io), &device);
@@ -223,7 +223,7 @@ fn safetensors_round_trip_and_key_errors() {
     let mut t = bad["enc.enc2.block0.cpe.0.weight"].clone();
     t.shape = vec![36, 27, 36];
     bad.insert("enc.enc2.block0.cpe.0.weight".into(), t);
-    let fresh = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), &device).expect("config");
+    let fresh = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 0, &device).expect("config");
     match load_utonia(fresh, bad) {
         Err(ModelError::Weights { missing, unexpected, mismatched }) => {
             assert_eq!(missing, vec!["enc.enc1.down.norm.0.bias".to_string()]);
@@ -239,7 +239,7 @@ fn safetensors_round_trip_and_key_errors() {
 #[test]
 fn presets_have_the_released_sizes() {
     let device = Device::flex();
-    let base = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Base), &device).expect("base");
+    let base = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Base), 0, &device).expect("base");
     assert_eq!(base.num_params(), BASE_STATE_DICT_VALUES, "utonia.pth holds 137,253,816 values");
     let c = UtoniaConfig::preset(UtoniaPreset::BaseMagVlaq);
     assert_eq!(c.patch_size, vec![256, 256, 512, 512, 1024]);
@@ -249,7 +249,7 @@ fn presets_have_the_released_sizes() {
     assert_eq!(small.heads, vec![1, 2, 3, 4, 6]);
     let mut bad = UtoniaConfig::preset(UtoniaPreset::Tiny);
     bad.heads[1] = 2; // head dim 9: not a multiple of 6
-    assert!(matches!(Utonia::new(&bad, &device), Err(ModelError::Config(_))));
+    assert!(matches!(Utonia::new(&bad, 0, &device), Err(ModelError::Config(_))));
 }
 
 #[test]

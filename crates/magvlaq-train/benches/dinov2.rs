@@ -100,7 +100,7 @@ type Step = Box<dyn FnMut() -> Res<()>>;
 fn forward(p: Dinov2Preset) -> Res<Step> {
     let device = Device::flex();
     device.seed(SEED);
-    let vit = Dinov2::new(&Dinov2Config::preset(p, false), &device)?;
+    let vit = Dinov2::new(&Dinov2Config::preset(p, false), SEED, &device)?;
     let x = images(&device);
     Ok(Box::new(move || {
         let out = vit.last_hidden_state(x.clone())?;
@@ -114,8 +114,8 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<Step> {
     device.seed(SEED);
     let config = Dinov2Config::preset(p, false);
     let last = config.depth - 1;
-    let vit = Dinov2::new(&config, &device)?;
-    let mut enc = Some(ImageEncoder::new(vit, AdaptMode::LastK(TRAINABLE_BLOCKS), Some(vec![last]), &device)?);
+    let vit = Dinov2::new(&config, SEED, &device)?;
+    let mut enc = Some(ImageEncoder::new(vit, AdaptMode::LastK(TRAINABLE_BLOCKS), Some(vec![last]), SEED, &device)?);
     let mut optim = GroupedAdam::new(vec![ParamGroup::new("all", [""], LEARNING_RATE)], Default::default())?;
     let mut cache = PrefixCache::for_preprocess(&Preprocess::default());
     let x = images(&device);

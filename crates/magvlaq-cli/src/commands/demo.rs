@@ -22,6 +22,7 @@ use magvlaq_train::{DataSpec, Event, Hooks, RunConfig, RunDir};
 use serde::Serialize;
 
 use super::demo_ablations::{ablations, full_ablations, Ablation, DEFAULT_ABLATION};
+use super::demo_reuse::{build_identity, previous, record, FinishedRun, Previous, FINISHED_FILE};
 use super::demo_table::{chance_row, table, Row, Scored, TABLE_KS};
 use super::embed::resolve_weights;
 use crate::ui::{duration, Ui};
@@ -67,6 +68,11 @@ pub struct DemoArgs {
     /// demo), so a rerun skips the ~7-minute cold pass. Off by default.
     #[arg(long)]
     pub feature_cache: Option<PathBuf>,
+    /// Train every run again, even those that a previous demo in --out finished with the
+    /// same build, config and data (by default these are reused, so an interrupted demo
+    /// resumes).
+    #[arg(long)]
+    pub retrain: bool,
     /// Print nothing but the final table (and errors).
     #[arg(long)]
     pub quiet: bool,
@@ -174,16 +180,24 @@ struct JobOut {
 /// use 10).
 const DEMO_CSLS_K: usize = 10;
 
-/// Trains and evaluates one (ablation, seed).
+/// What every job shares: the preset, the folders, whether finished runs are reused.
+struct JobContext<'a> {
+    base: &'a DemoPreset,
+    world: &'a Path,
+    runs: &'a Path,
+    reuse: bool,
+    build: Option<String>,
+}
+
+/// Trains and evaluates one (ablation, seed), or reuses the run a previous demo finished.
 fn job(
-    base: &DemoPreset,
+    ctx: &JobContext<'_>,
     ab: &Ablation,
     seed: u64,
-    world: &Path,
-    runs: &Path,
     caches: BranchCaches,
     ui: &Ui,
 ) -> Result<(JobOut, BranchCaches)> {
+    let (base, world, runs) = (ctx.base, ctx.world, ctx.runs);
     let phase = ui.phase(&format!("training {} seed {seed}", ab.key), 0);
     let on_event = |e: &Event| match e {
         Event::Step { epoch, step_in_epoch, steps_in_epoch, .. } => {
@@ -204,10 +218,23 @@ fn job(
     let cfg = RunConfig::from_toml(base.text, base.origin, &overrides)?;
     let spec = DataSpec { split: base.split, ..DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, world, ab.maps) };
     let dir = runs.join(format!("{}-seed{seed}", ab.key));
+    let run = RunDir::new(&dir);
+    let config_text = cfg.to_toml()?;
+    if ctx.reuse {
+        match previous(&dir, &run.best_model(), ctx.build.as_deref(), &config_text, &spec)? {
+            Previous::Reusable(f) => {
+                let r1 = f.test.report.recall_at.get("1").unwrap_or(f64::NAN);
+                phase.finish(&format!("reused {} (test R@1 {r1:.1})", dir.join(FINISHED_FILE).display()));
+                let out = JobOut { ablation: 0, seed, run: dir, test: f.test, failures: f.failures, csls: f.csls };
+                return Ok((out, caches));
+            }
+            Previous::Stale(why) => ui.say(&format!("{}: not reused ({why}); training again", dir.display())),
+            Previous::None => {}
+        }
+    }
     if dir.exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
     }
-    let run = RunDir::new(&dir);
     let out = magvlaq_train::train(
         &run,
         Some((cfg.clone(), spec.clone())),
@@ -252,6 +279,17 @@ fn job(
         test_eval.diagnostics.collapse.distinct_top1
     );
     let test = Scored::of(test_eval);
+    if let Some(build) = &ctx.build {
+        let finished = FinishedRun {
+            build: build.clone(),
+            config: config_text,
+            data: spec,
+            test: test.clone(),
+            failures: failures.clone(),
+            csls: csls.clone(),
+        };
+        record(&dir, &finished)?;
+    }
     phase.finish(&summary);
     Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls }, caches))
 }
@@ -428,9 +466,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     if args.full {
         abl.extend(full_ablations());
     }
-    let jobs: Vec<(usize, u64)> = (0..abl.len()).flat_map(|a| (0..seeds).map(move |s| (a, s))).collect();
+    // Seed-major: every row's first seed before any row's second, so an interrupted demo
+    // (resumed by the next one, see `demo_reuse`) already has a full one-seed table.
+    let jobs: Vec<(usize, u64)> = (0..seeds).flat_map(|s| (0..abl.len()).map(move |a| (a, s))).collect();
     let all =
         ui.phase(&format!("{} trainings, {} at a time", jobs.len(), args.jobs.min(jobs.len())), jobs.len() as u64);
+    let ctx = JobContext { base: &plan, world: &world_dir, runs: &runs, reuse: !args.retrain, build: build_identity() };
     let next = AtomicUsize::new(0);
     let finished = AtomicUsize::new(0);
     let results: Mutex<Vec<JobOut>> = Mutex::new(Vec::new());
@@ -440,14 +481,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             let mut caches = caches.clone();
             let (next, finished, results, first_error, jobs, abl) =
                 (&next, &finished, &results, &first_error, &jobs, &abl);
-            let (world_dir, runs, plan, ui, all) = (&world_dir, &runs, &plan, &ui, &all);
+            let (ctx, ui, all) = (&ctx, &ui, &all);
             s.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
                     return;
                 }
                 let (a, seed) = jobs[i];
-                match job(plan, &abl[a], seed, world_dir, runs, caches.clone(), ui) {
+                match job(ctx, &abl[a], seed, caches.clone(), ui) {
                     Ok((mut out, c)) => {
                         caches = c;
                         out.ablation = a;

@@ -66,10 +66,18 @@ pub fn full_ablations() -> Vec<Ablation> {
             &["train.sensors=\"camera\""],
             false,
         ),
+        // BoQ reads the last scale on both sides (the reference's tokens): its encoder's
+        // self-attention is quadratic in the tokens, and over every scale (~10,000 ground
+        // tokens) one training step took ~40 s on 2 cores, hours per run (README, BoQ).
         ablation(
             "boq",
-            "BoQ (ground tokens unbalanced)",
-            &["head.aggregator=\"boq\"", "head.modality_balance=false"],
+            "BoQ (last scale, ground tokens unbalanced)",
+            &[
+                "head.aggregator=\"boq\"",
+                "head.modality_balance=false",
+                "head.ground_all_scales=false",
+                "head.aerial_all_scales=false",
+            ],
             false,
         ),
     ];

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use magvlaq_train::eval::chance_recall;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The K reported in the table.
 pub const TABLE_KS: [usize; 3] = [1, 5, 10];
@@ -18,6 +18,7 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 }
 
 /// A recall report with the number of distinct top-1 tiles (None where not measured).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Scored {
     pub report: magvlaq_retrieval::RecallReport,
     pub distinct_top1: Option<usize>,

@@ -4,7 +4,7 @@
 //! patch tokens with parallel 1x1, 3x3 and 5x5 convolutions on the patch grid (summed),
 //! while CLS/register tokens pass the identity branch.
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::gelu;
@@ -12,6 +12,7 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::encoders::dinov2::TokenGrid;
+use crate::init::{linear, tensor, uniform_values, SeededRng};
 
 /// Kernel sizes of the MultiConv adapter's parallel branches.
 pub const MULTICONV_KERNELS: [usize; 3] = [1, 3, 5];
@@ -57,9 +58,9 @@ pub struct MlpAdapter {
 }
 
 impl MlpAdapter {
-    /// New adapter for width `dim`.
-    pub fn new(dim: usize, bottleneck: usize, device: &Device) -> Self {
-        Self { down: LinearConfig::new(dim, bottleneck).init(device), up: zero_linear(bottleneck, dim, device) }
+    /// New adapter for width `dim`, its down projection drawn from `rng`.
+    pub fn new(dim: usize, bottleneck: usize, rng: &mut SeededRng, device: &Device) -> Self {
+        Self { down: linear(dim, bottleneck, rng, device), up: zero_linear(bottleneck, dim, device) }
     }
 
     /// x: [B, T, C] -> [B, T, C]
@@ -81,17 +82,26 @@ pub struct MultiConvAdapter {
 }
 
 impl MultiConvAdapter {
-    /// New adapter for width `dim`.
-    pub fn new(dim: usize, bottleneck: usize, device: &Device) -> Self {
+    /// New adapter for width `dim`, its down projection and convolutions drawn from `rng`.
+    pub fn new(dim: usize, bottleneck: usize, rng: &mut SeededRng, device: &Device) -> Self {
+        let down = linear(dim, bottleneck, rng, device);
         let convs = MULTICONV_KERNELS
             .iter()
             .map(|&k| {
-                Conv2dConfig::new([bottleneck, bottleneck], [k, k])
+                let mut conv = Conv2dConfig::new([bottleneck, bottleneck], [k, k])
                     .with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2))
-                    .init(device)
+                    .init(device);
+                // PyTorch's Conv2d default: weight and bias U(-1/sqrt(fan_in), 1/sqrt(fan_in)),
+                // fan_in = in_channels k^2 (burn's own init is unseeded).
+                let bound = 1.0 / ((bottleneck * k * k) as f64).sqrt();
+                let w = uniform_values(bottleneck * bottleneck * k * k, bound, rng);
+                conv.weight = Param::from_tensor(tensor(w, [bottleneck, bottleneck, k, k], device));
+                conv.bias =
+                    Some(Param::from_tensor(tensor(uniform_values(bottleneck, bound, rng), [bottleneck], device)));
+                conv
             })
             .collect();
-        Self { down: LinearConfig::new(dim, bottleneck).init(device), convs, up: zero_linear(bottleneck, dim, device) }
+        Self { down, convs, up: zero_linear(bottleneck, dim, device) }
     }
 
     /// x: [B, T, C] with T = grid.prefix + grid.h * grid.w -> [B, T, C]

@@ -1,9 +1,11 @@
 //! Low-rank adaptation of a linear projection: y = W x + b + (alpha / r) * B A x.
 
 use burn::module::{Module, Param};
-use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Device, Distribution, Tensor};
+use burn::nn::Linear;
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
+
+use crate::init::{linear, tensor, uniform_values, SeededRng};
 
 /// LoRA hyper-parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,11 +39,12 @@ pub struct Lora {
 }
 
 impl Lora {
-    /// New LoRA pair for a `[d_in, d_out]` projection.
-    pub fn new(d_in: usize, d_out: usize, config: &LoraConfig, device: &Device) -> Self {
+    /// New LoRA pair for a `[d_in, d_out]` projection; A is U(-1/sqrt(d_in), 1/sqrt(d_in))
+    /// drawn from `rng`.
+    pub fn new(d_in: usize, d_out: usize, config: &LoraConfig, rng: &mut SeededRng, device: &Device) -> Self {
         let bound = 1.0 / (d_in as f64).sqrt();
         let rank = config.rank.max(1);
-        let a = Tensor::<2>::random([d_in, rank], Distribution::Uniform(-bound, bound), device);
+        let a = tensor(uniform_values(d_in * rank, bound, rng), [d_in, rank], device);
         let b = Tensor::<2>::zeros([rank, d_out], device);
         Self { a: Param::from_tensor(a), b: Param::from_tensor(b), scale: config.alpha / rank as f64 }
     }
@@ -64,9 +67,9 @@ pub struct Projection {
 }
 
 impl Projection {
-    /// A fresh projection with bias.
-    pub fn new(d_in: usize, d_out: usize, device: &Device) -> Self {
-        Self { base: LinearConfig::new(d_in, d_out).init(device), lora: None }
+    /// A fresh projection with bias (PyTorch's default init, drawn from `rng`).
+    pub fn new(d_in: usize, d_out: usize, rng: &mut SeededRng, device: &Device) -> Self {
+        Self { base: linear(d_in, d_out, rng, device), lora: None }
     }
 
     /// `[d_in, d_out]` of the base weight.
@@ -74,10 +77,10 @@ impl Projection {
         self.base.weight.shape().dims()
     }
 
-    /// Adds a LoRA update; the base layer is frozen.
-    pub fn with_lora(self, config: &LoraConfig, device: &Device) -> Self {
+    /// Adds a LoRA update (A drawn from `rng`); the base layer is frozen.
+    pub fn with_lora(self, config: &LoraConfig, rng: &mut SeededRng, device: &Device) -> Self {
         let [d_in, d_out] = self.dims();
-        Self { base: self.base.no_grad(), lora: Some(Lora::new(d_in, d_out, config, device)) }
+        Self { base: self.base.no_grad(), lora: Some(Lora::new(d_in, d_out, config, rng, device)) }
     }
 
     /// x: [..., d_in] -> [..., d_out]

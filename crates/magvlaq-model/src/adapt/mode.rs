@@ -8,6 +8,7 @@ use super::adapters::{AdapterConfig, AdapterKind, MlpAdapter, MultiConvAdapter};
 use super::lora::LoraConfig;
 use crate::encoders::dinov2::Dinov2;
 use crate::error::{ModelError, Result};
+use crate::init::SeededRng;
 
 /// Trainable blocks of the paper's default setting.
 pub const DEFAULT_TRAINABLE_BLOCKS: usize = 2;
@@ -58,9 +59,12 @@ impl AdaptMode {
     }
 
     /// Freezes `model` and adds/unfreezes what this mode trains. New LoRA and adapter
-    /// parameters are created on `device` (use an autodiff device for training).
-    pub fn apply(&self, model: Dinov2, device: &Device) -> Result<Dinov2> {
+    /// parameters are drawn from `seed` and created on `device` (use an autodiff device
+    /// for training).
+    pub fn apply(&self, model: Dinov2, seed: u64, device: &Device) -> Result<Dinov2> {
         let mut model = model.no_grad();
+        let mut rng = SeededRng::new(seed);
+        let rng = &mut rng;
         let depth = model.blocks.len();
         match self {
             AdaptMode::Frozen => {}
@@ -82,10 +86,10 @@ impl AdaptMode {
                 for i in chosen(&config.blocks, depth)? {
                     let block = &mut model.blocks[i];
                     let attn = &mut block.attn;
-                    attn.qkv = attn.qkv.clone().with_lora(config, device);
-                    attn.proj = attn.proj.clone().with_lora(config, device);
-                    block.mlp.fc1 = block.mlp.fc1.clone().with_lora(config, device);
-                    block.mlp.fc2 = block.mlp.fc2.clone().with_lora(config, device);
+                    attn.qkv = attn.qkv.clone().with_lora(config, rng, device);
+                    attn.proj = attn.proj.clone().with_lora(config, rng, device);
+                    block.mlp.fc1 = block.mlp.fc1.clone().with_lora(config, rng, device);
+                    block.mlp.fc2 = block.mlp.fc2.clone().with_lora(config, rng, device);
                 }
             }
             AdaptMode::Adapter(config) => {
@@ -93,9 +97,11 @@ impl AdaptMode {
                 for i in chosen(&config.blocks, depth)? {
                     let block = &mut model.blocks[i];
                     match config.kind {
-                        AdapterKind::Mlp => block.mlp_adapter = Some(MlpAdapter::new(dim, config.bottleneck, device)),
+                        AdapterKind::Mlp => {
+                            block.mlp_adapter = Some(MlpAdapter::new(dim, config.bottleneck, rng, device))
+                        }
                         AdapterKind::MultiConv => {
-                            block.conv_adapter = Some(MultiConvAdapter::new(dim, config.bottleneck, device))
+                            block.conv_adapter = Some(MultiConvAdapter::new(dim, config.bottleneck, rng, device))
                         }
                     }
                 }

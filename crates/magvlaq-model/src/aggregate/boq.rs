@@ -5,18 +5,21 @@
 //!
 //! One choice differs from BoQ's image version: P is a per-token Linear instead of a
 //! 3x3 convolution over the feature map, because MAG-VLAQ's ground tokens include LiDAR
-//! points, which lie on no grid. Padding tokens are masked in every attention.
+//! points, which lie on no grid. Padding tokens are masked in every attention; the
+//! encoders' self-attention runs on the packed real tokens (`boq_encoder`), so its memory
+//! no longer grows with B x N^2.
 
 use burn::module::{Module, Param};
 use burn::nn::activation::ActivationConfig;
 use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
-use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::boq_encoder::{encoder_layer, Packing};
 use crate::error::{ModelError, Result};
-use crate::init::{linear, tensor, SeededRng};
+use crate::init::{linear, linear_with, tensor, SeededRng};
 use crate::ops::l2_normalize;
 
 /// Head width of BoQ's attention (heads = d / 64).
@@ -56,6 +59,18 @@ pub struct BoqBlock {
     pub norm_out: LayerNorm,
 }
 
+/// Seeded weights for `m` as PyTorch's `nn.MultiheadAttention` initialises them (the
+/// official BoQ is PyTorch): the packed in-projection `[3d, d]` Xavier-uniform, the output
+/// projection with the Linear default, every bias zero. (burn's own init draws from the
+/// device's unseeded generator: the same seed would not give the same model.)
+fn seed_mha(m: &mut MultiHeadAttention, d: usize, rng: &mut SeededRng, device: &Device) {
+    let in_bound = (6.0 / (d + 3 * d) as f64).sqrt();
+    m.query = linear_with(d, d, in_bound, None, rng, device);
+    m.key = linear_with(d, d, in_bound, None, rng, device);
+    m.value = linear_with(d, d, in_bound, None, rng, device);
+    m.output = linear_with(d, d, 1.0 / (d as f64).sqrt(), None, rng, device);
+}
+
 /// The BoQ aggregator.
 #[derive(Module, Debug)]
 pub struct Boq {
@@ -81,24 +96,32 @@ impl Boq {
         let heads = cfg.dim / BOQ_HEAD_DIM;
         let mut rng = SeededRng::new(seed);
         let norm = || LayerNormConfig::new(cfg.dim).with_epsilon(BOQ_LN_EPS).init(device);
-        let mha = || MultiHeadAttentionConfig::new(cfg.dim, heads).with_dropout(0.0).init(device);
-        let blocks = (0..cfg.n_blocks)
-            .map(|_| {
-                let q: Vec<f64> = (0..cfg.n_queries * cfg.dim).map(|_| rng.normal()).collect();
-                BoqBlock {
-                    encoder: TransformerEncoderConfig::new(cfg.dim, 4 * cfg.dim, heads, 1)
-                        .with_dropout(0.0)
-                        .with_norm_first(false)
-                        .with_activation(ActivationConfig::Relu)
-                        .init(device),
-                    queries: Param::from_tensor(tensor(q, [1, cfg.n_queries, cfg.dim], device)),
-                    self_attn: mha(),
-                    norm_q: norm(),
-                    cross_attn: mha(),
-                    norm_out: norm(),
-                }
-            })
-            .collect();
+        let mut blocks = Vec::with_capacity(cfg.n_blocks);
+        for _ in 0..cfg.n_blocks {
+            let q: Vec<f64> = (0..cfg.n_queries * cfg.dim).map(|_| rng.normal()).collect();
+            let mut encoder = TransformerEncoderConfig::new(cfg.dim, 4 * cfg.dim, heads, 1)
+                .with_dropout(0.0)
+                .with_norm_first(false)
+                .with_activation(ActivationConfig::Relu)
+                .init(device);
+            for layer in &mut encoder.layers {
+                seed_mha(&mut layer.mha, cfg.dim, &mut rng, device);
+                layer.pwff.linear_inner = linear(cfg.dim, 4 * cfg.dim, &mut rng, device);
+                layer.pwff.linear_outer = linear(4 * cfg.dim, cfg.dim, &mut rng, device);
+            }
+            let mut self_attn = MultiHeadAttentionConfig::new(cfg.dim, heads).with_dropout(0.0).init(device);
+            seed_mha(&mut self_attn, cfg.dim, &mut rng, device);
+            let mut cross_attn = MultiHeadAttentionConfig::new(cfg.dim, heads).with_dropout(0.0).init(device);
+            seed_mha(&mut cross_attn, cfg.dim, &mut rng, device);
+            blocks.push(BoqBlock {
+                encoder,
+                queries: Param::from_tensor(tensor(q, [1, cfg.n_queries, cfg.dim], device)),
+                self_attn,
+                norm_q: norm(),
+                cross_attn,
+                norm_out: norm(),
+            });
+        }
         Ok(Self {
             proj: linear(cfg.token_dim, cfg.dim, &mut rng, device),
             norm_input: norm(),
@@ -108,22 +131,24 @@ impl Boq {
     }
 
     /// tokens: [B, N, C], mask: [B, N] (1 real, 0 padding) -> [B, d * row_dim], L2-normalised
-    pub fn forward(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<2> {
-        let [b, _, _] = tokens.dims();
+    pub fn forward(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Result<Tensor<2>> {
+        let [b, n, _] = tokens.dims();
+        let packing = Packing::new(b, n, mask.as_ref(), &tokens.device())?;
         let pad = mask.map(|m| m.lower_elem(0.5));
-        let mut x = self.norm_input.forward(self.proj.forward(tokens));
+        // The encoders run on the packed real tokens; the cross-attention reads them back
+        // in the padded layout, padding masked.
+        let mut x = packing.pack(self.norm_input.forward(self.proj.forward(tokens)));
         let mut outs = Vec::with_capacity(self.blocks.len());
         for blk in &self.blocks {
-            let mut input = TransformerEncoderInput::new(x);
-            if let Some(p) = &pad {
-                input = input.mask_pad(p.clone());
+            for layer in &blk.encoder.layers {
+                x = encoder_layer(layer, x, &packing);
             }
-            x = blk.encoder.forward(input);
+            let keys = packing.unpack(x.clone());
             let [_, nq, d] = blk.queries.val().dims();
             let q = blk.queries.val().expand([b, nq, d]);
             let sa = blk.self_attn.forward(MhaInput::new(q.clone(), q.clone(), q.clone())).context;
             let q = blk.norm_q.forward(q + sa);
-            let mut cross = MhaInput::new(q, x.clone(), x.clone());
+            let mut cross = MhaInput::new(q, keys.clone(), keys);
             if let Some(p) = &pad {
                 cross = cross.mask_pad(p.clone());
             }
@@ -133,6 +158,6 @@ impl Boq {
         let out = Tensor::cat(outs, 1).swap_dims(1, 2);
         let out = self.fc.forward(out);
         let [_, d, r] = out.dims();
-        l2_normalize(out.reshape([b, d * r]))
+        Ok(l2_normalize(out.reshape([b, d * r])))
     }
 }

@@ -3,6 +3,7 @@
 //! ground side's queries shifted by DeltaQ of the fused state).
 
 pub mod boq;
+pub mod boq_encoder;
 pub mod deltaq;
 pub mod gem;
 pub mod query_init;

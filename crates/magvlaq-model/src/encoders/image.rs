@@ -33,11 +33,18 @@ fn to_f32(t: Tensor<3>) -> Result<Vec<f32>> {
 }
 
 impl ImageEncoder {
-    /// Applies `mode` to `vit`; `out_blocks` defaults to the config's last-third ends.
-    pub fn new(vit: Dinov2, mode: AdaptMode, out_blocks: Option<Vec<usize>>, device: &Device) -> Result<Self> {
+    /// Applies `mode` to `vit` (new LoRA or adapter weights drawn from `seed`);
+    /// `out_blocks` defaults to the config's last-third ends.
+    pub fn new(
+        vit: Dinov2,
+        mode: AdaptMode,
+        out_blocks: Option<Vec<usize>>,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
         let out_blocks = out_blocks.unwrap_or_else(|| vit.config.default_out_blocks());
         vit.check_blocks(&out_blocks)?;
-        let vit = mode.apply(vit, device)?;
+        let vit = mode.apply(vit, seed, device)?;
         Ok(Self { vit, out_blocks, mode, final_norm: FinalNorm::default() })
     }
 

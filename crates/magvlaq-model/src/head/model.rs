@@ -249,7 +249,7 @@ impl MagVlaqHead {
                 };
                 Ok(g.forward(tokens, weights))
             }
-            (None, None, Some(b)) => Ok(b.forward(tokens, mask)),
+            (None, None, Some(b)) => b.forward(tokens, mask),
             (None, None, None) => Err(ModelError::Config("the head has no aggregator".into())),
         }
     }

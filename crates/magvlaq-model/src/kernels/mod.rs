@@ -12,6 +12,7 @@ pub mod autodiff;
 pub mod dense;
 mod gemm;
 pub mod grad;
+pub mod grouped;
 
 pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel};
 

@@ -163,7 +163,7 @@ mod tests {
         // Every key of the tiny preset, none missing, none extra, every shape right.
         let dict = read_utonia_state_dict(&path).expect("parse");
         let device = burn::tensor::Device::flex();
-        load_utonia(Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), &device).expect("tiny"), dict)
+        load_utonia(Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 0, &device).expect("tiny"), dict)
             .expect("the shipped weights fit the tiny Utonia");
         // A second call keeps the file; a damaged file is replaced.
         let again = get_weights_in(UTONIA_TINY_SYNTH, dir.path(), &mut |l| lines.push(l.to_string())).expect("get");

@@ -12,6 +12,7 @@ use super::config::{Dinov2Config, FfnKind};
 use super::TokenGrid;
 use crate::adapt::adapters::{MlpAdapter, MultiConvAdapter};
 use crate::adapt::lora::Projection;
+use crate::init::SeededRng;
 
 /// Multi-head self-attention with a fused qkv projection.
 #[derive(Module, Debug)]
@@ -92,7 +93,7 @@ pub struct Block {
 
 impl Block {
     /// A randomly initialised block (LayerScale 1, the reference's init before loading).
-    pub fn new(config: &Dinov2Config, device: &Device) -> Self {
+    pub fn new(config: &Dinov2Config, rng: &mut SeededRng, device: &Device) -> Self {
         let c = config.dim;
         let norm = || LayerNormConfig::new(c).with_epsilon(config.layer_norm_eps).init(device);
         let fc1_out = match config.ffn {
@@ -102,15 +103,15 @@ impl Block {
         Self {
             norm1: norm(),
             attn: Attention {
-                qkv: Projection::new(c, 3 * c, device),
-                proj: Projection::new(c, c, device),
+                qkv: Projection::new(c, 3 * c, rng, device),
+                proj: Projection::new(c, c, rng, device),
                 heads: config.heads,
             },
             ls1: Param::from_tensor(Tensor::ones([c], device)),
             norm2: norm(),
             mlp: FeedForward {
-                fc1: Projection::new(c, fc1_out, device),
-                fc2: Projection::new(config.ffn_hidden, c, device),
+                fc1: Projection::new(c, fc1_out, rng, device),
+                fc2: Projection::new(config.ffn_hidden, c, rng, device),
                 swiglu: config.ffn == FfnKind::SwiGlu,
             },
             ls2: Param::from_tensor(Tensor::ones([c], device)),

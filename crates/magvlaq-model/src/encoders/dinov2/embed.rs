@@ -1,12 +1,13 @@
 //! Patch embedding, CLS and register tokens, and the resized position embedding.
 
 use burn::module::{Module, Param};
-use burn::tensor::{Device, Distribution, Tensor};
+use burn::tensor::{Device, Tensor};
 
 use super::bicubic::{resize_bicubic, resize_bicubic_antialias};
 use super::config::{Dinov2Config, PosInterpolation};
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
+use crate::init::{normal_tensor, tensor, uniform_values, SeededRng};
 
 /// Input channels (RGB).
 pub const IN_CHANNELS: usize = 3;
@@ -37,21 +38,23 @@ pub struct Embeddings {
 }
 
 impl Embeddings {
-    /// Random initialisation (weights are normally loaded afterwards).
-    pub fn new(config: &Dinov2Config, device: &Device) -> Self {
+    /// Random initialisation drawn from `rng` (weights are normally loaded afterwards).
+    pub fn new(config: &Dinov2Config, rng: &mut SeededRng, device: &Device) -> Self {
         let c = config.dim;
         let p = config.patch_size;
         let fan_in = IN_CHANNELS * p * p;
         let bound = 1.0 / (fan_in as f64).sqrt();
-        let normal = Distribution::Normal(0.0, TOKEN_INIT_STD);
         let positions = 1 + config.pos_grid * config.pos_grid;
+        let patch_weight = tensor(uniform_values(fan_in * c, bound, rng), [fan_in, c], device);
+        let cls_token = normal_tensor([1, 1, c], TOKEN_INIT_STD, rng, device);
+        let register_tokens = (config.num_registers > 0)
+            .then(|| normal_tensor([1, config.num_registers, c], TOKEN_INIT_STD, rng, device));
         Self {
-            patch_weight: Param::from_tensor(Tensor::random([fan_in, c], Distribution::Uniform(-bound, bound), device)),
+            patch_weight: Param::from_tensor(patch_weight),
             patch_bias: Param::from_tensor(Tensor::zeros([c], device)),
-            cls_token: Param::from_tensor(Tensor::random([1, 1, c], normal, device)),
-            register_tokens: (config.num_registers > 0)
-                .then(|| Param::from_tensor(Tensor::random([1, config.num_registers, c], normal, device))),
-            position_embeddings: Param::from_tensor(Tensor::random([1, positions, c], normal, device)),
+            cls_token: Param::from_tensor(cls_token),
+            register_tokens: register_tokens.map(Param::from_tensor),
+            position_embeddings: Param::from_tensor(normal_tensor([1, positions, c], TOKEN_INIT_STD, rng, device)),
             patch_size: p,
             pos_grid: config.pos_grid,
             interpolation: config.pos_interpolation,

@@ -11,6 +11,7 @@ use super::fast::{FastBlock, Workspace};
 use super::train_op;
 use super::TokenGrid;
 use crate::error::{ModelError, Result};
+use crate::init::SeededRng;
 use crate::kernels::autodiff::{layer_norm_tracked, on_flex};
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
@@ -30,12 +31,15 @@ pub struct Dinov2 {
 }
 
 impl Dinov2 {
-    /// A randomly initialised model of `config`.
-    pub fn new(config: &Dinov2Config, device: &Device) -> Result<Self> {
+    /// A randomly initialised model of `config`, its weights drawn from `seed` (the same
+    /// seed gives the same model).
+    pub fn new(config: &Dinov2Config, seed: u64, device: &Device) -> Result<Self> {
         config.validate()?;
+        let mut rng = SeededRng::new(seed);
+        let embeddings = Embeddings::new(config, &mut rng, device);
         Ok(Self {
-            embeddings: Embeddings::new(config, device),
-            blocks: (0..config.depth).map(|_| Block::new(config, device)).collect(),
+            embeddings,
+            blocks: (0..config.depth).map(|_| Block::new(config, &mut rng, device)).collect(),
             norm: LayerNormConfig::new(config.dim).with_epsilon(config.layer_norm_eps).init(device),
             config: config.clone(),
         })

@@ -2,7 +2,7 @@
 //! (`x += LN(Linear(SubMConv3d(x)))`), `x += Attn(LN1(x))`, `x += MLP(LN2(x))`.
 
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 
@@ -10,6 +10,7 @@ use super::attention::SerializedAttention;
 use super::config::UtoniaConfig;
 use super::geometry::StageGeometry;
 use super::sparse_conv::SubMConv3d;
+use crate::init::{linear, SeededRng};
 
 /// Conditional positional encoding: state-dict `cpe.0` (conv), `cpe.1` (linear), `cpe.2`
 /// (norm).
@@ -51,21 +52,17 @@ pub struct Block {
 
 impl Block {
     /// Block `index` of stage `stage`, randomly initialised.
-    pub fn new(config: &UtoniaConfig, stage: usize, index: usize, device: &Device) -> Self {
+    pub fn new(config: &UtoniaConfig, stage: usize, index: usize, rng: &mut SeededRng, device: &Device) -> Self {
         let c = config.channels[stage];
         let norm = || LayerNormConfig::new(c).with_epsilon(config.layer_norm_eps).init(device);
         let hidden = c * config.mlp_ratio;
         let inv_freq = config.rope_inv_freq(config.head_dim(stage));
         Self {
-            cpe: Cpe {
-                conv: SubMConv3d::new(c, c, device),
-                linear: LinearConfig::new(c, c).init(device),
-                norm: norm(),
-            },
+            cpe: Cpe { conv: SubMConv3d::new(c, c, rng, device), linear: linear(c, c, rng, device), norm: norm() },
             norm1: norm(),
-            attn: SerializedAttention::new(c, config.heads[stage], config.qkv_bias, inv_freq, device),
+            attn: SerializedAttention::new(c, config.heads[stage], config.qkv_bias, inv_freq, rng, device),
             norm2: norm(),
-            mlp: Mlp { fc1: LinearConfig::new(c, hidden).init(device), fc2: LinearConfig::new(hidden, c).init(device) },
+            mlp: Mlp { fc1: linear(c, hidden, rng, device), fc2: linear(hidden, c, rng, device) },
             order_index: index % config.orders.len(),
         }
     }

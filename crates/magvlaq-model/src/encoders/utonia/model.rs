@@ -2,7 +2,7 @@
 //! stages with their coordinates and per-cloud offsets.
 
 use burn::module::{Module, Param};
-use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -12,6 +12,7 @@ use super::fast::{FastBlock, RopeTable, Workspace};
 use super::geometry::{StageGeometry, UtoniaBatch};
 use super::pooling::GridPooling;
 use crate::error::{ModelError, Result};
+use crate::init::{linear, SeededRng};
 use crate::kernels::autodiff::on_flex;
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
@@ -79,23 +80,26 @@ pub struct Utonia {
 }
 
 impl Utonia {
-    /// A randomly initialised encoder of `config` (parameters are created lazily).
-    pub fn new(config: &UtoniaConfig, device: &Device) -> Result<Self> {
+    /// A randomly initialised encoder of `config`, its weights drawn from `seed` (the same
+    /// seed gives the same model).
+    pub fn new(config: &UtoniaConfig, seed: u64, device: &Device) -> Result<Self> {
         config.validate()?;
+        let mut rng = SeededRng::new(seed);
+        let rng = &mut rng;
         let c0 = config.channels[0];
         let embedding = Embedding {
-            linear: LinearConfig::new(config.in_channels, c0).init(device),
+            linear: linear(config.in_channels, c0, rng, device),
             norm: LayerNormConfig::new(c0).with_epsilon(config.layer_norm_eps).init(device),
             mask_token: config.mask_token.then(|| Initializer::Zeros.init([1, c0], device)),
         };
-        let stages = (0..config.stages())
-            .map(|s| Stage {
-                down: (s > 0).then(|| {
-                    GridPooling::new(config.channels[s - 1], config.channels[s], config.layer_norm_eps, device)
-                }),
-                blocks: (0..config.depths[s]).map(|i| Block::new(config, s, i, device)).collect(),
-            })
-            .collect();
+        let mut stages = Vec::with_capacity(config.stages());
+        for s in 0..config.stages() {
+            let down = (s > 0).then(|| {
+                GridPooling::new(config.channels[s - 1], config.channels[s], config.layer_norm_eps, rng, device)
+            });
+            let blocks = (0..config.depths[s]).map(|i| Block::new(config, s, i, rng, device)).collect();
+            stages.push(Stage { down, blocks });
+        }
         Ok(Self { embedding, stages, config: config.clone() })
     }
 

@@ -4,12 +4,13 @@
 //! `torch_scatter.segment_csr(reduce="max")` does.
 
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::clusters::Clusters;
 use crate::error::{ModelError, Result};
+use crate::init::{linear, SeededRng};
 
 /// State-dict `down.proj` and `down.norm.0`.
 #[derive(Module, Debug)]
@@ -22,9 +23,9 @@ pub struct GridPooling {
 
 impl GridPooling {
     /// A randomly initialised pooling from `c_in` to `c_out` channels.
-    pub fn new(c_in: usize, c_out: usize, eps: f64, device: &Device) -> Self {
+    pub fn new(c_in: usize, c_out: usize, eps: f64, rng: &mut SeededRng, device: &Device) -> Self {
         Self {
-            proj: LinearConfig::new(c_in, c_out).init(device),
+            proj: linear(c_in, c_out, rng, device),
             norm: LayerNormConfig::new(c_out).with_epsilon(eps).init(device),
         }
     }

@@ -5,11 +5,11 @@
 //! so autodiff differentiates it.
 
 use burn::module::{Module, Param};
-use burn::nn::Initializer;
 use burn::tensor::{Device, IndexingUpdateOp, Tensor};
 
 use super::geometry::OffsetTensors;
 use super::neighbours::{CENTRE, KERNEL_VOLUME};
+use crate::init::{normal_tensor, SeededRng};
 
 /// Standard deviation of the reference's truncated-normal init.
 const INIT_STD: f64 = 0.02;
@@ -25,10 +25,12 @@ pub struct SubMConv3d {
 }
 
 impl SubMConv3d {
-    /// A randomly initialised convolution.
-    pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
-        let init = Initializer::Normal { mean: 0.0, std: INIT_STD };
-        Self { weight: init.init([KERNEL_VOLUME, c_in, c_out], device), bias: Initializer::Zeros.init([c_out], device) }
+    /// A randomly initialised convolution, drawn from `rng`.
+    pub fn new(c_in: usize, c_out: usize, rng: &mut SeededRng, device: &Device) -> Self {
+        Self {
+            weight: Param::from_tensor(normal_tensor([KERNEL_VOLUME, c_in, c_out], INIT_STD, rng, device)),
+            bias: Param::from_tensor(Tensor::zeros([c_out], device)),
+        }
     }
 
     /// `[C_in, C_out]` weight of offset k.
