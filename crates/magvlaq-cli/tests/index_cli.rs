@@ -43,9 +43,10 @@ fn save_model(dir: &Path, seed: u64) -> PathBuf {
 /// [`save_model`] with config overrides.
 fn save_model_with(dir: &Path, seed: u64, overrides: &[String]) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
-    let cfg = ModelConfig::load(&tiny_config(), overrides).unwrap();
+    let mut o = overrides.to_vec();
+    o.push(format!("head.seed={seed}"));
+    let cfg = ModelConfig::load(&tiny_config(), &o).unwrap();
     let device = Device::flex();
-    device.seed(seed);
     let model = MagVlaq::new(&cfg, None, &device).unwrap();
     let path = dir.join("model.safetensors");
     checkpoint::save(&model, &cfg, &path).unwrap();
@@ -107,6 +108,7 @@ fn index_localize_and_serve_on_the_tiny_world() {
         let mut c = magvlaq();
         c.args(["embed", "--dataset", "kitti360-ag", "--split", "test", "--side", side, "--config"])
             .arg(tiny_config())
+            .args(["--set", "head.seed=1"])
             .arg("--checkpoint")
             .arg(&ck)
             .arg("--root")

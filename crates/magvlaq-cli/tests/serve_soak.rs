@@ -80,9 +80,8 @@ fn fixture(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     let world = dir.join("world");
     generate(&SynthConfig::preset(Preset::Tiny, 5), &world, &|_| {}).expect("world");
     std::fs::create_dir_all(dir.join("model")).unwrap();
-    let cfg = ModelConfig::load(&tiny_config(), &[]).unwrap();
+    let cfg = ModelConfig::load(&tiny_config(), &["head.seed=3".to_string()]).unwrap();
     let device = Device::flex();
-    device.seed(3);
     let model = MagVlaq::new(&cfg, None, &device).unwrap();
     let ck = dir.join("model/model.safetensors");
     checkpoint::save(&model, &cfg, &ck).unwrap();

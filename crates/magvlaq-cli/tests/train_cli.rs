@@ -343,7 +343,7 @@ fn tiny_full_demo_adds_the_paper_ablations() {
     );
     for row in [
         "camera only",
-        "| BoQ (ground tokens unbalanced) |",
+        "| BoQ (last scale, ground tokens unbalanced) |",
         "last 2 DINOv2 blocks",
         "LoRA (r 8)",
         "MultiConv adapters",

@@ -279,8 +279,7 @@ mod tests {
     }
 
     fn encoder(device: &Device) -> UtoniaEncoder {
-        device.seed(7);
-        let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 0, device).expect("config");
+        let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 7, device).expect("config");
         UtoniaEncoder::new(model, UtoniaAdapt::Frozen, Some(vec![0, 2])).expect("encoder")
     }
 

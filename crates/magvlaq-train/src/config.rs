@@ -434,6 +434,8 @@ mod tests {
         assert_eq!((t.lr.deltaq, t.lr.lidar_head), (Some(1e-4), Some(1e-4)));
         assert_eq!((t.plateau.monitor, t.plateau.start_at, t.plateau.min_lr), (PlateauMonitor::R1, 50.0, 1e-7));
         assert_eq!((t.plateau.factor, t.plateau.patience, t.early_stop), (0.5, 3, 0));
+        assert_eq!(t.augment.scale_law, magvlaq_data::lidar::augment::ScaleLaw::LogUniformAnisotropic);
+        assert_eq!((t.augment.scale_jitter, t.augment.drop_rgb), (0.1, 0.3));
         assert_eq!(
             (t.batch, t.accumulate, t.queries_per_epoch, t.cache_refresh, t.negs_per_query),
             (3, 4, 16000, 4000, 10)

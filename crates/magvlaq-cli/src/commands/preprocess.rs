@@ -97,21 +97,6 @@ fn radii(cfg: &RunConfig, split: Split) -> (f64, f64) {
     }
 }
 
-/// Tile rows of `view` with their distance from query `q` (same UTM zone only), nearest
-/// first.
-fn tiles_by_distance(view: &SplitView, q: usize) -> Vec<(usize, f64)> {
-    let query = &view.queries[q];
-    let mut d: Vec<(usize, f64)> = view
-        .tiles
-        .iter()
-        .enumerate()
-        .filter(|(_, t)| t.zone == query.zone)
-        .map(|(i, t)| (i, (t.utm[0] - query.utm[0]).hypot(t.utm[1] - query.utm[1])))
-        .collect();
-    d.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-    d
-}
-
 /// Runs `magvlaq preprocess`.
 pub fn run(a: &PreprocessArgs) -> Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set).with_context(|| format!("reading {}", a.config.display()))?;
@@ -165,18 +150,29 @@ fn sample_tensors(
         out.push(Named::i32("lidar.grid_coord", vec![m, 3], &cloud.grid.concat()));
         out.push(Named::f32("lidar.feat", vec![m, UTONIA_IN_CHANNELS], &cloud.feat.concat()));
     }
-    let by_distance = tiles_by_distance(view, q);
-    let Some(&(nearest, nearest_m)) = by_distance.first() else {
+    // The trainer's geometry: one radius index over the tiles, per UTM zone.
+    let utm: Vec<[f64; 2]> = view.tiles.iter().map(|t| t.utm).collect();
+    let zones: Vec<_> = view.tiles.iter().map(|t| t.zone).collect();
+    let index = magvlaq_geo::RadiusIndex::new_zoned(&utm, &zones).context("indexing the tile positions")?;
+    let Some(nearest) = index.nearest(query.utm, Some(query.zone)) else {
         bail!("the split has no tile in query {}'s UTM zone", query.frame);
     };
+    let (nearest, nearest_m) = (nearest.row, nearest.distance_m);
     for (map, t) in view.maps.types().iter().zip(tile_batch(view, &[nearest], &aerial_pre, &device)?) {
         out.push(Named::tensor(&format!("aerial.{}", map.suffix()), t)?);
     }
     let (pos_r, neg_r) = radii(cfg, view.split);
-    let positives: Vec<usize> = by_distance.iter().filter(|(_, d)| *d <= pos_r).map(|(i, _)| *i).collect();
-    // Sorted by distance: the tiles within the negative radius lead the list.
-    let near: std::collections::HashSet<usize> =
-        by_distance.iter().take_while(|(_, d)| *d <= neg_r).map(|(i, _)| *i).collect();
+    let rows = |r: f64| -> Result<Vec<usize>> {
+        Ok(index
+            .within(query.utm, Some(query.zone), r)
+            .context("tiles near the query")?
+            .iter()
+            .map(|n| n.row)
+            .collect())
+    };
+    let positives = rows(pos_r)?;
+    // Everything beyond the negative radius (or in another zone) is a negative.
+    let near: std::collections::HashSet<usize> = rows(neg_r)?.into_iter().collect();
     let negatives: Vec<usize> = (0..view.tiles.len()).filter(|i| !near.contains(i)).collect();
     out.push(Named::f64("query.utm", vec![2], &query.utm));
     out.push(Named::i64("tiles.positive", &positives));

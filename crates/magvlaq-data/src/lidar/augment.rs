@@ -1,7 +1,10 @@
 //! The reference's training augmentation of raw LiDAR scans (velodyne frame, metres,
 //! before [`utonia_input`](super::utonia_input)): a full yaw rotation, roll and pitch
-//! within +-pi/16, a uniform scale jitter of +-10%, and dropping the RGB and the normal
-//! channels with probability 0.3 each (independently).
+//! within +-pi/16, a scale jitter of +-10%, and dropping the RGB and the normal channels
+//! with probability 0.3 each (independently). The scale follows [`ScaleLaw`]: one uniform
+//! factor (ours, the default), or the official code's log-uniform isotropic factor times a
+//! log-uniform factor per axis (`datasets_ws_kitti360.py` `_rand_scale_jitter`,
+//! `_rand_anisotropic_jitter`).
 //!
 //! A draw is a pure function of a u64 seed (SplitMix64), so a training run can replay
 //! the augmentation of any sample.
@@ -51,6 +54,18 @@ impl SplitMix64 {
     }
 }
 
+/// How the scale jitter j is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScaleLaw {
+    /// One factor uniform in [1 - j, 1 + j] for all axes (ours).
+    #[default]
+    Uniform,
+    /// The official code's: with eta = 1 + j, an isotropic factor s = exp(U(-ln eta,
+    /// ln eta)) times one such factor per axis, so axis k is scaled by s a_k.
+    LogUniformAnisotropic,
+}
+
 /// Augmentation settings; `Default` is the reference's, [`LidarAugment::none`] the
 /// identity.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -60,8 +75,10 @@ pub struct LidarAugment {
     pub yaw: bool,
     /// Roll and pitch are each uniform in [-max_tilt, max_tilt], radians.
     pub max_tilt: f32,
-    /// The scale is uniform in [1 - scale_jitter, 1 + scale_jitter].
+    /// Half-width j of the scale jitter (see `scale_law`).
     pub scale_jitter: f32,
+    /// How the scale is drawn from `scale_jitter`.
+    pub scale_law: ScaleLaw,
     /// Probability of dropping the RGB channels.
     pub drop_rgb: f32,
     /// Probability of dropping the normal channels.
@@ -74,6 +91,7 @@ impl Default for LidarAugment {
             yaw: true,
             max_tilt: DEFAULT_MAX_TILT,
             scale_jitter: DEFAULT_SCALE_JITTER,
+            scale_law: ScaleLaw::Uniform,
             drop_rgb: DEFAULT_DROP_RGB,
             drop_normals: DEFAULT_DROP_NORMALS,
         }
@@ -85,7 +103,11 @@ impl Default for LidarAugment {
 pub struct AugmentDraw {
     /// `R = Rz(yaw) * Ry(pitch) * Rx(roll)`, row-major, applied as `R * p`.
     pub rotation: [[f32; 3]; 3],
+    /// The isotropic scale factor.
     pub scale: f32,
+    /// The factor of each axis after the rotation: `scale` on every axis for
+    /// [`ScaleLaw::Uniform`], `scale * a_k` for [`ScaleLaw::LogUniformAnisotropic`].
+    pub axis_scale: [f32; 3],
     pub keep_rgb: bool,
     pub keep_normals: bool,
     /// The angles behind `rotation`, radians (for logs).
@@ -100,6 +122,7 @@ impl AugmentDraw {
         Self {
             rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             scale: 1.0,
+            axis_scale: [1.0; 3],
             keep_rgb: true,
             keep_normals: true,
             roll: 0.0,
@@ -124,7 +147,14 @@ fn rotation_zyx(roll: f64, pitch: f64, yaw: f64) -> [[f64; 3]; 3] {
 impl LidarAugment {
     /// The identity: no rotation, no scaling, nothing dropped.
     pub fn none() -> Self {
-        Self { yaw: false, max_tilt: 0.0, scale_jitter: 0.0, drop_rgb: 0.0, drop_normals: 0.0 }
+        Self {
+            yaw: false,
+            max_tilt: 0.0,
+            scale_jitter: 0.0,
+            scale_law: ScaleLaw::Uniform,
+            drop_rgb: 0.0,
+            drop_normals: 0.0,
+        }
     }
 
     /// max_tilt in [0, pi/2], scale_jitter in [0, 1), drop probabilities in [0, 1].
@@ -147,20 +177,35 @@ impl LidarAugment {
         Ok(())
     }
 
-    /// The augmentation for `seed`: the same seed gives the same draw. Six uniforms are
-    /// always drawn, in the order yaw, roll, pitch, scale, RGB, normals, so switching one
-    /// part off leaves the others as they were.
+    /// The augmentation for `seed`: the same seed gives the same draw. Nine uniforms are
+    /// always drawn, in the order yaw, roll, pitch, scale, RGB, normals, then the three
+    /// axes' scales, so switching one part off (or changing the scale law) leaves the
+    /// others as they were.
     pub fn draw(&self, seed: u64) -> AugmentDraw {
         let mut rng = SplitMix64(seed);
         let (u_yaw, u_roll, u_pitch, u_scale) = (rng.unit(), rng.signed(), rng.signed(), rng.signed());
         let (u_rgb, u_normals) = (rng.unit(), rng.unit());
+        let u_axes = [rng.signed(), rng.signed(), rng.signed()];
+        let j = f64::from(self.scale_jitter);
+        let (scale, axis_scale) = match self.scale_law {
+            ScaleLaw::Uniform => {
+                let s = 1.0 + j * u_scale;
+                (s, [s; 3])
+            }
+            ScaleLaw::LogUniformAnisotropic => {
+                let log_eta = j.ln_1p();
+                let s = (log_eta * u_scale).exp();
+                (s, u_axes.map(|u| s * (log_eta * u).exp()))
+            }
+        };
         let tilt = f64::from(self.max_tilt);
         let yaw = if self.yaw { TAU * u_yaw } else { 0.0 };
         let (roll, pitch) = (tilt * u_roll, tilt * u_pitch);
         let r = rotation_zyx(roll, pitch, yaw);
         AugmentDraw {
             rotation: r.map(|row| row.map(|x| x as f32)),
-            scale: (1.0 + f64::from(self.scale_jitter) * u_scale) as f32,
+            scale: scale as f32,
+            axis_scale: axis_scale.map(|x| x as f32),
             keep_rgb: u_rgb >= f64::from(self.drop_rgb),
             keep_normals: u_normals >= f64::from(self.drop_normals),
             roll: roll as f32,
@@ -169,15 +214,15 @@ impl LidarAugment {
         }
     }
 
-    /// Rotates the points about the sensor origin, then scales them: `p' = scale * R p`
-    /// (computed in f64). xyz: [N][3] -> [N][3]
+    /// Rotates the points about the sensor origin, then scales each axis:
+    /// `p'_k = axis_scale_k (R p)_k` (computed in f64). xyz: [N][3] -> [N][3]
     pub fn apply(draw: &AugmentDraw, xyz: &[[f32; 3]]) -> Vec<[f32; 3]> {
         let r = draw.rotation.map(|row| row.map(f64::from));
-        let s = f64::from(draw.scale);
+        let s = draw.axis_scale.map(f64::from);
         xyz.iter()
             .map(|p| {
                 let p = p.map(f64::from);
-                r.map(|row| ((row[0] * p[0] + row[1] * p[1] + row[2] * p[2]) * s) as f32)
+                [0, 1, 2].map(|k| ((r[k][0] * p[0] + r[k][1] * p[1] + r[k][2] * p[2]) * s[k]) as f32)
             })
             .collect()
     }
@@ -314,6 +359,50 @@ mod tests {
         // A channel the base already leaves out stays out.
         let off = UtoniaInputConfig { use_rgb: false, ..base };
         assert!(!LidarAugment::input_config(&AugmentDraw::identity(), &off).use_rgb);
+    }
+
+    #[test]
+    fn log_uniform_anisotropic_law_matches_the_official_code() {
+        let aug = LidarAugment { scale_law: ScaleLaw::LogUniformAnisotropic, ..LidarAugment::default() };
+        let eta = 1.0 + f64::from(DEFAULT_SCALE_JITTER);
+        let uniform = LidarAugment::default();
+        let mut below = [0u64; 3];
+        let mut mean_log = 0.0;
+        for seed in 0..DRAWS {
+            let d = aug.draw(seed);
+            // The rest of the draw is the uniform law's, part for part.
+            let u = uniform.draw(seed);
+            assert_eq!((d.rotation, d.keep_rgb, d.keep_normals), (u.rotation, u.keep_rgb, u.keep_normals));
+            let s = f64::from(d.scale);
+            assert!((1.0 / eta - 1e-6..=eta + 1e-6).contains(&s), "seed {seed}: s {s}");
+            for k in 0..3 {
+                let a = f64::from(d.axis_scale[k]) / s;
+                assert!((1.0 / eta - 1e-5..=eta + 1e-5).contains(&a), "seed {seed}: a_{k} {a}");
+                below[k] += u64::from(a < 1.0);
+            }
+            mean_log += s.ln() / DRAWS as f64;
+            // Axis k of the rotated point is scaled by axis_scale[k].
+            let p = [[3.0f32, -1.0, 2.0]];
+            let rotated = LidarAugment::apply(&AugmentDraw { axis_scale: [1.0; 3], ..d }, &p)[0];
+            let out = LidarAugment::apply(&d, &p)[0];
+            for k in 0..3 {
+                let want = f64::from(rotated[k]) * f64::from(d.axis_scale[k]);
+                assert!((f64::from(out[k]) - want).abs() < 1e-5, "seed {seed} axis {k}");
+            }
+        }
+        // log s and log a_k are uniform on [-ln eta, ln eta]: symmetric about 0.
+        assert!(mean_log.abs() < 0.1 * eta.ln(), "mean log scale {mean_log}");
+        for (k, b) in below.iter().enumerate() {
+            let f = *b as f64 / DRAWS as f64;
+            assert!((f - 0.5).abs() < FREQ_TOL, "axis {k}: a < 1 in {f} of draws");
+        }
+        // The axes differ from each other (anisotropic), the uniform law's never do.
+        let d = aug.draw(3);
+        assert!(d.axis_scale[0] != d.axis_scale[1] && d.axis_scale[1] != d.axis_scale[2]);
+        let u = uniform.draw(3);
+        assert_eq!(u.axis_scale, [u.scale; 3]);
+        let parsed: LidarAugment = serde_json::from_str(r#"{"scale_law": "log_uniform_anisotropic"}"#).unwrap();
+        assert_eq!(parsed.scale_law, ScaleLaw::LogUniformAnisotropic);
     }
 
     #[test]

@@ -49,7 +49,7 @@ pub fn random_model(depth: usize, device: &Device) -> Dinov2 {
     let mut c = Dinov2Config::custom(16, depth, 2, FfnKind::Mlp);
     c.pos_grid = 4;
     device.seed(7);
-    Dinov2::new(&c, 0, device).expect("valid config")
+    Dinov2::new(&c, 7, device).expect("valid config")
 }
 
 /// A deterministic structured image batch [B, 3, H, W] (gradients and a disc), roughly
