@@ -34,16 +34,6 @@ const SEED: u64 = 5;
 
 type Res<T> = std::result::Result<T, Box<dyn Error>>;
 
-/// Peak resident set size of this process in MiB (VmHWM), 0 where unavailable.
-fn peak_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
-}
-
 /// BoQ's forward before the packed encoder: burn's masked encoder layer on the padded
 /// batch. tokens: [B, N, C], mask: [B, N] -> [B, d * row_dim]
 fn burn_forward(boq: &Boq, tokens: Tensor<3>, mask: Tensor<2>) -> Tensor<2> {
@@ -92,7 +82,7 @@ fn run_case(case: &str) -> Res<String> {
         let _ = g.into_data();
         best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(format!("case={case} ms_per_step={best:.0} peak_mb={:.0}", peak_mb()))
+    Ok(format!("case={case} ms_per_step={best:.0} peak_mb={:.0}", magvlaq_model::memory::peak_rss_mib()))
 }
 
 fn main() -> Res<()> {

@@ -18,6 +18,7 @@ pub mod init;
 pub mod kernels;
 pub mod lidar_cache;
 pub mod magvlaq;
+pub mod memory;
 pub mod ops;
 pub mod preprocess;
 pub mod weights;

@@ -54,16 +54,6 @@ const CASES: [&str; 6] = ["fwd-s", "fwd-b", "train-s", "train-s-cached", "train-
 
 type Res<T> = std::result::Result<T, Box<dyn Error>>;
 
-/// Peak resident set size of this process in MiB (VmHWM), 0 where unavailable.
-fn peak_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
-}
-
 fn reps() -> usize {
     std::env::var("DINOV2_BENCH_REPS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(DEFAULT_REPS)
 }
@@ -167,13 +157,13 @@ fn serve(case: &str) -> Res<()> {
         step()?;
         println!("ms={:.3}", t.elapsed().as_secs_f64() * 1e3);
     }
-    println!("peak_mb={:.0}", peak_mb());
+    println!("peak_mb={:.0}", magvlaq_model::memory::peak_rss_mib());
     Ok(())
 }
 
 fn run_case(case: &str) -> Res<()> {
     let ms = best_ms(case_step(case)?)?;
-    println!("case={case} ms_per_image={:.2} peak_mb={:.0}", ms / BATCH as f64, peak_mb());
+    println!("case={case} ms_per_image={:.2} peak_mb={:.0}", ms / BATCH as f64, magvlaq_model::memory::peak_rss_mib());
     Ok(())
 }
 
