@@ -89,6 +89,12 @@ pub struct LidarBranchConfig {
     /// (KITTI360-AG's fisheye 02 + 03, the official loader's; the paper preset's).
     #[serde(default)]
     pub colours: magvlaq_data::lidar::colour::PointColours,
+    /// Which serialisation curve each block of a stage reads: `{ mode = "fixed" }` (the
+    /// default: block i takes order i) or `{ mode = "shuffled", seed = N }` (each stage
+    /// permutes the orders first, a permutation drawn from N; the official code draws a
+    /// fresh one at every forward, evaluation included).
+    #[serde(default)]
+    pub curve_order: crate::encoders::utonia::CurveOrder,
 }
 
 fn reference_voxel_m() -> f32 {

@@ -16,7 +16,7 @@ use magvlaq_data::lidar::UtoniaInput;
 use rayon::prelude::*;
 
 use crate::cache::{CacheStats, Fingerprint, SharedMap};
-use crate::encoders::utonia::{PatchRule, StageOutput, UtoniaEncoder};
+use crate::encoders::utonia::{CurveOrder, PatchRule, StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
 use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
 
@@ -115,6 +115,10 @@ impl LidarCache {
         // entries keep their old keys).
         if encoder.model.config.patch_rule != PatchRule::BatchMin {
             h.update(format!("{:?}", encoder.model.config.patch_rule).as_bytes());
+        }
+        // So does a shuffled curve order (the fixed one keeps the old keys).
+        if encoder.model.config.curve_order != CurveOrder::Fixed {
+            h.update(format!("{:?}", encoder.model.config.curve_order).as_bytes());
         }
         self.context = h.finalize().to_hex().to_string();
         self.bound_ids = f.ids;
@@ -339,6 +343,21 @@ mod tests {
         assert_eq!(got, values(per_cloud.tokens(&clouds, &device).expect("direct")));
         cache.tokens(&batch_min, &clouds, &device).expect("batch-min again");
         assert_eq!((cache.stats.hits, cache.stats.misses), (2, 4), "the old keys still hit");
+    }
+
+    #[test]
+    fn a_shuffled_curve_order_is_other_entries_than_the_fixed_one() {
+        let device = Device::flex();
+        let fixed = encoder(&device);
+        let mut shuffled = encoder(&device);
+        shuffled.model.config.curve_order = CurveOrder::Shuffled { seed: 3 };
+        let clouds = [cloud(0.0)];
+        let mut cache = LidarCache::new();
+        let a = values(cache.tokens(&fixed, &clouds, &device).expect("fixed"));
+        let b = values(cache.tokens(&shuffled, &clouds, &device).expect("shuffled"));
+        assert_eq!(cache.stats.misses, 2, "the curve order is part of the key");
+        assert_ne!(a, b, "another curve order gives other tokens");
+        assert_eq!(b, values(shuffled.tokens(&clouds, &device).expect("direct")));
     }
 
     #[test]

@@ -166,7 +166,11 @@ impl MagVlaq {
         cfg.validate()?;
         let image = image_branch(&cfg.image, resolve, cfg.head.seed.wrapping_add(SEED_IMAGE), device)?;
         let aerial = image_branch(&cfg.aerial, resolve, cfg.head.seed.wrapping_add(SEED_AERIAL), device)?;
-        let utonia_cfg = UtoniaConfig { patch_rule: cfg.lidar.patch_rule, ..UtoniaConfig::preset(cfg.lidar.preset) };
+        let utonia_cfg = UtoniaConfig {
+            patch_rule: cfg.lidar.patch_rule,
+            curve_order: cfg.lidar.curve_order,
+            ..UtoniaConfig::preset(cfg.lidar.preset)
+        };
         let mut utonia = Utonia::new(&utonia_cfg, cfg.head.seed.wrapping_add(SEED_UTONIA), device)?;
         if let (Some(name), Some(resolve)) = (&cfg.lidar.weights, resolve) {
             let path = resolve(name)?;

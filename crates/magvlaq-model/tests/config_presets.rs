@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::encoders::dinov2::Dinov2Preset;
-use magvlaq_model::encoders::utonia::PatchRule;
+use magvlaq_model::encoders::utonia::{CurveOrder, PatchRule};
 use magvlaq_model::head::{AggregatorKind, MagVlaqHead};
 use magvlaq_model::preprocess::{Normalization, Preprocess};
 
@@ -20,6 +20,7 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.head.fusion.step, 0.1);
     assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
     assert_eq!(paper.lidar.patch_rule, PatchRule::PerCloud, "the official code's flash-attention patches");
+    assert_eq!(paper.lidar.curve_order, CurveOrder::Shuffled { seed: 0 }, "the official code shuffles the orders");
     // The official KITTI360-AG loader: mean 0.5 / std 0.22 on both branches, tiles
     // centre-cropped to 256 before the resize to 224.
     let kitti = Preprocess::square(224).with_normalization(Normalization::MagVlaqLoader);
