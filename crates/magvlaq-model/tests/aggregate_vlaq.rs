@@ -171,7 +171,7 @@ fn the_clamp_holds_and_small_shifts_pass() {
 #[test]
 fn gem_matches_its_formula() {
     let dev = Device::flex();
-    let gem = Gem::new(&GemConfig { token_dim: 3, out_dim: 2, p: 3.0 }, 1, &dev).unwrap();
+    let gem = Gem::new(&GemConfig { token_dim: 3, out_dim: 2, p: 3.0, mlp: false }, 1, &dev).unwrap();
     let x = [1.0, 2.0, -1.0, 3.0, 0.5, 2.0];
     let pooled = values(gem.pool(t3(&x, [1, 2, 3], &dev), None));
     // channel 0: ((1 + 27) / 2)^(1/3); channel 2: clamp(-1) -> 1e-6, ((1e-18 + 8) / 2)^(1/3).
@@ -181,6 +181,40 @@ fn gem_matches_its_formula() {
     }
     let masked = values(gem.pool(t3(&x, [1, 2, 3], &dev), Some(t2(&[1.0, 0.0], [1, 2], &dev))));
     assert!((masked[0] - 1.0).abs() < 1e-5 && (masked[1] - 2.0).abs() < 1e-4);
+}
+
+/// The official MLP projection, by hand from the module's own weights: pooled g ->
+/// h = W1 g + b1 -> LayerNorm (eps 1e-5, gamma 1, beta 0) -> ReLU -> W2 h + b2 -> L2.
+#[test]
+fn gem_mlp_matches_linear_layernorm_relu_linear() {
+    let dev = Device::flex();
+    let gem = Gem::new(&GemConfig { token_dim: 3, out_dim: 4, p: 3.0, mlp: true }, 5, &dev).unwrap();
+    let plain = Gem::new(&GemConfig { token_dim: 3, out_dim: 4, p: 3.0, mlp: false }, 5, &dev).unwrap();
+    assert!(plain.mlp.is_none() && gem.mlp.is_some());
+    let x = [1.0, 2.0, -1.0, 3.0, 0.5, 2.0];
+    let g: Vec<f64> = values(gem.pool(t3(&x, [1, 2, 3], &dev), None)).iter().map(|&v| f64::from(v)).collect();
+    let mat = |l: &burn::nn::Linear| -> (Vec<f64>, Vec<f64>, usize) {
+        let [_, o] = l.weight.val().dims();
+        let w = values(l.weight.val()).iter().map(|&v| f64::from(v)).collect();
+        let b = l.bias.as_ref().map(|b| values(b.val()).iter().map(|&v| f64::from(v)).collect()).unwrap();
+        (w, b, o)
+    };
+    // burn's Linear is x W with W [in, out].
+    let apply = |(w, b, o): &(Vec<f64>, Vec<f64>, usize), x: &[f64]| -> Vec<f64> {
+        (0..*o).map(|j| b[j] + x.iter().enumerate().map(|(i, xi)| xi * w[i * o + j]).sum::<f64>()).collect()
+    };
+    let h = apply(&mat(&gem.proj), &g);
+    let mean = h.iter().sum::<f64>() / h.len() as f64;
+    let var = h.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / h.len() as f64;
+    let h: Vec<f64> = h.iter().map(|v| ((v - mean) / (var + 1e-5).sqrt()).max(0.0)).collect();
+    let y = apply(&mat(&gem.mlp.as_ref().unwrap().out), &h);
+    let n = y.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let got = values(gem.forward(t3(&x, [1, 2, 3], &dev), None));
+    for (a, b) in got.iter().zip(&y) {
+        assert!((f64::from(*a) - b / n).abs() < 1e-5, "{a} vs {}", b / n);
+    }
+    // The same seed draws the same first layer with or without the MLP.
+    assert_eq!(values(gem.proj.weight.val()), values(plain.proj.weight.val()));
 }
 
 /// e = fusion of per-scale summaries, by loops: gamma = 0; for l = L..1: gamma = Euler(gamma + m_l).

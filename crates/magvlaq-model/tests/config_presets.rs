@@ -21,6 +21,9 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
     assert_eq!(paper.lidar.patch_rule, PatchRule::PerCloud, "the official code's flash-attention patches");
     assert_eq!(paper.lidar.curve_order, CurveOrder::Shuffled { seed: 0 }, "the official code shuffles the orders");
+    assert!(paper.head.gem_mlp, "the official auxiliary heads are GeM -> MLP");
+    let head = MagVlaqHead::new(&paper.head, &burn::tensor::Device::flex()).unwrap();
+    assert!(head.image_only.mlp.is_some() && head.lidar_only.mlp.is_some());
     // The official KITTI360-AG loader: mean 0.5 / std 0.22 on both branches, tiles
     // centre-cropped to 256 before the resize to 224.
     let kitti = Preprocess::square(224).with_normalization(Normalization::MagVlaqLoader);

@@ -109,7 +109,7 @@ fn ode_fusion_matches_the_official_module() {
 fn gem_matches_the_official_module() {
     let dev = Device::flex();
     let sd = fixture();
-    let gem = Gem::new(&GemConfig { token_dim: C, out_dim: 2, p: 3.0 }, 0, &dev).unwrap();
+    let gem = Gem::new(&GemConfig { token_dim: C, out_dim: 2, p: 3.0, mlp: false }, 0, &dev).unwrap();
     let grid: Tensor<4> = get(&sd, "gem.grid", &dev);
     let tokens = grid.reshape([B, C, 6]).swap_dims(1, 2);
     assert_close(gem.pool(tokens, None), get(&sd, "gem.out", &dev), "GeM");

@@ -78,6 +78,10 @@ pub struct HeadConfig {
     pub deltaq: DeltaQConfig,
     pub fusion: OdeFusionConfig,
     pub gem_p: f64,
+    /// GeM heads (the pooling aggregator and the image- / LiDAR-only heads of the
+    /// consistency loss) project with the official two-layer MLP (Linear-LN-ReLU-Linear)
+    /// instead of one Linear (off: ours).
+    pub gem_mlp: bool,
     pub boq: BoqConfig,
     /// Seed of every initialiser of the head.
     pub seed: u64,
@@ -105,6 +109,7 @@ impl Default for HeadConfig {
             deltaq: DeltaQConfig::default(),
             fusion: OdeFusionConfig::default(),
             gem_p: 3.0,
+            gem_mlp: false,
             boq: BoqConfig::default(),
             seed: 0,
         }
@@ -195,6 +200,6 @@ impl HeadConfig {
 
     /// The GeM config of the pooling baseline.
     pub fn gem_config(&self) -> GemConfig {
-        GemConfig { token_dim: self.token_dim, out_dim: self.descriptor_dim, p: self.gem_p }
+        GemConfig { token_dim: self.token_dim, out_dim: self.descriptor_dim, p: self.gem_p, mlp: self.gem_mlp }
     }
 }

@@ -147,11 +147,7 @@ impl MagVlaqHead {
             None
         };
         let only = |dim: usize, seed: u64| {
-            Gem::new(
-                &crate::aggregate::GemConfig { token_dim: dim, out_dim: cfg.descriptor_dim, p: cfg.gem_p },
-                seed,
-                device,
-            )
+            Gem::new(&crate::aggregate::GemConfig { token_dim: dim, ..cfg.gem_config() }, seed, device)
         };
         let inputs = |dims: Vec<usize>| {
             if cfg.standardise_inputs {
