@@ -192,11 +192,11 @@ fn gem_mlp_matches_linear_layernorm_relu_linear() {
     let plain = Gem::new(&GemConfig { token_dim: 3, out_dim: 4, p: 3.0, mlp: false }, 5, &dev).unwrap();
     assert!(plain.mlp.is_none() && gem.mlp.is_some());
     let x = [1.0, 2.0, -1.0, 3.0, 0.5, 2.0];
-    let g: Vec<f64> = values(gem.pool(t3(&x, [1, 2, 3], &dev), None)).iter().map(|&v| f64::from(v)).collect();
+    let g = values(gem.pool(t3(&x, [1, 2, 3], &dev), None));
     let mat = |l: &burn::nn::Linear| -> (Vec<f64>, Vec<f64>, usize) {
         let [_, o] = l.weight.val().dims();
-        let w = values(l.weight.val()).iter().map(|&v| f64::from(v)).collect();
-        let b = l.bias.as_ref().map(|b| values(b.val()).iter().map(|&v| f64::from(v)).collect()).unwrap();
+        let w = values(l.weight.val());
+        let b = l.bias.as_ref().map(|b| values(b.val())).unwrap();
         (w, b, o)
     };
     // burn's Linear is x W with W [in, out].
@@ -211,7 +211,7 @@ fn gem_mlp_matches_linear_layernorm_relu_linear() {
     let n = y.iter().map(|v| v * v).sum::<f64>().sqrt();
     let got = values(gem.forward(t3(&x, [1, 2, 3], &dev), None));
     for (a, b) in got.iter().zip(&y) {
-        assert!((f64::from(*a) - b / n).abs() < 1e-5, "{a} vs {}", b / n);
+        assert!((a - b / n).abs() < 1e-5, "{a} vs {}", b / n);
     }
     // The same seed draws the same first layer with or without the MLP.
     assert_eq!(values(gem.proj.weight.val()), values(plain.proj.weight.val()));
