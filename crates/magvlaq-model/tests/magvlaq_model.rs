@@ -95,7 +95,10 @@ fn paper_preset_parameter_count() {
     assert_eq!(aer, vit_l);
     assert_eq!(utonia, 137_253_816);
     assert_eq!(model.num_params(), img + aer + utonia + head);
-    assert_eq!(model.num_params(), 750_676_027);
+    // `head.gem_mlp`: the image- and LiDAR-only heads each gain the official MLP's
+    // LayerNorm and second Linear (512 x 512 + 512 + 2 x 512 = 263,680 each).
+    const AUX_MLP: usize = 2 * (512 * 512 + 512 + 2 * 512);
+    assert_eq!(model.num_params(), 750_676_027 + AUX_MLP);
 }
 
 /// With `head.lidar_position_octaves` the encoder's stage coordinates reach the head as
