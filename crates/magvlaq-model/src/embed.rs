@@ -14,8 +14,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
+use crate::lidar_cache::Scan;
 use crate::magvlaq::{BranchCaches, MagVlaq};
 use crate::preprocess::Preprocess;
+use crate::scan_source::load_ground_scans;
 
 /// Which branch embeds the split.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -97,11 +99,7 @@ pub fn load_ground_raw(
     // A failed camera gives no point colours either (the RGB channels are zeros).
     let want_colour = colour.filter(|_| modalities.lidar && modalities.camera && view.calib.is_some());
     let obs = view.load_query(i, modalities).map_err(data_err)?;
-    let image = if obs.images.is_empty() {
-        None
-    } else {
-        Some(if obs.images.len() == 1 { obs.images[0].clone() } else { hconcat(&obs.images) })
-    };
+    let image = ground_image(&obs.images);
     let q = &view.queries[i];
     let ground_is_fisheye = q.images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
     let colours = match (&view.calib, &image, &obs.points, want_colour) {
@@ -128,8 +126,18 @@ pub fn load_ground_raw(
     Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours, heading })
 }
 
+/// The camera image of a query: its one image, the side-by-side concatenation of
+/// several (nuScenes' six, in order), or None without any (camera dropped).
+pub(crate) fn ground_image(images: &[RgbImage]) -> Option<RgbImage> {
+    match images {
+        [] => None,
+        [one] => Some(one.clone()),
+        many => Some(hconcat(many)),
+    }
+}
+
 /// The heading of query `i` from its KITTI oxts pose, or why there is none.
-fn heading_of(view: &SplitView, i: usize) -> std::result::Result<f64, String> {
+pub(crate) fn heading_of(view: &SplitView, i: usize) -> std::result::Result<f64, String> {
     let q = &view.queries[i];
     if view.kind != DatasetKind::Kitti360Ag {
         return Err(format!("headings are read from KITTI oxts poses only, not {}", view.kind));
@@ -275,16 +283,24 @@ pub fn embed_rows(
     for (chunk_no, chunk) in rows.chunks(opts.batch).enumerate() {
         let desc = match side {
             Side::Ground => {
-                let (images, clouds) = load_ground_batch(
-                    view,
-                    chunk,
-                    opts.drop,
-                    opts.colour_points.then_some(cfg.lidar.colours),
-                    &lidar_cfg,
-                )?;
-                let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
-                let clouds = if clouds.is_empty() { None } else { Some(clouds) };
-                model.ground_forward(images, clouds.as_deref(), caches.as_deref_mut(), false, device)?.output.descriptor
+                let colour = opts.colour_points.then_some(cfg.lidar.colours);
+                match caches.as_deref_mut() {
+                    // Scans whose tokens the cache holds are not read.
+                    Some(c) => {
+                        let lookup = c.lidar.prepare(&model.lidar).then_some((&c.lidar, &model.lidar));
+                        let (images, scans) = load_ground_scans(view, chunk, opts.drop, colour, &lidar_cfg, lookup)?;
+                        let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
+                        let refs: Vec<_> = scans.iter().map(Scan::as_ref).collect();
+                        let scans = if refs.is_empty() { None } else { Some(refs.as_slice()) };
+                        model.ground_forward_scans(images, scans, c, false, device)?.output.descriptor
+                    }
+                    None => {
+                        let (images, clouds) = load_ground_batch(view, chunk, opts.drop, colour, &lidar_cfg)?;
+                        let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
+                        let clouds = if clouds.is_empty() { None } else { Some(clouds) };
+                        model.ground_forward(images, clouds.as_deref(), None, false, device)?.output.descriptor
+                    }
+                }
             }
             Side::Aerial => {
                 let tensors = tile_batch(view, chunk, &pre, device)?;

@@ -22,10 +22,12 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::UtoniaInput;
 
 use crate::aggregate::Vlaq;
+use crate::cache::PrefixCache;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::model::GroundTokens;
-use crate::magvlaq::{aerial_scales_of, coord_metres, point_tokens, MagVlaq};
+use crate::lidar_cache::ScanRef;
+use crate::magvlaq::{aerial_scales_of, coord_metres, point_tokens, BranchCaches, MagVlaq};
 
 /// Observations one explanation covers (one query or one tile).
 const EXPLAIN_BATCH: usize = 1;
@@ -144,21 +146,46 @@ pub fn ground_alpha(
     cloud: Option<&UtoniaInput>,
     device: &Device,
 ) -> Result<GroundAlpha> {
+    let scan = cloud.map(|cloud| ScanRef::Loaded { cloud, source: None });
+    ground_alpha_cached(model, image, scan, None, device)
+}
+
+/// As [`ground_alpha`], the frozen encoders' outputs served from `caches` when given (a
+/// scan found by source needs them).
+/// image: [1, 3, H, W] (None: camera failed); scan: one (None: LiDAR failed)
+/// -> alpha [1, N_img + N_pts, S]
+pub fn ground_alpha_cached(
+    model: &MagVlaq,
+    image: Option<Tensor<4>>,
+    scan: Option<ScanRef<'_>>,
+    mut caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<GroundAlpha> {
     let vlaq = vlaq_of(model)?;
     let (img, grid) = match image {
         Some(x) => {
             check_single(x.dims(), "ground image")?;
             let grid = patch_grid(&model.image, x.dims())?;
-            (Some(model.image.tokens(x)?), grid)
+            let tokens = match caches.as_deref_mut() {
+                Some(c) => model.image.tokens_cached(x, &mut c.image)?,
+                None => model.image.tokens(x)?,
+            };
+            (Some(tokens), grid)
         }
         None => (None, (0, 0)),
     };
-    let (pts, lidar_coord) = match cloud {
-        Some(c) => {
-            if c.is_empty() {
+    let (pts, lidar_coord) = match scan {
+        Some(s) => {
+            if matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty()) {
                 return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
             }
-            let stages = model.lidar.tokens(std::slice::from_ref(c), device)?;
+            let stages = match (s, caches) {
+                (s, Some(c)) => c.lidar.tokens_for(&model.lidar, &[s], device)?,
+                (ScanRef::Loaded { cloud, .. }, None) => model.lidar.tokens(std::slice::from_ref(cloud), device)?,
+                (ScanRef::Cached(_), None) => {
+                    return Err(ModelError::Config("a scan found in a cache needs that cache".into()))
+                }
+            };
             let read = model.head.ground_scales(stages.len());
             let coord = stages[read].iter().flat_map(|s| coord_metres(&s.coord)).collect();
             let tokens = point_tokens(stages, model.head.lidar_position_octaves > 0)?;
@@ -209,11 +236,25 @@ pub fn ground_attention(
 /// The assignment weights of one aerial tile, one entry per map type.
 /// tiles: one [1, 3, H, W] per map type -> T x alpha [1, N, S]
 pub fn aerial_alpha(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<TokenAlpha>> {
+    aerial_alpha_cached(model, tiles, None)
+}
+
+/// As [`aerial_alpha`], the frozen DINOv2 blocks served from `cache` when given.
+/// tiles: one [1, 3, H, W] per map type -> T x alpha [1, N, S]
+pub fn aerial_alpha_cached(
+    model: &MagVlaq,
+    tiles: &[Tensor<4>],
+    mut cache: Option<&mut PrefixCache>,
+) -> Result<Vec<TokenAlpha>> {
     let vlaq = vlaq_of(model)?;
     let mut read = Vec::with_capacity(tiles.len() * model.head.aerial_scales);
     for t in tiles {
         check_single(t.dims(), "aerial tile")?;
-        read.extend(aerial_scales_of(model.aerial.tokens(t.clone())?, model.head.aerial_scales)?);
+        let tokens = match cache.as_deref_mut() {
+            Some(c) => model.aerial.tokens_cached(t.clone(), c)?,
+            None => model.aerial.tokens(t.clone())?,
+        };
+        read.extend(aerial_scales_of(tokens, model.head.aerial_scales)?);
     }
     model
         .head

@@ -21,6 +21,7 @@ pub mod magvlaq;
 pub mod memory;
 pub mod ops;
 pub mod preprocess;
+pub mod scan_source;
 pub mod weights;
 
 pub use burn;

@@ -6,6 +6,13 @@
 //! each entry as one safetensors file under its directory as well, so a later process
 //! (another training, an evaluation, a rerun of the demo) skips the encoder; a file that
 //! cannot be read (torn by a crash, foreign) is recomputed and rewritten, never an error.
+//!
+//! A cloud read from a file can also be found by where it came from (its *source*: the
+//! files and settings it was prepared from, see `magvlaq_model::embed::scan_source`):
+//! the cache then remembers which entry the source gave (`sources/` on disk), and a later
+//! [`lookup_source`](LidarCache::lookup_source) serves the entry without the scan being
+//! read, coloured or given normals again, which cost more than the rest of a cached
+//! training step.
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +31,10 @@ use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor,
 const STAGE_PREFIX: &str = "stage.";
 /// Key prefix of one output stage's token coordinates (`coord.<s>`, `[n_s, 3]`).
 const COORD_PREFIX: &str = "coord.";
+/// Subdirectory of the source index: one file per source, holding its entry's key.
+const SOURCES_DIR: &str = "sources";
+/// Length of an entry key (BLAKE3, hex).
+const KEY_HEX_LEN: usize = 64;
 
 /// One output stage of one cloud: `[n_s, c_s]` features and `[n_s]` scaled coordinates.
 #[derive(Debug, Clone)]
@@ -39,11 +50,43 @@ struct Entry {
     stages: Vec<CachedStage>,
 }
 
+/// The tokens of one cloud found by its source (see [`LidarCache::lookup_source`]).
+#[derive(Debug, Clone)]
+pub struct CachedScan(Entry);
+
+/// One cloud as [`LidarCache::tokens_for`] takes it.
+#[derive(Debug, Clone, Copy)]
+pub enum ScanRef<'a> {
+    /// A cloud read and prepared; `source` (present when the cloud is exactly what its
+    /// files and settings give, not augmented) is remembered with its entry.
+    Loaded { cloud: &'a UtoniaInput, source: Option<&'a str> },
+    /// An entry found by source; the scan was not read.
+    Cached(&'a CachedScan),
+}
+
+/// An owned [`ScanRef`]: what a loader hands the model for one query.
+#[derive(Debug, Clone)]
+pub enum Scan {
+    Loaded { cloud: UtoniaInput, source: Option<String> },
+    Cached(CachedScan),
+}
+
+impl Scan {
+    pub fn as_ref(&self) -> ScanRef<'_> {
+        match self {
+            Scan::Loaded { cloud, source } => ScanRef::Loaded { cloud, source: source.as_deref() },
+            Scan::Cached(c) => ScanRef::Cached(c),
+        }
+    }
+}
+
 /// The cache (in memory; clones share the entries).
 #[derive(Debug, Default, Clone)]
 pub struct LidarCache {
     /// Shared by clones.
     memory: SharedMap<Entry>,
+    /// Source index key -> entry key (shared by clones).
+    sources: SharedMap<String>,
     /// Directory of the disk entries (none: memory only).
     disk: Option<PathBuf>,
     bound_ids: Vec<u64>,
@@ -85,6 +128,67 @@ impl LidarCache {
             }
         };
         decode_entry(&dict, stages, channels)
+    }
+
+    /// The index key of `source` under the bound weights.
+    fn source_key(&self, source: &str) -> String {
+        let mut h = blake3::Hasher::new();
+        h.update(self.context.as_bytes());
+        h.update(b"\0source\0");
+        h.update(source.as_bytes());
+        h.finalize().to_hex().to_string()
+    }
+
+    fn source_path(&self, index_key: &str) -> Option<PathBuf> {
+        self.disk.as_ref().map(|d| d.join(SOURCES_DIR).join(format!("{index_key}.key")))
+    }
+
+    /// Binds `encoder` and says whether its tokens can be served (see
+    /// [`applies`](Self::applies)); call before [`lookup_source`](Self::lookup_source).
+    pub fn prepare(&mut self, encoder: &UtoniaEncoder) -> bool {
+        let ok = Self::applies(encoder);
+        if ok {
+            self.bind(encoder);
+        }
+        ok
+    }
+
+    /// The entry that `source` gave before, under the weights bound by
+    /// [`prepare`](Self::prepare) (in memory or on disk), or None: never seen, the entry
+    /// is gone or unreadable, or nothing is bound.
+    pub fn lookup_source(&self, source: &str, encoder: &UtoniaEncoder) -> Option<CachedScan> {
+        if self.context.is_empty() {
+            return None;
+        }
+        let index = self.source_key(source);
+        let key = self.sources.get(&index).or_else(|| {
+            let text = std::fs::read_to_string(self.source_path(&index)?).ok()?;
+            let key = text.trim();
+            (key.len() == KEY_HEX_LEN && key.bytes().all(|b| b.is_ascii_hexdigit())).then(|| key.to_string())
+        })?;
+        let entry = self.memory.get(&key).or_else(|| {
+            let entry = self.read_disk(&key, &encoder.out_stages, &encoder.model.config.channels)?;
+            self.memory.insert(key.clone(), entry.clone());
+            Some(entry)
+        })?;
+        self.sources.insert(index, key);
+        Some(CachedScan(entry))
+    }
+
+    /// Remembers that `source` gave the entry `key` (memory, and disk when on disk).
+    fn remember_source(&self, source: &str, key: &str) -> Result<()> {
+        let index = self.source_key(source);
+        if self.sources.get(&index).as_deref() == Some(key) {
+            return Ok(());
+        }
+        if let Some(path) = self.source_path(&index) {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+            }
+            crate::weights::state_dict::write_file_atomic(&path, key.as_bytes())?;
+        }
+        self.sources.insert(index, key.to_string());
+        Ok(())
     }
 
     pub fn len(&self) -> usize {
@@ -155,34 +259,74 @@ impl LidarCache {
         if !Self::applies(encoder) {
             return encoder.tokens(clouds, device);
         }
+        let scans: Vec<ScanRef<'_>> = clouds.iter().map(|cloud| ScanRef::Loaded { cloud, source: None }).collect();
+        self.tokens_for(encoder, &scans, device)
+    }
+
+    /// As [`tokens`](Self::tokens) for clouds read or found by source; a read cloud with
+    /// a source is remembered under it. An encoder that trains an output stage cannot
+    /// take found entries (an error) and runs on the read clouds.
+    /// scans: B clouds -> one `[N_s, C_s]` per output stage, with B cumulative offsets
+    pub fn tokens_for(
+        &mut self,
+        encoder: &UtoniaEncoder,
+        scans: &[ScanRef<'_>],
+        device: &Device,
+    ) -> Result<Vec<StageOutput>> {
+        if !Self::applies(encoder) {
+            let clouds = scans
+                .iter()
+                .map(|s| match s {
+                    ScanRef::Loaded { cloud, .. } => Ok((*cloud).clone()),
+                    ScanRef::Cached(_) => {
+                        Err(ModelError::Config("cached LiDAR tokens given to a Utonia that trains".into()))
+                    }
+                })
+                .collect::<Result<Vec<_>>>()?;
+            return encoder.tokens(&clouds, device);
+        }
         self.bind(encoder);
         let (stages, channels) = (&encoder.out_stages, &encoder.model.config.channels);
         // Keys, disk reads and the encoder runs of the misses are per cloud: in parallel,
         // each cloud alone (its tokens never depend on the batch), results in input order.
-        let keys: Vec<String> = clouds.par_iter().map(|c| self.key(c)).collect();
-        // (entry, whether memory must store it: read from disk or computed)
-        let mut found: Vec<Option<(Entry, bool)>> = keys
+        // A found entry needs no key (it is already in memory).
+        let keys: Vec<Option<String>> = scans
             .par_iter()
-            .map(|k| {
-                self.memory
-                    .get(k)
-                    .map(|e| (e, false))
-                    .or_else(|| self.read_disk(k, stages, channels).map(|e| (e, true)))
+            .map(|s| match s {
+                ScanRef::Loaded { cloud, .. } => Some(self.key(cloud)),
+                ScanRef::Cached(_) => None,
             })
             .collect();
-        let missing: Vec<usize> = (0..clouds.len()).filter(|&i| found[i].is_none()).collect();
-        self.stats.hits += clouds.len() - missing.len();
+        // (entry, whether memory must store it: read from disk or computed)
+        let mut found: Vec<Option<(Entry, bool)>> = scans
+            .par_iter()
+            .zip(&keys)
+            .map(|(s, k)| match (s, k) {
+                (ScanRef::Cached(c), _) => Some((c.0.clone(), false)),
+                (_, Some(k)) => self
+                    .memory
+                    .get(k)
+                    .map(|e| (e, false))
+                    .or_else(|| self.read_disk(k, stages, channels).map(|e| (e, true))),
+                (_, None) => None,
+            })
+            .collect();
+        let missing: Vec<usize> = (0..scans.len()).filter(|&i| found[i].is_none()).collect();
+        self.stats.hits += scans.len() - missing.len();
         self.stats.misses += missing.len();
         let computed = missing
             .par_iter()
             .map(|&i| {
-                let out = encoder.tokens(std::slice::from_ref(&clouds[i]), device)?;
+                let (ScanRef::Loaded { cloud, .. }, Some(key)) = (&scans[i], &keys[i]) else {
+                    return Err(ModelError::Config("LiDAR cache: a found entry was missing".into()));
+                };
+                let out = encoder.tokens(std::slice::from_ref(*cloud), device)?;
                 let stages = out
                     .into_iter()
                     .map(|s| Ok(CachedStage { stage: s.stage, feat: floats(s.feat)?, coord: s.coord }))
                     .collect::<Result<_>>()?;
                 let entry = Entry { stages };
-                if let Some(path) = self.path(&keys[i]) {
+                if let Some(path) = self.path(key) {
                     write_safetensors(&path, &encode_entry(&entry, channels)?)?;
                 }
                 Ok((i, entry))
@@ -191,12 +335,17 @@ impl LidarCache {
         for (i, entry) in computed {
             found[i] = Some((entry, true));
         }
-        let mut entries = Vec::with_capacity(clouds.len());
-        for (key, entry) in keys.into_iter().zip(found) {
+        let mut entries = Vec::with_capacity(scans.len());
+        for ((scan, key), entry) in scans.iter().zip(keys).zip(found) {
             let (entry, store) =
                 entry.ok_or_else(|| ModelError::Config("LiDAR cache: a cloud was not computed".into()))?;
-            if store {
-                self.memory.insert(key, entry.clone());
+            if let Some(key) = key {
+                if let ScanRef::Loaded { source: Some(source), .. } = scan {
+                    self.remember_source(source, &key)?;
+                }
+                if store {
+                    self.memory.insert(key, entry.clone());
+                }
             }
             entries.push(entry);
         }
@@ -324,6 +473,38 @@ mod tests {
         let mut fourth = LidarCache::on_disk(dir.path()).expect("cache");
         fourth.tokens(&enc, &clouds, &device).expect("from disk again");
         assert_eq!((fourth.stats.hits, fourth.stats.misses), (2, 0), "the torn files were rewritten");
+    }
+
+    #[test]
+    fn a_source_finds_its_entry_under_the_same_weights_only() {
+        let device = Device::flex();
+        let enc = encoder(&device);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let c = cloud(0.1);
+        let direct = values(enc.tokens(std::slice::from_ref(&c), &device).expect("forward"));
+        let mut cache = LidarCache::on_disk(dir.path()).expect("cache");
+        assert!(cache.prepare(&enc));
+        assert!(cache.lookup_source("scan-a", &enc).is_none(), "never seen");
+        let loaded = [ScanRef::Loaded { cloud: &c, source: Some("scan-a") }];
+        assert_eq!(values(cache.tokens_for(&enc, &loaded, &device).expect("computed")), direct);
+
+        // Another process: found by source, the same tokens; other sources are not.
+        let mut later = LidarCache::on_disk(dir.path()).expect("cache");
+        assert!(later.prepare(&enc));
+        let found = later.lookup_source("scan-a", &enc).expect("remembered on disk");
+        assert!(later.lookup_source("scan-b", &enc).is_none());
+        let served = later.tokens_for(&enc, &[ScanRef::Cached(&found)], &device).expect("served");
+        assert_eq!(values(served), direct);
+        assert_eq!((later.stats.hits, later.stats.misses), (1, 0));
+
+        // Other weights: the source is unknown to them.
+        let model = Utonia::new(&UtoniaConfig::preset(UtoniaPreset::Tiny), 8, &device).expect("config");
+        let other = UtoniaEncoder::new(model, UtoniaAdapt::Frozen, Some(vec![0, 2])).expect("encoder");
+        let mut third = LidarCache::on_disk(dir.path()).expect("cache");
+        assert!(third.prepare(&other));
+        assert!(third.lookup_source("scan-a", &other).is_none(), "keyed by the weights too");
+        // Nothing bound: nothing found.
+        assert!(LidarCache::on_disk(dir.path()).expect("cache").lookup_source("scan-a", &enc).is_none());
     }
 
     #[test]

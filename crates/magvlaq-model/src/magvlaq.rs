@@ -18,7 +18,7 @@ use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, Ut
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::{GroundOutput, MagVlaqHead, PointTokens};
-use crate::lidar_cache::LidarCache;
+use crate::lidar_cache::{LidarCache, ScanRef};
 use crate::weights::{load_dinov2, read_state_dict};
 
 /// Where named weights live: a resolver maps a config's `weights` entry to a file.
@@ -197,6 +197,16 @@ impl MagVlaq {
         point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
 
+    /// As `lidar_tokens` for scans read or found in `cache` by source (see
+    /// [`LidarCache::lookup_source`]).
+    fn scan_tokens(&self, scans: &[ScanRef<'_>], cache: &mut LidarCache, device: &Device) -> Result<Vec<PointTokens>> {
+        if scans.iter().any(|s| matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty())) {
+            return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
+        }
+        let stages = cache.tokens_for(&self.lidar, scans, device)?;
+        point_tokens(stages, self.head.lidar_position_octaves > 0)
+    }
+
     /// The ground descriptor. images: [B, 3, H, W]; clouds: B Utonia inputs -> [B, out]
     pub fn ground(
         &self,
@@ -248,9 +258,37 @@ impl MagVlaq {
             (None, _) => None,
         };
         let pts = clouds.map(|c| self.lidar_tokens(c, lidar_cache, device)).transpose()?;
+        self.ground_from(img, pts, clouds.map(<[UtoniaInput]>::len), modality_only)
+    }
+
+    /// As [`ground_forward`](Self::ground_forward), the LiDAR side given as scans read or
+    /// found by source in `caches.lidar` (a loader that found a scan's tokens did not
+    /// read it). images: [B, 3, H, W] (None: camera failed), scans: B (None: LiDAR
+    /// failed) -> descriptors [B, out]
+    pub fn ground_forward_scans(
+        &self,
+        images: Option<Tensor<4>>,
+        scans: Option<&[ScanRef<'_>]>,
+        caches: &mut BranchCaches,
+        modality_only: bool,
+        device: &Device,
+    ) -> Result<GroundForward> {
+        let img = images.map(|x| self.image.tokens_cached(x, &mut caches.image)).transpose()?;
+        let pts = scans.map(|s| self.scan_tokens(s, &mut caches.lidar, device)).transpose()?;
+        self.ground_from(img, pts, scans.map(<[ScanRef<'_>]>::len), modality_only)
+    }
+
+    /// The head's ground side on encoder outputs (`clouds`: how many scans gave `pts`).
+    fn ground_from(
+        &self,
+        img: Option<Vec<Tensor<3>>>,
+        pts: Option<Vec<PointTokens>>,
+        clouds: Option<usize>,
+        modality_only: bool,
+    ) -> Result<GroundForward> {
         if let (Some(i), Some(c)) = (&img, clouds) {
-            if i[0].dims()[0] != c.len() {
-                return Err(ModelError::shape(format!("{} clouds", i[0].dims()[0]), c.len()));
+            if i[0].dims()[0] != c {
+                return Err(ModelError::shape(format!("{} clouds", i[0].dims()[0]), c));
             }
         }
         let output = self.head.ground(img.as_deref(), pts.as_deref())?;

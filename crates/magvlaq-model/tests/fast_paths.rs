@@ -12,7 +12,7 @@ use magvlaq_model::adapt::lora::LoraConfig;
 use magvlaq_model::burn::module::Param;
 use magvlaq_model::burn::tensor::{Device, Distribution, Tensor};
 use magvlaq_model::encoders::dinov2::fast::{FastBlock, Workspace};
-use magvlaq_model::encoders::dinov2::Dinov2;
+use magvlaq_model::encoders::dinov2::{Dinov2, FastBlocks};
 use magvlaq_model::encoders::utonia::{Utonia, UtoniaBatch, UtoniaConfig, UtoniaPreset};
 use magvlaq_model::kernels::needs_grad;
 
@@ -99,11 +99,21 @@ fn dinov2_run_blocks_takes_the_fused_path_and_keeps_outputs() {
             reference_kept.push(values(reference.clone()));
         }
     }
-    assert!(max_abs_diff(&values(out), &values(reference)) < TOL);
+    assert!(max_abs_diff(&values(out.clone()), &values(reference)) < TOL);
     assert_eq!(kept.len(), 2);
     for ((i, k), r) in kept.into_iter().zip(&reference_kept) {
         assert!(max_abs_diff(&values(k), r) < TOL, "kept block {i}");
     }
+
+    // Fused blocks converted once and reused for other inputs give each input's own
+    // result, to the bit.
+    let mut fast = FastBlocks::default();
+    let (other, _) = vit.embed(structured_batch(2, 28, 42, &device).mul_scalar(0.5)).expect("embed");
+    let reused_other = vit.run_blocks_with(other.clone(), grid, 0..4, &[], &mut Vec::new(), &mut fast);
+    let (x, _) = vit.embed(structured_batch(2, 28, 42, &device)).expect("embed");
+    let reused = vit.run_blocks_with(x, grid, 0..4, &[], &mut Vec::new(), &mut fast);
+    assert_eq!(values(reused), values(out), "reused snapshots");
+    assert_eq!(values(reused_other), values(vit.run_blocks(other, grid, 0..4, &[], &mut Vec::new())));
 }
 
 #[test]

@@ -8,7 +8,8 @@ use burn::tensor::Device;
 use magvlaq_data::SplitView;
 use magvlaq_model::head::input_norm::channel_stats;
 use magvlaq_model::head::InputNorm;
-use magvlaq_model::magvlaq::{aerial_scales_of, MagVlaq};
+use magvlaq_model::lidar_cache::Scan;
+use magvlaq_model::magvlaq::{aerial_scales_of, BranchCaches, MagVlaq};
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
@@ -27,8 +28,15 @@ pub struct InputRows {
     pub aerial: Vec<Vec<f32>>,
 }
 
-/// The raw encoder rows of a seeded sample of `view` (the sensors the run trains with).
-pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<InputRows> {
+/// The raw encoder rows of a seeded sample of `view` (the sensors the run trains with),
+/// the frozen encoders' outputs served from `caches` when given.
+pub fn sample_input_rows(
+    model: &MagVlaq,
+    cfg: &RunConfig,
+    view: &SplitView,
+    mut caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<InputRows> {
     let sample = Sample::draw(cfg, view, STREAM_INPUT_STATS, STATS_ITEMS);
     let h = &cfg.model.head;
     let mut rows = InputRows {
@@ -37,15 +45,22 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
         aerial: vec![Vec::new(); h.map_types * h.aerial_scales()],
     };
     for &q in &sample.queries {
-        let (img, cloud) = sample.ground(view, q, device)?;
+        let (img, scan) = sample.ground_scan(view, q, model, caches.as_deref_mut(), device)?;
         if let Some(img) = img {
-            let tokens = model.image.tokens(img)?;
+            let tokens = match caches.as_deref_mut() {
+                Some(c) => model.image.tokens_cached(img, &mut c.image)?,
+                None => model.image.tokens(img)?,
+            };
             for (acc, t) in rows.image.iter_mut().zip(tokens) {
                 acc.extend(rows_of(t)?);
             }
         }
-        if let Some(cloud) = cloud {
-            let stages = model.lidar.tokens(std::slice::from_ref(&cloud), device)?;
+        if let Some(scan) = scan {
+            let stages = match (caches.as_deref_mut(), &scan) {
+                (Some(c), s) => c.lidar.tokens_for(&model.lidar, &[s.as_ref()], device)?,
+                (None, Scan::Loaded { cloud, .. }) => model.lidar.tokens(std::slice::from_ref(cloud), device)?,
+                (None, Scan::Cached(_)) => return Err(TrainError::Invalid("a found scan without its cache".into())),
+            };
             for (acc, s) in rows.lidar.iter_mut().zip(stages) {
                 acc.extend(rows_of(s.feat)?);
             }
@@ -55,7 +70,11 @@ pub fn sample_input_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, dev
     for &t in &sample.tiles {
         for (m, x) in sample.tile(view, t, device)?.into_iter().enumerate() {
             // The scales the head reads, type-major like its projectors.
-            let read = aerial_scales_of(model.aerial.tokens(x)?, per_type)?;
+            let tokens = match caches.as_deref_mut() {
+                Some(c) => model.aerial.tokens_cached(x, &mut c.aerial)?,
+                None => model.aerial.tokens(x)?,
+            };
+            let read = aerial_scales_of(tokens, per_type)?;
             for (s, block) in read.into_iter().enumerate() {
                 let acc = rows.aerial.get_mut(m * per_type + s).ok_or_else(|| {
                     TrainError::Invalid(format!("tile {t} has map type {m}; the head reads {} map types", h.map_types))
@@ -81,12 +100,19 @@ fn with_rows(norms: Vec<InputNorm>, rows: &[Vec<f32>]) -> Result<Vec<InputNorm>>
 }
 
 /// `model` with its input statistics measured when its config standardises the head's
-/// inputs (unchanged otherwise).
-pub fn init_input_stats(model: MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<MagVlaq> {
+/// inputs (unchanged otherwise); the frozen encoders' outputs come from `caches` when
+/// given (the same numbers, without running the encoders again).
+pub fn init_input_stats(
+    model: MagVlaq,
+    cfg: &RunConfig,
+    view: &SplitView,
+    caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<MagVlaq> {
     if !cfg.model.head.standardise_inputs {
         return Ok(model);
     }
-    let rows = sample_input_rows(&model, cfg, view, device)?;
+    let rows = sample_input_rows(&model, cfg, view, caches, device)?;
     let mut model = model;
     model.head.image_input = with_rows(std::mem::take(&mut model.head.image_input), &rows.image)?;
     model.head.lidar_input = with_rows(std::mem::take(&mut model.head.lidar_input), &rows.lidar)?;

@@ -9,8 +9,9 @@ use burn::tensor::Device;
 use magvlaq_data::SplitView;
 use magvlaq_model::aggregate::query_init::{kmeans, spread_rows, KMEANS_ITERS};
 use magvlaq_model::aggregate::QueryInit;
-use magvlaq_model::explain::{aerial_alpha, ground_alpha};
-use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_model::explain::{aerial_alpha_cached, ground_alpha_cached};
+use magvlaq_model::lidar_cache::Scan;
+use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
@@ -25,12 +26,18 @@ pub const ROWS_PER_SOURCE: usize = 4096;
 
 /// `model` with k-means queries when its config asks for them (unchanged otherwise).
 /// `model` runs on `device` for the sample; the returned model keeps its parameters' ids.
-pub fn init_queries(model: MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<MagVlaq> {
+pub fn init_queries(
+    model: MagVlaq,
+    cfg: &RunConfig,
+    view: &SplitView,
+    caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<MagVlaq> {
     let Some(vlaq) = model.head.vlaq.as_ref() else { return Ok(model) };
     if cfg.model.head.vlaq.query_init != QueryInit::Kmeans {
         return Ok(model);
     }
-    let rows = sample_rows(&model, cfg, view, device)?;
+    let rows = sample_rows(&model, cfg, view, caches, device)?;
     let centres = kmeans(&rows, vlaq.query_dim, vlaq.n_queries, KMEANS_ITERS, cfg.train.seed)?;
     let mut model = model;
     if let Some(v) = model.head.vlaq.take() {
@@ -41,14 +48,20 @@ pub fn init_queries(model: MagVlaq, cfg: &RunConfig, view: &SplitView, device: &
 
 /// The rows k-means clusters: query-space projections `[M, D]` of the aggregator's input
 /// tokens of a seeded sample of `view`, at most [`ROWS_PER_SOURCE`] per token source.
-pub fn sample_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &Device) -> Result<Vec<f32>> {
+pub fn sample_rows(
+    model: &MagVlaq,
+    cfg: &RunConfig,
+    view: &SplitView,
+    mut caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<Vec<f32>> {
     let vlaq = model.head.vlaq.as_ref().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
     let dim = vlaq.query_dim;
     let sample = Sample::draw(cfg, view, STREAM_QUERY_INIT, INIT_ITEMS);
     let (mut image, mut lidar, mut aerial) = (Vec::new(), Vec::new(), Vec::new());
     for &q in &sample.queries {
-        let (img, cloud) = sample.ground(view, q, device)?;
-        let ga = ground_alpha(model, img, cloud.as_ref(), device)?;
+        let (img, scan) = sample.ground_scan(view, q, model, caches.as_deref_mut(), device)?;
+        let ga = ground_alpha_cached(model, img, scan.as_ref().map(Scan::as_ref), caches.as_deref_mut(), device)?;
         let [_, n, c] = ga.tokens.tokens.dims();
         let z = rows_of(vlaq.project_rows(ga.tokens.tokens.reshape([n, c]))?)?;
         let split = ga.tokens.n_image * dim;
@@ -56,7 +69,8 @@ pub fn sample_rows(model: &MagVlaq, cfg: &RunConfig, view: &SplitView, device: &
         lidar.extend_from_slice(&z[split..]);
     }
     for &t in &sample.tiles {
-        for a in aerial_alpha(model, &sample.tile(view, t, device)?)? {
+        let aerial_cache = caches.as_deref_mut().map(|c| &mut c.aerial);
+        for a in aerial_alpha_cached(model, &sample.tile(view, t, device)?, aerial_cache)? {
             let [_, n, c] = a.tokens.dims();
             aerial.extend(rows_of(vlaq.project_rows(a.tokens.reshape([n, c]))?)?);
         }

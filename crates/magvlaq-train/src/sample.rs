@@ -4,10 +4,13 @@
 
 use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::colour::PointColours;
-use magvlaq_data::lidar::{UtoniaInput, UtoniaInputConfig};
+use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::SplitView;
-use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
+use magvlaq_model::embed::{tile_batch, Drop};
+use magvlaq_model::lidar_cache::Scan;
+use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
+use magvlaq_model::scan_source::load_ground_scans;
 
 use crate::config::RunConfig;
 use crate::error::{Result, TrainError};
@@ -47,16 +50,31 @@ impl Sample {
     }
 
     /// Query row `q`'s camera image `[1, 3, H, W]` and scan, each `None` where the run
-    /// trains without that sensor (or the frame has none).
-    pub fn ground(
+    /// trains without that sensor (or the frame has none); with `caches` the scan is
+    /// looked up by source first and not read when the cache holds its tokens (see
+    /// `magvlaq_model::scan_source::load_ground_scans`).
+    pub fn ground_scan(
         &self,
         view: &SplitView,
         q: usize,
+        model: &MagVlaq,
+        caches: Option<&mut BranchCaches>,
         device: &Device,
-    ) -> Result<(Option<Tensor<4>>, Option<UtoniaInput>)> {
-        let raw = load_ground_raw(view, q, self.drop, Some(self.colours))?;
-        let img = raw.image.as_ref().map(|i| self.ground.image(i, device)).transpose()?;
-        Ok((img, cloud_of(&raw, &self.lidar)?))
+    ) -> Result<(Option<Tensor<4>>, Option<Scan>)> {
+        let lookup = match caches {
+            Some(c) => c.lidar.prepare(&model.lidar).then_some(&c.lidar),
+            None => None,
+        };
+        let (images, mut scans) = load_ground_scans(
+            view,
+            &[q],
+            self.drop,
+            Some(self.colours),
+            &self.lidar,
+            lookup.map(|c| (c, &model.lidar)),
+        )?;
+        let img = images.first().map(|i| self.ground.image(i, device)).transpose()?;
+        Ok((img, scans.pop()))
     }
 
     /// Tile row `t`, one `[1, 3, H, W]` tensor per map type.

@@ -9,8 +9,10 @@ use magvlaq_data::lidar::augment::LidarAugment;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::SplitView;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
-use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
+use magvlaq_model::lidar_cache::Scan;
+use magvlaq_model::magvlaq::{BranchCaches, GroundForward, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
+use magvlaq_model::scan_source::load_ground_scans;
 use rayon::prelude::*;
 
 use crate::config::RunConfig;
@@ -131,42 +133,22 @@ fn micro_grads(
     first: usize,
 ) -> Result<(GradientsParams, StepTerms)> {
     let t = &ctx.cfg.train;
-    let seed = t.seed;
-
-    // Ground inputs, augmented.
-    // Read and preprocessed in parallel; each sample's augmentation is drawn from its own
-    // stream, so the order of the work does not change the numbers.
-    let samples = batch
-        .par_iter()
-        .enumerate()
-        .map(|(i, tr)| {
-            let mut raw = load_ground_raw(ctx.view, tr.query, drop, Some(ctx.cfg.model.lidar.colours))?;
-            let stream = [STREAM_AUGMENT, epoch as u64, step, (first + i) as u64];
-            let draw = t.augment.draw(Rng::derive(seed, &stream).next_u64());
-            let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
-            if let Some(xyz) = raw.xyz.as_mut() {
-                *xyz = LidarAugment::apply(&draw, xyz);
-            }
-            Ok((cloud_of(&raw, &lidar_cfg)?, raw.image))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let mut images = Vec::with_capacity(batch.len());
-    let mut clouds = Vec::with_capacity(batch.len());
-    for (cloud, image) in samples {
-        clouds.extend(cloud);
-        images.extend(image);
-    }
-    let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
-    let clouds = if clouds.is_empty() { None } else { Some(clouds) };
     let want_aux = t.weights.aux > 0.0;
-    // Augmented scans are new at every step: keep them out of the LiDAR token cache.
     let augmented = t.augment != LidarAugment::none();
-    let kept_lidar = augmented.then(|| std::mem::take(&mut caches.lidar));
-    let ground = model.ground_forward(images, clouds.as_deref(), Some(&mut *caches), want_aux, ctx.device);
-    if let Some(l) = kept_lidar {
-        caches.lidar = l;
-    }
-    let ground = ground?;
+    let ground = if !augmented {
+        // Unaugmented scans are what their files give: those whose tokens the cache holds
+        // are not read.
+        let lookup = caches.lidar.prepare(&model.lidar).then_some((&caches.lidar, &model.lidar));
+        let queries: Vec<usize> = batch.iter().map(|tr| tr.query).collect();
+        let colour = Some(ctx.cfg.model.lidar.colours);
+        let (images, scans) = load_ground_scans(ctx.view, &queries, drop, colour, &ctx.lidar, lookup)?;
+        let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
+        let refs: Vec<_> = scans.iter().map(Scan::as_ref).collect();
+        let scans = if refs.is_empty() { None } else { Some(refs.as_slice()) };
+        model.ground_forward_scans(images, scans, caches, want_aux, ctx.device)?
+    } else {
+        augmented_ground(ctx, model, caches, batch, drop, (epoch, step), first, want_aux)?
+    };
 
     // Aerial side: each distinct tile once, then gathered per query as the reference lays
     // them out (positive, then the negatives).
@@ -244,4 +226,50 @@ fn micro_grads(
     }
     let grads = total.backward();
     Ok((GradientsParams::from_grads(grads, model), out))
+}
+
+/// The ground side of a micro-batch with LiDAR augmentation: every scan read and
+/// augmented, kept out of the LiDAR token cache.
+#[allow(clippy::too_many_arguments)]
+fn augmented_ground(
+    ctx: &StepContext<'_>,
+    model: &MagVlaq,
+    caches: &mut BranchCaches,
+    batch: &[Triplet],
+    drop: Option<Drop>,
+    (epoch, step): (usize, u64),
+    first: usize,
+    want_aux: bool,
+) -> Result<GroundForward> {
+    let t = &ctx.cfg.train;
+    let seed = t.seed;
+    // Read and preprocessed in parallel; each sample's augmentation is drawn from its own
+    // stream, so the order of the work does not change the numbers.
+    let samples = batch
+        .par_iter()
+        .enumerate()
+        .map(|(i, tr)| {
+            let mut raw = load_ground_raw(ctx.view, tr.query, drop, Some(ctx.cfg.model.lidar.colours))?;
+            let stream = [STREAM_AUGMENT, epoch as u64, step, (first + i) as u64];
+            let draw = t.augment.draw(Rng::derive(seed, &stream).next_u64());
+            let lidar_cfg = LidarAugment::input_config(&draw, &ctx.lidar);
+            if let Some(xyz) = raw.xyz.as_mut() {
+                *xyz = LidarAugment::apply(&draw, xyz);
+            }
+            Ok((cloud_of(&raw, &lidar_cfg)?, raw.image))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut images = Vec::with_capacity(batch.len());
+    let mut clouds = Vec::with_capacity(batch.len());
+    for (cloud, image) in samples {
+        clouds.extend(cloud);
+        images.extend(image);
+    }
+    let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
+    let clouds = if clouds.is_empty() { None } else { Some(clouds) };
+    // Augmented scans are new at every step: keep them out of the LiDAR token cache.
+    let kept_lidar = std::mem::take(&mut caches.lidar);
+    let ground = model.ground_forward(images, clouds.as_deref(), Some(&mut *caches), want_aux, ctx.device);
+    caches.lidar = kept_lidar;
+    Ok(ground?)
 }

@@ -262,6 +262,7 @@ pub fn train(
         ))
     )));
 
+    let mut caches = BranchCaches::reuse_or_new(caches, &cfg.model);
     // Model, optimiser, state: fresh or from the last finished epoch.
     let mut ema = None;
     let (mut model, mut adam, mut state) = match state {
@@ -279,9 +280,10 @@ pub fn train(
         _ => {
             run.truncate_metrics(0)?;
             let model = build_model(&cfg, resolve, None, &device)?;
-            // Statistics first: the k-means queries cluster the standardised tokens.
-            let model = crate::input_stats::init_input_stats(model, &cfg, &data.train, &device)?;
-            let model = crate::query_init::init_queries(model, &cfg, &data.train, &device)?;
+            // Statistics first: the k-means queries cluster the standardised tokens. Both
+            // read the frozen encoders' outputs from the caches.
+            let model = crate::input_stats::init_input_stats(model, &cfg, &data.train, Some(&mut caches), &device)?;
+            let model = crate::query_init::init_queries(model, &cfg, &data.train, Some(&mut caches), &device)?;
             let adam = GroupedAdam::new(param_groups(&cfg), Default::default())?;
             let state = RunState {
                 epochs_done: 0,
@@ -306,7 +308,6 @@ pub fn train(
         }
     };
     let mut metrics = MetricsLog::open(run.path(METRICS_FILE))?;
-    let caches = BranchCaches::reuse_or_new(caches, &cfg.model);
     let mut lp = Loop { cfg: &cfg, data, plan, plain, caches, hooks };
     let ctx_view = lp.data.train.clone();
     let ctx = StepContext {

@@ -6,6 +6,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use magvlaq_model::head::input_norm::channel_stats;
 use magvlaq_model::head::InputNorm;
+use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_train::input_stats::{init_input_stats, sample_input_rows};
 use magvlaq_train::{build_model, RunConfig};
 
@@ -32,7 +33,8 @@ fn measured_statistics_standardise_the_sampled_tokens() {
 
     // Off: no statistics tensors, init is a no-op.
     let off = RunConfig::from_toml(TINY, "tiny.toml", &[]).expect("config");
-    let m0 = init_input_stats(build_model(&off, None, None, &dev).expect("model"), &off, &view, &dev).expect("no-op");
+    let m0 =
+        init_input_stats(build_model(&off, None, None, &dev).expect("model"), &off, &view, None, &dev).expect("no-op");
     assert!(m0.head.image_input.is_empty() && m0.head.lidar_input.is_empty() && m0.head.aerial_input.is_empty());
 
     let on = RunConfig::from_toml(TINY, "tiny.toml", &[ON.into()]).expect("config");
@@ -40,8 +42,8 @@ fn measured_statistics_standardise_the_sampled_tokens() {
     let fresh = build_model(&on, None, None, &dev).expect("model");
     assert_eq!((fresh.head.image_input.len(), fresh.head.lidar_input.len()), (h.scales(), h.scales()));
     assert_eq!(fresh.head.aerial_input.len(), h.map_types);
-    let rows = sample_input_rows(&fresh, &on, &view, &dev).expect("rows");
-    let m = init_input_stats(fresh, &on, &view, &dev).expect("stats");
+    let rows = sample_input_rows(&fresh, &on, &view, None, &dev).expect("rows");
+    let m = init_input_stats(fresh, &on, &view, None, &dev).expect("stats");
     let inputs = m.head.image_input.iter().zip(&rows.image).chain(m.head.lidar_input.iter().zip(&rows.lidar));
     let mut checked = 0;
     for (norm, r) in inputs.chain(m.head.aerial_input.iter().zip(&rows.aerial)) {
@@ -62,8 +64,25 @@ fn measured_statistics_standardise_the_sampled_tokens() {
     let (raw_mean, _) = channel_stats(&rows.image[0], m.head.image_input[0].dim()).expect("rows");
     assert!(raw_mean.iter().any(|v| v.abs() > 0.1), "raw image tokens have offsets");
 
-    let again = init_input_stats(build_model(&on, None, None, &dev).expect("model"), &on, &view, &dev).expect("again");
-    assert_eq!(vec1(again.head.aerial_input[0].mean.val()), vec1(m.head.aerial_input[0].mean.val()), "same seed");
+    // Again, the frozen encoders' outputs served by caches (filled by the first pass,
+    // then read back by source without the scans): the same statistics, to the bit.
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut caches = BranchCaches::on_disk(&on.model, dir.path()).expect("caches");
+    let first = build_model(&on, None, None, &dev).expect("model");
+    let filled = init_input_stats(first, &on, &view, Some(&mut caches), &dev).expect("fill");
+    assert!(caches.lidar.stats.misses > 0 && caches.image.stats.misses > 0, "the first pass computes");
+    let mut reread = BranchCaches::on_disk(&on.model, dir.path()).expect("caches");
+    let again = build_model(&on, None, None, &dev).expect("model");
+    let again = init_input_stats(again, &on, &view, Some(&mut reread), &dev).expect("again");
+    assert_eq!((reread.lidar.stats.misses, reread.image.stats.misses), (0, 0), "everything served");
+    for model in [&filled, &again] {
+        let pairs = model.head.image_input.iter().zip(&m.head.image_input);
+        let pairs = pairs.chain(model.head.lidar_input.iter().zip(&m.head.lidar_input));
+        for (x, y) in pairs.chain(model.head.aerial_input.iter().zip(&m.head.aerial_input)) {
+            assert_eq!(vec1(x.mean.val()), vec1(y.mean.val()), "same seed, cached or not");
+            assert_eq!(vec1(x.inv_std.val()), vec1(y.inv_std.val()), "same seed, cached or not");
+        }
+    }
     assert!(!m.head.image_input[0].mean.is_require_grad(), "statistics are frozen");
 }
 

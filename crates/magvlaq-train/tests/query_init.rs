@@ -4,6 +4,7 @@
 //! untouched.
 
 use burn::tensor::Device;
+use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_train::query_init::{init_queries, sample_rows};
 use magvlaq_train::{build_model, RunConfig};
 
@@ -36,7 +37,7 @@ fn kmeans_queries_fit_the_tokens() {
     let plain = RunConfig::from_toml(TINY, "tiny.toml", &["head.aggregator=\"vlaq\"".into()]).expect("config");
     let m0 = build_model(&plain, None, None, &dev).expect("model");
     let q0 = queries(&m0);
-    let same = init_queries(m0, &plain, &view, &dev).expect("orthogonal: no-op");
+    let same = init_queries(m0, &plain, &view, None, &dev).expect("orthogonal: no-op");
     assert_eq!(queries(&same), q0, "the reference init is not touched");
 
     let km = RunConfig::from_toml(
@@ -47,13 +48,20 @@ fn kmeans_queries_fit_the_tokens() {
     .expect("config");
     let m = build_model(&km, None, None, &dev).expect("model");
     let dim = m.head.vlaq.as_ref().expect("vlaq").query_dim;
-    let rows = sample_rows(&m, &km, &view, &dev).expect("rows");
+    let rows = sample_rows(&m, &km, &view, None, &dev).expect("rows");
     assert!(rows.len() >= dim * km.model.head.vlaq.n_queries, "{} rows", rows.len() / dim);
-    let init = init_queries(m, &km, &view, &dev).expect("k-means");
+    let init = init_queries(m, &km, &view, None, &dev).expect("k-means");
     let q = queries(&init);
     assert_eq!(q.len(), q0.len());
     let (fit, ortho) = (inertia(&rows, &q, dim), inertia(&rows, &q0, dim));
     assert!(fit < 0.5 * ortho, "k-means inertia {fit} vs orthogonal queries {ortho}");
-    let again = init_queries(build_model(&km, None, None, &dev).expect("model"), &km, &view, &dev).expect("again");
-    assert_eq!(queries(&again), q, "same seed, same queries");
+    // Again with the frozen encoders' outputs from a cache (filled, then served): the
+    // same queries.
+    let mut caches = BranchCaches::in_memory(&km.model);
+    for pass in ["filling", "served"] {
+        let again = build_model(&km, None, None, &dev).expect("model");
+        let again = init_queries(again, &km, &view, Some(&mut caches), &dev).expect("again");
+        assert_eq!(queries(&again), q, "same seed, same queries ({pass} cache)");
+    }
+    assert!(caches.lidar.stats.hits > 0 && caches.image.stats.hits > 0, "the second pass was served");
 }

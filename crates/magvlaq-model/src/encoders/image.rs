@@ -4,7 +4,7 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::dinov2::{Dinov2, FinalNorm, TokenGrid};
+use super::dinov2::{Dinov2, FastBlocks, FinalNorm, TokenGrid};
 use crate::adapt::AdaptMode;
 use crate::cache::{CachedPrefix, PrefixCache};
 use crate::error::{ModelError, Result};
@@ -90,11 +90,13 @@ impl ImageEncoder {
         }
         // One image at a time: an entry's values must not depend on which other images
         // happened to miss with it (a resumed run fills the cache in other batches).
+        // The frozen blocks' weights are converted for the fused path once per call.
+        let mut fast = FastBlocks::default();
         for &i in &missing {
             let one = images.clone().narrow(0, i, 1);
             let (x, _) = self.vit.embed(one)?;
             let mut kept = Vec::new();
-            let x = self.vit.run_blocks(x, grid, 0..prefix, &self.out_blocks, &mut kept);
+            let x = self.vit.run_blocks_with(x, grid, 0..prefix, &self.out_blocks, &mut kept, &mut fast);
             let entry = CachedPrefix {
                 grid,
                 hidden: to_f32(x)?,

@@ -16,6 +16,21 @@ use crate::kernels::autodiff::{layer_norm_tracked, on_flex};
 use crate::kernels::dense::tensor_values;
 use crate::kernels::needs_grad;
 
+/// The fused snapshots of frozen blocks, by block index, made on first use: one
+/// conversion of the weights per caller instead of one per forward call (on DINOv2-S at
+/// 112 px, converting took four times as long as running the block on one image).
+#[derive(Debug, Default)]
+pub struct FastBlocks {
+    /// Block index -> its snapshot (None: the block has no fused path).
+    blocks: std::collections::HashMap<usize, Option<FastBlock>>,
+}
+
+impl FastBlocks {
+    fn get(&mut self, i: usize, block: &Block, eps: f64) -> Option<&FastBlock> {
+        self.blocks.entry(i).or_insert_with(|| FastBlock::new(block, eps).ok().flatten()).as_ref()
+    }
+}
+
 /// DINOv2 ViT: embeddings, `depth` blocks, final LayerNorm.
 #[derive(Module, Debug)]
 pub struct Dinov2 {
@@ -60,11 +75,27 @@ impl Dinov2 {
     /// x: [B, T, C] -> [B, T, C]
     pub fn run_blocks(
         &self,
+        x: Tensor<3>,
+        grid: TokenGrid,
+        range: std::ops::Range<usize>,
+        keep: &[usize],
+        kept: &mut Vec<(usize, Tensor<3>)>,
+    ) -> Tensor<3> {
+        self.run_blocks_with(x, grid, range, keep, kept, &mut FastBlocks::default())
+    }
+
+    /// As [`run_blocks`](Self::run_blocks), the fused blocks taken from (and added to)
+    /// `fast`, so that a caller running the same frozen blocks on many inputs converts
+    /// their weights once (`fast` must only ever serve this model, unchanged).
+    /// x: [B, T, C] -> [B, T, C]
+    pub fn run_blocks_with(
+        &self,
         mut x: Tensor<3>,
         grid: TokenGrid,
         range: std::ops::Range<usize>,
         keep: &[usize],
         kept: &mut Vec<(usize, Tensor<3>)>,
+        fast_blocks: &mut FastBlocks,
     ) -> Tensor<3> {
         // Runs of blocks with nothing to differentiate take the fused path on a plain
         // buffer, converted once per run (and for each kept output). While `buffer` is
@@ -78,7 +109,7 @@ impl Dinov2 {
             let block = &self.blocks[i];
             let untracked = buffer.is_some() || (!x.is_tracked() && on_flex(&x));
             let fast = match untracked && !needs_grad(block) {
-                true => FastBlock::new(block, self.config.layer_norm_eps).ok().flatten(),
+                true => fast_blocks.get(i, block, self.config.layer_norm_eps),
                 false => None,
             };
             if let Some(fast) = fast {
