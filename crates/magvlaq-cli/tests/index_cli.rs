@@ -108,7 +108,6 @@ fn index_localize_and_serve_on_the_tiny_world() {
         let mut c = magvlaq();
         c.args(["embed", "--dataset", "kitti360-ag", "--split", "test", "--side", side, "--config"])
             .arg(tiny_config())
-            .args(["--set", "head.seed=1"])
             .arg("--checkpoint")
             .arg(&ck)
             .arg("--root")

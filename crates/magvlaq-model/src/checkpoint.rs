@@ -153,11 +153,32 @@ fn differing_keys(a: &serde_json::Value, b: &serde_json::Value, prefix: &str, ou
     }
 }
 
-/// Loads `weights` into `module`, refusing another config, a damaged file, or tensors
-/// that do not fit.
+/// Loads `weights` into `module`, refusing another config (but for the
+/// [`INIT_ONLY_KEYS`]), a damaged file, or tensors that do not fit.
 /// A checkpoint written before a config key existed loads when the key's default is
 /// the value asked for: the stored config is read back through `C` (filling new keys with
 /// their defaults) before the comparison.
+/// Keys that only choose the initial random weights, which a checkpoint overwrites: a
+/// config that differs from the stored one only there loads it. Paths from the config's
+/// root: the head's `seed` (a head config) and `head.seed` (a model config).
+pub const INIT_ONLY_KEYS: &[&[&str]] = &[&["seed"], &["head", "seed"]];
+
+/// `value` without the [`INIT_ONLY_KEYS`].
+fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {
+    for path in INIT_ONLY_KEYS {
+        if let Some((last, parents)) = path.split_last() {
+            let mut node = Some(&mut value);
+            for key in parents {
+                node = node.and_then(|n| n.get_mut(*key));
+            }
+            if let Some(serde_json::Value::Object(map)) = node {
+                map.remove(*last);
+            }
+        }
+    }
+    value
+}
+
 pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
     module: &mut M,
     config: &C,
@@ -165,14 +186,13 @@ pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
 ) -> Result<CheckpointMeta> {
     let meta = read_meta(weights)?;
     let (hash, value) = config_hash(config)?;
-    let same = hash == meta.config_hash
-        || serde_json::from_value::<C>(meta.config.clone())
-            .ok()
-            .and_then(|stored| config_hash(&stored).ok())
-            .is_some_and(|(h, _)| h == hash);
+    let asked = without_init_only(value);
+    // The stored config read back through `C` (new keys at their defaults).
+    let stored = serde_json::from_value::<C>(meta.config.clone()).ok().and_then(|c| serde_json::to_value(c).ok());
+    let same = hash == meta.config_hash || stored.is_some_and(|c| without_init_only(c) == asked);
     if !same {
         let mut keys = Vec::new();
-        differing_keys(&meta.config, &value, "", &mut keys);
+        differing_keys(&without_init_only(meta.config.clone()), &asked, "", &mut keys);
         return Err(ModelError::Config(format!(
             "checkpoint {} was saved with another config (differing keys: {})",
             weights.display(),

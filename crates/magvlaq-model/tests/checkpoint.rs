@@ -88,6 +88,24 @@ fn another_config_is_refused_with_the_differing_keys() {
 }
 
 #[test]
+fn another_seed_alone_loads() {
+    // The seed only draws the initial weights, which the checkpoint replaces.
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let a = MagVlaqHead::new(&cfg(1), &dev).unwrap();
+    save(&a, &cfg(1), &path).unwrap();
+    let mut b = MagVlaqHead::new(&cfg(7), &dev).unwrap();
+    assert_ne!(aerial(&a, &dev), aerial(&b, &dev), "another seed, other initial weights");
+    load(&mut b, &cfg(7), &path).expect("a config differing in the seed alone");
+    assert_eq!(aerial(&a, &dev), aerial(&b, &dev));
+    // Anything else still counts, and the message does not blame the seed.
+    let other = HeadConfig { token_norm: false, ..cfg(7) };
+    let e = load(&mut MagVlaqHead::new(&other, &dev).unwrap(), &other, &path).unwrap_err().to_string();
+    assert!(e.contains("token_norm") && !e.contains("seed"), "{e}");
+}
+
+#[test]
 fn damaged_and_misfitting_checkpoints_are_refused() {
     let dev = Device::flex();
     let dir = tempfile::tempdir().unwrap();

@@ -36,6 +36,8 @@ fn fused_block_gradients_with_an_untracked_input_equal_burn_gradients() {
 
 fn check_block_gradients(input_grad: bool) {
     let device = Device::flex().autodiff();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(11);
     let mut vit = Dinov2::new(&tiny_config("mlp"), 0, &device).expect("config");
     let block = &mut vit.blocks[1];
@@ -121,6 +123,8 @@ fn fused_layer_norm_gradients_equal_burn_gradients() {
     use magvlaq_model::burn::nn::LayerNormConfig;
     use magvlaq_model::kernels::autodiff::layer_norm_tracked;
     let device = Device::flex().autodiff();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(5);
     let eps = 1e-6;
     let mut norm = LayerNormConfig::new(24).with_epsilon(eps).init(&device);

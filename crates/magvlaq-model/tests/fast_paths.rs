@@ -44,6 +44,8 @@ fn perturb(vit: &mut Dinov2, device: &Device) {
 #[test]
 fn dinov2_fused_blocks_equal_the_burn_blocks() {
     let device = Device::flex();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(3);
     for family in ["mlp", "swiglu", "reg4"] {
         let mut vit = Dinov2::new(&tiny_config(family), 0, &device).expect("config");
@@ -164,6 +166,8 @@ fn cloud(seed: u32, n: usize) -> UtoniaInput {
 #[test]
 fn utonia_fused_stages_equal_the_burn_blocks() {
     let device = Device::flex();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(5);
     let config = UtoniaConfig::preset(UtoniaPreset::Tiny);
     let model = Utonia::new(&config, 0, &device).expect("config");

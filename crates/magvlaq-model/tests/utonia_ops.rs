@@ -58,6 +58,8 @@ fn kernel_offsets_follow_9a_3b_c() {
 #[test]
 fn sparse_conv_matches_dense_conv3d_forward_and_gradients() {
     let device = Device::flex().autodiff();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(3);
     let voxels = active_voxels();
     let n = voxels.len();
@@ -231,6 +233,8 @@ fn tracked_patch_attention_gradient_equals_burn_attention() {
     use magvlaq_model::encoders::utonia::patches::PatchGroup;
     use magvlaq_model::kernels::autodiff::patch_attention_tracked;
     let device = Device::flex().autodiff();
+    // Seeds the random inputs and perturbations drawn below; the model weights follow
+    // the seed argument of their constructor.
     device.seed(9);
     let (heads, d) = (2usize, 18usize);
     let c = heads * d;

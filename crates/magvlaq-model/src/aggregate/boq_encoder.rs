@@ -13,10 +13,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::encoders::utonia::patches::PatchGroup;
 use crate::error::{ModelError, Result};
-use crate::kernels::grouped::grouped_attention;
-
-/// Query, key and value.
-const QKV: usize = 3;
+use crate::kernels::grouped::{grouped_attention, QKV};
 /// A mask value at or above this marks a real token.
 const REAL: f32 = 0.5;
 
@@ -29,7 +26,6 @@ pub struct Packing {
     scatter: Tensor<1, Int>,
     /// One group per run of samples with equal real counts (empty samples have none).
     groups: Vec<PatchGroup>,
-    packed: usize,
     batch: usize,
     slots: usize,
 }
@@ -74,7 +70,7 @@ impl Packing {
             let n = v.len();
             Tensor::<1, Int>::from_data(TensorData::new(v, [n]), device)
         };
-        Ok(Self { gather: ints(gather), scatter: ints(scatter), groups, packed, batch, slots })
+        Ok(Self { gather: ints(gather), scatter: ints(scatter), groups, batch, slots })
     }
 
     /// x: [B, N, C] -> [P, C] (the real tokens, sample by sample)
@@ -92,7 +88,7 @@ impl Packing {
 
     /// Real tokens in all.
     pub fn packed(&self) -> usize {
-        self.packed
+        self.gather.dims()[0]
     }
 }
 

@@ -14,8 +14,8 @@ use super::autodiff::patch_attention_tracked;
 use super::patch_attention;
 use crate::encoders::utonia::patches::PatchGroup;
 
-/// Query, key and value.
-const QKV: usize = 3;
+/// Query, key and value: the rows of a packed `[P, 3 * C]` projection.
+pub(crate) const QKV: usize = 3;
 
 /// `softmax(q k^T / sqrt(d)) v` per group and head.
 /// qkv: [P, 3, H, d] (as [P, 3 H d]; `groups` partition the P rows) -> [P, H d]

@@ -48,6 +48,8 @@ pub fn tiny_config(family: &str) -> Dinov2Config {
 pub fn random_model(depth: usize, device: &Device) -> Dinov2 {
     let mut c = Dinov2Config::custom(16, depth, 2, FfnKind::Mlp);
     c.pos_grid = 4;
+    // Seeds the random inputs and perturbations the caller draws next; the weights follow
+    // the seed argument of the constructor.
     device.seed(7);
     Dinov2::new(&c, 7, device).expect("valid config")
 }

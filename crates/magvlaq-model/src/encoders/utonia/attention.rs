@@ -11,10 +11,7 @@ use burn::tensor::{Device, Tensor};
 use super::geometry::LayoutTensors;
 use super::rope::Rope;
 use crate::init::{linear, linear_bias, SeededRng};
-use crate::kernels::grouped::grouped_attention;
-
-/// Query, key and value.
-const QKV: usize = 3;
+use crate::kernels::grouped::{grouped_attention, QKV};
 
 /// Multi-head patch attention of one block.
 #[derive(Module, Debug)]
