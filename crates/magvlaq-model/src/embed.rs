@@ -205,19 +205,15 @@ pub fn load_ground_batch(
     colour: Option<PointColours>,
     lidar: &UtoniaInputConfig,
 ) -> Result<(Vec<RgbImage>, Vec<UtoniaInput>)> {
-    let samples = rows
-        .par_iter()
-        .map(|&i| {
-            let raw = load_ground_raw(view, i, drop, colour)?;
-            Ok((cloud_of(&raw, lidar)?, raw.image))
+    // Without a cache every scan is read.
+    let (images, scans) = load_ground_scans(view, rows, drop, colour, lidar, None)?;
+    let clouds = scans
+        .into_iter()
+        .map(|s| match s {
+            Scan::Loaded { cloud, .. } => Ok(cloud),
+            Scan::Cached(_) => Err(ModelError::Config("a scan was served by a cache that was not given".into())),
         })
         .collect::<Result<Vec<_>>>()?;
-    let mut images = Vec::with_capacity(rows.len());
-    let mut clouds = Vec::with_capacity(rows.len());
-    for (cloud, image) in samples {
-        clouds.extend(cloud);
-        images.extend(image);
-    }
     Ok((images, clouds))
 }
 
