@@ -51,6 +51,8 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any tensor is allocated: keep freed tensor memory for reuse (see the docs).
+    let tuned = magvlaq_model::memory::tune_allocator();
     let cli = Cli::parse();
     // `demo --quiet` prints the table and errors only.
     let level = match &cli.command {
@@ -62,6 +64,7 @@ fn main() -> anyhow::Result<()> {
     // Colours only on a terminal: a log file gets plain text.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).init();
+    tracing::debug!(tuned, "malloc keeps freed memory for reuse (mmap threshold 32 MiB, trim threshold 1 GiB)");
     match &cli.command {
         Command::Synth(a) => commands::synth::run(a),
         Command::Inspect(a) => commands::inspect::run(a),

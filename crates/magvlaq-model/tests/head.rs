@@ -387,3 +387,49 @@ fn aerial_all_scales_join_each_map_types_scales() {
     let g = |h: &MagVlaqHead| vals(h.ground(Some(&img), Some(&pts)).unwrap().descriptor);
     assert_eq!(g(&last), g(&all));
 }
+
+/// The ground descriptor's gradient reaches the LiDAR and image projectors and the token
+/// norms through the fused token layout (row gather, LayerNorm, GeM power mean): central
+/// differences on a few weights, every scale read, both sensors balanced, with padding.
+#[test]
+fn ground_gradients_match_finite_differences() {
+    use burn::module::Param;
+    let dev = Device::flex().autodiff();
+    for kind in [AggregatorKind::OdecVlaq, AggregatorKind::Gem] {
+        let c = HeadConfig { ground_all_scales: true, modality_balance: true, ..cfg(kind) };
+        let head = MagVlaqHead::new(&c, &dev).unwrap();
+        let (img, pts) = inputs(&dev, &[9, 4]);
+        let coef = t3([1, 2, OUT], 77, &dev).reshape([2, OUT]);
+        let loss = |h: &MagVlaqHead| (h.ground(Some(&img), Some(&pts)).unwrap().descriptor * coef.clone()).sum();
+        let grads = loss(&head).backward();
+        type Get = fn(&MagVlaqHead) -> &Param<Tensor<2>>;
+        type Set = fn(&mut MagVlaqHead, Param<Tensor<2>>);
+        let cases: [(&str, Get, Set); 3] = [
+            ("lidar_proj[0]", |h| &h.lidar_proj[0].weight, |h, p| h.lidar_proj[0].weight = p),
+            ("lidar_proj[2]", |h| &h.lidar_proj[2].weight, |h, p| h.lidar_proj[2].weight = p),
+            ("image_proj[1]", |h| &h.image_proj[1].weight, |h, p| h.image_proj[1].weight = p),
+        ];
+        for (name, get, set) in cases {
+            let w = get(&head).val();
+            let analytic = vals(w.grad(&grads).unwrap_or_else(|| panic!("{kind:?}: no gradient for {name}")));
+            let base = vals(w.clone().detach());
+            let dims = w.dims();
+            for k in [0, 7, base.len() - 1] {
+                let h = 1e-2f32;
+                let at = |delta: f32| {
+                    let mut v = base.clone();
+                    v[k] += delta;
+                    let mut bumped = head.clone();
+                    set(&mut bumped, Param::from_tensor(Tensor::from_data(TensorData::new(v, dims), &dev)));
+                    f64::from(loss(&bumped).into_scalar::<f32>())
+                };
+                let fd = (at(h) - at(-h)) / (2.0 * f64::from(h));
+                let g = f64::from(analytic[k]);
+                assert!((g - fd).abs() < 2e-3 + 3e-2 * fd.abs(), "{kind:?} {name}[{k}]: analytic {g} vs numeric {fd}");
+            }
+        }
+        // The norms' parameters get their gradients too.
+        let gamma = head.lidar_norm.as_ref().unwrap().gamma.val();
+        assert!(gamma.grad(&grads).is_some(), "{kind:?}: no gradient for the LiDAR norm");
+    }
+}

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::init::{linear, SeededRng};
+use crate::kernels::gem_pool::gem_power_mean;
 use crate::ops::{l2_normalize, masked_mean_tokens};
 
 /// Floor of GeM's clamp (the reference's eps).
@@ -73,9 +74,16 @@ impl Gem {
     /// mean (1 real, 0 padding, or the per-sensor masses of `head.modality_balance`).
     /// tokens: [B, N, C], mask: [B, N] -> [B, C]
     pub fn pool(&self, tokens: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<2> {
-        let p3 = self.p.val().reshape([1, 1, 1]);
-        let powered = tokens.clamp_min(GEM_EPS).log().mul(p3).exp();
-        let mean = masked_mean_tokens(powered, mask);
+        // The mean of powers: one fused pass each way on the CPU backend, burn's chain of
+        // elementwise operations elsewhere (the same formula).
+        let mean = match gem_power_mean(tokens.clone(), self.p.val(), mask.as_ref(), GEM_EPS) {
+            Some(mean) => mean,
+            None => {
+                let p3 = self.p.val().reshape([1, 1, 1]);
+                let powered = tokens.clamp_min(GEM_EPS).log().mul(p3).exp();
+                masked_mean_tokens(powered, mask)
+            }
+        };
         let p2 = self.p.val().reshape([1, 1]);
         mean.log().div(p2).exp()
     }

@@ -2,7 +2,7 @@
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::aggregate::{Boq, DeltaQ, Gem, Vlaq};
 use crate::error::{ModelError, Result};
@@ -12,6 +12,7 @@ use crate::head::input_norm::InputNorm;
 use crate::head::positions::fourier_positions;
 use crate::head::tokens::PointTokens;
 use crate::init::{linear, SeededRng};
+use crate::kernels::gather::select_rows;
 use crate::ops::l2_normalize;
 
 /// LayerNorm epsilon of the token norms (PyTorch default).
@@ -25,13 +26,63 @@ const SEED_IMAGE_ONLY: u64 = 5;
 const SEED_LIDAR_ONLY: u64 = 6;
 const SEED_BOQ: u64 = 7;
 
-/// `-ln N` on the real tokens of one sensor's mask (N its real tokens per sample), 0 on
-/// padding: each sensor's prior mass in the balanced softmax totals 1.
-/// mask: [B, N] (1 real, 0 padding) -> [B, N]
-fn log_inverse_count(mask: &Tensor<2>) -> Tensor<2> {
-    let [b, n] = mask.dims();
-    let count = mask.clone().sum_dim(1).clamp_min(1.0);
-    count.log().neg().expand([b, n]) * mask.clone()
+/// Where each ground token slot reads its row, sample-major, built on the host: token
+/// sets (an image scale, a LiDAR stage) one after another along the token axis, each
+/// padded to its largest sample; rows counted in the order the sets' rows are stacked
+/// (image scales, then LiDAR stages), and the padding slots pointing past them (at the
+/// zero row the caller appends).
+struct TokenLayout {
+    batch: usize,
+    /// Per set: each sample's first row and real token count, and the set's width.
+    sets: Vec<(Vec<(usize, usize)>, usize)>,
+    rows: usize,
+    index: Vec<usize>,
+    mask: Vec<f32>,
+    log_prior: Vec<f32>,
+}
+
+impl TokenLayout {
+    fn new(batch: usize) -> Self {
+        Self { batch, sets: Vec::new(), rows: 0, index: Vec::new(), mask: Vec::new(), log_prior: Vec::new() }
+    }
+
+    /// A set of `n` tokens per sample, stacked sample-major ([B, n] as rows).
+    fn push_dense(&mut self, n: usize) {
+        let samples = (0..self.batch).map(|b| (self.rows + b * n, n)).collect();
+        self.rows += self.batch * n;
+        self.sets.push((samples, n));
+    }
+
+    /// A set of clouds stacked with `offsets` (B + 1 entries).
+    fn push_clouds(&mut self, offsets: &[usize]) {
+        let samples: Vec<(usize, usize)> = offsets.windows(2).map(|w| (self.rows + w[0], w[1] - w[0])).collect();
+        let width = samples.iter().map(|s| s.1).max().unwrap_or(0).max(1);
+        self.rows += offsets.last().copied().unwrap_or(0);
+        self.sets.push((samples, width));
+    }
+
+    /// Token slots per sample so far.
+    fn slots(&self) -> usize {
+        self.sets.iter().map(|s| s.1).sum()
+    }
+
+    /// Fills `index`, `mask` and `log_prior` (`-ln N` on the N real tokens of each set,
+    /// so each set's prior mass totals 1; 0 on padding) for the sets pushed.
+    fn finish(&mut self) {
+        let zero_row = self.rows;
+        for b in 0..self.batch {
+            for (samples, width) in &self.sets {
+                let (first, n) = samples[b];
+                let prior = -(n.max(1) as f32).ln();
+                for i in 0..*width {
+                    let real = i < n;
+                    self.index.push(if real { first + i } else { zero_row });
+                    self.mask.push(if real { 1.0 } else { 0.0 });
+                    self.log_prior.push(if real { prior } else { 0.0 });
+                }
+            }
+        }
+    }
 }
 
 /// The ground branch's results.
@@ -217,11 +268,23 @@ impl MagVlaqHead {
         Ok(Tensor::cat(vec![feat, enc], 1))
     }
 
+    /// The token LayerNorm: one fused differentiable operation on the flex backend with
+    /// autodiff (burn's LayerNorm is a chain of ~10 elementwise nodes over every token,
+    /// forward and backward), burn's elsewhere. x: [B, N, C] -> [B, N, C]
     fn norm3(norm: &Option<LayerNorm>, x: Tensor<3>) -> Tensor<3> {
         match norm {
-            Some(n) => n.forward(x),
+            Some(n) => match crate::kernels::autodiff::layer_norm_tracked(x.clone(), n, TOKEN_LN_EPS) {
+                Some(y) => y,
+                None => n.forward(x),
+            },
             None => x,
         }
+    }
+
+    /// [`norm3`](Self::norm3) on rows. x: [N, C] -> [N, C]
+    fn norm2(norm: &Option<LayerNorm>, x: Tensor<2>) -> Tensor<2> {
+        let [n, c] = x.dims();
+        Self::norm3(norm, x.reshape([1, n, c])).reshape([n, c])
     }
 
     fn aggregate(
@@ -330,32 +393,48 @@ impl MagVlaqHead {
             _ => None,
         };
         // Ground tokens of the last scale (or of every scale): LN(image) ++ LN(LiDAR),
-        // padded with a mask.
+        // padded with a mask. The norms run on the real rows of each sensor at once and one
+        // row gather lays them out (padding slots read a zero row): one copy each way
+        // instead of a pad, a join per cloud and a join per token set.
         let scales = self.ground_scales(l);
-        let mut parts = Vec::new();
-        let mut masks = Vec::new();
-        let mut n_image = 0;
+        let device = match (&z_img, &z_pts) {
+            (Some(z), _) => z[0].device(),
+            (None, Some(z)) => z[0].feat.device(),
+            (None, None) => return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into())),
+        };
+        let mut sources: Vec<Tensor<2>> = Vec::new();
+        let mut layout = TokenLayout::new(b);
         if let Some(z) = &z_img {
-            for s in scales.clone() {
-                let t = Self::norm3(&self.image_norm, z[s].clone());
-                let [tb, tn, _] = t.dims();
-                n_image += tn;
-                masks.push(Tensor::<2>::ones([tb, tn], &t.device()));
-                parts.push(t);
-            }
+            let rows: Vec<Tensor<2>> = scales
+                .clone()
+                .map(|s| {
+                    let [tb, tn, tc] = z[s].dims();
+                    layout.push_dense(tn);
+                    z[s].clone().reshape([tb * tn, tc])
+                })
+                .collect();
+            sources.push(Self::norm2(&self.image_norm, Tensor::cat(rows, 0)));
         }
+        let n_image = layout.slots();
         if let Some(z) = &z_pts {
-            for s in scales.clone() {
-                let (t, m) = z[s].padded();
-                parts.push(Self::norm3(&self.lidar_norm, t));
-                masks.push(m);
-            }
+            let rows: Vec<Tensor<2>> = scales
+                .clone()
+                .map(|s| {
+                    layout.push_clouds(&z[s].offsets);
+                    z[s].feat.clone()
+                })
+                .collect();
+            sources.push(Self::norm2(&self.lidar_norm, Tensor::cat(rows, 0)));
         }
-        let log_prior = self.modality_balance.then(|| Tensor::cat(masks.iter().map(log_inverse_count).collect(), 1));
-        let tokens = Tensor::cat(parts, 1);
-        let mask = Tensor::cat(masks, 1);
-        let n_lidar = tokens.dims()[1] - n_image;
-        Ok(GroundTokens { tokens, mask, query_shift, log_prior, n_image, n_lidar })
+        let c = sources.first().map(|t| t.dims()[1]).unwrap_or(0);
+        sources.push(Tensor::zeros([1, c], &device));
+        layout.finish();
+        let n_slots = layout.slots();
+        let tokens = select_rows(Tensor::cat(sources, 0), &layout.index)?.reshape([b, n_slots, c]);
+        let mask = Tensor::from_data(TensorData::new(layout.mask, [b, n_slots]), &device);
+        let log_prior =
+            self.modality_balance.then(|| Tensor::from_data(TensorData::new(layout.log_prior, [b, n_slots]), &device));
+        Ok(GroundTokens { tokens, mask, query_shift, log_prior, n_image, n_lidar: n_slots - n_image })
     }
 
     /// The aerial descriptor: one token set per map type, each projected by its own

@@ -10,6 +10,8 @@ mod simd;
 pub mod attention;
 pub mod autodiff;
 pub mod dense;
+pub mod gather;
+pub mod gem_pool;
 mod gemm;
 pub mod grad;
 pub mod grouped;

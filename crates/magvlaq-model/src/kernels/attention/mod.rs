@@ -8,7 +8,7 @@
 mod avx512;
 mod portable;
 
-pub(crate) use portable::exp_neg;
+pub(crate) use portable::{exp_clamped, exp_neg, ln_normal};
 
 use rayon::prelude::*;
 

@@ -26,7 +26,22 @@ pub(super) const MANTISSA_BITS: u32 = 23;
 /// the 1.5 * 2^23 trick, 2^n by integer bit arithmetic) so that loops over it vectorise.
 #[inline(always)]
 pub(crate) fn exp_neg(x: f32) -> f32 {
-    let x = x.max(EXP_MIN);
+    exp_in_range(x.max(EXP_MIN))
+}
+
+/// Above this, e^x overflows f32 (e^88 = 1.65e38).
+pub(super) const EXP_MAX: f32 = 88.0;
+
+/// e^x for any x, clamped to [e^-87, e^88] (relative error ~1e-7 in between), as
+/// [`exp_neg`] vectorisable.
+#[inline(always)]
+pub(crate) fn exp_clamped(x: f32) -> f32 {
+    exp_in_range(x.clamp(EXP_MIN, EXP_MAX))
+}
+
+/// Cephes `expf` for x in [EXP_MIN, EXP_MAX].
+#[inline(always)]
+fn exp_in_range(x: f32) -> f32 {
     let t = x.mul_add(LOG2E, ROUND_MAGIC);
     let n = t - ROUND_MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
@@ -37,6 +52,42 @@ pub(crate) fn exp_neg(x: f32) -> f32 {
     let e = (p * r * r + r) + 1.0;
     let n_bits = t.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
     e * f32::from_bits(n_bits.wrapping_add(EXP_BIAS) << MANTISSA_BITS)
+}
+
+/// Cephes `logf` polynomial for ln(1 + f) - f + f^2 / 2 = f^3 P(f), f in
+/// [sqrt(1/2) - 1, sqrt(2) - 1] (highest degree first).
+const LN_POLY: [f32; 9] = [
+    7.037_683_6e-2,
+    -1.151_461e-1,
+    1.167_699_9e-1,
+    -1.242_014_1e-1,
+    1.424_932_3e-1,
+    -1.666_805_8e-1,
+    2.000_071_4e-1,
+    -2.499_999_4e-1,
+    3.333_333e-1,
+];
+const MANTISSA_MASK: u32 = (1 << MANTISSA_BITS) - 1;
+
+/// ln x for a normal positive f32 (relative error ~1e-7; subnormals, 0, infinities and
+/// NaN are the caller's to avoid), branch-free so that loops over it vectorise: x = m 2^e
+/// with m in [sqrt(1/2), sqrt(2)), then Cephes' polynomial in m - 1.
+#[inline(always)]
+pub(crate) fn ln_normal(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let m = f32::from_bits((bits & MANTISSA_MASK) | (EXP_BIAS << MANTISSA_BITS)); // [1, 2)
+    let big = m > std::f32::consts::SQRT_2;
+    let m = if big { m * 0.5 } else { m };
+    let e = (bits >> MANTISSA_BITS) as i32 - EXP_BIAS as i32 + i32::from(big);
+    let e = e as f32;
+    let f = m - 1.0;
+    let z = f * f;
+    let mut p = LN_POLY[0];
+    for c in &LN_POLY[1..] {
+        p = p.mul_add(f, *c);
+    }
+    let y = f * z * p + e * LN2_LO - 0.5 * z;
+    f + y + e * LN2_HI
 }
 
 /// Query rows processed together (their accumulators stay in registers).
