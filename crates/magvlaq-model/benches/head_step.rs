@@ -6,8 +6,12 @@
 //! aerial descriptors, a loss on their dot products, the backward to every parameter.
 //!
 //! Output: one line per aggregator, `aggregator=<name> ms_per_step=<best of reps>
-//! ground_tokens_ms=<forward of the ground tokens alone>`. Environment:
-//! `HEAD_BENCH_REPS` (default 3), `HEAD_BENCH_AGGREGATORS` (default `odec-vlaq,vlaq,gem`).
+//! ground_tokens_ms=<forward of the ground tokens alone> ground_forward_ms=<the ground
+//! descriptor's forward> aerial_forward_ms=<the aerial descriptors' forward>` (the rest
+//! of a step is the backward; each figure the best of its reps). Environment:
+//! `HEAD_BENCH_REPS` (default 3), `HEAD_BENCH_AGGREGATORS` (default `odec-vlaq,vlaq,gem`),
+//! `HEAD_BENCH_MALLOC=default` (glibc's own malloc settings, the baseline of
+//! [`magvlaq_model::memory::tune_allocator`], which the CLI applies).
 //! Run: `cargo bench -p magvlaq-model --bench head_step` (name the SIMD level beside the
 //! figures: `grep -o 'avx512f\|avx2' /proc/cpuinfo | sort -u`).
 
@@ -95,6 +99,7 @@ fn main() -> Res<()> {
         let head = MagVlaqHead::new(&demo_head(kind), &device)?;
         let mut best = f64::INFINITY;
         let mut best_tokens = f64::INFINITY;
+        let (mut best_ground, mut best_aerial) = (f64::INFINITY, f64::INFINITY);
         for _ in 0..reps.max(1) {
             let t = Instant::now();
             let g = head.ground_tokens(Some(&image), Some(&lidar))?;
@@ -113,9 +118,13 @@ fn main() -> Res<()> {
             let grads = loss.backward();
             let _ = head.lidar_proj[0].weight.grad(&grads).ok_or("no projector gradient")?.into_data();
             best = best.min(t.elapsed().as_secs_f64() * 1e3);
-            eprintln!("ground {t_ground:.0} aerial {t_aerial:.0} total {:.0}", t.elapsed().as_secs_f64() * 1e3);
+            best_ground = best_ground.min(t_ground);
+            best_aerial = best_aerial.min(t_aerial);
         }
-        println!("aggregator={name} ms_per_step={best:.0} ground_tokens_ms={best_tokens:.0}");
+        println!(
+            "aggregator={name} ms_per_step={best:.0} ground_tokens_ms={best_tokens:.0} \
+             ground_forward_ms={best_ground:.0} aerial_forward_ms={best_aerial:.0}"
+        );
     }
     Ok(())
 }

@@ -24,6 +24,7 @@ use serde::Serialize;
 use super::demo_ablations::{ablations, full_ablations, Ablation, DEFAULT_ABLATION};
 use super::demo_reuse::{build_identity, previous, record, FinishedRun, Previous, FINISHED_FILE};
 use super::demo_table::{chance_row, table, Row, Scored, TABLE_KS};
+use super::demo_unseen::{prepare_unseen, unseen_rows, UNSEEN_WORLD_SEED};
 use super::embed::resolve_weights;
 use crate::ui::{duration, Ui};
 
@@ -31,11 +32,6 @@ const DEMO_TOML: &str = include_str!("../../../../configs/demo.toml");
 const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
-/// The seed of the unseen world every trained ODE-C model is also tested on (neither the
-/// demo world, 0, nor the world the shipped Utonia was pre-trained on, 101).
-const UNSEEN_WORLD_SEED: u64 = 7;
-/// Its sequences (at most): half the demo world, to keep the demo within 20 minutes.
-const UNSEEN_WORLD_SEQUENCES: usize = 2;
 /// Seeds per ablation by default (`--seeds 3` gives the spreads); with `--full`, 3.
 const DEFAULT_SEEDS: u64 = 1;
 const FULL_SEEDS: u64 = 3;
@@ -82,8 +78,8 @@ pub struct DemoArgs {
 }
 
 /// What a demo preset sets: the world, the model preset and its overrides, the split.
-struct DemoPreset {
-    world: Preset,
+pub(super) struct DemoPreset {
+    pub(super) world: Preset,
     text: &'static str,
     origin: &'static str,
     overrides: Vec<String>,
@@ -91,7 +87,7 @@ struct DemoPreset {
 }
 
 /// The preset text and its overrides for the world size.
-fn preset(name: &str) -> Result<DemoPreset> {
+pub(super) fn preset(name: &str) -> Result<DemoPreset> {
     match name {
         // The demo world's frames are 4.5 m apart: every frame is a training query (the
         // reference keeps every 4th frame of a drive sampled about every metre).
@@ -130,7 +126,7 @@ fn preset(name: &str) -> Result<DemoPreset> {
 
 /// Generates the world of `cfg` unless a complete one is there (a folder holding another
 /// seed's or size's world is refused: its numbers would be silently different).
-fn world(ui: &Ui, cfg: &SynthConfig, dir: &Path) -> Result<()> {
+pub(super) fn world(ui: &Ui, cfg: &SynthConfig, dir: &Path) -> Result<()> {
     let stamp = dir.join("synth.json");
     if stamp.is_file() {
         let text = std::fs::read_to_string(&stamp).with_context(|| format!("reading {}", stamp.display()))?;
@@ -158,17 +154,10 @@ fn world(ui: &Ui, cfg: &SynthConfig, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The unseen world: the demo preset's world with another seed and fewer sequences.
-fn unseen_world_config(preset: Preset) -> SynthConfig {
-    let mut cfg = SynthConfig::preset(preset, UNSEEN_WORLD_SEED);
-    cfg.sequences = cfg.sequences.min(UNSEEN_WORLD_SEQUENCES);
-    cfg
-}
-
-struct JobOut {
-    ablation: usize,
+pub(super) struct JobOut {
+    pub(super) ablation: usize,
     seed: u64,
-    run: PathBuf,
+    pub(super) run: PathBuf,
     test: Scored,
     failures: Vec<(Drop, Scored)>,
     /// The test split re-ranked with CSLS (default model only).
@@ -327,39 +316,6 @@ fn warm_caches(
     Ok(())
 }
 
-/// Every default (ODE-C VLAQ) run on the test split of the unseen world: chance and the
-/// trained models, and the size of that split.
-fn unseen_rows(
-    args: &DemoArgs,
-    spec: &DataSpec,
-    results: &[JobOut],
-    abl: &[Ablation],
-    caches: &mut BranchCaches,
-    radius: f64,
-    ui: &Ui,
-) -> Result<(Vec<Row>, usize, usize)> {
-    let dir = args.out.join(format!("world-{}-seed{UNSEEN_WORLD_SEED}", args.preset));
-    world(ui, &unseen_world_config(preset(&args.preset)?.world), &dir)?;
-    let view = DataSpec { root: dir, ..spec.clone() }.open(Split::Test)?;
-    let chance = chance_row(&format!("unseen world (seed {UNSEEN_WORLD_SEED}): chance"), &view, radius)?;
-    let mut trained = Row::new(&format!(
-        "unseen world (seed {UNSEEN_WORLD_SEED}, {} tiles): ODE-C VLAQ (default) trained on the demo world",
-        view.tiles.len()
-    ));
-    let device = Device::flex();
-    let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
-    for r in results.iter().filter(|r| abl[r.ablation].key == DEFAULT_ABLATION) {
-        let run = RunDir::new(&r.run);
-        let (cfg, _) = run.load_setup().with_context(|| format!("reading {}", r.run.display()))?;
-        let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
-        let e = evaluate_run(&model, &cfg, &view, setting, Some(caches), &device, &|_, _| {})?;
-        let slug = format!("{}@unseen-seed{UNSEEN_WORLD_SEED}", setting.slug());
-        magvlaq_train::report::write_results(&r.run.join("eval").join(slug), &[&e], None)?;
-        trained.add(&Scored::of(e), Some(&r.run));
-    }
-    Ok((vec![chance, trained], view.queries.len(), view.tiles.len()))
-}
-
 #[derive(Serialize)]
 struct DemoJson<'a> {
     preset: &'a str,
@@ -425,6 +381,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let mut caches = super::feature_caches(&base_cfg.model, args.feature_cache.as_deref())?;
     let mut untrained = Row::new("untrained head (pretrained encoders)");
     let phase = ui.phase("untrained model and the frozen features of every split", 0);
+    let mut untrained_cfg = None;
     for seed in 0..seeds {
         let cfg = RunConfig::from_toml(
             text,
@@ -449,9 +406,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         untrained.add(&Scored::of(e), None);
         if seed == 0 {
             warm_caches(&model, &cfg, &spec, &mut caches, &device, &phase)?;
+            untrained_cfg = Some(cfg);
         }
     }
     phases.push(("untrained model, frozen features".into(), phase.finish(&format!("{seeds} seed(s)"))));
+    let untrained_cfg = untrained_cfg.context("no untrained model (no seed)")?;
     // The hand-made bird's-eye-view baseline (no learning; given the heading).
     let phase = ui.phase("hand-made BEV baseline", 0);
     let mut handmade = Row::new("hand-made LiDAR BEV vs road-map outlines (no learning, heading given)");
@@ -482,9 +441,19 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             let (next, finished, results, first_error, jobs, abl) =
                 (&next, &finished, &results, &first_error, &jobs, &abl);
             let (ctx, ui, all) = (&ctx, &ui, &all);
+            let (spec, untrained_cfg) = (&spec, &untrained_cfg);
             s.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
-                if i >= jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                if i > jobs.len() || first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                    return;
+                }
+                // The first worker to find the queue empty makes the unseen world.
+                if i == jobs.len() {
+                    if let Err(e) = prepare_unseen(args, spec, untrained_cfg, &mut caches, ui) {
+                        if let Ok(mut slot) = first_error.lock() {
+                            slot.get_or_insert(e.context("preparing the unseen world"));
+                        }
+                    }
                     return;
                 }
                 let (a, seed) = jobs[i];
@@ -514,7 +483,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     }
     let mut results = results.into_inner().map_err(|_| anyhow::anyhow!("a training thread panicked"))?;
     results.sort_by_key(|r| (r.ablation, r.seed));
-    phases.push((format!("{} trainings and their evaluations", results.len()), all.finish("done")));
+    phases.push((
+        format!("{} trainings and their evaluations (and the unseen world made beside the last)", results.len()),
+        all.finish("done"),
+    ));
 
     // The table.
     let mut rows = vec![chance, untrained, handmade];
@@ -546,7 +518,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let t = Instant::now();
     let (unseen, unseen_queries, unseen_tiles) = unseen_rows(args, &spec, &results, &abl, &mut caches, radius, &ui)?;
     rows.extend(unseen);
-    phases.push((format!("unseen world (seed {UNSEEN_WORLD_SEED}) and its evaluation"), t.elapsed().as_secs_f64()));
+    phases.push((format!("unseen world (seed {UNSEEN_WORLD_SEED}): its evaluation"), t.elapsed().as_secs_f64()));
 
     // Pictures of the default run with seed 0.
     if let Some(r) = results.iter().find(|r| abl[r.ablation].key == DEFAULT_ABLATION && r.seed == 0) {

@@ -5,6 +5,7 @@ pub mod demo_ablations;
 pub mod demo_baseline;
 pub mod demo_reuse;
 pub mod demo_table;
+pub mod demo_unseen;
 pub mod doctor;
 pub mod embed;
 pub mod eval;
