@@ -41,7 +41,7 @@ const DEMO_TRAIN_DOWNSAMPLE: usize = 1;
 /// Options of the demo.
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// small (the demo world and DINOv2-S; over 20 minutes on 2 cores, see the README's
+    /// small (the demo world and DINOv2-S; about 20 minutes on 2 cores, see the README's
     /// `magvlaq demo`) or tiny (about a minute: the tiny world and a tiny random model,
     /// for CI).
     #[arg(long, default_value = "small")]
