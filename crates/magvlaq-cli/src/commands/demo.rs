@@ -296,8 +296,21 @@ fn warm_caches(
     phase: &crate::ui::Phase<'_>,
 ) -> Result<()> {
     let data = magvlaq_train::TrainData::open(spec).context("opening the training and validation splits")?;
+    warm_views(model, cfg, std::iter::once(&data.train).chain(data.val.as_ref()), caches, device, phase)
+}
+
+/// Fills the caches with the frozen features of every query and tile of `views` (the
+/// satellite tiles), running `model` over them.
+pub(super) fn warm_views<'v>(
+    model: &magvlaq_model::magvlaq::MagVlaq,
+    cfg: &RunConfig,
+    views: impl Iterator<Item = &'v magvlaq_data::SplitView>,
+    caches: &mut BranchCaches,
+    device: &Device,
+    phase: &crate::ui::Phase<'_>,
+) -> Result<()> {
     let t = &cfg.train;
-    for view in std::iter::once(&data.train).chain(data.val.as_ref()) {
+    for view in views {
         phase.note(&format!("frozen features of the {} split", view.split));
         let setting = EvalSetting { split: view.split, maps: MapSelection::Satellite, drop: None };
         evaluate(

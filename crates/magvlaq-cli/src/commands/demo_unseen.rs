@@ -8,11 +8,11 @@ use magvlaq_data::{MapSelection, Split};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{Preset, SynthConfig};
-use magvlaq_train::eval::{evaluate, evaluate_run, EvalSetting};
+use magvlaq_train::eval::{evaluate_run, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, RunConfig, RunDir};
 
-use super::demo::{preset, world, DemoArgs, JobOut};
+use super::demo::{preset, warm_views, world, DemoArgs, JobOut};
 use super::demo_ablations::{Ablation, DEFAULT_ABLATION};
 use super::demo_table::{chance_row, Row, Scored};
 use super::embed::resolve_weights;
@@ -53,20 +53,7 @@ pub(super) fn prepare_unseen(
     let device = Device::flex();
     let model = build_model(cfg, Some(&resolve_weights), None, &device)?;
     let phase = ui.phase(&format!("unseen world (seed {UNSEEN_WORLD_SEED}): frozen features"), 0);
-    let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
-    let t = &cfg.train;
-    evaluate(
-        &model,
-        &cfg.model,
-        &view,
-        setting,
-        &t.recall_at,
-        t.negative_radius,
-        t.eval_batch,
-        Some(caches),
-        &device,
-        &|d, n| phase.set(d as u64, n as u64),
-    )?;
+    warm_views(&model, cfg, std::iter::once(&view), caches, &device, &phase)?;
     phase.finish(&format!("{} queries, {} tiles", view.queries.len(), view.tiles.len()));
     Ok(())
 }
