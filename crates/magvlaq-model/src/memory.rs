@@ -21,8 +21,9 @@ pub const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
 /// Tunes glibc's malloc for tensor work: with its defaults every tensor above the dynamic
 /// mmap threshold is a fresh mapping whose pages fault in (zeroed by the kernel) on first
 /// touch and are unmapped on free, and the heap's top is trimmed after every step, so each
-/// training step pays its memory again: ~35% of the head's CPU time in page faults on the
-/// demo's shapes (`cargo bench -p magvlaq-model --bench head_step`). Call once at the
+/// training step pays its memory again: the head's step on the demo's shapes went from
+/// 103-139 ms to 94 ms with these settings (`cargo bench -p magvlaq-model --bench
+/// head_step`, `HEAD_BENCH_MALLOC=default` for the baseline). Call once at the
 /// start of a program. Returns whether the settings were applied (false on other C
 /// libraries, where nothing changes).
 pub fn tune_allocator() -> bool {
