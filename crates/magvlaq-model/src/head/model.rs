@@ -397,11 +397,6 @@ impl MagVlaqHead {
         // row gather lays them out (padding slots read a zero row): one copy each way
         // instead of a pad, a join per cloud and a join per token set.
         let scales = self.ground_scales(l);
-        let device = match (&z_img, &z_pts) {
-            (Some(z), _) => z[0].device(),
-            (None, Some(z)) => z[0].feat.device(),
-            (None, None) => return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into())),
-        };
         let mut sources: Vec<Tensor<2>> = Vec::new();
         let mut layout = TokenLayout::new(b);
         if let Some(z) = &z_img {
@@ -426,7 +421,11 @@ impl MagVlaqHead {
                 .collect();
             sources.push(Self::norm2(&self.lidar_norm, Tensor::cat(rows, 0)));
         }
-        let c = sources.first().map(|t| t.dims()[1]).unwrap_or(0);
+        // At least one sensor's rows (checked at the top).
+        let Some(first) = sources.first() else {
+            return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into()));
+        };
+        let (c, device) = (first.dims()[1], first.device());
         sources.push(Tensor::zeros([1, c], &device));
         layout.finish();
         let n_slots = layout.slots();

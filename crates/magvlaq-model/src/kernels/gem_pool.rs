@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 use super::attention::{exp_clamped, ln_normal};
 use super::autodiff::{autodiff_flex, contiguous_f32, f32_slice, flex, flex_values, on_flex, strategy, wrap, AdTensor};
+use super::grad::LANES;
 
 /// What the pooled means keep for the backward, per sample `b`: the powers `y` and logs
 /// `lx` of its clamped tokens `[N, C]` and its weights scaled by the inverse total.
@@ -101,10 +102,6 @@ fn pool_grad(dxs: &mut [f32], kept: Kept, g: &[f32], pw: Power, dp: &mut f32) {
     }
     *dp = acc.iter().sum();
 }
-
-/// Lanes of the split dp sum (one accumulator per lane vectorises; one running sum would
-/// be a serial chain).
-const LANES: usize = 16;
 
 /// The forward: (pooled [B, C], saved state without `x`; `y` and `lx` only with
 /// `keep`). x: [B, N, C] values, w: [B, N] or None (all 1).

@@ -227,7 +227,7 @@ multiversion!(softmax_grad_rows_v => softmax_grad_rows(ds: &mut [f32], p: &[f32]
 
 /// Lanes of the split reductions (one AVX-512 register; the auto-vectoriser keeps one
 /// accumulator per lane, where a single running sum would be a serial chain).
-const LANES: usize = 16;
+pub(crate) const LANES: usize = 16;
 
 /// Row-wise softmax in place over rows of `len`: max, exp, sum and scale each over whole
 /// 16-lane chunks plus a scalar tail, so every pass vectorises.
