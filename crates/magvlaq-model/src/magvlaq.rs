@@ -295,7 +295,7 @@ impl MagVlaq {
         let (image_only, lidar_only) = if modality_only {
             (
                 img.as_ref().and_then(|t| t.last()).map(|t| self.head.image_only(t.clone())),
-                pts.as_ref().and_then(|t| t.last()).map(|t| self.head.lidar_only(t)),
+                pts.as_ref().and_then(|t| t.last()).map(|t| self.head.lidar_only(t)).transpose()?,
             )
         } else {
             (None, None)
@@ -315,6 +315,6 @@ impl MagVlaq {
     pub fn lidar_only(&self, clouds: &[UtoniaInput], device: &Device) -> Result<Tensor<2>> {
         let mut t = self.lidar_tokens(clouds, None, device)?;
         let last = t.remove(t.len() - 1);
-        Ok(self.head.lidar_only(&last))
+        self.head.lidar_only(&last)
     }
 }

@@ -79,7 +79,7 @@ fn every_descriptor_is_unit_length_and_shaped() {
         assert_eq!(a.dims(), [3, OUT]);
         assert_unit(&vals(a));
         assert_unit(&vals(head.image_only(img[2].clone())));
-        assert_unit(&vals(head.lidar_only(&pts[2])));
+        assert_unit(&vals(head.lidar_only(&pts[2]).unwrap()));
         assert!(head.aerial(&[t3([3, 5, 10], 1, &dev)]).is_err(), "two map types configured");
     }
 }
@@ -432,4 +432,69 @@ fn ground_gradients_match_finite_differences() {
         let gamma = head.lidar_norm.as_ref().unwrap().gamma.val();
         assert!(gamma.grad(&grads).is_some(), "{kind:?}: no gradient for the LiDAR norm");
     }
+}
+
+/// Host rows x [N, I] times a burn Linear's weight [I, O] plus its bias.
+fn affine(x: &[f32], n: usize, lin: &burn::nn::Linear) -> Vec<f32> {
+    let [i, o] = lin.weight.dims();
+    let w = lin.weight.val().into_data().try_to_vec::<f32>().unwrap();
+    let b = lin.bias.as_ref().map(|b| b.val().into_data().try_to_vec::<f32>().unwrap()).unwrap_or(vec![0.0; o]);
+    let mut y = vec![0.0f32; n * o];
+    for r in 0..n {
+        for c in 0..o {
+            y[r * o + c] = b[c] + (0..i).map(|k| x[r * i + k] * w[k * o + c]).sum::<f32>();
+        }
+    }
+    y
+}
+
+#[test]
+fn lidar_planes_put_the_official_projection_before_each_chart() {
+    let dev = Device::flex();
+    let mut c = cfg(AggregatorKind::Vlaq);
+    c.token_norm = false;
+    c.lidar_planes = vec![3, 4, 9];
+    let head = MagVlaqHead::new(&c, &dev).unwrap();
+    for ((plane, chart), (d, p)) in head.lidar_plane_proj.iter().zip(&head.lidar_proj).zip([(5, 3), (6, 4), (7, 9)]) {
+        assert_eq!((plane.weight.dims(), chart.weight.dims()), ([d, p], [p, TOKEN]));
+    }
+    // The LiDAR tokens the aggregator sees are chart(plane(x)), computed by hand.
+    let counts = [4usize, 2];
+    let (_, pts) = inputs(&dev, &counts);
+    let t = head.ground_tokens(None, Some(&pts)).unwrap();
+    let got = t.tokens.into_data().try_to_vec::<f32>().unwrap();
+    let x = pts[2].feat.clone().into_data().try_to_vec::<f32>().unwrap();
+    let want = affine(&affine(&x, 6, &head.lidar_plane_proj[2]), 6, &head.lidar_proj[2]);
+    // Reference tokens: the last stage only, padded to 4 per cloud.
+    let slot = |b: usize, i: usize| &got[(b * 4 + i) * TOKEN..(b * 4 + i + 1) * TOKEN];
+    for (b, first) in [(0usize, 0usize), (1, 4)] {
+        for i in 0..counts[b] {
+            let w = &want[(first + i) * TOKEN..(first + i + 1) * TOKEN];
+            let err = slot(b, i).iter().zip(w).map(|(a, e)| (a - e).abs()).fold(0.0f32, f32::max);
+            assert!(err < 1e-5, "cloud {b} token {i}: {err}");
+        }
+    }
+    // The LiDAR-only head pools the last stage's plane projection (width 9), not the raw
+    // features: it equals its GeM over those rows.
+    let projected = PointTokens::new(
+        Tensor::from_data(TensorData::new(affine(&x, 6, &head.lidar_plane_proj[2]), [6, 9]), &dev),
+        pts[2].offsets.clone(),
+    )
+    .unwrap();
+    let (padded, mask) = projected.padded();
+    let want_only = vals(head.lidar_only.forward(padded, Some(mask)));
+    let got_only = vals(head.lidar_only(&pts[2]).unwrap());
+    let err = got_only.iter().zip(&want_only).map(|(a, e)| (a - e).abs()).fold(0.0f32, f32::max);
+    assert!(err < 1e-5, "LiDAR-only head: {err}");
+    assert_unit(&got_only);
+    // Off (the default): no plane projection, charts read the Utonia widths.
+    let off = MagVlaqHead::new(&cfg(AggregatorKind::Vlaq), &dev).unwrap();
+    assert!(off.lidar_plane_proj.is_empty());
+    assert_eq!(off.lidar_proj[2].weight.dims(), [7, TOKEN]);
+    // A plane list that does not match the stages is refused.
+    let mut bad = cfg(AggregatorKind::Vlaq);
+    bad.lidar_planes = vec![3, 4];
+    assert!(MagVlaqHead::new(&bad, &dev).is_err());
+    bad.lidar_planes = vec![3, 0, 4];
+    assert!(MagVlaqHead::new(&bad, &dev).is_err());
 }

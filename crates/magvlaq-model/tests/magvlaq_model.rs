@@ -98,7 +98,14 @@ fn paper_preset_parameter_count() {
     // `head.gem_mlp`: the image- and LiDAR-only heads each gain the official MLP's
     // LayerNorm and second Linear (512 x 512 + 512 + 2 x 512 = 263,680 each).
     const AUX_MLP: usize = 2 * (512 * 512 + 512 + 2 * 512);
-    assert_eq!(model.num_params(), 750_676_027 + AUX_MLP);
+    // `head.lidar_planes` (64, 128, 256): each stage's plane projection and a chart from
+    // the plane, instead of one Linear from the Utonia width to 256; the LiDAR-only head's
+    // first Linear reads the 256-wide last plane instead of the 576-wide raw stage.
+    const PLANES: [(usize, usize); 3] = [(54, 64), (216, 128), (576, 256)];
+    let two_linears: usize = PLANES.iter().map(|(c, p)| c * p + p + p * 256 + 256).sum();
+    let one_linear: usize = PLANES.iter().map(|(c, _)| c * 256 + 256).sum();
+    let lidar_only_narrower = (576 - 256) * 512;
+    assert_eq!(model.num_params(), 750_676_027 + AUX_MLP + two_linears - one_linear - lidar_only_narrower);
 }
 
 /// With `head.lidar_position_octaves` the encoder's stage coordinates reach the head as

@@ -53,8 +53,9 @@ pub struct GroupLrs {
     /// DeltaQ and its alpha (`head.deltaq`); None: the head's rate. The official code
     /// trains it at 1e-4 (`lrodecq`, `lit/module.py`), ten times the head's.
     pub deltaq: Option<f64>,
-    /// The head's LiDAR side: its projectors, token LayerNorm and the LiDAR-only head
-    /// (`head.lidar_proj`, `head.lidar_norm`, `head.lidar_only`); None: the head's rate.
+    /// The head's LiDAR side: its projections and charts, token LayerNorm and the
+    /// LiDAR-only head (`head.lidar_plane_proj`, `head.lidar_proj`, `head.lidar_norm`,
+    /// `head.lidar_only`); None: the head's rate.
     /// The official code trains the LiDAR projectors, charts and LiDAR-only head at 1e-4
     /// (`lrpc`).
     pub lidar_head: Option<f64>,
@@ -62,7 +63,8 @@ pub struct GroupLrs {
 
 impl GroupLrs {
     /// The module paths of the head's LiDAR side (the `lidar_head` group).
-    pub const LIDAR_HEAD_PREFIXES: [&'static str; 3] = ["head.lidar_proj", "head.lidar_norm", "head.lidar_only"];
+    pub const LIDAR_HEAD_PREFIXES: [&'static str; 4] =
+        ["head.lidar_plane_proj", "head.lidar_proj", "head.lidar_norm", "head.lidar_only"];
     /// The module path of DeltaQ (the `deltaq` group).
     pub const DELTAQ_PREFIX: &'static str = "head.deltaq";
 }

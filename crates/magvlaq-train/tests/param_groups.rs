@@ -14,7 +14,14 @@ fn config(sets: &[&str]) -> RunConfig {
 
 #[test]
 fn deltaq_and_the_lidar_side_of_the_head_get_their_own_rates() {
-    let cfg = config(&["head.aggregator=\"odec-vlaq\"", "train.lr.deltaq=1e-4", "train.lr.lidar_head=2e-4"]);
+    // With the official two-layer LiDAR projection (`head.lidar_planes`): its first
+    // layer belongs to the LiDAR side too.
+    let cfg = config(&[
+        "head.aggregator=\"odec-vlaq\"",
+        "train.lr.deltaq=1e-4",
+        "train.lr.lidar_head=2e-4",
+        "head.lidar_planes=[5, 6, 7]",
+    ]);
     let model = build_model(&cfg, None, None, &Device::flex()).expect("model");
     let adam = GroupedAdam::new(param_groups(&cfg), Default::default()).expect("groups");
     let names: Vec<String> = adam.groups().iter().map(|g| g.name.clone()).collect();
@@ -24,7 +31,10 @@ fn deltaq_and_the_lidar_side_of_the_head_get_their_own_rates() {
         let group = adam.group_of(&p.path).map(|g| g.name.clone()).unwrap_or_default();
         let expected = if p.path.starts_with("head.deltaq.") {
             "deltaq"
-        } else if ["head.lidar_proj.", "head.lidar_norm.", "head.lidar_only."].iter().any(|q| p.path.starts_with(q)) {
+        } else if ["head.lidar_plane_proj.", "head.lidar_proj.", "head.lidar_norm.", "head.lidar_only."]
+            .iter()
+            .any(|q| p.path.starts_with(q))
+        {
             "lidar_head"
         } else if let Some(enc) = ["image", "aerial", "lidar"].iter().find(|e| p.path.starts_with(&format!("{e}."))) {
             enc
@@ -37,6 +47,8 @@ fn deltaq_and_the_lidar_side_of_the_head_get_their_own_rates() {
     // Each new group holds real parameters (DeltaQ's alpha among them).
     assert!(seen.get("deltaq").copied().unwrap_or(0) >= 2, "{seen:?}");
     assert!(seen.get("lidar_head").copied().unwrap_or(0) >= 3, "{seen:?}");
+    let planes = param_paths(&model).iter().filter(|p| p.path.starts_with("head.lidar_plane_proj.")).count();
+    assert_eq!(planes, 2 * cfg.model.head.scales(), "a weight and a bias per stage's plane projection");
     assert!(param_paths(&model).iter().any(|p| p.path == "head.deltaq.alpha"), "DeltaQ's alpha is in its group");
     let lrs: std::collections::BTreeMap<_, _> = adam.lrs().into_iter().collect();
     assert_eq!((lrs["deltaq"], lrs["lidar_head"], lrs["head"]), (1e-4, 2e-4, cfg.train.lr.head));

@@ -38,6 +38,15 @@ pub struct HeadConfig {
     /// Width of the LiDAR features of each selected stage (utonia-base stages 0, 2, 4:
     /// 54, 216, 576).
     pub lidar_dims: Vec<usize>,
+    /// Width of each stage's LiDAR projection before its chart (the official code's
+    /// `UtoniaFE.projs`, `mm_voxfe_planes` = 64, 128, 256: a Linear from the Utonia width
+    /// to the plane, then the chart Linear to `token_dim`; the LiDAR-only head pools the
+    /// last stage's projected features). Empty (the default, ours): one Linear per stage
+    /// from the Utonia width straight to `token_dim`, and the LiDAR-only head pools the
+    /// raw last stage. The two linears compose to one linear map of rank at most the
+    /// plane, so the difference is the parameterisation (initialisation, learning rate,
+    /// the LiDAR-only head's input), not what the tokens can express.
+    pub lidar_planes: Vec<usize>,
     /// Number of aerial map types fused by the aerial branch (1 or 2).
     pub map_types: usize,
     /// One image projector shared by all scales (the reference code) instead of one per
@@ -94,6 +103,7 @@ impl Default for HeadConfig {
             image_dim: 1024,
             aerial_dim: 1024,
             lidar_dims: vec![54, 216, 576],
+            lidar_planes: Vec::new(),
             map_types: 1,
             share_image_projection: false,
             token_norm: true,
@@ -121,6 +131,24 @@ impl HeadConfig {
     /// channels.
     pub fn lidar_input_dim(&self, i: usize) -> usize {
         self.lidar_dims[i] + crate::head::positions::CHANNELS_PER_OCTAVE * self.lidar_position_octaves
+    }
+
+    /// Width of stage `i`'s chart input: its plane with `lidar_planes`, else
+    /// [`lidar_input_dim`](Self::lidar_input_dim).
+    pub fn lidar_chart_dim(&self, i: usize) -> usize {
+        match self.lidar_planes.get(i) {
+            Some(&p) => p,
+            None => self.lidar_input_dim(i),
+        }
+    }
+
+    /// Width of the LiDAR-only head's input: the last plane with `lidar_planes`, else the
+    /// last stage's raw width.
+    pub fn lidar_only_dim(&self) -> usize {
+        match self.lidar_planes.last() {
+            Some(&p) => p,
+            None => *self.lidar_dims.last().unwrap_or(&self.token_dim),
+        }
     }
 
     /// Number of scales (LiDAR stages = image blocks).
@@ -151,6 +179,15 @@ impl HeadConfig {
         }
         if self.lidar_dims.is_empty() || self.lidar_dims.contains(&0) {
             return bad(format!("lidar_dims must list positive stage widths, got {:?}", self.lidar_dims));
+        }
+        if !self.lidar_planes.is_empty()
+            && (self.lidar_planes.len() != self.lidar_dims.len() || self.lidar_planes.contains(&0))
+        {
+            return bad(format!(
+                "lidar_planes must be empty or list one positive width per LiDAR stage ({} stages), got {:?}",
+                self.lidar_dims.len(),
+                self.lidar_planes
+            ));
         }
         if self.lidar_position_octaves > MAX_POSITION_OCTAVES {
             return bad(format!(

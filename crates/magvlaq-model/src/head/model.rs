@@ -127,7 +127,10 @@ pub struct MagVlaqHead {
     pub aerial_input: Vec<InputNorm>,
     /// Ground image projector per scale (one entry when shared).
     pub image_proj: Vec<Linear>,
-    /// LiDAR projector per stage.
+    /// LiDAR projection per stage before its chart (`head.lidar_planes`, the official
+    /// `UtoniaFE.projs`; empty when off).
+    pub lidar_plane_proj: Vec<Linear>,
+    /// LiDAR projector (chart) per stage.
     pub lidar_proj: Vec<Linear>,
     /// Aerial projector per map type (and per scale with `head.aerial_all_scales`,
     /// type-major).
@@ -140,7 +143,8 @@ pub struct MagVlaqHead {
     pub boq: Option<Boq>,
     pub deltaq: Option<DeltaQ>,
     pub fusion: Option<OdeFusion>,
-    /// Image-only and LiDAR-only pooling heads (raw last-scale tokens -> out).
+    /// Image-only and LiDAR-only pooling heads (raw last-scale tokens -> out; the LiDAR
+    /// one reads the last stage's plane projection with `head.lidar_planes`).
     pub image_only: Gem,
     pub lidar_only: Gem,
     pub shared_image_projection: bool,
@@ -161,8 +165,11 @@ impl MagVlaqHead {
         let mut rng = SeededRng::new(cfg.seed);
         let n_img = if cfg.share_image_projection { 1 } else { cfg.scales() };
         let image_proj = (0..n_img).map(|_| linear(cfg.image_dim, cfg.token_dim, &mut rng, device)).collect();
+        let lidar_plane_proj = (0..cfg.lidar_planes.len())
+            .map(|i| linear(cfg.lidar_input_dim(i), cfg.lidar_planes[i], &mut rng, device))
+            .collect();
         let lidar_proj =
-            (0..cfg.scales()).map(|i| linear(cfg.lidar_input_dim(i), cfg.token_dim, &mut rng, device)).collect();
+            (0..cfg.scales()).map(|i| linear(cfg.lidar_chart_dim(i), cfg.token_dim, &mut rng, device)).collect();
         // One per map type and aerial scale, type-major (one per type by default).
         let aerial_sets = cfg.map_types * cfg.aerial_scales();
         let aerial_proj = (0..aerial_sets).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
@@ -212,6 +219,7 @@ impl MagVlaqHead {
             lidar_input: inputs(cfg.lidar_dims.clone()),
             aerial_input: inputs(vec![cfg.aerial_dim; aerial_sets]),
             image_proj,
+            lidar_plane_proj,
             lidar_proj,
             aerial_proj,
             image_norm: norm(),
@@ -223,7 +231,7 @@ impl MagVlaqHead {
             deltaq,
             fusion,
             image_only: only(cfg.image_dim, cfg.seed.wrapping_add(SEED_IMAGE_ONLY))?,
-            lidar_only: only(*cfg.lidar_dims.last().unwrap_or(&cfg.token_dim), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
+            lidar_only: only(cfg.lidar_only_dim(), cfg.seed.wrapping_add(SEED_LIDAR_ONLY))?,
             shared_image_projection: cfg.share_image_projection,
             modality_balance: cfg.modality_balance,
             ground_all_scales: cfg.ground_all_scales,
@@ -266,6 +274,17 @@ impl MagVlaqHead {
         })?;
         let enc = fourier_positions(pos.clone(), self.lidar_position_octaves, self.lidar_position_wavelength_m);
         Ok(Tensor::cat(vec![feat, enc], 1))
+    }
+
+    /// Stage `i`'s chart input: its projector input, through the stage's plane
+    /// projection when the head has them (`head.lidar_planes`).
+    /// feat: [N, C_i], pos: [N, 3] metres -> [N, P_i] (or [N, C_i + 4 * octaves])
+    fn lidar_chart_row(&self, i: usize, feat: Tensor<2>, pos: Option<&Tensor<2>>) -> Result<Tensor<2>> {
+        let input = self.lidar_input_row(i, feat, pos)?;
+        Ok(match self.lidar_plane_proj.get(i) {
+            Some(plane) => plane.forward(input),
+            None => input,
+        })
     }
 
     /// The token LayerNorm: one fused differentiable operation on the flex backend with
@@ -375,7 +394,7 @@ impl MagVlaqHead {
                     .zip(&self.lidar_proj)
                     .enumerate()
                     .map(|(i, (p, proj))| {
-                        let input = self.lidar_input_row(i, p.feat.clone(), p.pos.as_ref())?;
+                        let input = self.lidar_chart_row(i, p.feat.clone(), p.pos.as_ref())?;
                         Ok(p.map(|_| proj.forward(input)))
                     })
                     .collect::<Result<Vec<_>>>()
@@ -483,10 +502,19 @@ impl MagVlaqHead {
         self.image_only.forward(image_last, None)
     }
 
-    /// LiDAR-only ground descriptor (GeM over the last stage's raw features).
+    /// LiDAR-only ground descriptor: GeM over the last stage's raw features, or over
+    /// their plane projection with `head.lidar_planes` (the official head: GeM of the
+    /// projected voxel features, `mm.py` `vox_proj`; that projection's input is
+    /// standardised like the chart's).
     /// lidar_last: [N, C_last] with offsets -> [B, out]
-    pub fn lidar_only(&self, lidar_last: &PointTokens) -> Tensor<2> {
-        let (t, m) = lidar_last.padded();
-        self.lidar_only.forward(t, Some(m))
+    pub fn lidar_only(&self, lidar_last: &PointTokens) -> Result<Tensor<2>> {
+        let (t, m) = if self.lidar_plane_proj.is_empty() {
+            lidar_last.padded()
+        } else {
+            let last = self.scales() - 1;
+            let projected = self.lidar_chart_row(last, lidar_last.feat.clone(), lidar_last.pos.as_ref())?;
+            lidar_last.map(|_| projected).padded()
+        };
+        Ok(self.lidar_only.forward(t, Some(m)))
     }
 }
