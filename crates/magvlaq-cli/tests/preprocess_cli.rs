@@ -70,11 +70,16 @@ fn meta(st_bytes: &[u8]) -> serde_json::Value {
 
 /// ToTensor + Normalize of an RGB image, CHW.
 fn normalise(img: &image::RgbImage) -> Vec<f32> {
+    normalise_with(img, [MEAN; 3], [STD; 3])
+}
+
+/// ToTensor + Normalize(mean, std), CHW.
+fn normalise_with(img: &image::RgbImage, mean: [f32; 3], std: [f32; 3]) -> Vec<f32> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let mut out = vec![0.0; 3 * h * w];
     for (x, y, p) in img.enumerate_pixels() {
         for c in 0..3 {
-            out[c * h * w + y as usize * w + x as usize] = (p[c] as f32 / 255.0 - MEAN) / STD;
+            out[c * h * w + y as usize * w + x as usize] = (p[c] as f32 / 255.0 - mean[c]) / std[c];
         }
     }
     out
@@ -181,4 +186,37 @@ fn a_nuscenes_sample_is_written_too() {
     assert_eq!(f32s(&st, "aerial.satellite").0, [1, 3, INPUT, INPUT]);
     assert_eq!(f32s(&st, "lidar.feat").0[1], 9);
     assert!(!i64s(&st, "tiles.negative").is_empty());
+
+    // `image.panels = 6`, the official nuScenes-AG loader: each camera resized to
+    // 28 x 28 on its own (PIL bilinear), joined to 28 x 168, ImageNet statistics.
+    let out6 = dir.path().join("n6.safetensors");
+    let bytes = preprocess("nuscenes-ag", &world, &out6, &["--index", "0", "--set", "image.panels=6"]).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let m = meta(&bytes);
+    let cams: Vec<image::RgbImage> = m["query"]["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| image::open(p.as_str().unwrap()).unwrap().to_rgb8())
+        .collect();
+    let mut joined = image::RgbImage::new(6 * INPUT as u32, INPUT as u32);
+    for (k, cam) in cams.iter().enumerate() {
+        let small = resize_bilinear_pil(cam, INPUT, INPUT).unwrap();
+        image::imageops::replace(&mut joined, &small, (k * INPUT) as i64, 0);
+    }
+    let want =
+        normalise_with(&joined, magvlaq_model::preprocess::IMAGENET_MEAN, magvlaq_model::preprocess::IMAGENET_STD);
+    let (shape, got) = f32s(&st, "ground.image");
+    assert_eq!(shape, [1, 3, INPUT, 6 * INPUT], "six 28 x 28 cameras side by side");
+    assert!(max_diff(&got, &want) < 1e-6, "per-camera resize: {}", max_diff(&got, &want));
+    // The panorama squash (the default) is another image.
+    let squashed = f32s(&SafeTensors::deserialize(&std::fs::read(&out).unwrap()).unwrap(), "ground.image").1;
+    assert_ne!(squashed.len(), got.len());
+    // A KITTI query has one camera: six panels are refused, nothing is written.
+    let kitti = dir.path().join("kitti");
+    generate(&SynthConfig::preset(Preset::Tiny, 2), &kitti, &|_| {}).unwrap();
+    let bad = dir.path().join("bad6.safetensors");
+    let e = preprocess("kitti360-ag", &kitti, &bad, &["--index", "0", "--set", "image.panels=6"]).unwrap_err();
+    assert!(e.contains("image.panels = 6") && e.contains("kitti360-ag"), "{e}");
+    assert!(!bad.exists());
 }

@@ -28,6 +28,17 @@ impl FromStr for DatasetKind {
     }
 }
 
+impl DatasetKind {
+    /// Camera images of one query: KITTI360-AG's perspective camera, nuScenes-AG's six
+    /// ([`crate::nuscenes::CAMERAS`]).
+    pub fn cameras_per_query(&self) -> usize {
+        match self {
+            Self::Kitti360Ag => 1,
+            Self::NuscenesAg => crate::nuscenes::CAMERAS.len(),
+        }
+    }
+}
+
 impl fmt::Display for DatasetKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.pad(match self {

@@ -47,13 +47,28 @@ pub struct ImageBranchConfig {
     /// shallower blocks enter the fusion as the raw residual stream).
     #[serde(default)]
     pub final_norm: crate::encoders::dinov2::FinalNorm,
+    /// Camera images per ground sample, each resized to `input_size` squared on its own
+    /// and joined side by side (the official nuScenes-AG loader: 6, 224 x 1344 from six
+    /// cameras, 1,536 patch tokens). 1 (the default): the sample's images joined first and
+    /// the whole resized to `input_size` squared. Must be 1 or the dataset's cameras per
+    /// query ([`ModelConfig::check_cameras`]); the aerial branch takes 1.
+    #[serde(default = "one_panel")]
+    pub panels: usize,
+}
+
+fn one_panel() -> usize {
+    1
 }
 
 impl ImageBranchConfig {
     /// What this branch does to an image before DINOv2: centre crop, resize to
-    /// `input_size` squared, normalise. Every caller that feeds this branch uses it.
+    /// `input_size` squared (each of `panels` camera images on its own), normalise. Every
+    /// caller that feeds this branch uses it.
     pub fn preprocess(&self) -> Preprocess {
-        Preprocess::square(self.input_size).with_normalization(self.normalization).with_center_crop(self.center_crop)
+        Preprocess::square(self.input_size)
+            .with_normalization(self.normalization)
+            .with_center_crop(self.center_crop)
+            .with_panels(self.panels)
     }
 }
 
@@ -163,6 +178,19 @@ fn keys(t: &toml::Table) -> String {
 }
 
 impl ModelConfig {
+    /// Refuses `image.panels` > 1 on a dataset whose queries do not have exactly that many
+    /// camera images (the joined image would be cut inside a camera).
+    pub fn check_cameras(&self, kind: magvlaq_data::DatasetKind) -> Result<()> {
+        let (panels, cameras) = (self.image.panels, kind.cameras_per_query());
+        if panels > 1 && panels != cameras {
+            return Err(ModelError::Config(format!(
+                "image.panels = {panels} resizes {panels} camera images one by one, but a {kind} query has \
+                 {cameras} (set image.panels to {cameras} or 1)"
+            )));
+        }
+        Ok(())
+    }
+
     /// Parses TOML text, applies overrides, validates. `origin` names the source in errors.
     /// A preset's `[train]` table (read by magvlaq-train) is not part of the model and is
     /// skipped, as are overrides of it.
@@ -219,6 +247,12 @@ impl ModelConfig {
                     b.input_size
                 )));
             }
+        }
+        if self.image.panels == 0 || self.aerial.panels != 1 {
+            return Err(ModelError::Config(format!(
+                "image.panels must be >= 1 (got {}) and aerial.panels 1 (got {}): a tile is one image",
+                self.image.panels, self.aerial.panels
+            )));
         }
         if self.image.out_blocks.len() != scales || self.lidar.out_stages.len() != scales {
             return Err(ModelError::Config(format!(

@@ -253,6 +253,7 @@ pub fn embed_rows(
     if opts.batch == 0 {
         return Err(ModelError::Config("batch must be >= 1".into()));
     }
+    cfg.check_cameras(view.kind)?;
     let (n, pre) = match side {
         Side::Ground => (view.queries.len(), cfg.image.preprocess()),
         Side::Aerial => (view.tiles.len(), cfg.aerial.preprocess()),

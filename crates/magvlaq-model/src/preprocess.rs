@@ -86,6 +86,16 @@ pub struct Preprocess {
     /// official KITTI360-AG loader crops its 320 px tiles to 256.
     #[serde(default)]
     pub center_crop: Option<usize>,
+    /// Equal-width camera images side by side in the input (nuScenes-AG's six): each is
+    /// resized on its own to `width / panels` x `height` and the results are joined, as the
+    /// official nuScenes-AG loader resizes each camera to 224 x 224 and joins them to
+    /// 224 x 1344. 1 (the default): the whole image is resized at once.
+    #[serde(default = "one_panel")]
+    pub panels: usize,
+}
+
+fn one_panel() -> usize {
+    1
 }
 
 impl Default for Preprocess {
@@ -97,7 +107,15 @@ impl Default for Preprocess {
 impl Preprocess {
     /// `size x size` with ImageNet normalisation.
     pub fn square(size: usize) -> Self {
-        Self { height: size, width: size, normalization: Normalization::ImageNet, center_crop: None }
+        Self { height: size, width: size, normalization: Normalization::ImageNet, center_crop: None, panels: 1 }
+    }
+
+    /// The same settings for `panels` camera images side by side, each resized to
+    /// `width x height`: the output is `height x (width * panels)`.
+    pub fn with_panels(mut self, panels: usize) -> Self {
+        self.width *= panels;
+        self.panels = panels;
+        self
     }
 
     /// The same settings with a centre crop of `side` pixels before the resize (0: none).
@@ -112,10 +130,17 @@ impl Preprocess {
         self
     }
 
-    /// Errors on an empty output size or a non-positive / non-finite std or mean.
+    /// Errors on an empty output size, a panel count that does not divide the width, or a
+    /// non-positive / non-finite std or mean.
     pub fn validate(&self) -> Result<()> {
         if self.height == 0 || self.width == 0 {
             return Err(ModelError::Config(format!("preprocess size {}x{} must be > 0", self.height, self.width)));
+        }
+        if self.panels == 0 || self.width % self.panels != 0 {
+            return Err(ModelError::Config(format!(
+                "preprocess width {} must split into {} equal panels",
+                self.width, self.panels
+            )));
         }
         let (mean, std) = self.normalization.mean_std();
         if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) || mean.iter().any(|m| !m.is_finite()) {
@@ -134,17 +159,40 @@ impl Preprocess {
         if let Some(c) = self.center_crop {
             text.push_str(&format!("|center_crop={c}"));
         }
+        if self.panels > 1 {
+            text.push_str(&format!("|panels={}", self.panels));
+        }
         Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
     }
 
     /// Centre-crops (when set) and resizes to `height x width` exactly as torchvision's
-    /// `CenterCrop` and PIL's bilinear `Image.resize` do.
+    /// `CenterCrop` and PIL's bilinear `Image.resize` do. With several panels the image is
+    /// cut into that many equal-width parts, each cropped and resized to its share of the
+    /// width on its own, and the parts joined again in order.
     pub fn resize(&self, image: &RgbImage) -> Result<RgbImage> {
         self.validate()?;
-        match self.center_crop {
-            Some(side) => resize_bilinear_pil(&center_crop(image, side)?, self.width, self.height),
-            None => resize_bilinear_pil(image, self.width, self.height),
+        let one = |image: &RgbImage, width: usize| match self.center_crop {
+            Some(side) => resize_bilinear_pil(&center_crop(image, side)?, width, self.height),
+            None => resize_bilinear_pil(image, width, self.height),
+        };
+        if self.panels == 1 {
+            return one(image, self.width);
         }
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        if w % self.panels != 0 {
+            return Err(ModelError::shape(
+                format!("{} camera images of equal width side by side", self.panels),
+                format!("an image {w} px wide"),
+            ));
+        }
+        let part = w / self.panels;
+        let parts = (0..self.panels)
+            .map(|k| {
+                let panel = image::imageops::crop_imm(image, (k * part) as u32, 0, part as u32, h as u32).to_image();
+                one(&panel, self.width / self.panels)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(magvlaq_data::imageio::hconcat(&parts))
     }
 
     /// One image -> [1, 3, height, width], resized and normalised.

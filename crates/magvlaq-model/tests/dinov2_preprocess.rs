@@ -51,7 +51,7 @@ fn normalised_tensor_matches_torchvision() {
     let img = rgb(&st, "image");
     let device = Device::flex();
     for (norm, key) in [(Normalization::ImageNet, "imagenet_42x56"), (Normalization::MagVlaqLoader, "magvlaq_42x56")] {
-        let pre = Preprocess { height: 42, width: 56, normalization: norm, center_crop: None };
+        let pre = Preprocess { height: 42, width: 56, normalization: norm, center_crop: None, panels: 1 };
         let t = pre.batch(&[img.clone(), img.clone()], &device).expect("batch");
         assert_eq!(t.dims(), [2, 3, 42, 56]);
         let got = values(t);
@@ -83,4 +83,41 @@ fn cache_is_keyed_by_the_preprocessing_hash() {
     enc.tokens_cached(x, &mut miss).expect("miss");
     assert_eq!((miss.stats.hits, miss.stats.misses), (0, 1));
     assert!(PrefixCache::for_preprocess(&pre).is_empty());
+}
+
+/// `panels`: each camera of a joined image is cropped out and resized on its own, then
+/// the parts are joined again (the official nuScenes-AG loader); the whole-image resize
+/// mixes pixels across the seams.
+#[test]
+fn panels_resize_each_camera_on_its_own() {
+    let a = image::RgbImage::from_fn(30, 20, |x, y| image::Rgb([(x * 8) as u8, (y * 12) as u8, 40]));
+    let b = image::RgbImage::from_fn(30, 20, |x, y| image::Rgb([200, (x * 3 + y) as u8, (y * 9) as u8]));
+    let joined = magvlaq_data::imageio::hconcat(&[a.clone(), b.clone()]);
+    let pre = Preprocess::square(14).with_panels(2);
+    assert_eq!((pre.width, pre.height, pre.panels), (28, 14, 2));
+    let got = pre.resize(&joined).expect("resize");
+    let want = magvlaq_data::imageio::hconcat(&[
+        resize_bilinear_pil(&a, 14, 14).expect("a"),
+        resize_bilinear_pil(&b, 14, 14).expect("b"),
+    ]);
+    assert_eq!(got, want);
+    assert_ne!(got, resize_bilinear_pil(&joined, 28, 14).expect("whole"), "the seam must not blend");
+    // A centre crop applies to each camera.
+    let cropped = pre.with_center_crop(16).resize(&joined).expect("crop");
+    let want = magvlaq_data::imageio::hconcat(&[
+        resize_bilinear_pil(&magvlaq_model::preprocess::center_crop(&a, 16).unwrap(), 14, 14).unwrap(),
+        resize_bilinear_pil(&magvlaq_model::preprocess::center_crop(&b, 16).unwrap(), 14, 14).unwrap(),
+    ]);
+    assert_eq!(cropped, want);
+    // An image that does not split into equal panels is refused.
+    let odd = image::RgbImage::new(31, 20);
+    assert!(pre.resize(&odd).is_err());
+    assert!(Preprocess::square(14).with_panels(0).validate().is_err());
+    // The cache key knows the panels; one panel keeps the old key.
+    let whole = Preprocess { height: 14, width: 28, ..Preprocess::square(14) };
+    assert_ne!(pre.hash(), whole.hash());
+    assert_eq!(Preprocess::square(14).with_panels(1).hash(), Preprocess::square(14).hash());
+    // The batch has the joined width.
+    let t = pre.batch(&[joined], &Device::flex()).expect("batch");
+    assert_eq!(t.dims(), [1, 3, 14, 28]);
 }

@@ -233,6 +233,7 @@ pub fn train(
     let device = plain.clone().autodiff();
     let state = if resume { run.load_state()? } else { None };
     let data = TrainData::open(&spec)?;
+    cfg.model.check_cameras(data.train.kind)?;
     let t = &cfg.train;
     let radii =
         MiningRadii::new(t.positive_radius, t.negative_radius).map_err(|e| TrainError::Config(e.to_string()))?;

@@ -134,6 +134,7 @@ fn sample_tensors(
     drop: Option<magvlaq_model::embed::Drop>,
 ) -> Result<(Vec<Named>, serde_json::Value)> {
     let device = Device::flex();
+    cfg.model.check_cameras(view.kind)?;
     let ground_pre = cfg.model.image.preprocess();
     let aerial_pre = cfg.model.aerial.preprocess();
     let lidar_cfg = cfg.model.lidar.input_config(Default::default());

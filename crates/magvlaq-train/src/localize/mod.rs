@@ -131,6 +131,16 @@ impl Localizer {
         let cfg = &self.model.config;
         let device = &self.model.device;
         let internal = |e: magvlaq_model::ModelError| LocalizeError::Internal(e.to_string());
+        let panels = cfg.image.panels;
+        if panels > 1 && !query.images.is_empty() && query.images.len() != panels {
+            return Err(LocalizeError::bad(
+                "images",
+                format!(
+                    "this model resizes {panels} camera images one by one (image.panels); got {}",
+                    query.images.len()
+                ),
+            ));
+        }
         let image = match query.images.len() {
             0 => None,
             1 => Some(query.images[0].clone()),
