@@ -351,6 +351,54 @@ fn tiny_full_demo_adds_the_paper_ablations() {
     ] {
         assert!(out.contains(row), "row {row:?} missing:\n{out}");
     }
-    let rows = read_json(&dir.path().join("demo.json"))["rows"].as_array().expect("rows").len();
-    assert_eq!(rows, 17);
+    let first = read_json(&dir.path().join("demo.json"));
+    assert_eq!(first["rows"].as_array().expect("rows").len(), 17);
+}
+
+/// `--records` (made for the `--full` table; the default rows show it at a third of the
+/// cost): the table of one sitting is gathered again in another (a fresh output folder, as
+/// on another machine): every run but the default model's comes from its record, the
+/// default model trains again and must agree with its record, and the table is the same;
+/// a record that disagrees stops the demo, naming the run.
+#[test]
+fn tiny_demo_gathers_its_table_from_records() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let records = dir.path().join("records");
+    let sitting = |out: &str| {
+        magvlaq()
+            .args(["demo", "--preset", "tiny", "--records"])
+            .arg(&records)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .output()
+            .expect("demo")
+    };
+    let _ = ok(sitting("one"), "demo --records (first sitting)");
+    for key in ["gem", "vlaq", "odec"] {
+        assert!(records.join(format!("{key}-seed0.json")).is_file(), "{key}: no record");
+    }
+    let o = sitting("two");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    let table = ok(o, "demo --records (second sitting)");
+    assert!(err.contains("training vlaq seed 0: from the record of vlaq-seed0"), "{err}");
+    assert!(!err.contains("training odec seed 0: from the record"), "the default model trains: {err}");
+    assert!(table.contains("2 of the runs are records in"), "{table}");
+    let recall = |j: &serde_json::Value| -> Vec<serde_json::Value> {
+        j["rows"].as_array().expect("rows").iter().map(|r| r["recall_at"].clone()).collect()
+    };
+    let (one, two) = (read_json(&dir.path().join("one/demo.json")), read_json(&dir.path().join("two/demo.json")));
+    assert_eq!(recall(&two), recall(&one), "the gathered table differs");
+    assert!(!dir.path().join("two/runs/vlaq-seed0").exists(), "a recorded run is not trained");
+
+    // A record of the default model that this build does not reproduce: the demo stops.
+    let path = records.join("odec-seed0.json");
+    let mut r = read_json(&path);
+    let r1 = r["test"]["report"]["recall_at"]["1"].as_f64().expect("R@1");
+    r["test"]["report"]["recall_at"]["1"] = serde_json::json!(r1 + 1.0);
+    std::fs::write(&path, serde_json::to_vec(&r).expect("json")).expect("write");
+    let o = sitting("three");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "a disagreeing record must stop the demo");
+    assert!(err.contains("odec-seed0 (test) trained here disagrees with its record"), "{err}");
+    assert!(!dir.path().join("three/demo.json").exists(), "no table from disagreeing records");
 }

@@ -22,6 +22,7 @@ use magvlaq_train::{DataSpec, Event, Hooks, RunConfig, RunDir};
 use serde::Serialize;
 
 use super::demo_ablations::{ablations, full_ablations, Ablation, DEFAULT_ABLATION};
+use super::demo_records::{disagreement, lookup, Recorded};
 use super::demo_reuse::{build_identity, previous, record, FinishedRun, Previous, FINISHED_FILE};
 use super::demo_table::{chance_row, table, Row, Scored, TABLE_KS};
 use super::demo_unseen::{prepare_unseen, unseen_rows, UNSEEN_WORLD_SEED};
@@ -69,6 +70,15 @@ pub struct DemoArgs {
     /// resumes).
     #[arg(long)]
     pub retrain: bool,
+    /// Read and write the finished runs' records (config, data, scores, the build that
+    /// trained them) in this folder, `<run>.json` each: a run with a record of the same
+    /// config and data is taken from it, whatever build or machine wrote it, so a table
+    /// too long for one sitting (`--full`) is gathered over several. ODE-C VLAQ always
+    /// trains (the unseen world and the pictures need its checkpoint) and must reproduce
+    /// its record to the last digit, else the demo stops: the records came from a build
+    /// that trains differently.
+    #[arg(long)]
+    pub records: Option<PathBuf>,
     /// Print nothing but the final table (and errors).
     #[arg(long)]
     pub quiet: bool,
@@ -162,6 +172,8 @@ pub(super) struct JobOut {
     failures: Vec<(Drop, Scored)>,
     /// The test split re-ranked with CSLS (default model only).
     csls: Option<Scored>,
+    /// The build that trained it, when it was read from a `--records` record.
+    from_record: Option<String>,
 }
 
 /// Neighbours of the CSLS hubness correction of the demo's extra row: each test tile's
@@ -176,6 +188,8 @@ struct JobContext<'a> {
     runs: &'a Path,
     reuse: bool,
     build: Option<String>,
+    /// `--records`.
+    records: Option<&'a Path>,
 }
 
 /// Trains and evaluates one (ablation, seed), or reuses the run a previous demo finished.
@@ -206,20 +220,58 @@ fn job(
     overrides.push(format!("head.seed={seed}"));
     let cfg = RunConfig::from_toml(base.text, base.origin, &overrides)?;
     let spec = DataSpec { split: base.split, ..DataSpec::new(magvlaq_data::DatasetKind::Kitti360Ag, world, ab.maps) };
-    let dir = runs.join(format!("{}-seed{seed}", ab.key));
+    let name = format!("{}-seed{seed}", ab.key);
+    let dir = runs.join(&name);
     let run = RunDir::new(&dir);
     let config_text = cfg.to_toml()?;
+    let recorded = match ctx.records {
+        Some(r) => lookup(r, &name, &config_text, &spec)?,
+        None => Recorded::None,
+    };
     if ctx.reuse {
         match previous(&dir, &run.best_model(), ctx.build.as_deref(), &config_text, &spec)? {
             Previous::Reusable(f) => {
                 let r1 = f.test.report.recall_at.get("1").unwrap_or(f64::NAN);
                 phase.finish(&format!("reused {} (test R@1 {r1:.1})", dir.join(FINISHED_FILE).display()));
-                let out = JobOut { ablation: 0, seed, run: dir, test: f.test, failures: f.failures, csls: f.csls };
+                if let (Some(r), Recorded::None) = (ctx.records, &recorded) {
+                    super::demo_records::write(r, &name, &f)?;
+                }
+                let out = JobOut {
+                    ablation: 0,
+                    seed,
+                    run: dir,
+                    test: f.test,
+                    failures: f.failures,
+                    csls: f.csls,
+                    from_record: None,
+                };
                 return Ok((out, caches));
             }
             Previous::Stale(why) => ui.say(&format!("{}: not reused ({why}); training again", dir.display())),
             Previous::None => {}
         }
+        // A record stands in for the run, except for the default model (its checkpoint
+        // is needed later; it trains and is checked against its record below).
+        if ab.key != DEFAULT_ABLATION {
+            if let Recorded::Matching(f) = &recorded {
+                let r1 = f.test.report.recall_at.get("1").unwrap_or(f64::NAN);
+                phase.finish(&format!("from the record of {} (test R@1 {r1:.1}; trained by {})", name, f.build));
+                let f = (**f).clone();
+                let out = JobOut {
+                    ablation: 0,
+                    seed,
+                    run: dir,
+                    test: f.test,
+                    failures: f.failures,
+                    csls: f.csls,
+                    from_record: Some(f.build),
+                };
+                return Ok((out, caches));
+            }
+        }
+    }
+    if let Recorded::Stale(why) = &recorded {
+        ui.say(&format!("record of {name}: not used ({why}); kept as it is"));
     }
     if dir.exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
@@ -268,19 +320,44 @@ fn job(
         test_eval.diagnostics.collapse.distinct_top1
     );
     let test = Scored::of(test_eval);
-    if let Some(build) = &ctx.build {
-        let finished = FinishedRun {
-            build: build.clone(),
-            config: config_text,
-            data: spec,
-            test: test.clone(),
-            failures: failures.clone(),
-            csls: csls.clone(),
-        };
-        record(&dir, &finished)?;
+    // Trained here while a record of the same config and data exists: the two must agree.
+    if let Recorded::Matching(f) = &recorded {
+        let failures_of = |v: &[(Drop, Scored)], d: Drop| v.iter().find(|(x, _)| *x == d).map(|(_, s)| s.clone());
+        let mut pairs = vec![("test".to_string(), Some(test.clone()), Some(f.test.clone()))];
+        for d in [Drop::Camera, Drop::Lidar] {
+            pairs.push((format!("{d:?} fails"), failures_of(&failures, d), failures_of(&f.failures, d)));
+        }
+        pairs.push(("CSLS".to_string(), csls.clone(), f.csls.clone()));
+        for (what, here, theirs) in pairs {
+            if let (Some(h), Some(t)) = (here, theirs) {
+                if let Some(why) = disagreement(&h, &t) {
+                    anyhow::bail!(
+                        "{name} ({what}) trained here disagrees with its record in {} (trained by {}): {why}. \
+                         The records came from a build that trains differently: use another --records folder",
+                        ctx.records.map(|p| p.display().to_string()).unwrap_or_default(),
+                        f.build
+                    );
+                }
+            }
+        }
+    }
+    let finished = ctx.build.as_ref().map(|build| FinishedRun {
+        build: build.clone(),
+        config: config_text,
+        data: spec,
+        test: test.clone(),
+        failures: failures.clone(),
+        csls: csls.clone(),
+    });
+    if let Some(finished) = &finished {
+        record(&dir, finished)?;
+        // A new record; one already there (matching, or of another config) is kept.
+        if let (Some(r), Recorded::None) = (ctx.records, &recorded) {
+            super::demo_records::write(r, &name, finished)?;
+        }
     }
     phase.finish(&summary);
-    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls }, caches))
+    Ok((JobOut { ablation: 0, seed, run: dir, test, failures, csls, from_record: None }, caches))
 }
 
 /// Fills the shared frozen-encoder caches with every query and tile of the training and
@@ -443,7 +520,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let jobs: Vec<(usize, u64)> = (0..seeds).flat_map(|s| (0..abl.len()).map(move |a| (a, s))).collect();
     let all =
         ui.phase(&format!("{} trainings, {} at a time", jobs.len(), args.jobs.min(jobs.len())), jobs.len() as u64);
-    let ctx = JobContext { base: &plan, world: &world_dir, runs: &runs, reuse: !args.retrain, build: build_identity() };
+    let ctx = JobContext {
+        base: &plan,
+        world: &world_dir,
+        runs: &runs,
+        reuse: !args.retrain,
+        build: build_identity(),
+        records: args.records.as_deref(),
+    };
     let next = AtomicUsize::new(0);
     let finished = AtomicUsize::new(0);
     let results: Mutex<Vec<JobOut>> = Mutex::new(Vec::new());
@@ -546,10 +630,23 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     }
     let seconds = started.elapsed().as_secs_f64();
     let world_name = format!("{size:?}").to_lowercase();
+    let mut builds: Vec<&str> = results.iter().filter_map(|r| r.from_record.as_deref()).collect();
+    let n_recorded = builds.len();
+    builds.sort_unstable();
+    builds.dedup();
+    let provenance = match &args.records {
+        Some(dir) if n_recorded > 0 => format!(
+            " {n_recorded} of the runs are records in {} (trained by {}); the default model trained here, and \
+             reproduced to the last digit every record it had (the demo stops otherwise).",
+            dir.display(),
+            builds.join("; ")
+        ),
+        _ => String::new(),
+    };
     let md = format!(
         "{}\nSynthetic `{}` world of seed {WORLD_SEED} ({} test queries, {} test tiles, positives within {radius} m); \
          unseen world: seed {UNSEEN_WORLD_SEED}, {unseen_queries} test queries, {unseen_tiles} test tiles; {} runs in \
-         {}.\n\n{}",
+         {}.{provenance}\n\n{}",
         table(&rows, seeds, test_view.tiles.len()),
         world_name,
         test_view.queries.len(),
