@@ -136,7 +136,7 @@ impl Preprocess {
         if self.height == 0 || self.width == 0 {
             return Err(ModelError::Config(format!("preprocess size {}x{} must be > 0", self.height, self.width)));
         }
-        if self.panels == 0 || self.width % self.panels != 0 {
+        if self.panels == 0 || !self.width.is_multiple_of(self.panels) {
             return Err(ModelError::Config(format!(
                 "preprocess width {} must split into {} equal panels",
                 self.width, self.panels
@@ -179,7 +179,7 @@ impl Preprocess {
             return one(image, self.width);
         }
         let (w, h) = (image.width() as usize, image.height() as usize);
-        if w % self.panels != 0 {
+        if !w.is_multiple_of(self.panels) {
             return Err(ModelError::shape(
                 format!("{} camera images of equal width side by side", self.panels),
                 format!("an image {w} px wide"),

@@ -12,8 +12,9 @@ use magvlaq_train::eval::{evaluate_run, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, RunConfig, RunDir};
 
-use super::demo::{preset, warm_views, world, DemoArgs, JobOut};
+use super::demo::{preset, warm_views, world, DemoArgs};
 use super::demo_ablations::{Ablation, DEFAULT_ABLATION};
+use super::demo_job::JobOut;
 use super::demo_table::{chance_row, Row, Scored};
 use super::embed::resolve_weights;
 use crate::ui::Ui;

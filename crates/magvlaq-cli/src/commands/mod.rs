@@ -3,6 +3,7 @@
 pub mod demo;
 pub mod demo_ablations;
 pub mod demo_baseline;
+pub mod demo_job;
 pub mod demo_records;
 pub mod demo_reuse;
 pub mod demo_table;
