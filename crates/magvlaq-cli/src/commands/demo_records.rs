@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use magvlaq_train::{DataSpec, RunConfig};
 
-use super::demo_reuse::FinishedRun;
+use super::demo_reuse::{read_finished, FinishedRun};
 use super::demo_table::Scored;
 
 /// A record's file: `DIR/<ablation>-seed<N>.json`.
@@ -43,13 +43,10 @@ fn placeless(spec: &DataSpec) -> DataSpec {
 /// since (with their defaults) do not make it differ.
 pub fn lookup(dir: &Path, run_name: &str, config: &str, data: &DataSpec) -> Result<Recorded> {
     let path = record_path(dir, run_name);
-    if !path.is_file() {
-        return Ok(Recorded::None);
-    }
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let found: FinishedRun = match serde_json::from_str(&text) {
-        Ok(f) => f,
-        Err(e) => return Ok(Recorded::Stale(format!("{} does not parse ({e})", path.display()))),
+    let found = match read_finished(&path)? {
+        None => return Ok(Recorded::None),
+        Some(Err(why)) => return Ok(Recorded::Stale(why)),
+        Some(Ok(f)) => f,
     };
     let theirs = match RunConfig::from_toml(&found.config, &path.display().to_string(), &[]) {
         Ok(c) => c.to_toml()?,

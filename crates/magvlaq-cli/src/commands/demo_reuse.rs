@@ -48,16 +48,22 @@ pub enum Previous {
     Reusable(Box<FinishedRun>),
 }
 
+/// The finished run recorded at `path`: None when there is no file, `Some(Err(why))` when
+/// it does not parse (a torn or foreign file is a stale record, not an error).
+pub fn read_finished(path: &Path) -> Result<Option<std::result::Result<FinishedRun, String>>> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Some(serde_json::from_str(&text).map_err(|e| format!("{} does not parse ({e})", path.display()))))
+}
+
 /// Reads `dir`'s record and checks it against this run (`model` is the run's best model).
 pub fn previous(dir: &Path, model: &Path, build: Option<&str>, config: &str, data: &DataSpec) -> Result<Previous> {
-    let path = dir.join(FINISHED_FILE);
-    if !path.is_file() {
-        return Ok(Previous::None);
-    }
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let found: FinishedRun = match serde_json::from_str(&text) {
-        Ok(f) => f,
-        Err(e) => return Ok(Previous::Stale(format!("{} does not parse ({e})", path.display()))),
+    let found = match read_finished(&dir.join(FINISHED_FILE))? {
+        None => return Ok(Previous::None),
+        Some(Err(why)) => return Ok(Previous::Stale(why)),
+        Some(Ok(f)) => f,
     };
     let why = if build != Some(found.build.as_str()) {
         Some(format!("trained by {}, this is {}", found.build, build.unwrap_or("an unreadable executable")))
