@@ -184,7 +184,8 @@ impl HeadConfig {
             && (self.lidar_planes.len() != self.lidar_dims.len() || self.lidar_planes.contains(&0))
         {
             return bad(format!(
-                "lidar_planes must be empty or list one positive width per LiDAR stage ({} stages), got {:?}",
+                "lidar_planes must be empty or list one positive width per LiDAR stage (head.lidar_dims lists {}), \
+                 got {:?}",
                 self.lidar_dims.len(),
                 self.lidar_planes
             ));
