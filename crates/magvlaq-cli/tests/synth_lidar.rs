@@ -78,3 +78,45 @@ fn points_take_their_colours_from_the_fisheye_pair_when_asked() {
     assert!(e.contains("fisheye_pair") && e.contains("data_2d_cat0203"), "{e}");
     assert!(load_ground_raw(&view, 0, None, Some(PointColours::GroundCamera)).unwrap().colours.is_some());
 }
+
+#[test]
+fn nuscenes_points_take_their_colours_from_the_six_cameras() {
+    use magvlaq_data::lidar::colour::{colour_points_pinhole, PointColours};
+    use magvlaq_model::embed::load_ground_raw;
+    use magvlaq_synth::Layout;
+    let dir = tempfile::tempdir().unwrap();
+    generate(&SynthConfig::preset_for(Preset::Tiny, Layout::NuscenesAg, 5), dir.path(), &|_| {}).unwrap();
+    let view = SplitView::open(DatasetKind::NuscenesAg, dir.path(), Split::Test, &DatasetConfig::default()).unwrap();
+    let q = &view.queries[0];
+    // The default colours from all six cameras, exactly as the views say.
+    let raw = load_ground_raw(&view, 0, None, Some(PointColours::GroundCamera)).unwrap();
+    let obs = view.load_query(0, Modalities::ALL).unwrap();
+    let views: Vec<_> = obs.images.iter().zip(&q.camera_views).map(|(i, v)| (i, v.as_ref().unwrap())).collect();
+    let want = colour_points_pinhole(&obs.points.unwrap().xyz, &views);
+    assert_eq!(raw.colours.as_deref(), Some(&want[..]));
+    let lit = want.iter().filter(|c| c.iter().any(|v| *v > 0.0)).count();
+    assert!(lit * 4 > want.len(), "the six cameras see much of the scan: {lit} of {}", want.len());
+    // `none`, a dropped camera, or no colouring asked: no colours.
+    assert!(load_ground_raw(&view, 0, None, Some(PointColours::Uncoloured)).unwrap().colours.is_none());
+    let no_cam = load_ground_raw(&view, 0, Some(magvlaq_model::embed::Drop::Camera), Some(PointColours::GroundCamera));
+    assert!(no_cam.unwrap().colours.is_none());
+    // The fisheye pair is KITTI's: refused on nuScenes, not silently ignored.
+    let e = load_ground_raw(&view, 0, None, Some(PointColours::FisheyePair)).unwrap_err().to_string();
+    assert!(e.contains("fisheye_pair") && e.contains("nuScenes"), "{e}");
+
+    // A camera without its intrinsic: colouring is refused naming the camera and the way
+    // out; `none` still reads the scan.
+    let table = dir.path().join("v1.0-test").join("calibrated_sensor.json");
+    let mut rows: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&table).unwrap()).unwrap();
+    let sensors: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(dir.path().join("v1.0-test").join("sensor.json")).unwrap()).unwrap();
+    let back = sensors.iter().find(|s| s["channel"] == "CAM_BACK").unwrap()["token"].clone();
+    for r in rows.iter_mut().filter(|r| r["sensor_token"] == back) {
+        r["camera_intrinsic"] = serde_json::json!([]);
+    }
+    std::fs::write(&table, serde_json::to_vec(&rows).unwrap()).unwrap();
+    let view = SplitView::open(DatasetKind::NuscenesAg, dir.path(), Split::Test, &DatasetConfig::default()).unwrap();
+    let e = load_ground_raw(&view, 0, None, Some(PointColours::GroundCamera)).unwrap_err().to_string();
+    assert!(e.contains("CAM_BACK") && e.contains("camera_intrinsic") && e.contains("\"none\""), "{e}");
+    assert!(load_ground_raw(&view, 0, None, Some(PointColours::Uncoloured)).unwrap().xyz.is_some());
+}

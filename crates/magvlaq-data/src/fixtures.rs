@@ -210,7 +210,16 @@ fn write_nuscenes_version(root: &Path, version: &str, spec: &NuscenesFixture) ->
         .collect();
     let calibrated: Vec<_> = channels
         .iter()
-        .map(|c| json!({"token": format!("cs-{c}"), "sensor_token": format!("sensor-{c}"), "translation": [0.0, 0.0, 1.8], "rotation": [1.0, 0.0, 0.0, 0.0], "camera_intrinsic": []}))
+        .map(|c| {
+            // Cameras look along ego x (camera z forward, x right, y down), the 16 x 9
+            // fixture images at f = 8; the LiDAR has the ego's axes.
+            let (rotation, intrinsic) = if *c == LIDAR_CHANNEL {
+                (json!([1.0, 0.0, 0.0, 0.0]), json!([]))
+            } else {
+                (json!([0.5, -0.5, 0.5, -0.5]), json!([[8.0, 0.0, 8.0], [0.0, 8.0, 4.5], [0.0, 0.0, 1.0]]))
+            };
+            json!({"token": format!("cs-{c}"), "sensor_token": format!("sensor-{c}"), "translation": [0.0, 0.0, 1.8], "rotation": rotation, "camera_intrinsic": intrinsic})
+        })
         .collect();
     let (mut samples, mut sample_data, mut ego, mut scenes, mut logs) = (vec![], vec![], vec![], vec![], vec![]);
     for (li, loc) in spec.locations.iter().enumerate() {

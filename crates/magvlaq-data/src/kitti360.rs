@@ -262,6 +262,7 @@ pub fn read_split(
                 point_format: opts.point_format,
                 pose_source: pose_path,
                 fisheye_pair: has_fisheye.then(|| d.fisheye.join(format!("{frame}.png"))),
+                camera_views: Vec::new(),
             });
         }
         tiles.extend(read_tiles(root, &seq, split, maps, split_cfg, zone)?);

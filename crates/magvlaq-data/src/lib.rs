@@ -5,7 +5,8 @@
 //! - [`split`]: the 85/15 split, train downsampling and the validation carve-out.
 //! - [`dataset`]: one split as query / tile records, and loading of their contents.
 //! - [`inspect`]: counts, extents and coverage statistics of a root.
-//! - [`points`], [`imageio`], [`oxts`], [`calib`], [`tiles`]: the file formats.
+//! - [`points`], [`imageio`], [`oxts`], [`calib`], [`tiles`]: the file formats;
+//!   [`nuscenes_camera`]: where a nuScenes LiDAR point lands in each camera.
 //! - [`fixtures`]: tiny, valid dataset trees written from code, for tests.
 
 // Small fixed-size matrix code reads best with explicit indices.
@@ -22,6 +23,7 @@ pub mod inspect;
 pub mod kitti360;
 pub mod lidar;
 pub mod nuscenes;
+pub mod nuscenes_camera;
 pub mod oxts;
 pub mod points;
 pub mod split;

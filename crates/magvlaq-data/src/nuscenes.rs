@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{DataError, Result};
 use crate::fsutil::list_files;
+use crate::nuscenes_camera::{DevkitPose, PinholeView};
 use crate::points::check_point_file;
 use crate::split::SplitConfig;
 use crate::tiles::parse_tile_name;
@@ -64,16 +65,43 @@ struct SampleData {
     calibrated_sensor_token: String,
     filename: String,
     is_key_frame: bool,
+    /// The image size `camera_intrinsic` is for (0 for the LiDAR, or when unknown).
+    #[serde(default)]
+    width: u32,
+    #[serde(default)]
+    height: u32,
 }
 #[derive(Debug, Deserialize)]
 struct EgoPose {
     token: String,
     translation: [f64; 3],
+    /// `[w, x, y, z]`; needed only to colour the points.
+    #[serde(default)]
+    rotation: Option<[f64; 4]>,
 }
 #[derive(Debug, Deserialize)]
 struct CalibratedSensor {
     token: String,
     sensor_token: String,
+    #[serde(default)]
+    translation: Option<[f64; 3]>,
+    #[serde(default)]
+    rotation: Option<[f64; 4]>,
+    /// 3 x 3 for cameras, empty for the LiDAR.
+    #[serde(default)]
+    camera_intrinsic: Vec<[f64; 3]>,
+}
+
+impl CalibratedSensor {
+    fn pose(&self) -> Option<DevkitPose> {
+        Some(DevkitPose { rotation: self.rotation?, translation: self.translation? })
+    }
+}
+
+impl EgoPose {
+    fn pose(&self) -> Option<DevkitPose> {
+        Some(DevkitPose { rotation: self.rotation?, translation: self.translation })
+    }
 }
 #[derive(Debug, Deserialize)]
 struct Sensor {
@@ -225,13 +253,27 @@ pub fn read_split(
             return Err(DataError::MissingFile { path: lidar, hint: format!("LIDAR_TOP of sample {}", s.token) });
         }
         check_point_file(&lidar, PointFormat::NuScenes5)?;
+        let lidar_sensor = lookup(&cal, &lidar_sd.calibrated_sensor_token, &sd_table, "calibrated_sensor")?.pose();
+        let lidar_ego = pose.pose();
         let mut images = Vec::with_capacity(CAMERAS.len());
+        let mut camera_views = Vec::with_capacity(CAMERAS.len());
         for cam in CAMERAS {
-            let p = resized_camera_path(root, &get(cam)?.filename);
+            let sd = get(cam)?;
+            let p = resized_camera_path(root, &sd.filename);
             if !p.is_file() {
                 return Err(DataError::MissingFile { path: p, hint: format!("{cam} of sample {}", s.token) });
             }
             images.push(p);
+            let cs = lookup(&cal, &sd.calibrated_sensor_token, &sd_table, "calibrated_sensor")?;
+            let ego = lookup(&ego, &sd.ego_pose_token, &sd_table, "ego_pose")?;
+            let size = (sd.width > 0 && sd.height > 0).then_some([sd.width, sd.height]);
+            let view = match (lidar_sensor, lidar_ego, cs.pose(), ego.pose(), cs.camera_intrinsic.as_slice()) {
+                (Some(ls), Some(le), Some(cs), Some(ce), &[k0, k1, k2]) => {
+                    Some(PinholeView::new(&ls, &le, &cs, &ce, [k0, k1, k2], size))
+                }
+                _ => None,
+            };
+            camera_views.push(view);
         }
         queries.push(QueryRecord {
             sequence: location.clone(),
@@ -245,6 +287,7 @@ pub fn read_split(
             point_format: PointFormat::NuScenes5,
             pose_source: tdir.join("ego_pose.json"),
             fisheye_pair: None,
+            camera_views,
         });
     }
     let mut tiles = Vec::new();

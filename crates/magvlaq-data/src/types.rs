@@ -185,6 +185,12 @@ pub struct QueryRecord {
     /// ([`crate::lidar::colour::PointColours::FisheyePair`]).
     #[serde(default)]
     pub fisheye_pair: Option<PathBuf>,
+    /// nuScenes-AG: each camera of `images` (same order) as its LiDAR scan sees it, so the
+    /// points can be coloured from the six cameras; None for a camera whose
+    /// calibrated_sensor has no `camera_intrinsic`. Empty for KITTI360-AG (its
+    /// calibration is the root's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub camera_views: Vec<Option<crate::nuscenes_camera::PinholeView>>,
 }
 
 /// One aerial tile of a split.

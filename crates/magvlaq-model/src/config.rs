@@ -100,8 +100,9 @@ pub struct LidarBranchConfig {
     /// runs Utonia with flash attention: a cloud's tokens do not depend on its batch).
     #[serde(default)]
     pub patch_rule: PatchRule,
-    /// Which camera colours the points: `ground_camera` (the default) or `fisheye_pair`
-    /// (KITTI360-AG's fisheye 02 + 03, the official loader's; the paper preset's).
+    /// Which camera colours the points: `ground_camera` (the default; nuScenes-AG: its
+    /// six cameras, the official loader's), `fisheye_pair` (KITTI360-AG's fisheye
+    /// 02 + 03, the official loader's; the paper preset's) or `none`.
     #[serde(default)]
     pub colours: magvlaq_data::lidar::colour::PointColours,
     /// Which serialisation curve each block of a stage reads: `{ mode = "fixed" }` (the

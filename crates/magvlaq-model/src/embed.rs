@@ -5,7 +5,9 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::imageio::{hconcat, RgbImage};
 use magvlaq_data::kitti360::FISHEYE_SUBDIR;
-use magvlaq_data::lidar::colour::{colour_points, split_fisheye_pair, ColourSource, PointColours};
+use magvlaq_data::lidar::colour::{
+    colour_points, colour_points_pinhole, split_fisheye_pair, ColourSource, PointColours,
+};
 use magvlaq_data::lidar::{utonia_input, UtoniaInput, UtoniaInputConfig};
 use magvlaq_data::{DatasetKind, Modalities, SplitView};
 use magvlaq_geo::UtmZone;
@@ -97,33 +99,96 @@ pub fn load_ground_raw(
 ) -> Result<GroundRaw> {
     let modalities = Modalities { camera: drop != Some(Drop::Camera), lidar: drop != Some(Drop::Lidar) };
     // A failed camera gives no point colours either (the RGB channels are zeros).
-    let want_colour = colour.filter(|_| modalities.lidar && modalities.camera && view.calib.is_some());
+    let colour = colour.filter(|c| *c != PointColours::Uncoloured && modalities.lidar && modalities.camera);
     let obs = view.load_query(i, modalities).map_err(data_err)?;
-    let image = ground_image(&obs.images);
     let q = &view.queries[i];
-    let ground_is_fisheye = q.images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
-    let colours = match (&view.calib, &image, &obs.points, want_colour) {
-        (Some(calib), Some(img), Some(p), Some(source)) if view.kind == DatasetKind::Kitti360Ag => match source {
-            PointColours::GroundCamera => Some(colour_from_camera(&p.xyz, img, calib, ground_is_fisheye)?),
-            PointColours::FisheyePair if ground_is_fisheye => Some(colour_from_camera(&p.xyz, img, calib, true)?),
-            PointColours::FisheyePair => {
-                let path = q.fisheye_pair.as_ref().ok_or_else(|| {
-                    ModelError::Config(format!(
-                        "lidar.colours = \"fisheye_pair\": frame {} of {} has no fisheye pair image \
-                         (data_2d_cat0203 missing under {})",
-                        q.frame,
-                        q.sequence,
-                        view.root.display()
-                    ))
-                })?;
-                let pair = magvlaq_data::imageio::read_rgb(path).map_err(data_err)?;
-                Some(colour_from_camera(&p.xyz, &pair, calib, true)?)
-            }
+    let colours = match (view.kind, &obs.points, colour) {
+        (_, None, _) | (_, _, None) => None,
+        (DatasetKind::Kitti360Ag, Some(p), Some(source)) => match (&view.calib, obs.images.first()) {
+            (Some(calib), Some(img)) => Some(colour_kitti(view, q, &p.xyz, img, calib, source)?),
+            _ => None,
         },
-        _ => None,
+        (DatasetKind::NuscenesAg, Some(p), Some(source)) => {
+            Some(colour_nuscenes(view, q, &p.xyz, &obs.images, source)?)
+        }
     };
+    let image = ground_image(&obs.images);
     let heading = heading_of(view, i);
     Ok(GroundRaw { image, xyz: obs.points.map(|p| p.xyz), colours, heading })
+}
+
+/// KITTI360-AG colours: from the ground camera (perspective 00, or the fisheye pair when
+/// that is the ground camera) or the fisheye pair whatever the ground camera.
+fn colour_kitti(
+    view: &SplitView,
+    q: &magvlaq_data::QueryRecord,
+    xyz: &[[f32; 3]],
+    img: &RgbImage,
+    calib: &Kitti360Calib,
+    source: PointColours,
+) -> Result<Vec<[f32; 3]>> {
+    let ground_is_fisheye = q.images.first().is_some_and(|p| p.to_string_lossy().contains(FISHEYE_SUBDIR));
+    match source {
+        PointColours::GroundCamera | PointColours::Uncoloured => colour_from_camera(xyz, img, calib, ground_is_fisheye),
+        PointColours::FisheyePair if ground_is_fisheye => colour_from_camera(xyz, img, calib, true),
+        PointColours::FisheyePair => {
+            let path = q.fisheye_pair.as_ref().ok_or_else(|| {
+                ModelError::Config(format!(
+                    "lidar.colours = \"fisheye_pair\": frame {} of {} has no fisheye pair image \
+                     (data_2d_cat0203 missing under {})",
+                    q.frame,
+                    q.sequence,
+                    view.root.display()
+                ))
+            })?;
+            let pair = magvlaq_data::imageio::read_rgb(path).map_err(data_err)?;
+            colour_from_camera(xyz, &pair, calib, true)
+        }
+    }
+}
+
+/// nuScenes-AG colours: the mean over the sample's cameras that see each point (the
+/// official loader's); a camera without calibration is refused, naming it.
+fn colour_nuscenes(
+    view: &SplitView,
+    q: &magvlaq_data::QueryRecord,
+    xyz: &[[f32; 3]],
+    images: &[RgbImage],
+    source: PointColours,
+) -> Result<Vec<[f32; 3]>> {
+    if source == PointColours::FisheyePair {
+        return Err(ModelError::Config(
+            "lidar.colours = \"fisheye_pair\" is KITTI360-AG's fisheye pair; nuScenes-AG points are coloured \
+             from its cameras (`ground_camera`) or not at all (`none`)"
+                .into(),
+        ));
+    }
+    if images.len() != q.camera_views.len() {
+        return Err(ModelError::Config(format!(
+            "sample {} of {}: {} camera images but {} camera calibrations",
+            q.frame,
+            view.root.display(),
+            images.len(),
+            q.camera_views.len()
+        )));
+    }
+    let views = images
+        .iter()
+        .zip(&q.camera_views)
+        .zip(magvlaq_data::nuscenes::CAMERAS)
+        .map(|((img, v), cam)| {
+            v.as_ref().map(|v| (img, v)).ok_or_else(|| {
+                ModelError::Config(format!(
+                    "sample {} of {}: {cam} has no complete calibration (calibrated_sensor rotation, \
+                     translation and camera_intrinsic; ego_pose rotation), so its points cannot be \
+                     coloured; set lidar.colours = \"none\" to leave them uncoloured",
+                    q.frame,
+                    view.root.display()
+                ))
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(colour_points_pinhole(xyz, &views))
 }
 
 /// The camera image of a query: its one image, the side-by-side concatenation of

@@ -46,11 +46,16 @@ pub fn scan_source(
     let q = view.queries.get(i)?;
     let mut s = format!("{:?}|{:?}|{cfg:?}|scan:{}", view.kind, q.point_format, file_identity(&q.lidar)?);
     // The colouring rule of `load_ground_raw`, conservatively: every camera file the
-    // query names, whichever one colours it.
+    // query names, whichever one colours it, and the calibration it is projected through
+    // (KITTI: the root's; nuScenes: each camera's view).
     let coloured =
-        colour.filter(|_| drop != Some(Drop::Camera) && view.kind == DatasetKind::Kitti360Ag && !q.images.is_empty());
-    if let (Some(source), Some(calib)) = (coloured, &view.calib) {
-        s.push_str(&format!("|colours:{source:?}|{calib:?}"));
+        colour.filter(|c| *c != PointColours::Uncoloured && drop != Some(Drop::Camera) && !q.images.is_empty());
+    let calibration = match view.kind {
+        DatasetKind::Kitti360Ag => view.calib.as_ref().map(|c| format!("{c:?}")),
+        DatasetKind::NuscenesAg => Some(format!("{:?}", q.camera_views)),
+    };
+    if let (Some(source), Some(calib)) = (coloured, calibration) {
+        s.push_str(&format!("|colours:{source:?}|{calib}"));
         for p in q.images.iter().chain(&q.fisheye_pair) {
             s.push_str(&format!("|{}", file_identity(p)?));
         }

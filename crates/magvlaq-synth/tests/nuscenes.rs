@@ -218,6 +218,20 @@ fn arr<const N: usize>(v: &Value) -> [f64; N] {
     std::array::from_fn(|i| a[i].as_f64().expect("number"))
 }
 
+/// A sensor's points -> ego -> map -> UTM -> world of drive `d`, through its
+/// calibrated_sensor row `c` and the ego_pose row `e`, as a devkit user would.
+fn sensor_to_world<'a>(d: &'a Drive, c: &Value, e: &Value) -> impl Fn([f64; 3]) -> [f64; 3] + 'a {
+    let (rs, ts) = (quat_to_mat3(arr::<4>(&c["rotation"])), arr::<3>(&c["translation"]));
+    let (re, te) = (quat_to_mat3(arr::<4>(&e["rotation"])), arr::<3>(&e["translation"]));
+    move |p: [f64; 3]| -> [f64; 3] {
+        let q = mat3_mul_vec(&rs, p);
+        let q = mat3_mul_vec(&re, [q[0] + ts[0], q[1] + ts[1], q[2] + ts[2]]);
+        let m = [q[0] + te[0], q[1] + te[1], q[2] + te[2]];
+        let u = layout_nuscenes::map_to_utm(&d.location, m[0], m[1]).expect("utm");
+        [u[0] - d.utm_origin[0], u[1] - d.utm_origin[1], m[2]]
+    }
+}
+
 /// Sensor -> ego -> map -> UTM -> world with the tables, as a devkit user would.
 #[test]
 fn tables_put_lidar_points_on_the_world_surfaces() {
@@ -241,16 +255,7 @@ fn tables_put_lidar_points_on_the_world_surfaces() {
             let c = &cal[r["calibrated_sensor_token"].as_str().expect("cs")];
             let channel =
                 sensors[c["sensor_token"].as_str().expect("sensor")]["channel"].as_str().expect("ch").to_string();
-            let e = &ego[r["ego_pose_token"].as_str().expect("ego")];
-            let (rs, ts) = (quat_to_mat3(arr::<4>(&c["rotation"])), arr::<3>(&c["translation"]));
-            let (re, te) = (quat_to_mat3(arr::<4>(&e["rotation"])), arr::<3>(&e["translation"]));
-            let to_world = |p: [f64; 3]| -> [f64; 3] {
-                let q = mat3_mul_vec(&rs, p);
-                let q = mat3_mul_vec(&re, [q[0] + ts[0], q[1] + ts[1], q[2] + ts[2]]);
-                let m = [q[0] + te[0], q[1] + te[1], q[2] + te[2]];
-                let u = layout_nuscenes::map_to_utm(&d.location, m[0], m[1]).expect("utm");
-                [u[0] - d.utm_origin[0], u[1] - d.utm_origin[1], m[2]]
-            };
+            let to_world = sensor_to_world(d, c, &ego[r["ego_pose_token"].as_str().expect("ego")]);
             let origin = to_world([0.0; 3]);
             if channel == "LIDAR_TOP" {
                 assert!((origin[2] - 1.84).abs() < 1e-9);
@@ -291,6 +296,80 @@ fn tables_put_lidar_points_on_the_world_surfaces() {
             }
         }
     }
+}
+
+/// The reader's per-camera views colour each LIDAR_TOP point with what that camera's ray
+/// towards the point shows in the world (the renderer's own colour, computed here from
+/// the tables' poses, not from the image): the official `colorize_lidar_points_nuscenes`
+/// geometry, the `_size256` scaling and the camera order all have to be right for this.
+#[test]
+fn points_take_the_colour_the_cameras_see_them_with() {
+    use magvlaq_data::lidar::colour::colour_points_pinhole;
+    use magvlaq_synth::camera::CAMERA_RANGE_M;
+    let t = tiny();
+    let view = open(Split::Test);
+    let sd = table(TEST_VERSION, "sample_data");
+    let ego = by_token(&table(TEST_VERSION, "ego_pose"));
+    let cal = by_token(&table(TEST_VERSION, "calibrated_sensor"));
+    let sensors = by_token(&table(TEST_VERSION, "sensor"));
+    let d = t.drives.iter().find(|d| d.version == 1).expect("a test drive");
+    let f = d.world.poses.len() / 2;
+    let q = view.queries.get(f).expect("query f of the first test drive");
+    let obs = view.load_query(f, Modalities::ALL).expect("query loads");
+    let pts = obs.points.expect("points").xyz;
+    assert_eq!(q.camera_views.len(), 6);
+    let rows: Vec<&Value> = sd.iter().filter(|r| r["sample_token"] == q.frame.as_str()).collect();
+    let row_of = |channel: &str| -> &Value {
+        rows.iter()
+            .find(|r| {
+                let c = &cal[r["calibrated_sensor_token"].as_str().expect("cs")];
+                sensors[c["sensor_token"].as_str().expect("sensor")]["channel"] == channel
+            })
+            .copied()
+            .expect("the sample has the channel")
+    };
+    let world_of = |channel: &str| {
+        let r = row_of(channel);
+        sensor_to_world(
+            d,
+            &cal[r["calibrated_sensor_token"].as_str().expect("cs")],
+            &ego[r["ego_pose_token"].as_str().expect("ego")],
+        )
+    };
+    let lidar = world_of("LIDAR_TOP");
+    let world_pts: Vec<[f64; 3]> = pts.iter().map(|p| lidar(p.map(f64::from))).collect();
+    let v3 = |a: [f64; 3]| V3::new(a[0] as f32, a[1] as f32, a[2] as f32);
+    let (mut err, mut shuffled, mut seen) = (0f64, 0f64, 0usize);
+    let mut by_camera = Vec::new();
+    for (k, cam) in magvlaq_data::nuscenes::CAMERAS.iter().enumerate() {
+        let v = q.camera_views[k].as_ref().expect("the synthetic tables calibrate every camera");
+        let got = colour_points_pinhole(&pts, &[(&obs.images[k], v)]);
+        let proj = v.project(&pts, [obs.images[k].width(), obs.images[k].height()]);
+        let o = v3(world_of(cam)([0.0; 3]));
+        let truth: Vec<[f32; 3]> = world_pts
+            .iter()
+            .map(|p| {
+                let c = magvlaq_synth::shading::camera_ray(&d.world, o, (v3(*p) - o).normalized(), CAMERA_RANGE_M);
+                c.to_u8().map(|x| f32::from(x) / 255.0)
+            })
+            .collect();
+        let idx: Vec<usize> = (0..pts.len()).filter(|&i| proj[i].is_some()).collect();
+        by_camera.push(idx.len());
+        let diff = |a: [f32; 3], b: [f32; 3]| (0..3).map(|c| f64::from((a[c] - b[c]).abs())).sum::<f64>() / 3.0;
+        for (j, &i) in idx.iter().enumerate() {
+            err += diff(got[i], truth[i]);
+            shuffled += diff(got[i], truth[idx[(j + idx.len() / 2) % idx.len()]]);
+        }
+        seen += idx.len();
+    }
+    let (err, shuffled) = (err / seen as f64, shuffled / seen as f64);
+    eprintln!("points seen per camera {by_camera:?} of {}; colour error {err:.4}, shuffled {shuffled:.4}", pts.len());
+    assert!(by_camera.iter().all(|&n| n > 20), "every camera sees part of the scan: {by_camera:?}");
+    assert!(err < 0.05 && err * 3.0 < shuffled, "colour error {err} against {shuffled} for unrelated points");
+    // All six together colour more of the scan than the front camera alone.
+    let views: Vec<_> = obs.images.iter().zip(&q.camera_views).map(|(i, v)| (i, v.as_ref().expect("view"))).collect();
+    let lit = |c: &[[f32; 3]]| c.iter().filter(|c| c.iter().any(|v| *v > 0.0)).count();
+    assert!(lit(&colour_points_pinhole(&pts, &views)) > 2 * lit(&colour_points_pinhole(&pts, &views[1..2])));
 }
 
 fn micro(seed: u64) -> SynthConfig {

@@ -1,6 +1,8 @@
-//! Per-point RGB from the ground camera: points are projected through the calibration and
-//! take the colour of the pixel they land on (nearest pixel, as the reference truncates
-//! the projected coordinate); points no camera sees stay black.
+//! Per-point RGB from the ground camera(s): points are projected through the calibration
+//! (KITTI-360's, or each nuScenes camera's [`PinholeView`]) and take the colour of the
+//! pixel they land on (nearest pixel, as the reference truncates the projected
+//! coordinate); a point several cameras see takes their mean; points no camera sees stay
+//! black.
 //!
 //! One deliberate difference from the reference code: it clips out-of-image projections
 //! to the border pixel, which paints points outside the view with edge colours; REFERENCE
@@ -10,18 +12,22 @@ use image::RgbImage;
 
 use crate::calib::Kitti360Calib;
 use crate::error::{DataError, Result};
+use crate::nuscenes_camera::PinholeView;
 
 /// Which camera a model's points take their colours from (`lidar.colours`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PointColours {
     /// The query's ground camera (KITTI360-AG image_00, or the fisheye pair when that is
-    /// the ground camera); the default.
+    /// the ground camera; nuScenes-AG: its cameras, all six); the default.
     #[default]
     GroundCamera,
     /// KITTI360-AG's fisheye pair 02 + 03 whatever the ground camera (the official
     /// loader's, `datasets_ws_kitti360.py`): a wider view colours more points.
     FisheyePair,
+    /// No colours: the RGB channels are zeros (`none`).
+    #[serde(rename = "none")]
+    Uncoloured,
 }
 
 /// Which camera images colour the points.
@@ -67,24 +73,37 @@ pub fn colour_points(points: &[[f32; 3]], source: ColourSource<'_>, calib: &Kitt
             vec![(left, l), (right, r)]
         }
     };
-    let mut out = vec![[0f32; 3]; points.len()];
+    Ok(mean_of_views(points.len(), &views))
+}
+
+/// RGB in [0, 1] for each point `[N][3]` (nuScenes LIDAR_TOP frame) from the cameras
+/// `views` (image, its view) -> `[N][3]`: the official `colorize_lidar_points_nuscenes`.
+pub fn colour_points_pinhole(points: &[[f32; 3]], views: &[(&RgbImage, &PinholeView)]) -> Vec<[f32; 3]> {
+    let projected: Vec<(&RgbImage, Vec<Option<[f32; 3]>>)> =
+        views.iter().map(|(img, view)| (*img, view.project(points, [img.width(), img.height()]))).collect();
+    mean_of_views(points.len(), &projected)
+}
+
+/// Each point's mean colour over the views that see it (black when none does).
+fn mean_of_views(n: usize, views: &[(&RgbImage, Vec<Option<[f32; 3]>>)]) -> Vec<[f32; 3]> {
+    let mut out = vec![[0f32; 3]; n];
     for (i, o) in out.iter_mut().enumerate() {
         let mut sum = [0f32; 3];
-        let mut n = 0f32;
-        for (img, proj) in &views {
+        let mut seen = 0f32;
+        for (img, proj) in views {
             if let Some(uvd) = proj[i] {
                 let c = sample(img, uvd);
                 for a in 0..3 {
                     sum[a] += c[a];
                 }
-                n += 1.0;
+                seen += 1.0;
             }
         }
-        if n > 0.0 {
-            *o = sum.map(|v| v / n);
+        if seen > 0.0 {
+            *o = sum.map(|v| v / seen);
         }
     }
-    Ok(out)
+    out
 }
 
 #[cfg(test)]
@@ -148,5 +167,25 @@ mod tests {
         assert!(e.unwrap_err().to_string().contains("image_02"));
         let (l, r) = split_fisheye_pair(&RgbImage::new(10, 4));
         assert_eq!((l.width(), r.width(), r.height()), (5, 5, 4));
+    }
+
+    #[test]
+    fn pinhole_cameras_average_where_they_overlap() {
+        use crate::nuscenes_camera::DevkitPose;
+        // Two cameras at the LiDAR looking along x (see nuscenes_camera's test), 10 x 10
+        // images, f = 10, principal point (5, 5): (10, 0, 0) lands on pixel (5, 5) of both.
+        let id = DevkitPose { rotation: [1.0, 0.0, 0.0, 0.0], translation: [0.0; 3] };
+        let cam = DevkitPose { rotation: [0.5, -0.5, 0.5, -0.5], translation: [0.0; 3] };
+        let k = [[10.0, 0.0, 5.0], [0.0, 10.0, 5.0], [0.0, 0.0, 1.0]];
+        let view = PinholeView::new(&id, &id, &cam, &id, k, None);
+        let mut a = RgbImage::new(10, 10);
+        let mut b = RgbImage::new(10, 10);
+        a.put_pixel(5, 5, image::Rgb([255, 0, 0]));
+        b.put_pixel(5, 5, image::Rgb([0, 0, 255]));
+        let pts = [[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0]];
+        let c = colour_points_pinhole(&pts, &[(&a, &view), (&b, &view)]);
+        assert_eq!(c[0], [0.5, 0.0, 0.5]);
+        assert_eq!(c[1], [0.0; 3], "behind both cameras stays black");
+        assert_eq!(colour_points_pinhole(&pts, &[(&a, &view)])[0], [1.0, 0.0, 0.0]);
     }
 }
