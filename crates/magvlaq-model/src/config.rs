@@ -111,6 +111,16 @@ pub struct LidarBranchConfig {
     /// fresh one at every forward, evaluation included).
     #[serde(default)]
     pub curve_order: crate::encoders::utonia::CurveOrder,
+    /// Whether Utonia's stem (the input embedding) trains with the trainable stages
+    /// (default false; the official `UtoniaFE` always unfreezes it, the paper preset's
+    /// true). The whole network then runs with a graph and its tokens are never cached.
+    #[serde(default)]
+    pub train_stem: bool,
+    /// Stochastic depth in training forwards: the drop rate of the last block, rising
+    /// linearly from 0 at the first (default 0; the official 0.1). Applied in the stages
+    /// that run with a graph (all of them with `train_stem`); evaluation never drops.
+    #[serde(default)]
+    pub drop_path: f32,
 }
 
 fn reference_voxel_m() -> f32 {

@@ -354,13 +354,13 @@ pub fn embed_rows(
                         let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
                         let refs: Vec<_> = scans.iter().map(Scan::as_ref).collect();
                         let scans = if refs.is_empty() { None } else { Some(refs.as_slice()) };
-                        model.ground_forward_scans(images, scans, c, false, device)?.output.descriptor
+                        model.ground_forward_scans(images, scans, c, false, device, None)?.output.descriptor
                     }
                     None => {
                         let (images, clouds) = load_ground_batch(view, chunk, opts.drop, colour, &lidar_cfg)?;
                         let images = if images.is_empty() { None } else { Some(pre.batch(&images, device)?) };
                         let clouds = if clouds.is_empty() { None } else { Some(clouds) };
-                        model.ground_forward(images, clouds.as_deref(), None, false, device)?.output.descriptor
+                        model.ground_forward(images, clouds.as_deref(), None, false, device, None)?.output.descriptor
                     }
                 }
             }

@@ -274,16 +274,7 @@ impl LidarCache {
         device: &Device,
     ) -> Result<Vec<StageOutput>> {
         if !Self::applies(encoder) {
-            let clouds = scans
-                .iter()
-                .map(|s| match s {
-                    ScanRef::Loaded { cloud, .. } => Ok((*cloud).clone()),
-                    ScanRef::Cached(_) => {
-                        Err(ModelError::Config("cached LiDAR tokens given to a Utonia that trains".into()))
-                    }
-                })
-                .collect::<Result<Vec<_>>>()?;
-            return encoder.tokens(&clouds, device);
+            return encoder.tokens(&loaded_clouds(scans)?, device);
         }
         self.bind(encoder);
         let (stages, channels) = (&encoder.out_stages, &encoder.model.config.channels);
@@ -408,6 +399,18 @@ fn decode_entry(dict: &StateDict, stages: &[usize], channels: &[usize]) -> Optio
         })
         .collect::<Option<Vec<_>>>()?;
     Some(Entry { stages })
+}
+
+/// The clouds of scans that were all read (a Utonia that trains cannot take cached
+/// tokens: an error).
+pub fn loaded_clouds(scans: &[ScanRef<'_>]) -> Result<Vec<UtoniaInput>> {
+    scans
+        .iter()
+        .map(|s| match s {
+            ScanRef::Loaded { cloud, .. } => Ok((*cloud).clone()),
+            ScanRef::Cached(_) => Err(ModelError::Config("cached LiDAR tokens given to a Utonia that trains".into())),
+        })
+        .collect()
 }
 
 #[cfg(test)]

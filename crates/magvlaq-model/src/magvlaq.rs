@@ -14,11 +14,12 @@ use magvlaq_data::lidar::UtoniaInput;
 use crate::cache::PrefixCache;
 use crate::config::{ImageBranchConfig, ModelConfig};
 use crate::encoders::dinov2::{Dinov2, Dinov2Config};
+use crate::encoders::utonia::DropPathDraw;
 use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, UtoniaEncoder};
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::{GroundOutput, MagVlaqHead, PointTokens};
-use crate::lidar_cache::{LidarCache, ScanRef};
+use crate::lidar_cache::{loaded_clouds, LidarCache, ScanRef};
 use crate::weights::{load_dinov2, read_state_dict};
 
 /// Where named weights live: a resolver maps a config's `weights` entry to a file.
@@ -176,34 +177,48 @@ impl MagVlaq {
             let path = resolve(name)?;
             utonia = load_utonia(utonia, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
         }
-        let lidar = UtoniaEncoder::new(utonia, cfg.lidar.adapt, Some(cfg.lidar.out_stages.clone()))?;
+        let lidar = UtoniaEncoder::new(utonia, cfg.lidar.adapt, Some(cfg.lidar.out_stages.clone()))?
+            .with_training(cfg.lidar.train_stem, cfg.lidar.drop_path)?;
         let head = MagVlaqHead::new(&cfg.head, device)?;
         Ok(Self { image, aerial, lidar, head })
     }
 
+    /// The LiDAR tokens of `clouds`: from `cache` when it applies (a frozen Utonia), else
+    /// a forward, a training one with stochastic depth when `draw` is given.
     fn lidar_tokens(
         &self,
         clouds: &[UtoniaInput],
         cache: Option<&mut LidarCache>,
         device: &Device,
+        draw: Option<DropPathDraw>,
     ) -> Result<Vec<PointTokens>> {
         if clouds.iter().any(|c| c.is_empty()) {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
         let stages = match cache {
-            Some(c) => c.tokens(&self.lidar, clouds, device)?,
-            None => self.lidar.tokens(clouds, device)?,
+            Some(c) if LidarCache::applies(&self.lidar) => c.tokens(&self.lidar, clouds, device)?,
+            _ => self.lidar.tokens_dropping(clouds, device, draw)?,
         };
         point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
 
     /// As `lidar_tokens` for scans read or found in `cache` by source (see
     /// [`LidarCache::lookup_source`]).
-    fn scan_tokens(&self, scans: &[ScanRef<'_>], cache: &mut LidarCache, device: &Device) -> Result<Vec<PointTokens>> {
+    fn scan_tokens(
+        &self,
+        scans: &[ScanRef<'_>],
+        cache: &mut LidarCache,
+        device: &Device,
+        draw: Option<DropPathDraw>,
+    ) -> Result<Vec<PointTokens>> {
         if scans.iter().any(|s| matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty())) {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
-        let stages = cache.tokens_for(&self.lidar, scans, device)?;
+        let stages = if LidarCache::applies(&self.lidar) {
+            cache.tokens_for(&self.lidar, scans, device)?
+        } else {
+            self.lidar.tokens_dropping(&loaded_clouds(scans)?, device, draw)?
+        };
         point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
 
@@ -214,7 +229,7 @@ impl MagVlaq {
         clouds: Option<&[UtoniaInput]>,
         device: &Device,
     ) -> Result<GroundOutput> {
-        Ok(self.ground_forward(images, clouds, None, false, device)?.output)
+        Ok(self.ground_forward(images, clouds, None, false, device, None)?.output)
     }
 
     /// The aerial descriptor. tiles: one [B, 3, H, W] per map type -> [B, out]
@@ -237,7 +252,8 @@ impl MagVlaq {
     }
 
     /// The ground side with everything training needs, each encoder run once; the frozen
-    /// image blocks (and a frozen Utonia's tokens) come from `caches` when given.
+    /// image blocks (and a frozen Utonia's tokens) come from `caches` when given. `draw`
+    /// makes it a training forward (Utonia's stochastic depth; None: evaluation).
     /// images: [B, 3, H, W] (None: camera failed), clouds: B inputs (None: LiDAR failed)
     /// -> descriptors [B, out]
     pub fn ground_forward(
@@ -247,6 +263,7 @@ impl MagVlaq {
         caches: Option<&mut BranchCaches>,
         modality_only: bool,
         device: &Device,
+        draw: Option<DropPathDraw>,
     ) -> Result<GroundForward> {
         let (image_cache, lidar_cache) = match caches {
             Some(c) => (Some(&mut c.image), Some(&mut c.lidar)),
@@ -257,7 +274,7 @@ impl MagVlaq {
             (Some(x), None) => Some(self.image.tokens(x)?),
             (None, _) => None,
         };
-        let pts = clouds.map(|c| self.lidar_tokens(c, lidar_cache, device)).transpose()?;
+        let pts = clouds.map(|c| self.lidar_tokens(c, lidar_cache, device, draw)).transpose()?;
         self.ground_from(img, pts, clouds.map(<[UtoniaInput]>::len), modality_only)
     }
 
@@ -272,9 +289,10 @@ impl MagVlaq {
         caches: &mut BranchCaches,
         modality_only: bool,
         device: &Device,
+        draw: Option<DropPathDraw>,
     ) -> Result<GroundForward> {
         let img = images.map(|x| self.image.tokens_cached(x, &mut caches.image)).transpose()?;
-        let pts = scans.map(|s| self.scan_tokens(s, &mut caches.lidar, device)).transpose()?;
+        let pts = scans.map(|s| self.scan_tokens(s, &mut caches.lidar, device, draw)).transpose()?;
         self.ground_from(img, pts, scans.map(<[ScanRef<'_>]>::len), modality_only)
     }
 
@@ -313,7 +331,7 @@ impl MagVlaq {
 
     /// clouds: B Utonia inputs -> [B, out]
     pub fn lidar_only(&self, clouds: &[UtoniaInput], device: &Device) -> Result<Tensor<2>> {
-        let mut t = self.lidar_tokens(clouds, None, device)?;
+        let mut t = self.lidar_tokens(clouds, None, device, None)?;
         let last = t.remove(t.len() - 1);
         self.head.lidar_only(&last)
     }

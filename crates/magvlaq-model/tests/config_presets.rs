@@ -21,6 +21,10 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.head.aggregator, AggregatorKind::OdecVlaq);
     assert_eq!(paper.lidar.patch_rule, PatchRule::PerCloud, "the official code's flash-attention patches");
     assert_eq!(paper.lidar.curve_order, CurveOrder::Shuffled { seed: 0 }, "the official code shuffles the orders");
+    assert!(
+        paper.lidar.train_stem && paper.lidar.drop_path == 0.1,
+        "the official UtoniaFE: stem trainable, drop_path 0.1"
+    );
     assert!(paper.head.gem_mlp, "the official auxiliary heads are GeM -> MLP");
     let head = MagVlaqHead::new(&paper.head, &burn::tensor::Device::flex()).unwrap();
     assert!(head.image_only.mlp.is_some() && head.lidar_only.mlp.is_some());
@@ -34,6 +38,7 @@ fn paper_and_demo_presets_load() {
     let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
     assert_eq!(demo.image.weights.as_deref(), Some("dinov2-small"));
     assert_eq!(demo.head.descriptor_dim, 256);
+    assert!(!demo.lidar.train_stem && demo.lidar.drop_path == 0.0, "the demo keeps a frozen, cached Utonia");
     // The demo head builds.
     MagVlaqHead::new(&demo.head, &burn::tensor::Device::flex()).unwrap();
     // Resolved TOML round-trips.

@@ -202,6 +202,73 @@ fn last_stage_mode_trains_only_the_last_stage() {
 }
 
 #[test]
+fn a_trainable_stem_trains_with_the_last_stage() {
+    // The official UtoniaFE: the last stage and the stem train; the stages between are
+    // frozen but carry the gradient back to the stem, which must equal the reference's.
+    let device = Device::flex().autodiff();
+    let io = io();
+    let enc = UtoniaEncoder::new(tiny(&device), UtoniaAdapt::default(), Some(vec![0, 2]))
+        .and_then(|e| e.with_training(true, 0.0))
+        .expect("encoder");
+    assert_eq!(enc.frozen_prefix(), 0, "nothing before a trainable stem is frozen");
+    let out = enc.tokens(&clouds(&io), &device).expect("encode");
+    assert!(out.iter().all(|o| o.feat.is_tracked()), "every stage carries the stem's graph");
+    let w = &io["loss_weights"];
+    let r = Tensor::<2>::from_data(TensorData::new(w.data.clone(), [w.shape[0], w.shape[1]]), &device);
+    let grads = (out[1].feat.clone() * r).sum().backward();
+    let m = &enc.model;
+    assert!(m.stages[1].blocks[0].attn.qkv.weight.val().grad(&grads).is_none(), "stage 1 stays frozen");
+    check_grad(
+        "stem (trainable stem)",
+        m.embedding.linear.weight.val().grad(&grads),
+        transpose(&io["grad.embedding.stem.linear.weight"]),
+    );
+    check_grad(
+        "enc2 qkv (trainable stem)",
+        m.stages[2].blocks[0].attn.qkv.weight.val().grad(&grads),
+        transpose(&io["grad.enc.enc2.block0.attn.qkv.weight"]),
+    );
+}
+
+#[test]
+fn drop_path_acts_in_training_forwards_only_and_spares_the_positional_encoding() {
+    use magvlaq_model::encoders::utonia::DropPathDraw;
+    let device = Device::flex().autodiff();
+    let io = io();
+    let plain = UtoniaEncoder::new(tiny(&device), UtoniaAdapt::Full, Some(vec![2])).expect("encoder");
+    let enc = UtoniaEncoder::new(tiny(&device), UtoniaAdapt::Full, Some(vec![2]))
+        .and_then(|e| e.with_training(false, 0.5))
+        .expect("encoder");
+    let c = clouds(&io);
+    let base = values(plain.tokens(&c, &device).expect("plain")[0].feat.clone());
+    // An evaluation forward (no draw) is the plain network.
+    assert_eq!(values(enc.tokens(&c, &device).expect("eval")[0].feat.clone()), base);
+    let draw = |seed| Some(DropPathDraw { seed });
+    let a = values(enc.tokens_dropping(&c, &device, draw(1)).expect("train")[0].feat.clone());
+    let again = values(enc.tokens_dropping(&c, &device, draw(1)).expect("train")[0].feat.clone());
+    let b = values(enc.tokens_dropping(&c, &device, draw(2)).expect("train")[0].feat.clone());
+    assert_eq!(a, again, "the same draw drops the same points");
+    assert!(max_abs_diff(&a, &base) > 1e-3 && max_abs_diff(&a, &b) > 1e-3, "a draw drops points");
+    assert!(UtoniaEncoder::new(tiny(&device), UtoniaAdapt::Full, None)
+        .and_then(|e| e.with_training(false, 1.0))
+        .is_err());
+
+    // One block with every point dropped (a rate just below 1): only the positional
+    // encoding is left, x + LN(Linear(conv(x))).
+    let m = &enc.model;
+    let batch = UtoniaBatch::new(&c, &m.config, 3, &device).expect("batch");
+    let geo = &batch.stages[0];
+    let x = m.embedding.forward(batch.feat.clone());
+    let block = &m.stages[0].blocks[0];
+    let got = block.forward_dropping(x.clone(), geo, Some((DropPathDraw { seed: 3 }, 5, 1.0 - 1e-7)));
+    let cpe = block.cpe.norm.forward(block.cpe.linear.forward(block.cpe.conv.forward(x.clone(), &geo.offset_tensors)));
+    assert!(max_abs_diff(&values(got), &values(x.clone() + cpe)) < 1e-5);
+    // Rate 0 is the plain block.
+    let kept = block.forward_dropping(x.clone(), geo, Some((DropPathDraw { seed: 3 }, 5, 0.0)));
+    assert_eq!(values(kept), values(block.forward(x, geo)));
+}
+
+#[test]
 fn safetensors_round_trip_and_key_errors() {
     let device = Device::flex();
     let io = io();

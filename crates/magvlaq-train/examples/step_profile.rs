@@ -57,7 +57,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let _p1 = valid.tokens(&clouds[..1], &plain)?;
         println!("lidar plain {lidar_plain:.3}s, one cloud {:.3}s", t.elapsed().as_secs_f64());
         let t = Instant::now();
-        let g = model.ground_forward(Some(x), Some(&clouds), Some(&mut caches), true, &device)?;
+        let g = model.ground_forward(Some(x), Some(&clouds), Some(&mut caches), true, &device, None)?;
         let ground_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let a = model.aerial_cached(&tb, Some(&mut caches.aerial))?;

@@ -9,6 +9,7 @@ use magvlaq_data::lidar::augment::LidarAugment;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::SplitView;
 use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
+use magvlaq_model::encoders::utonia::DropPathDraw;
 use magvlaq_model::lidar_cache::Scan;
 use magvlaq_model::magvlaq::{BranchCaches, GroundForward, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
@@ -26,6 +27,8 @@ use crate::rng::Rng;
 pub const STREAM_AUGMENT: u64 = 1;
 pub const STREAM_MODALITY: u64 = 2;
 pub const STREAM_DEVICE: u64 = 3;
+/// Utonia's stochastic depth masks of a micro-batch.
+pub const STREAM_DROP_PATH: u64 = 4;
 
 /// The scalar terms of one step (for the log).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -135,6 +138,10 @@ fn micro_grads(
     let t = &ctx.cfg.train;
     let want_aux = t.weights.aux > 0.0;
     let augmented = t.augment != LidarAugment::none();
+    // A training forward: Utonia's stochastic depth draws from the micro-batch's stream.
+    let draw = Some(DropPathDraw {
+        seed: Rng::derive(t.seed, &[STREAM_DROP_PATH, epoch as u64, step, first as u64]).next_u64(),
+    });
     let ground = if !augmented {
         // Unaugmented scans are what their files give: those whose tokens the cache holds
         // are not read.
@@ -145,9 +152,9 @@ fn micro_grads(
         let images = if images.is_empty() { None } else { Some(ctx.ground_pre.batch(&images, ctx.device)?) };
         let refs: Vec<_> = scans.iter().map(Scan::as_ref).collect();
         let scans = if refs.is_empty() { None } else { Some(refs.as_slice()) };
-        model.ground_forward_scans(images, scans, caches, want_aux, ctx.device)?
+        model.ground_forward_scans(images, scans, caches, want_aux, ctx.device, draw)?
     } else {
-        augmented_ground(ctx, model, caches, batch, drop, (epoch, step), first, want_aux)?
+        augmented_ground(ctx, model, caches, batch, drop, (epoch, step), first, (want_aux, draw))?
     };
 
     // Aerial side: each distinct tile once, then gathered per query as the reference lays
@@ -239,7 +246,7 @@ fn augmented_ground(
     drop: Option<Drop>,
     (epoch, step): (usize, u64),
     first: usize,
-    want_aux: bool,
+    (want_aux, drop_path): (bool, Option<DropPathDraw>),
 ) -> Result<GroundForward> {
     let t = &ctx.cfg.train;
     let seed = t.seed;
@@ -269,7 +276,7 @@ fn augmented_ground(
     let clouds = if clouds.is_empty() { None } else { Some(clouds) };
     // Augmented scans are new at every step: keep them out of the LiDAR token cache.
     let kept_lidar = std::mem::take(&mut caches.lidar);
-    let ground = model.ground_forward(images, clouds.as_deref(), Some(&mut *caches), want_aux, ctx.device);
+    let ground = model.ground_forward(images, clouds.as_deref(), Some(&mut *caches), want_aux, ctx.device, drop_path);
     caches.lidar = kept_lidar;
     Ok(ground?)
 }

@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::attention::SerializedAttention;
 use super::config::UtoniaConfig;
+use super::drop_path::{mask, Branch, DropPathDraw};
 use super::geometry::StageGeometry;
 use super::sparse_conv::SubMConv3d;
 use crate::init::{linear, SeededRng};
@@ -69,11 +70,33 @@ impl Block {
 
     /// x: [N, C] -> [N, C] on the voxels of `geo`.
     pub fn forward(&self, x: Tensor<2>, geo: &StageGeometry) -> Tensor<2> {
+        self.forward_dropping(x, geo, None)
+    }
+
+    /// As [`forward`](Self::forward), in a training forward with stochastic depth:
+    /// `drop` = (the draw, this block's index over all stages, its rate) drops points of
+    /// the attention and MLP branches (not of the positional encoding, as the official
+    /// block). x: [N, C] -> [N, C]
+    pub fn forward_dropping(
+        &self,
+        x: Tensor<2>,
+        geo: &StageGeometry,
+        drop: Option<(DropPathDraw, usize, f32)>,
+    ) -> Tensor<2> {
+        let branch = |h: Tensor<2>, which: Branch| match drop {
+            Some((draw, index, rate)) if rate > 0.0 => {
+                let n = h.dims()[0];
+                let device = h.device();
+                h * mask(draw, index, which, rate, n, &device)
+            }
+            _ => h,
+        };
         let cpe = self.cpe.conv.forward(x.clone(), &geo.offset_tensors);
         let x = x + self.cpe.norm.forward(self.cpe.linear.forward(cpe));
         let slot = self.order_index % geo.layout_tensors.len();
-        let x = x.clone() + self.attn.forward(self.norm1.forward(x), &geo.coord_tensor, &geo.layout_tensors[slot]);
+        let a = self.attn.forward(self.norm1.forward(x.clone()), &geo.coord_tensor, &geo.layout_tensors[slot]);
+        let x = x + branch(a, Branch::Attention);
         let h = self.mlp.fc2.forward(gelu(self.mlp.fc1.forward(self.norm2.forward(x.clone()))));
-        x + h
+        x + branch(h, Branch::Mlp)
     }
 }

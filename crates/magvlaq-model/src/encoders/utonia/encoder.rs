@@ -7,6 +7,7 @@ use magvlaq_data::lidar::UtoniaInput;
 use serde::{Deserialize, Serialize};
 
 use super::config::MAGVLAQ_OUT_STAGES;
+use super::drop_path::{check_rate, DropPathDraw};
 use super::geometry::UtoniaBatch;
 use super::model::{StageOutput, Utonia};
 use crate::error::{ModelError, Result};
@@ -83,6 +84,14 @@ pub struct UtoniaEncoder {
     /// The adaptation mode applied.
     #[module(skip)]
     pub mode: UtoniaAdapt,
+    /// Whether the stem (the input embedding) trains too (`lidar.train_stem`; the
+    /// official `UtoniaFE` always unfreezes it): the whole network then runs with a graph.
+    #[module(skip)]
+    pub train_stem: bool,
+    /// Stochastic depth at the last block in training forwards (`lidar.drop_path`; the
+    /// official 0.1), applied in the stages that run with a graph.
+    #[module(skip)]
+    pub drop_path: f32,
 }
 
 impl UtoniaEncoder {
@@ -100,37 +109,70 @@ impl UtoniaEncoder {
         });
         model.check_stages(&out_stages)?;
         let model = mode.apply(model)?;
-        Ok(Self { model, out_stages, mode })
+        Ok(Self { model, out_stages, mode, train_stem: false, drop_path: 0.0 })
     }
 
-    /// Stages `0..frozen_prefix()` have no trainable parameters.
+    /// With the stem trainable (`train_stem`) and stochastic depth `drop_path` (the rate at
+    /// the last block, in [0, 1)) in training forwards.
+    pub fn with_training(mut self, train_stem: bool, drop_path: f32) -> Result<Self> {
+        self.drop_path = check_rate(drop_path)?;
+        self.train_stem = train_stem;
+        if train_stem {
+            self.model.embedding = self.model.embedding.set_require_grad(true);
+        }
+        Ok(self)
+    }
+
+    /// Stages `0..frozen_prefix()` have no trainable parameters and nothing trainable
+    /// before them (a trainable stem makes it 0).
     pub fn frozen_prefix(&self) -> usize {
+        if self.train_stem {
+            return 0;
+        }
         let last = self.out_stages.iter().copied().max().unwrap_or(0);
         self.mode.first_trainable_stage(self.model.stages.len()).min(last + 1)
     }
 
     /// Batches `inputs` and encodes them; see [`UtoniaEncoder::encode`].
     pub fn tokens(&self, inputs: &[UtoniaInput], device: &Device) -> Result<Vec<StageOutput>> {
+        self.tokens_dropping(inputs, device, None)
+    }
+
+    /// As [`tokens`](Self::tokens); `draw` makes it a training forward with this
+    /// encoder's stochastic depth (None: an evaluation forward).
+    pub fn tokens_dropping(
+        &self,
+        inputs: &[UtoniaInput],
+        device: &Device,
+        draw: Option<DropPathDraw>,
+    ) -> Result<Vec<StageOutput>> {
         let last = self.out_stages.iter().copied().max().unwrap_or(0);
         let batch = UtoniaBatch::new(inputs, &self.model.config, last + 1, device)?;
-        self.encode(&batch)
+        self.encode_dropping(&batch, draw)
     }
 
     /// Features of the output stages, each `[N_s, C_s]` with coordinates and offsets. The
     /// frozen prefix runs first and its result is detached, so no graph is kept for it.
     pub fn encode(&self, batch: &UtoniaBatch) -> Result<Vec<StageOutput>> {
+        self.encode_dropping(batch, None)
+    }
+
+    /// As [`encode`](Self::encode); `draw` drops points of the residual branches of the
+    /// stages that run with a graph (the frozen prefix runs without, as evaluation).
+    pub fn encode_dropping(&self, batch: &UtoniaBatch, draw: Option<DropPathDraw>) -> Result<Vec<StageOutput>> {
         let last = self.out_stages.iter().copied().max().unwrap_or(0);
         let prefix = self.frozen_prefix();
+        let drop = draw.filter(|_| self.drop_path > 0.0).map(|d| (d, self.drop_path));
         let stem = self.model.embedding.forward(batch.feat.clone());
         if prefix == 0 {
-            return Ok(self.model.forward_from(batch, 0, stem, &self.out_stages, last)?.0);
+            return Ok(self.model.forward_from_dropping(batch, 0, stem, &self.out_stages, last, drop)?.0);
         }
         let (mut frozen, x) = self.model.forward_from(batch, 0, stem.detach(), &self.out_stages, prefix - 1)?;
         for o in &mut frozen {
             o.feat = o.feat.clone().detach();
         }
         let rest = if prefix <= last {
-            self.model.forward_from(batch, prefix, x.detach(), &self.out_stages, last)?.0
+            self.model.forward_from_dropping(batch, prefix, x.detach(), &self.out_stages, last, drop)?.0
         } else {
             Vec::new()
         };

@@ -12,6 +12,7 @@ pub mod attention;
 pub mod block;
 pub mod clusters;
 pub mod config;
+pub mod drop_path;
 pub mod encoder;
 pub mod fast;
 pub mod geometry;
@@ -25,6 +26,7 @@ pub mod sparse_conv;
 pub mod weights;
 
 pub use config::{CurveOrder, UtoniaConfig, UtoniaPreset, MAGVLAQ_OUT_STAGES};
+pub use drop_path::DropPathDraw;
 pub use encoder::{UtoniaAdapt, UtoniaEncoder};
 pub use geometry::{StageGeometry, UtoniaBatch};
 pub use model::{StageOutput, Utonia};

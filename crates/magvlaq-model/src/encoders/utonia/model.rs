@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::block::Block;
 use super::config::UtoniaConfig;
+use super::drop_path::{block_rates, DropPathDraw};
 use super::fast::{FastBlock, RopeTable, Workspace};
 use super::geometry::{StageGeometry, UtoniaBatch};
 use super::pooling::GridPooling;
@@ -115,6 +116,19 @@ impl Utonia {
     /// Runs stage `s` (its pooling, then its blocks) on the voxels of `geo`.
     /// x: [N_{s-1}, C_{s-1}] (stage 0: [N_0, C_0] from the stem) -> [N_s, C_s]
     pub fn run_stage(&self, s: usize, x: Tensor<2>, geo: &StageGeometry) -> Result<Tensor<2>> {
+        self.run_stage_dropping(s, x, geo, None)
+    }
+
+    /// As [`run_stage`](Self::run_stage) in a training forward with stochastic depth:
+    /// `drop` = (the draw, the rate at the last block; see [`super::drop_path`]).
+    /// x: [N_{s-1}, C_{s-1}] -> [N_s, C_s]
+    pub fn run_stage_dropping(
+        &self,
+        s: usize,
+        x: Tensor<2>,
+        geo: &StageGeometry,
+        drop: Option<(DropPathDraw, f32)>,
+    ) -> Result<Tensor<2>> {
         let stage = &self.stages[s];
         let mut x = match (&stage.down, &geo.pooled_from) {
             (Some(down), Some(clusters)) => down.forward(x, clusters)?,
@@ -125,9 +139,13 @@ impl Utonia {
         if n != geo.len() || c != self.config.channels[s] {
             return Err(ModelError::shape([geo.len(), self.config.channels[s]], [n, c]));
         }
-        if x.is_tracked() || !on_flex(&x) || needs_grad(&stage.blocks) {
-            for block in &stage.blocks {
-                x = block.forward(x, geo);
+        let dropping = drop.filter(|(_, rate)| *rate > 0.0);
+        if x.is_tracked() || !on_flex(&x) || needs_grad(&stage.blocks) || dropping.is_some() {
+            let first_block: usize = self.config.depths[..s].iter().sum();
+            let rates = dropping.map(|(_, rate)| block_rates(rate, &self.config.depths));
+            for (i, block) in stage.blocks.iter().enumerate() {
+                let b = dropping.zip(rates.as_ref()).map(|((draw, _), r)| (draw, first_block + i, r[s][i]));
+                x = block.forward_dropping(x, geo, b);
             }
             return Ok(x);
         }
@@ -163,9 +181,23 @@ impl Utonia {
         &self,
         batch: &UtoniaBatch,
         first: usize,
+        x: Tensor<2>,
+        out_stages: &[usize],
+        last: usize,
+    ) -> Result<(Vec<StageOutput>, Tensor<2>)> {
+        self.forward_from_dropping(batch, first, x, out_stages, last, None)
+    }
+
+    /// As [`forward_from`](Self::forward_from) in a training forward with stochastic
+    /// depth (`drop`: the draw and the rate at the last block).
+    pub fn forward_from_dropping(
+        &self,
+        batch: &UtoniaBatch,
+        first: usize,
         mut x: Tensor<2>,
         out_stages: &[usize],
         last: usize,
+        drop: Option<(DropPathDraw, f32)>,
     ) -> Result<(Vec<StageOutput>, Tensor<2>)> {
         if last >= batch.stages.len() || last >= self.stages.len() {
             return Err(ModelError::Config(format!(
@@ -176,7 +208,7 @@ impl Utonia {
         let mut kept = Vec::new();
         for s in first..=last {
             let geo = &batch.stages[s];
-            x = self.run_stage(s, x, geo)?;
+            x = self.run_stage_dropping(s, x, geo, drop)?;
             if out_stages.contains(&s) {
                 kept.push(StageOutput {
                     stage: s,
