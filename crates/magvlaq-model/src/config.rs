@@ -54,6 +54,12 @@ pub struct ImageBranchConfig {
     /// query ([`ModelConfig::check_cameras`]); the aerial branch takes 1.
     #[serde(default = "one_panel")]
     pub panels: usize,
+    /// Aerial branch only: one encoder per map type when the head reads two
+    /// (`head.map_types = 2`: satellite and road map), each from the same weights and
+    /// trained on its own map type (the official `DBVanilla2D`, `share_dbfe = False`).
+    /// false (the default): one encoder shared by the map types.
+    #[serde(default)]
+    pub encoder_per_map_type: bool,
 }
 
 fn one_panel() -> usize {
@@ -264,6 +270,11 @@ impl ModelConfig {
                 "image.panels must be >= 1 (got {}) and aerial.panels 1 (got {}): a tile is one image",
                 self.image.panels, self.aerial.panels
             )));
+        }
+        if self.image.encoder_per_map_type {
+            return Err(ModelError::Config(
+                "image.encoder_per_map_type: map types are the aerial branch's (aerial.encoder_per_map_type)".into(),
+            ));
         }
         if self.image.out_blocks.len() != scales || self.lidar.out_stages.len() != scales {
             return Err(ModelError::Config(format!(

@@ -366,7 +366,7 @@ pub fn embed_rows(
             }
             Side::Aerial => {
                 let tensors = tile_batch(view, chunk, &pre, device)?;
-                model.aerial_cached(&tensors, caches.as_deref_mut().map(|c| &mut c.aerial))?
+                model.aerial_cached(&tensors, caches.as_deref_mut())?
             }
         };
         out.data.extend(to_rows(desc)?);

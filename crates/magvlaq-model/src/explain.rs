@@ -22,7 +22,6 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::UtoniaInput;
 
 use crate::aggregate::Vlaq;
-use crate::cache::PrefixCache;
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::model::GroundTokens;
@@ -239,21 +238,18 @@ pub fn aerial_alpha(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<TokenAlp
     aerial_alpha_cached(model, tiles, None)
 }
 
-/// As [`aerial_alpha`], the frozen DINOv2 blocks served from `cache` when given.
+/// As [`aerial_alpha`], the frozen DINOv2 blocks served from `caches` when given.
 /// tiles: one [1, 3, H, W] per map type -> T x alpha [1, N, S]
 pub fn aerial_alpha_cached(
     model: &MagVlaq,
     tiles: &[Tensor<4>],
-    mut cache: Option<&mut PrefixCache>,
+    mut caches: Option<&mut BranchCaches>,
 ) -> Result<Vec<TokenAlpha>> {
     let vlaq = vlaq_of(model)?;
     let mut read = Vec::with_capacity(tiles.len() * model.head.aerial_scales);
-    for t in tiles {
+    for (k, t) in tiles.iter().enumerate() {
         check_single(t.dims(), "aerial tile")?;
-        let tokens = match cache.as_deref_mut() {
-            Some(c) => model.aerial.tokens_cached(t.clone(), c)?,
-            None => model.aerial.tokens(t.clone())?,
-        };
+        let tokens = model.aerial_type_tokens(k, t.clone(), caches.as_deref_mut())?;
         read.extend(aerial_scales_of(tokens, model.head.aerial_scales)?);
     }
     model

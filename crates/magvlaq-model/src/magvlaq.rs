@@ -31,7 +31,11 @@ pub type WeightsResolver<'a> = &'a dyn Fn(&str) -> Result<PathBuf>;
 #[derive(Debug, Clone)]
 pub struct BranchCaches {
     pub image: PrefixCache,
+    /// The aerial encoder's (map type 0's, and every map type's when they share it).
     pub aerial: PrefixCache,
+    /// With an encoder per map type: types 1.. each bind their own clone of `aerial`
+    /// (sharing its entries: equal frozen weights give equal keys). Made on first use.
+    aerial_by_type: Vec<PrefixCache>,
     /// Tokens of a frozen Utonia (unused when it trains).
     pub lidar: LidarCache,
     /// Preprocessing hashes (ground, aerial) the image caches were made for.
@@ -49,6 +53,7 @@ impl BranchCaches {
         Self {
             image: PrefixCache::for_preprocess(&cfg.image.preprocess()),
             aerial: PrefixCache::for_preprocess(&cfg.aerial.preprocess()),
+            aerial_by_type: Vec::new(),
             lidar: LidarCache::new(),
             preprocess: preprocess_hashes(cfg),
         }
@@ -62,6 +67,7 @@ impl BranchCaches {
         Ok(Self {
             image: PrefixCache::on_disk_for(&cfg.image.preprocess(), &dir.join("image"))?,
             aerial: PrefixCache::on_disk_for(&cfg.aerial.preprocess(), &dir.join("aerial"))?,
+            aerial_by_type: Vec::new(),
             lidar: LidarCache::on_disk(&dir.join("lidar"))?,
             preprocess: preprocess_hashes(cfg),
         })
@@ -74,6 +80,19 @@ impl BranchCaches {
             Some(p) if p.preprocess == preprocess_hashes(cfg) => p,
             _ => Self::in_memory(cfg),
         }
+    }
+
+    /// The aerial prefix cache of map type `k`'s encoder (0: `aerial`).
+    pub fn aerial_for(&mut self, k: usize) -> &mut PrefixCache {
+        if k == 0 {
+            return &mut self.aerial;
+        }
+        while self.aerial_by_type.len() < k {
+            let mut own = self.aerial.clone();
+            own.stats = Default::default();
+            self.aerial_by_type.push(own);
+        }
+        &mut self.aerial_by_type[k - 1]
     }
 }
 
@@ -92,7 +111,10 @@ pub struct GroundForward {
 #[derive(Module, Debug)]
 pub struct MagVlaq {
     pub image: ImageEncoder,
+    /// The aerial encoder (of map type 0, or of every type when they share one).
     pub aerial: ImageEncoder,
+    /// With `aerial.encoder_per_map_type`: the encoders of map types 1.. (empty otherwise).
+    pub aerial_by_type: Vec<ImageEncoder>,
     pub lidar: UtoniaEncoder,
     pub head: MagVlaqHead,
 }
@@ -105,6 +127,8 @@ const SEED_UTONIA: u64 = 0x3A;
 /// Seed offset of an image branch's new adaptation weights (LoRA, adapters) from its
 /// branch seed.
 const SEED_ADAPT: u64 = 0x100;
+/// Seed stride between the aerial encoders of map types (`aerial.encoder_per_map_type`).
+const SEED_MAP_TYPE: u64 = 0x1000;
 
 fn image_branch(
     cfg: &ImageBranchConfig,
@@ -167,6 +191,14 @@ impl MagVlaq {
         cfg.validate()?;
         let image = image_branch(&cfg.image, resolve, cfg.head.seed.wrapping_add(SEED_IMAGE), device)?;
         let aerial = image_branch(&cfg.aerial, resolve, cfg.head.seed.wrapping_add(SEED_AERIAL), device)?;
+        // The same weights for each map type's encoder; their own adapters' draws.
+        let per_type = if cfg.aerial.encoder_per_map_type { cfg.head.map_types } else { 1 };
+        let aerial_by_type = (1..per_type)
+            .map(|k| {
+                let seed = cfg.head.seed.wrapping_add(SEED_AERIAL).wrapping_add(SEED_MAP_TYPE * k as u64);
+                image_branch(&cfg.aerial, resolve, seed, device)
+            })
+            .collect::<Result<Vec<_>>>()?;
         let utonia_cfg = UtoniaConfig {
             patch_rule: cfg.lidar.patch_rule,
             curve_order: cfg.lidar.curve_order,
@@ -180,7 +212,7 @@ impl MagVlaq {
         let lidar = UtoniaEncoder::new(utonia, cfg.lidar.adapt, Some(cfg.lidar.out_stages.clone()))?
             .with_training(cfg.lidar.train_stem, cfg.lidar.drop_path)?;
         let head = MagVlaqHead::new(&cfg.head, device)?;
-        Ok(Self { image, aerial, lidar, head })
+        Ok(Self { image, aerial, aerial_by_type, lidar, head })
     }
 
     /// The LiDAR tokens of `clouds`: from `cache` when it applies (a frozen Utonia), else
@@ -237,18 +269,40 @@ impl MagVlaq {
         self.aerial_cached(tiles, None)
     }
 
-    /// As [`aerial`](Self::aerial), the frozen DINOv2 blocks served from `cache`.
+    /// As [`aerial`](Self::aerial), the frozen DINOv2 blocks served from `caches`.
     /// tiles: one [B, 3, H, W] per map type -> [B, out]
-    pub fn aerial_cached(&self, tiles: &[Tensor<4>], mut cache: Option<&mut PrefixCache>) -> Result<Tensor<2>> {
+    pub fn aerial_cached(&self, tiles: &[Tensor<4>], mut caches: Option<&mut BranchCaches>) -> Result<Tensor<2>> {
         let mut tokens = Vec::with_capacity(tiles.len() * self.head.aerial_scales);
-        for t in tiles {
-            let v = match cache.as_deref_mut() {
-                Some(c) => self.aerial.tokens_cached(t.clone(), c)?,
-                None => self.aerial.tokens(t.clone())?,
-            };
+        for (k, t) in tiles.iter().enumerate() {
+            let v = self.aerial_type_tokens(k, t.clone(), caches.as_deref_mut())?;
             tokens.extend(aerial_scales_of(v, self.head.aerial_scales)?);
         }
         self.head.aerial(&tokens)
+    }
+
+    /// The encoder of map type `k`: its own with `aerial.encoder_per_map_type`, else the
+    /// shared one.
+    pub fn aerial_encoder(&self, k: usize) -> &ImageEncoder {
+        match k.checked_sub(1).and_then(|i| self.aerial_by_type.get(i)) {
+            Some(e) => e,
+            None => &self.aerial,
+        }
+    }
+
+    /// The aerial encoder's output blocks for tiles of map type `k`, the frozen blocks
+    /// from `caches` when given. tiles: [B, 3, H, W] -> one [B, N, C] per output block
+    pub fn aerial_type_tokens(
+        &self,
+        k: usize,
+        tiles: Tensor<4>,
+        caches: Option<&mut BranchCaches>,
+    ) -> Result<Vec<Tensor<3>>> {
+        let encoder = self.aerial_encoder(k);
+        match caches {
+            Some(c) if self.aerial_by_type.is_empty() => encoder.tokens_cached(tiles, &mut c.aerial),
+            Some(c) => encoder.tokens_cached(tiles, c.aerial_for(k)),
+            None => encoder.tokens(tiles),
+        }
     }
 
     /// The ground side with everything training needs, each encoder run once; the frozen

@@ -78,6 +78,51 @@ fn ground_and_aerial_descriptors_end_to_end() {
 }
 
 #[test]
+fn each_map_type_can_have_its_own_aerial_encoder() {
+    use magvlaq_model::magvlaq::{aerial_scales_of, BranchCaches};
+    let dev = Device::flex();
+    let sets = |own: bool| {
+        let mut c = tiny_config();
+        c.head.map_types = 2;
+        c.aerial.encoder_per_map_type = own;
+        c.aerial.adapt = magvlaq_model::adapt::AdaptMode::LastK(1);
+        c
+    };
+    let shared = MagVlaq::new(&sets(false), None, &dev).unwrap();
+    assert!(shared.aerial_by_type.is_empty());
+    let cfg = sets(true);
+    let model = MagVlaq::new(&cfg, None, &dev).unwrap();
+    assert_eq!(model.aerial_by_type.len(), 1, "the road map's encoder beside the satellite's");
+    assert_eq!(model.aerial_by_type[0].num_params(), model.aerial.num_params());
+    let (sat, road) = (images(2, 5, &dev), images(2, 6, &dev));
+    // The descriptor: each type through its own encoder, then the head (a chart per
+    // type, the shared VLAQ, the mean).
+    let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+    let scales = model.head.aerial_scales;
+    let mut tokens = aerial_scales_of(model.aerial.tokens(sat.clone()).unwrap(), scales).unwrap();
+    tokens.extend(aerial_scales_of(model.aerial_by_type[0].tokens(road.clone()).unwrap(), scales).unwrap());
+    let want = values(model.head.aerial(&tokens).unwrap());
+    let got = values(model.aerial(&[sat.clone(), road.clone()]).unwrap());
+    assert_eq!(got, want);
+    // The road map through the satellite's encoder gives another descriptor (its own
+    // adapter draws), and the frozen-prefix caches serve each encoder its own prefix.
+    let mut same = aerial_scales_of(model.aerial.tokens(sat.clone()).unwrap(), scales).unwrap();
+    same.extend(aerial_scales_of(model.aerial.tokens(road.clone()).unwrap(), scales).unwrap());
+    assert_ne!(values(model.head.aerial(&same).unwrap()), want);
+    let mut caches = BranchCaches::in_memory(&cfg);
+    for _ in 0..2 {
+        let cached = values(model.aerial_cached(&[sat.clone(), road.clone()], Some(&mut caches)).unwrap());
+        assert!(cached.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "cached = uncached");
+    }
+    assert_eq!(caches.aerial.stats.rebinds, 1, "each encoder keeps its own cache binding");
+    assert_eq!(caches.aerial_for(1).stats.rebinds, 1);
+    // Map types belong to the aerial branch.
+    let mut bad = tiny_config();
+    bad.image.encoder_per_map_type = true;
+    assert!(MagVlaq::new(&bad, None, &dev).unwrap_err().to_string().contains("aerial.encoder_per_map_type"));
+}
+
+#[test]
 fn paper_preset_parameter_count() {
     let dev = Device::flex();
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/paper.toml");

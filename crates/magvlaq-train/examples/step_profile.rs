@@ -60,7 +60,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let g = model.ground_forward(Some(x), Some(&clouds), Some(&mut caches), true, &device, None)?;
         let ground_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let a = model.aerial_cached(&tb, Some(&mut caches.aerial))?;
+        let a = model.aerial_cached(&tb, Some(&mut caches))?;
         let aerial_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let loss: Tensor<1> = g.output.descriptor.sum()

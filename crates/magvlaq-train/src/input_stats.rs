@@ -70,10 +70,7 @@ pub fn sample_input_rows(
     for &t in &sample.tiles {
         for (m, x) in sample.tile(view, t, device)?.into_iter().enumerate() {
             // The scales the head reads, type-major like its projectors.
-            let tokens = match caches.as_deref_mut() {
-                Some(c) => model.aerial.tokens_cached(x, &mut c.aerial)?,
-                None => model.aerial.tokens(x)?,
-            };
+            let tokens = model.aerial_type_tokens(m, x, caches.as_deref_mut())?;
             let read = aerial_scales_of(tokens, per_type)?;
             for (s, block) in read.into_iter().enumerate() {
                 let acc = rows.aerial.get_mut(m * per_type + s).ok_or_else(|| {

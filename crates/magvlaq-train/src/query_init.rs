@@ -69,8 +69,7 @@ pub fn sample_rows(
         lidar.extend_from_slice(&z[split..]);
     }
     for &t in &sample.tiles {
-        let aerial_cache = caches.as_deref_mut().map(|c| &mut c.aerial);
-        for a in aerial_alpha_cached(model, &sample.tile(view, t, device)?, aerial_cache)? {
+        for a in aerial_alpha_cached(model, &sample.tile(view, t, device)?, caches.as_deref_mut())? {
             let [_, n, c] = a.tokens.dims();
             aerial.extend(rows_of(vlaq.project_rows(a.tokens.reshape([n, c]))?)?);
         }

@@ -166,7 +166,7 @@ fn micro_grads(
     rows.sort_unstable();
     rows.dedup();
     let tiles = tile_batch(ctx.view, &rows, &ctx.aerial_pre, ctx.device)?;
-    let aerial_unique = model.aerial_cached(&tiles, Some(&mut caches.aerial))?;
+    let aerial_unique = model.aerial_cached(&tiles, Some(&mut *caches))?;
     let gather: Vec<i64> = layout.iter().map(|r| rows.binary_search(r).unwrap_or(0) as i64).collect();
     let idx = Tensor::<1, Int>::from_data(TensorData::new(gather, [layout.len()]), ctx.device);
     let aerial = aerial_unique.clone().select(0, idx); // [B * (1 + K), D]

@@ -69,13 +69,20 @@ pub struct TrainOutcome {
     pub caches: BranchCaches,
 }
 
+/// The aerial encoders' module paths (map type 0's, and the others' with
+/// `aerial.encoder_per_map_type`).
+const AERIAL_PREFIXES: [&str; 2] = ["aerial.", "aerial_by_type."];
+
 /// The parameter groups of MAG-VLAQ, by module path: the three encoders, then DeltaQ
 /// and the head's LiDAR side when they have their own rates, then the rest of the head.
 pub fn param_groups(cfg: &RunConfig) -> Vec<ParamGroup> {
     let lr = &cfg.train.lr;
     let g = |name: &str, prefix: &str, lr: f64| ParamGroup::new(name, [prefix], lr);
-    let mut groups =
-        vec![g("image", "image.", lr.image), g("aerial", "aerial.", lr.aerial), g("lidar", "lidar.", lr.lidar)];
+    let mut groups = vec![
+        g("image", "image.", lr.image),
+        ParamGroup::new("aerial", AERIAL_PREFIXES, lr.aerial),
+        g("lidar", "lidar.", lr.lidar),
+    ];
     if let Some(r) = lr.deltaq {
         groups.push(g("deltaq", GroupLrs::DELTAQ_PREFIX, r));
     }

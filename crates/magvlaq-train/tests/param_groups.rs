@@ -36,6 +36,8 @@ fn deltaq_and_the_lidar_side_of_the_head_get_their_own_rates() {
             .any(|q| p.path.starts_with(q))
         {
             "lidar_head"
+        } else if p.path.starts_with("aerial_by_type.") {
+            "aerial"
         } else if let Some(enc) = ["image", "aerial", "lidar"].iter().find(|e| p.path.starts_with(&format!("{e}."))) {
             enc
         } else {
@@ -52,6 +54,20 @@ fn deltaq_and_the_lidar_side_of_the_head_get_their_own_rates() {
     assert!(param_paths(&model).iter().any(|p| p.path == "head.deltaq.alpha"), "DeltaQ's alpha is in its group");
     let lrs: std::collections::BTreeMap<_, _> = adam.lrs().into_iter().collect();
     assert_eq!((lrs["deltaq"], lrs["lidar_head"], lrs["head"]), (1e-4, 2e-4, cfg.train.lr.head));
+}
+
+#[test]
+fn each_map_types_aerial_encoder_trains_at_the_aerial_rate() {
+    let cfg = config(&["head.map_types=2", "aerial.encoder_per_map_type=true", "train.lr.aerial=3e-6"]);
+    let model = build_model(&cfg, None, None, &Device::flex()).expect("model");
+    let adam = GroupedAdam::new(param_groups(&cfg), Default::default()).expect("groups");
+    let second: Vec<_> = param_paths(&model).into_iter().filter(|p| p.path.starts_with("aerial_by_type.0.")).collect();
+    let first = param_paths(&model).iter().filter(|p| p.path.starts_with("aerial.")).count();
+    assert_eq!(second.len(), first, "the road map's encoder mirrors the satellite's");
+    for p in &second {
+        let g = adam.group_of(&p.path).expect("a group");
+        assert_eq!((g.name.as_str(), g.lr), ("aerial", 3e-6), "{}", p.path);
+    }
 }
 
 #[test]
