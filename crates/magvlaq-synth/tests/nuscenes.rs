@@ -372,6 +372,48 @@ fn points_take_the_colour_the_cameras_see_them_with() {
     assert!(lit(&colour_points_pinhole(&pts, &views)) > 2 * lit(&colour_points_pinhole(&pts, &views[1..2])));
 }
 
+/// The official loader's own colours (tools/make_nuscenes_colour_fixture.py runs
+/// `colorize_lidar_points_nuscenes` of the MAG-VLAQ checkout on this very world:
+/// `magvlaq synth --preset tiny --seed 0 --layout nuscenes-ag`) against the reader's.
+#[test]
+fn point_colours_match_the_official_loader() {
+    use magvlaq_data::lidar::colour::colour_points_pinhole;
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let meta: Value = serde_json::from_slice(&std::fs::read(dir.join("official_nuscenes_colours.json")).expect("meta"))
+        .expect("json");
+    let bytes = std::fs::read(dir.join("official_nuscenes_colours.f32")).expect("colours");
+    let official: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let view = open(Split::Test);
+    let mut offset = 0;
+    for (i, m) in meta["samples"].as_array().expect("samples").iter().enumerate() {
+        let q = &view.queries[i];
+        assert_eq!(q.frame, m["sample"].as_str().expect("token"), "the fixture's world is this one");
+        let obs = view.load_query(i, Modalities::ALL).expect("query");
+        let pts = obs.points.expect("points").xyz;
+        assert_eq!(pts.len() as u64, m["points"].as_u64().expect("n"));
+        let views: Vec<_> =
+            obs.images.iter().zip(&q.camera_views).map(|(img, v)| (img, v.as_ref().expect("calibrated"))).collect();
+        let ours = colour_points_pinhole(&pts, &views);
+        let theirs = &official[offset * 3..(offset + pts.len()) * 3];
+        offset += pts.len();
+        let diff: Vec<f32> = ours
+            .iter()
+            .zip(theirs.chunks_exact(3))
+            .map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).abs()).fold(0.0, f32::max))
+            .collect();
+        let exact = diff.iter().filter(|d| **d == 0.0).count();
+        let close = diff.iter().filter(|d| **d <= 4.0 / 255.0).count();
+        let mean = diff.iter().sum::<f32>() / diff.len() as f32;
+        eprintln!(
+            "sample {i}: {exact} exact, {close} within 4/255 of {}; mean max-channel difference {mean:.5}",
+            pts.len()
+        );
+        assert!(close * 1000 >= pts.len() * 995, "sample {i}: {close} of {} within 4/255", pts.len());
+        assert!(mean < 1.0 / 255.0, "sample {i}: mean difference {mean}");
+    }
+    assert_eq!(offset * 3, official.len());
+}
+
 fn micro(seed: u64) -> SynthConfig {
     let mut cfg = common::micro(seed);
     cfg.layout = Layout::NuscenesAg;
