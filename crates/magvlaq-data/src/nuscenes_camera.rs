@@ -10,10 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::calib::MIN_DEPTH_M;
-
-/// A rigid transform as a 3 x 4 matrix `[R | t]` (row-major), applied to column points.
-pub type Affine = [[f64; 4]; 3];
+use crate::calib::{invert_rigid, matmul4, Mat4, MIN_DEPTH_M};
 
 /// A devkit pose: rotation `[w, x, y, z]` and translation (m), mapping the child frame
 /// into the parent (calibrated_sensor: sensor -> ego; ego_pose: ego -> global).
@@ -24,8 +21,8 @@ pub struct DevkitPose {
 }
 
 impl DevkitPose {
-    /// `[R | t]` with R from the normalised quaternion (the official `_quat_to_rotmat`).
-    pub fn affine(&self) -> Affine {
+    /// `[R t; 0 1]` with R from the normalised quaternion (the official `_quat_to_rotmat`).
+    pub fn affine(&self) -> Mat4 {
         let n = self.rotation.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-8);
         let [w, x, y, z] = self.rotation.map(|v| v / n);
         let r = [
@@ -34,38 +31,20 @@ impl DevkitPose {
             [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
         ];
         let t = self.translation;
-        [[r[0][0], r[0][1], r[0][2], t[0]], [r[1][0], r[1][1], r[1][2], t[1]], [r[2][0], r[2][1], r[2][2], t[2]]]
+        [
+            [r[0][0], r[0][1], r[0][2], t[0]],
+            [r[1][0], r[1][1], r[1][2], t[1]],
+            [r[2][0], r[2][1], r[2][2], t[2]],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
     }
-}
-
-/// `a * b` (apply `b` first).
-pub fn compose(a: &Affine, b: &Affine) -> Affine {
-    let mut out = [[0.0; 4]; 3];
-    for r in 0..3 {
-        for c in 0..4 {
-            out[r][c] = (0..3).map(|k| a[r][k] * b[k][c]).sum::<f64>() + if c == 3 { a[r][3] } else { 0.0 };
-        }
-    }
-    out
-}
-
-/// The inverse of a rigid transform: `[R^T | -R^T t]`.
-pub fn invert_rigid(a: &Affine) -> Affine {
-    let mut out = [[0.0; 4]; 3];
-    for r in 0..3 {
-        for c in 0..3 {
-            out[r][c] = a[c][r];
-        }
-        out[r][3] = -(0..3).map(|k| a[k][r] * a[k][3]).sum::<f64>();
-    }
-    out
 }
 
 /// One camera of one sample, seen from its LiDAR scan.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PinholeView {
     /// LIDAR_TOP frame -> camera frame (x right, y down, z along the optical axis).
-    pub lidar_to_camera: Affine,
+    pub lidar_to_camera: Mat4,
     /// The calibrated_sensor's `camera_intrinsic`.
     pub intrinsic: [[f64; 3]; 3],
     /// The image size the intrinsic is for (sample_data `width`, `height`); None when the
@@ -85,10 +64,10 @@ impl PinholeView {
         intrinsic: [[f64; 3]; 3],
         calibrated_size: Option<[u32; 2]>,
     ) -> Self {
-        let lidar_to_global = compose(&lidar_ego.affine(), &lidar_sensor.affine());
-        let camera_to_global = compose(&camera_ego.affine(), &camera_sensor.affine());
+        let lidar_to_global = matmul4(&lidar_ego.affine(), &lidar_sensor.affine());
+        let camera_to_global = matmul4(&camera_ego.affine(), &camera_sensor.affine());
         Self {
-            lidar_to_camera: compose(&invert_rigid(&camera_to_global), &lidar_to_global),
+            lidar_to_camera: matmul4(&invert_rigid(&camera_to_global), &lidar_to_global),
             intrinsic,
             calibrated_size,
         }
@@ -147,8 +126,8 @@ mod tests {
     #[test]
     fn inverse_undoes_the_transform() {
         let a = DevkitPose { rotation: [0.9, 0.1, -0.3, 0.2], translation: [4.0, -1.0, 0.5] }.affine();
-        let i = compose(&invert_rigid(&a), &a);
-        for r in 0..3 {
+        let i = matmul4(&invert_rigid(&a), &a);
+        for r in 0..4 {
             for c in 0..4 {
                 assert!(close(i[r][c], if r == c { 1.0 } else { 0.0 }), "{i:?}");
             }

@@ -3,12 +3,12 @@
 //! same step losses, step for step), and the epoch has one optimiser step per
 //! `batch * accumulate` queries.
 
-use std::path::Path;
-
 use magvlaq_data::{DatasetKind, MapSelection};
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::run::METRICS_FILE;
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
+
+mod common;
+use common::step_losses;
 
 const TINY: &str = include_str!("../../../configs/tiny.toml");
 const QUERIES: usize = 6;
@@ -34,15 +34,6 @@ fn config(batch: usize, accumulate: usize) -> RunConfig {
     ]
     .into();
     RunConfig::from_toml(TINY, "tiny.toml", &sets).expect("config")
-}
-
-fn step_losses(run: &Path) -> Vec<f64> {
-    std::fs::read_to_string(run.join(METRICS_FILE))
-        .expect("metrics")
-        .lines()
-        .filter(|l| l.contains("\"kind\":\"step\""))
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json")["loss"].as_f64().expect("loss"))
-        .collect()
 }
 
 #[test]

@@ -8,8 +8,10 @@ use std::path::Path;
 use magvlaq_data::{DatasetKind, MapSelection};
 use magvlaq_model::weights::state_dict::read_safetensors;
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::run::METRICS_FILE;
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
+
+mod common;
+use common::step_losses;
 
 const TINY: &str = include_str!("../../../configs/tiny.toml");
 const QUERIES: usize = 4;
@@ -31,21 +33,12 @@ fn config(train_stem: bool, drop_path: f32) -> RunConfig {
     RunConfig::from_toml(TINY, "tiny.toml", &sets).expect("config")
 }
 
-fn step_losses(run: &Path) -> Vec<f64> {
-    std::fs::read_to_string(run.join(METRICS_FILE))
-        .expect("metrics")
-        .lines()
-        .filter(|l| l.contains("\"kind\":\"step\""))
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json")["loss"].as_f64().expect("loss"))
-        .collect()
-}
-
-/// The stem's weights of a run's best model, by key.
-fn stem(run: &Path) -> Vec<(String, Vec<f32>)> {
+/// The Utonia weights of a run's best model whose key contains `part`, by key.
+fn utonia_weights(run: &Path, part: &str) -> Vec<(String, Vec<f32>)> {
     let dict = read_safetensors(&run.join("best/model.safetensors")).expect("best model");
     let mut v: Vec<(String, Vec<f32>)> = dict
         .iter()
-        .filter(|(k, _)| k.starts_with("lidar.") && k.contains("embedding"))
+        .filter(|(k, _)| k.starts_with("lidar.") && k.contains(part))
         .map(|(k, t)| (k.clone(), t.data.clone()))
         .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
@@ -81,22 +74,13 @@ fn the_stem_trains_when_asked_and_drop_path_is_seeded() {
     let ln = step_losses(&no_drop);
     assert_ne!(la[0], ln[0], "drop-path makes the first training forward another one");
     // The stem moved only where it trains; the frozen stages stayed as loaded.
+    let stem = |run: &Path| utonia_weights(run, "embedding");
     let (sa, sn, sf) = (stem(&a), stem(&no_drop), stem(&frozen_stem));
     assert!(!sf.is_empty(), "the checkpoint holds the stem");
     assert_eq!(sa.iter().map(|s| &s.0).collect::<Vec<_>>(), sf.iter().map(|s| &s.0).collect::<Vec<_>>());
     assert_ne!(sa, sf, "a trainable stem is updated");
     assert_ne!(sn, sf, "a trainable stem is updated without drop-path too");
-    let stage1 = |run: &Path| {
-        let dict = read_safetensors(&run.join("best/model.safetensors")).expect("best model");
-        let mut v: Vec<(String, Vec<f32>)> = dict
-            .iter()
-            .filter(|(k, _)| k.starts_with("lidar.") && k.contains("stages.1."))
-            .map(|(k, t)| (k.clone(), t.data.clone()))
-            .collect();
-        v.sort_by(|x, y| x.0.cmp(&y.0));
-        v
-    };
-    let (fa, ff) = (stage1(&a), stage1(&frozen_stem));
+    let (fa, ff) = (utonia_weights(&a, "stages.1."), utonia_weights(&frozen_stem, "stages.1."));
     assert!(!fa.is_empty());
     assert_eq!(fa, ff, "stage 1 is frozen whether the stem trains or not");
 }
