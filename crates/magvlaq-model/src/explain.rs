@@ -179,7 +179,7 @@ pub fn ground_alpha_cached(
                 return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
             }
             let stages = match (s, caches) {
-                (s, Some(c)) => c.lidar.tokens_for(&model.lidar, &[s], device)?,
+                (s, Some(c)) => c.lidar.tokens_for(&model.lidar, &[s], device, None)?,
                 (ScanRef::Loaded { cloud, .. }, None) => model.lidar.tokens(std::slice::from_ref(cloud), device)?,
                 (ScanRef::Cached(_), None) => {
                     return Err(ModelError::Config("a scan found in a cache needs that cache".into()))

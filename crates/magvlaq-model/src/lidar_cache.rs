@@ -23,7 +23,7 @@ use magvlaq_data::lidar::UtoniaInput;
 use rayon::prelude::*;
 
 use crate::cache::{CacheStats, Fingerprint, SharedMap};
-use crate::encoders::utonia::{CurveOrder, PatchRule, StageOutput, UtoniaEncoder};
+use crate::encoders::utonia::{CurveOrder, DropPathDraw, PatchRule, StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
 use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
 
@@ -248,19 +248,21 @@ impl LidarCache {
     }
 
     /// The encoder's output stages for `clouds`, each cloud computed once. Falls back to
-    /// the plain forward when the encoder trains a stage it outputs.
+    /// the plain forward when the encoder trains a stage it outputs (a training forward
+    /// with stochastic depth when `draw` is given; a frozen Utonia never drops).
     /// clouds: B inputs -> one `[N_s, C_s]` per output stage, with B cumulative offsets
     pub fn tokens(
         &mut self,
         encoder: &UtoniaEncoder,
         clouds: &[UtoniaInput],
         device: &Device,
+        draw: Option<DropPathDraw>,
     ) -> Result<Vec<StageOutput>> {
         if !Self::applies(encoder) {
-            return encoder.tokens(clouds, device);
+            return encoder.tokens_dropping(clouds, device, draw);
         }
         let scans: Vec<ScanRef<'_>> = clouds.iter().map(|cloud| ScanRef::Loaded { cloud, source: None }).collect();
-        self.tokens_for(encoder, &scans, device)
+        self.tokens_for(encoder, &scans, device, None)
     }
 
     /// As [`tokens`](Self::tokens) for clouds read or found by source; a read cloud with
@@ -272,9 +274,10 @@ impl LidarCache {
         encoder: &UtoniaEncoder,
         scans: &[ScanRef<'_>],
         device: &Device,
+        draw: Option<DropPathDraw>,
     ) -> Result<Vec<StageOutput>> {
         if !Self::applies(encoder) {
-            return encoder.tokens(&loaded_clouds(scans)?, device);
+            return encoder.tokens_dropping(&loaded_clouds(scans)?, device, draw);
         }
         self.bind(encoder);
         let (stages, channels) = (&encoder.out_stages, &encoder.model.config.channels);
@@ -403,7 +406,7 @@ fn decode_entry(dict: &StateDict, stages: &[usize], channels: &[usize]) -> Optio
 
 /// The clouds of scans that were all read (a Utonia that trains cannot take cached
 /// tokens: an error).
-pub fn loaded_clouds(scans: &[ScanRef<'_>]) -> Result<Vec<UtoniaInput>> {
+fn loaded_clouds(scans: &[ScanRef<'_>]) -> Result<Vec<UtoniaInput>> {
     scans
         .iter()
         .map(|s| match s {
@@ -455,14 +458,14 @@ mod tests {
         let direct = values(enc.tokens(&clouds, &device).expect("forward"));
 
         let mut first = LidarCache::on_disk(dir.path()).expect("cache");
-        assert_eq!(values(first.tokens(&enc, &clouds, &device).expect("cached")), direct);
+        assert_eq!(values(first.tokens(&enc, &clouds, &device, None).expect("cached")), direct);
         assert_eq!((first.stats.hits, first.stats.misses), (0, 2));
         let files: Vec<_> = std::fs::read_dir(dir.path()).expect("dir").map(|e| e.expect("entry").path()).collect();
         assert_eq!(files.len(), 2, "one file per cloud");
 
         // A second cache on the same directory (a later process) reads, computes nothing.
         let mut second = LidarCache::on_disk(dir.path()).expect("cache");
-        assert_eq!(values(second.tokens(&enc, &clouds, &device).expect("from disk")), direct);
+        assert_eq!(values(second.tokens(&enc, &clouds, &device, None).expect("from disk")), direct);
         assert_eq!((second.stats.hits, second.stats.misses), (2, 0));
 
         // Torn files (a crash mid-write of an older version) are misses, then rewritten.
@@ -471,10 +474,10 @@ mod tests {
             std::fs::write(f, &bytes[..bytes.len() / 2]).expect("tear");
         }
         let mut third = LidarCache::on_disk(dir.path()).expect("cache");
-        assert_eq!(values(third.tokens(&enc, &clouds, &device).expect("recomputed")), direct);
+        assert_eq!(values(third.tokens(&enc, &clouds, &device, None).expect("recomputed")), direct);
         assert_eq!((third.stats.hits, third.stats.misses), (0, 2));
         let mut fourth = LidarCache::on_disk(dir.path()).expect("cache");
-        fourth.tokens(&enc, &clouds, &device).expect("from disk again");
+        fourth.tokens(&enc, &clouds, &device, None).expect("from disk again");
         assert_eq!((fourth.stats.hits, fourth.stats.misses), (2, 0), "the torn files were rewritten");
     }
 
@@ -489,14 +492,14 @@ mod tests {
         assert!(cache.prepare(&enc));
         assert!(cache.lookup_source("scan-a", &enc).is_none(), "never seen");
         let loaded = [ScanRef::Loaded { cloud: &c, source: Some("scan-a") }];
-        assert_eq!(values(cache.tokens_for(&enc, &loaded, &device).expect("computed")), direct);
+        assert_eq!(values(cache.tokens_for(&enc, &loaded, &device, None).expect("computed")), direct);
 
         // Another process: found by source, the same tokens; other sources are not.
         let mut later = LidarCache::on_disk(dir.path()).expect("cache");
         assert!(later.prepare(&enc));
         let found = later.lookup_source("scan-a", &enc).expect("remembered on disk");
         assert!(later.lookup_source("scan-b", &enc).is_none());
-        let served = later.tokens_for(&enc, &[ScanRef::Cached(&found)], &device).expect("served");
+        let served = later.tokens_for(&enc, &[ScanRef::Cached(&found)], &device, None).expect("served");
         assert_eq!(values(served), direct);
         assert_eq!((later.stats.hits, later.stats.misses), (1, 0));
 
@@ -520,12 +523,12 @@ mod tests {
         // patches do not, so one key for both rules could serve another rule's tokens.
         let clouds = [cloud(0.0), cloud(0.35)];
         let mut cache = LidarCache::new();
-        cache.tokens(&batch_min, &clouds, &device).expect("batch-min");
+        cache.tokens(&batch_min, &clouds, &device, None).expect("batch-min");
         assert_eq!(cache.stats.misses, 2);
-        let got = values(cache.tokens(&per_cloud, &clouds, &device).expect("per-cloud"));
+        let got = values(cache.tokens(&per_cloud, &clouds, &device, None).expect("per-cloud"));
         assert_eq!(cache.stats.misses, 4, "the patch rule is part of the key");
         assert_eq!(got, values(per_cloud.tokens(&clouds, &device).expect("direct")));
-        cache.tokens(&batch_min, &clouds, &device).expect("batch-min again");
+        cache.tokens(&batch_min, &clouds, &device, None).expect("batch-min again");
         assert_eq!((cache.stats.hits, cache.stats.misses), (2, 4), "the old keys still hit");
     }
 
@@ -537,8 +540,8 @@ mod tests {
         shuffled.model.config.curve_order = CurveOrder::Shuffled { seed: 3 };
         let clouds = [cloud(0.0)];
         let mut cache = LidarCache::new();
-        let a = values(cache.tokens(&fixed, &clouds, &device).expect("fixed"));
-        let b = values(cache.tokens(&shuffled, &clouds, &device).expect("shuffled"));
+        let a = values(cache.tokens(&fixed, &clouds, &device, None).expect("fixed"));
+        let b = values(cache.tokens(&shuffled, &clouds, &device, None).expect("shuffled"));
         assert_eq!(cache.stats.misses, 2, "the curve order is part of the key");
         assert_ne!(a, b, "another curve order gives other tokens");
         assert_eq!(b, values(shuffled.tokens(&clouds, &device).expect("direct")));

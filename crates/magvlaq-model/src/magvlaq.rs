@@ -19,7 +19,7 @@ use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, Ut
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::head::{GroundOutput, MagVlaqHead, PointTokens};
-use crate::lidar_cache::{loaded_clouds, LidarCache, ScanRef};
+use crate::lidar_cache::{LidarCache, ScanRef};
 use crate::weights::{load_dinov2, read_state_dict};
 
 /// Where named weights live: a resolver maps a config's `weights` entry to a file.
@@ -228,8 +228,8 @@ impl MagVlaq {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
         let stages = match cache {
-            Some(c) if LidarCache::applies(&self.lidar) => c.tokens(&self.lidar, clouds, device)?,
-            _ => self.lidar.tokens_dropping(clouds, device, draw)?,
+            Some(c) => c.tokens(&self.lidar, clouds, device, draw)?,
+            None => self.lidar.tokens_dropping(clouds, device, draw)?,
         };
         point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
@@ -246,11 +246,7 @@ impl MagVlaq {
         if scans.iter().any(|s| matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty())) {
             return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
         }
-        let stages = if LidarCache::applies(&self.lidar) {
-            cache.tokens_for(&self.lidar, scans, device)?
-        } else {
-            self.lidar.tokens_dropping(&loaded_clouds(scans)?, device, draw)?
-        };
+        let stages = cache.tokens_for(&self.lidar, scans, device, draw)?;
         point_tokens(stages, self.head.lidar_position_octaves > 0)
     }
 
@@ -283,9 +279,19 @@ impl MagVlaq {
     /// The encoder of map type `k`: its own with `aerial.encoder_per_map_type`, else the
     /// shared one.
     pub fn aerial_encoder(&self, k: usize) -> &ImageEncoder {
-        match k.checked_sub(1).and_then(|i| self.aerial_by_type.get(i)) {
-            Some(e) => e,
-            None => &self.aerial,
+        match self.aerial_slot(k) {
+            0 => &self.aerial,
+            slot => &self.aerial_by_type[slot - 1],
+        }
+    }
+
+    /// Which aerial encoder (and prefix cache, [`BranchCaches::aerial_for`]) serves map
+    /// type `k`: `k` itself with an encoder per type, else 0.
+    fn aerial_slot(&self, k: usize) -> usize {
+        if k <= self.aerial_by_type.len() {
+            k
+        } else {
+            0
         }
     }
 
@@ -299,8 +305,7 @@ impl MagVlaq {
     ) -> Result<Vec<Tensor<3>>> {
         let encoder = self.aerial_encoder(k);
         match caches {
-            Some(c) if self.aerial_by_type.is_empty() => encoder.tokens_cached(tiles, &mut c.aerial),
-            Some(c) => encoder.tokens_cached(tiles, c.aerial_for(k)),
+            Some(c) => encoder.tokens_cached(tiles, c.aerial_for(self.aerial_slot(k))),
             None => encoder.tokens(tiles),
         }
     }

@@ -57,7 +57,7 @@ pub fn sample_input_rows(
         }
         if let Some(scan) = scan {
             let stages = match (caches.as_deref_mut(), &scan) {
-                (Some(c), s) => c.lidar.tokens_for(&model.lidar, &[s.as_ref()], device)?,
+                (Some(c), s) => c.lidar.tokens_for(&model.lidar, &[s.as_ref()], device, None)?,
                 (None, Scan::Loaded { cloud, .. }) => model.lidar.tokens(std::slice::from_ref(cloud), device)?,
                 (None, Scan::Cached(_)) => return Err(TrainError::Invalid("a found scan without its cache".into())),
             };
