@@ -2,7 +2,9 @@
 //! official KITTI360-AG transforms make of the files (torchvision CenterCrop, PIL
 //! bilinear Resize, ToTensor, Normalize with mean 0.5 / std 0.22, recomputed here from the
 //! PNGs with the PIL-exact resize that `dinov2_preprocess.rs` checks against PIL), and the
-//! positives and negatives follow the radii.
+//! positives and negatives follow the radii; and a KITTI sample equals, tensor for tensor,
+//! what the official MAG-VLAQ loader itself gives the model for the same files
+//! (tools/make_kitti_preprocess_fixture.py runs the checkout's loader functions).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -170,6 +172,113 @@ fn a_kitti_sample_is_what_the_official_transforms_make_of_its_files() {
     let e = preprocess("kitti360-ag", &world, &dir.path().join("bad.safetensors"), &["--index", "999"]).unwrap_err();
     assert!(e.contains("--index 999") && e.contains("queries"), "{e}");
     assert!(!dir.path().join("bad.safetensors").exists(), "nothing written on error");
+}
+
+fn i32s(st: &SafeTensors, key: &str) -> (Vec<usize>, Vec<i32>) {
+    let v = st.tensor(key).unwrap_or_else(|_| panic!("{key} missing"));
+    assert_eq!(v.dtype(), Dtype::I32, "{key}");
+    (v.shape().to_vec(), v.data().chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())).collect())
+}
+
+/// How far magvlaq's tensors may be from the official loader's.
+struct Tolerance {
+    /// Max |difference| of the normalised images.
+    image: f32,
+    /// Max |difference| of a point's RGB, and the share of points that must agree exactly.
+    rgb: f32,
+    rgb_exact_share: f64,
+}
+
+/// PNG worlds (KITTI360-AG): the same pixels, so the same tensors to f32 rounding.
+const EXACT: Tolerance = Tolerance { image: 1e-6, rgb: 1e-6, rgb_exact_share: 1.0 };
+/// JPEG worlds (nuScenes-AG): PIL's libjpeg and the `image` crate's decoder differ by a level
+/// or two of 255 here and there (chroma upsampling); measured on this fixture: images 0.018
+/// (1/255 over ImageNet's std), colours 2/255 on 1 % of the points.
+const JPEG: Tolerance = Tolerance { image: 3.0 / 255.0 / 0.224, rgb: 3.0 / 255.0, rgb_exact_share: 0.97 };
+
+/// magvlaq's preprocess file against a fixture of tools/make_preprocess_fixtures.py: the same
+/// query and tile, images within `tol`, the same points in the same order (grid exact,
+/// coordinates to f32 rounding), colours within `tol`, normals equal to Open3D's rounding.
+fn assert_matches_official(ours_bytes: &[u8], fixture: &str, tol: &Tolerance) {
+    let ours = SafeTensors::deserialize(ours_bytes).unwrap();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(fixture);
+    let theirs_bytes = std::fs::read(&path).unwrap();
+    let theirs = SafeTensors::deserialize(&theirs_bytes).unwrap();
+    let (_, m) = SafeTensors::read_metadata(&theirs_bytes).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(m.metadata().as_ref().and_then(|m| m.get("official")).expect("fixture metadata")).unwrap();
+    let m = meta(ours_bytes);
+    let named = |ours: &serde_json::Value, key: &str| ours.as_str().unwrap().ends_with(info[key].as_str().unwrap());
+    if info["dataset"] == "kitti360-ag" {
+        assert!(named(&m["query"]["images"][0], "query"), "same query: {m}");
+    } else {
+        assert!(named(&m["query"]["lidar"], "lidar"), "same sample: {m}");
+    }
+    assert!(named(&m["nearest_tile"]["images"][0], "tile"), "same tile: {m}");
+
+    for (key, limit) in [("ground.image", tol.image), ("aerial.satellite", tol.image), ("lidar.coord", 1e-6)] {
+        let (shape, got) = f32s(&ours, key);
+        let (want_shape, want) = f32s(&theirs, key);
+        assert_eq!(shape, want_shape, "{key}");
+        assert!(max_diff(&got, &want) <= limit, "{key}: {} > {limit}", max_diff(&got, &want));
+    }
+    assert_eq!(i32s(&ours, "lidar.grid_coord"), i32s(&theirs, "lidar.grid_coord"), "the same points, in the same order");
+    let (shape, got) = f32s(&ours, "lidar.feat");
+    let (_, want) = f32s(&theirs, "lidar.feat");
+    assert_eq!(shape[1], 9);
+    let (mut coloured, mut exact) = (0, 0);
+    for (g, w) in got.chunks(9).zip(want.chunks(9)) {
+        assert!(max_diff(&g[..3], &w[..3]) < 1e-6, "xyz: {g:?} vs {w:?}");
+        assert!(max_diff(&g[3..6], &w[3..6]) <= tol.rgb, "rgb: {g:?} vs {w:?}");
+        exact += usize::from(max_diff(&g[3..6], &w[3..6]) < 1e-6);
+        coloured += usize::from(w[3..6].iter().any(|&c| c > 0.0));
+        let cos: f32 = g[6..].iter().zip(&w[6..]).map(|(a, b)| a * b).sum();
+        assert!(cos > 0.9999, "normal {:?} vs Open3D's {:?}", &g[6..], &w[6..]);
+    }
+    let n = shape[0];
+    assert!(exact as f64 >= tol.rgb_exact_share * n as f64, "{exact} of {n} colours agree exactly");
+    assert!(coloured * 10 > n * 9, "the cameras colour most points ({coloured} of {n})");
+}
+
+/// The official KITTI360-AG loader on test query 3 of the tiny world of seed 2
+/// (`load_qimage`, `load_dbimage` with CenterCrop(40) and Resize(28), `colorize_points` from
+/// the fisheye pair, Open3D's normals oriented to the sensor, `kitti360_collate_fn_cache_q`'s
+/// scale 0.2 / grid 0.01 / first-occurrence dedup, UtoniaFE's grid shift and 9 channels):
+/// magvlaq writes the same tensors, images and points bit for bit.
+#[test]
+fn a_kitti_sample_equals_the_official_loaders_tensors() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = dir.path().join("world");
+    generate(&SynthConfig::preset(Preset::Tiny, 2), &world, &|_| {}).unwrap();
+    let sets = [
+        "--set",
+        "image.normalization=\"MagVlaqLoader\"",
+        "--set",
+        "aerial.normalization=\"MagVlaqLoader\"",
+        "--set",
+        "aerial.center_crop=40",
+        "--set",
+        "lidar.colours=\"fisheye_pair\"",
+        "--index",
+        "3",
+    ];
+    let ours = preprocess("kitti360-ag", &world, &dir.path().join("s.safetensors"), &sets).unwrap();
+    assert_matches_official(&ours, "official_kitti360_sample.safetensors", &EXACT);
+}
+
+/// The official nuScenes-AG loader on test sample 0 of the tiny world of seed 0
+/// (`load_sensordata_from_sampletoken` with the six cameras `fl_f_fr_bl_b_br`, each resized
+/// to 28 x 28 and joined, ImageNet statistics; `colorize_lidar_points_nuscenes`; the tile
+/// resized uncropped; `nuscenes_collate_fn_cache_q`): magvlaq with `image.panels = 6` writes
+/// the same tensors, up to the JPEG decoders.
+#[test]
+fn a_nuscenes_sample_equals_the_official_loaders_tensors() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = dir.path().join("world");
+    generate(&SynthConfig::preset_for(Preset::Tiny, Layout::NuscenesAg, 0), &world, &|_| {}).unwrap();
+    let sets = ["--index", "0", "--set", "image.panels=6"];
+    let ours = preprocess("nuscenes-ag", &world, &dir.path().join("n.safetensors"), &sets).unwrap();
+    assert_matches_official(&ours, "official_nuscenes_sample.safetensors", &JPEG);
 }
 
 #[test]
