@@ -44,7 +44,6 @@ import ast
 import json
 import os
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
@@ -70,6 +69,7 @@ for _m in ["plotly", "plotly.graph_objects", "dash", "addict"]:
 import open3d as o3d  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from fixture_io import read_magvlaq_metadata, write_safetensors  # noqa: E402
 from make_nuscenes_colour_fixture import Devkit  # noqa: E402
 
 LOADERS = {
@@ -121,31 +121,6 @@ def official(checkout, dataset):
         scope["colorize_points"] = kitti360_calib.colorize_points
     exec(compile(ast.Module(body=body, type_ignores=[]), path, "exec"), scope)
     return scope
-
-
-def read_safetensors_meta(path):
-    with open(path, "rb") as f:
-        n = struct.unpack("<Q", f.read(8))[0]
-        header = json.loads(f.read(n))
-    return json.loads(header["__metadata__"]["magvlaq"])
-
-
-def write_safetensors(path, tensors, metadata):
-    """The safetensors layout: u64 header length, JSON header, the raw little-endian data."""
-    header, blobs, offset = {"__metadata__": metadata}, [], 0
-    for name in sorted(tensors):
-        a = np.ascontiguousarray(tensors[name])
-        dtype = {np.dtype("float32"): "F32", np.dtype("int32"): "I32"}[a.dtype]
-        raw = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
-        header[name] = {"dtype": dtype, "shape": list(a.shape), "data_offsets": [offset, offset + len(raw)]}
-        blobs.append(raw)
-        offset += len(raw)
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
-    os.replace(tmp, path)
 
 
 def kitti_test_queries(world):
@@ -238,7 +213,7 @@ def main():
     ap.add_argument("--db-resize", type=int, default=28, help="db_resize")
     ap.add_argument("--db-cropsize", type=int, default=40, help="db_cropsize (KITTI360-AG; the test's aerial.center_crop)")
     a = ap.parse_args()
-    meta = read_safetensors_meta(a.sample)
+    meta = read_magvlaq_metadata(a.sample)
     f = official(a.checkout, a.dataset)
     batch, db, tile, info = (kitti_sample if a.dataset == "kitti360-ag" else nuscenes_sample)(f, a, meta)
 
