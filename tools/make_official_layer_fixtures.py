@@ -12,13 +12,36 @@ that are not whole modules of their own:
     - Utonia's stochastic depth: the per-block rates of utonia/model.py ~716
       (`torch.linspace(0, drop_path, sum(enc_depths))`) for two depth lists, and timm's
       DropPath (the module Utonia's Block uses) on a [N, C] feature in training mode.
+  plateau -> crates/magvlaq-train/tests/fixtures/official_plateau.json
+    - the learning rates, epoch by epoch, of lit/module.py's two ReduceLROnPlateau
+      schedulers (mode max, factor 0.5, patience 3, min_lr 1e-7, as configure_optimizers
+      builds them) stepped by `maybe_step_r1_schedulers` (only from the first epoch whose
+      R@1 reached `r1_schedule_threshold` 50) over a made-up R@1 history;
+  image_fe -> crates/magvlaq-model/tests/fixtures/official_image_fe.safetensors
+    - network_mm/image_fe.py's `ImageFE.forward_dino` (blocks kept as the raw residual
+      stream, only the network's last block final-normed; patch tokens) over torch-hub's
+      DinoVisionTransformer (the checkout of facebookresearch/dinov2 given with
+      --dinov2; hub's `interpolate_offset = 0.1`, no antialias, as `dinov2_vitl14` is
+      built) holding the tiny weights of tests/fixtures/mlp.hub.pth, on the input of
+      tests/fixtures/mlp.io.safetensors. torch 1.13 lacks
+      F.scaled_dot_product_attention, which the hub attention calls: the plain
+      softmax(q k^T / sqrt(d)) v stands in for it;
+  settings -> crates/magvlaq-train/tests/fixtures/official_settings.json
+    - the run settings the official entry point resolves for
+      configs/base.yaml + configs/kitti360.yaml + configs/exp/kitti360_baseline_vlaq_odecq.yaml
+      (lit/cli.py's `_deep_update`, `_config_to_legacy_argv`, then tools/options.py's
+      `parse_arguments`), the KITTI360-AG sequence lists of datasets_ws_kitti360.py, and
+      the learning rate lit/module.py's `build_param_groups` gives each module of the
+      query model (MM) and the database model (DBVanilla2D) under those settings (run on
+      stand-in modules that carry the official attribute names, one small Linear each);
   augment -> crates/magvlaq-data/tests/fixtures/official_augment.safetensors
     - DRAWS draws of the KITTI360-AG training augmentation
       (`_rand_rotation_outdoor_scene`, `_rand_scale_jitter`, `_rand_anisotropic_jitter` of
       datasets/datasets_ws_kitti360.py, called as kitti360_collate_fn does): the total
       per-axis scale s * aniso and the rotation matrix, numpy seeded with 0.
 
-Usage: /usr/bin/python3 tools/make_official_layer_fixtures.py MAG_VLAQ_CHECKOUT UTONIA_CHECKOUT REPO_ROOT
+Usage: /usr/bin/python3 tools/make_official_layer_fixtures.py MAG_VLAQ_CHECKOUT UTONIA_CHECKOUT REPO_ROOT \
+           --dinov2 DINOV2_CHECKOUT
 Needs torch (Debian python3-torch), numpy and timm (`pip install --no-deps timm`). The
 checkouts are read at run time only (classes and functions compiled from their files with
 ast, as importing mm.py or utonia/model.py drags in the encoders, spconv and flash-attn);
@@ -114,6 +137,172 @@ def augment_fixture(checkout):
     return {"axis_scale": np.asarray(scales, dtype=np.float32), "rotation": np.asarray(rotations, dtype=np.float32)}
 
 
+# A validation history that exercises the gate (a long flat stretch below 50 that would
+# trigger reductions if stepped), the crossing, plateaus, a dip below 50 after the start,
+# and enough reductions that the smallest rate reaches min_lr.
+R1_HISTORY = ([10.0, 20.0, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0, 45.0, 52.0, 53.0, 53.0, 53.0, 53.0, 53.0, 60.0]
+              + [60.0] * 6 + [48.0, 61.0, 61.0] + [61.0] * 12)
+# Each optimiser's groups (the paper preset's encoder and head rates, one already near min_lr).
+LR_DB, LR_Q = [1e-5, 1e-4], [1e-4, 3e-7]
+
+
+def plateau_fixture(checkout):
+    path = os.path.join(checkout, "lit", "module.py")
+    tree = ast.parse(open(path).read())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "SCAModule")
+    fn = [n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "maybe_step_r1_schedulers"]
+    if not fn:
+        sys.exit(f"{path}: SCAModule.maybe_step_r1_schedulers missing")
+    scope = {"torch": torch}
+    exec(compile(ast.Module(body=fn, type_ignores=[]), path, "exec"), scope)
+    step = scope["maybe_step_r1_schedulers"]
+
+    def optimiser(rates):
+        return torch.optim.Adam([{"params": [torch.nn.Parameter(torch.zeros(1))], "lr": r} for r in rates])
+
+    opt_db, opt_q = optimiser(LR_DB), optimiser(LR_Q)
+    # configure_optimizers' two schedulers, as built there.
+    schedulers = [torch.optim.lr_scheduler.ReduceLROnPlateau(o, mode="max", factor=0.5, patience=3, min_lr=1e-7)
+                  for o in (opt_db, opt_q)]
+
+    class Module:
+        args = type("Args", (), {"r1_schedule_threshold": 50.0})()
+
+        def lr_schedulers(self):
+            return schedulers
+
+    module, lrs = Module(), []
+    for r1 in R1_HISTORY:
+        step(module, r1)
+        lrs.append([g["lr"] for o in (opt_db, opt_q) for g in o.param_groups])
+    return {"r1": R1_HISTORY, "initial_lr": LR_DB + LR_Q, "lr_after_epoch": lrs,
+            "settings": {"factor": 0.5, "patience": 3, "min_lr": 1e-7, "r1_schedule_threshold": 50.0}}
+
+
+# tests/fixtures/mlp.hub.pth's architecture (tools/make_dinov2_fixtures.py: width 24, 2
+# heads, 3 blocks, a 7 x 7 stored grid).
+HUB_DIM, HUB_HEADS, HUB_DEPTH, HUB_IMAGE = 24, 2, 3, 98
+
+
+def read_f32_safetensors(path):
+    raw = open(path, "rb").read()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    out = {}
+    for k, v in header.items():
+        if k != "__metadata__":
+            a, b = v["data_offsets"]
+            out[k] = np.frombuffer(raw[8 + n + a:8 + n + b], dtype=np.float32).reshape(v["shape"])
+    return out
+
+
+def image_fe_fixture(checkout, dinov2, repo):
+    import functools
+    import types
+
+    if not hasattr(F, "scaled_dot_product_attention"):
+        def sdpa(q, k, v, attn_mask=None, dropout_p=0.0, is_causal=False):
+            assert attn_mask is None and not is_causal
+            return ((q @ k.transpose(-2, -1)) / q.shape[-1] ** 0.5).softmax(-1) @ v
+
+        F.scaled_dot_product_attention = sdpa
+    sys.path.insert(0, dinov2)
+    from dinov2.layers import MemEffAttention, NestedTensorBlock
+    from dinov2.models.vision_transformer import DinoVisionTransformer
+
+    fixtures = os.path.join(repo, "crates", "magvlaq-model", "tests", "fixtures")
+    vit = DinoVisionTransformer(
+        img_size=HUB_IMAGE, patch_size=14, embed_dim=HUB_DIM, depth=HUB_DEPTH, num_heads=HUB_HEADS, mlp_ratio=4,
+        init_values=1.0, block_fn=functools.partial(NestedTensorBlock, attn_class=MemEffAttention),
+        ffn_layer="mlp", block_chunks=0, num_register_tokens=0, interpolate_antialias=False, interpolate_offset=0.1)
+    vit.load_state_dict(torch.load(os.path.join(fixtures, "mlp.hub.pth"), map_location="cpu"), strict=True)
+    vit.eval()
+    path = os.path.join(checkout, "network_mm", "image_fe.py")
+    tree = ast.parse(open(path).read())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "ImageFE")
+    fn = [n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "forward_dino"]
+    scope = {"torch": torch}
+    exec(compile(ast.Module(body=fn, type_ignores=[]), path, "exec"), scope)
+    x = torch.from_numpy(read_f32_safetensors(os.path.join(fixtures, "mlp.io.safetensors"))["pixel_values"].copy())
+    this = types.SimpleNamespace(fe=vit, target_blocks=list(range(HUB_DEPTH)))
+    with torch.no_grad():
+        maps = scope["forward_dino"](this, x)
+    t = {f"block.{i}": m.flatten(2).transpose(1, 2).contiguous().numpy() for i, m in enumerate(maps)}
+    t["pixel_values"] = x.numpy()
+    return t
+
+
+OFFICIAL_CONFIGS = ["configs/base.yaml", "configs/kitti360.yaml", "configs/exp/kitti360_baseline_vlaq_odecq.yaml"]
+# The query model's submodules that build_param_groups reads (vox_fe holds ptv3 and projs).
+MM_MODULES = ["image_fe", "image_pool", "vox_pool", "fuseblocktoshallow", "image_proj", "vox_proj", "chart_img",
+              "chart_vox_l", "delta_q", "vlaq"]
+
+
+def settings_fixture(checkout):
+    import typing
+
+    sys.path.insert(0, checkout)
+    cli_path = os.path.join(checkout, "lit", "cli.py")
+    import argparse
+
+    cli = compile_from(cli_path, ["_load_yaml", "_deep_update", "_flatten_legacy_config", "_value_to_argv",
+                                  "_config_to_legacy_argv", "_parse_legacy_args"],
+                       {"copy": __import__("copy"), "os": os, "sys": sys, "Path": __import__("pathlib").Path, "argparse": argparse,
+                        **{t: getattr(typing, t) for t in ["Dict", "Any", "List", "Tuple", "Iterable"]}})
+    tree = ast.parse(open(cli_path).read())
+    consts = [n for n in tree.body if isinstance(n, ast.Assign)
+              and any(getattr(t, "id", None) in ("RESERVED_CONFIG_KEYS", "STORE_TRUE_FLAGS") for t in n.targets)]
+    exec(compile(ast.Module(body=consts, type_ignores=[]), cli_path, "exec"), cli)
+    config = {}
+    for rel in OFFICIAL_CONFIGS:
+        cli["_deep_update"](config, cli["_load_yaml"](os.path.join(checkout, rel)))
+    args = cli["_parse_legacy_args"](cli["_config_to_legacy_argv"](config))
+    resolved = {k: v for k, v in vars(args).items() if isinstance(v, (int, float, str, bool, list)) or v is None}
+
+    kitti = ast.parse(open(os.path.join(checkout, "datasets", "datasets_ws_kitti360.py")).read())
+    lists = {}
+    for n in kitti.body:
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") in ("trainselectlocationlist",
+                                                                               "testselectlocationlist"):
+            lists[n.targets[0].id] = ast.literal_eval(n.value)
+
+    module_path = os.path.join(checkout, "lit", "module.py")
+
+    class MM(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            for name in MM_MODULES:
+                setattr(self, name, torch.nn.Linear(1, 1))
+            self.vox_fe = torch.nn.Module()
+            self.vox_fe.ptv3 = torch.nn.Linear(1, 1)
+            self.vox_fe.projs = torch.nn.Linear(1, 1)
+            self.stg2fuseblock = self.stg2fusefc = self.stg2image_proj = self.stg2vox_proj = None
+
+    class DBVanilla2D(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.dbimage_fes = torch.nn.Linear(1, 1)
+            self.chart_a = torch.nn.Linear(1, 1)
+
+    from network_mm.vlaq import is_vlaq_only
+
+    groups = compile_from(module_path, ["_trainable", "_add_group", "build_param_groups"],
+                          {"torch": torch, "nn": torch.nn, "Iterable": typing.Iterable, "List": typing.List,
+                           "Tuple": typing.Tuple,
+                           "MM": MM, "DBVanilla2D": DBVanilla2D, "is_vlaq_only": is_vlaq_only})
+    modelq, model = MM(), DBVanilla2D()
+    params_db, params_q = groups["build_param_groups"](model, modelq, args)
+    names = {}
+    for prefix, m in [("", modelq), ("db.", model)]:
+        for name, prm in m.named_parameters():
+            names[id(prm)] = prefix + name.rsplit(".", 1)[0]
+    rates = {}
+    for group in params_db + params_q:
+        for prm in group["params"]:
+            rates[names[id(prm)]] = group["lr"]
+    return {"configs": OFFICIAL_CONFIGS, "args": resolved, "sequences": lists, "module_lr": rates}
+
+
 def git_head(checkout):
     try:
         return subprocess.run(["git", "-C", checkout, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
@@ -122,16 +311,30 @@ def git_head(checkout):
 
 
 def main():
-    if len(sys.argv) != 4:
+    args = sys.argv[1:]
+    if len(args) != 5 or args[3] != "--dinov2":
         sys.exit(__doc__)
-    checkout, utonia, repo = sys.argv[1:]
-    info = {"mag_vlaq": git_head(checkout), "utonia": git_head(utonia), "torch": torch.__version__}
+    checkout, utonia, repo, _, dinov2 = args
+    info = {"mag_vlaq": git_head(checkout), "utonia": git_head(utonia), "dinov2": git_head(dinov2),
+            "torch": torch.__version__}
     head = os.path.join(repo, "crates", "magvlaq-model", "tests", "fixtures", "head", "aux.safetensors")
     write_safetensors(head, head_fixture(checkout), {"official": json.dumps(info)})
     aug = os.path.join(repo, "crates", "magvlaq-data", "tests", "fixtures", "official_augment.safetensors")
     os.makedirs(os.path.dirname(aug), exist_ok=True)
     write_safetensors(aug, augment_fixture(checkout), {"official": json.dumps({**info, "draws": DRAWS})})
-    print(head, aug)
+    settings = os.path.join(repo, "crates", "magvlaq-train", "tests", "fixtures", "official_settings.json")
+    os.makedirs(os.path.dirname(settings), exist_ok=True)
+    with open(settings + ".tmp", "w") as fh:
+        json.dump({"official": info, **settings_fixture(checkout)}, fh, indent=1, sort_keys=True)
+    os.replace(settings + ".tmp", settings)
+    image_fe = os.path.join(repo, "crates", "magvlaq-model", "tests", "fixtures", "official_image_fe.safetensors")
+    write_safetensors(image_fe, image_fe_fixture(checkout, dinov2, repo), {"official": json.dumps(info)})
+    plateau = os.path.join(repo, "crates", "magvlaq-train", "tests", "fixtures", "official_plateau.json")
+    os.makedirs(os.path.dirname(plateau), exist_ok=True)
+    with open(plateau + ".tmp", "w") as fh:
+        json.dump({"official": info, **plateau_fixture(checkout)}, fh, indent=1)
+    os.replace(plateau + ".tmp", plateau)
+    print(head, aug, image_fe, plateau, settings)
 
 
 if __name__ == "__main__":

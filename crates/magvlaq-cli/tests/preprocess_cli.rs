@@ -222,7 +222,11 @@ fn assert_matches_official(ours_bytes: &[u8], fixture: &str, tol: &Tolerance) {
         assert_eq!(shape, want_shape, "{key}");
         assert!(max_diff(&got, &want) <= limit, "{key}: {} > {limit}", max_diff(&got, &want));
     }
-    assert_eq!(i32s(&ours, "lidar.grid_coord"), i32s(&theirs, "lidar.grid_coord"), "the same points, in the same order");
+    assert_eq!(
+        i32s(&ours, "lidar.grid_coord"),
+        i32s(&theirs, "lidar.grid_coord"),
+        "the same points, in the same order"
+    );
     let (shape, got) = f32s(&ours, "lidar.feat");
     let (_, want) = f32s(&theirs, "lidar.feat");
     assert_eq!(shape[1], 9);

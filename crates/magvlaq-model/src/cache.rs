@@ -10,7 +10,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
-use crate::encoders::dinov2::TokenGrid;
+use crate::encoders::dinov2::{PosInterpolation, TokenGrid};
 use crate::encoders::ImageEncoder;
 use crate::error::{ModelError, Result};
 use crate::preprocess::Preprocess;
@@ -182,6 +182,11 @@ impl PrefixCache {
         let f = Self::prefix_params(encoder, prefix, true);
         let mut h = f.hasher.unwrap_or_default();
         h.update(format!("{:?}|{}", encoder.out_blocks, self.preprocess_hash).as_bytes());
+        // The position-grid rule changes every token; the default's keys stay as they were.
+        let interpolation = encoder.vit.embeddings.interpolation;
+        if interpolation != PosInterpolation::Size {
+            h.update(format!("|{interpolation:?}").as_bytes());
+        }
         self.context = h.finalize().to_hex().to_string();
         self.bound_ids = ids;
         self.stats.rebinds += 1;

@@ -47,6 +47,12 @@ pub struct ImageBranchConfig {
     /// shallower blocks enter the fusion as the raw residual stream).
     #[serde(default)]
     pub final_norm: crate::encoders::dinov2::FinalNorm,
+    /// How the position grid is resized to the input's patch grid: `hf` (the default) or
+    /// `torch_hub` (the official MAG-VLAQ, which loads DINOv2 from torch-hub: the grid
+    /// resized by the scale factor `(side + 0.1) / 37`). Left out of the saved config when
+    /// default, so configs and caches of earlier runs keep their hashes.
+    #[serde(default, skip_serializing_if = "crate::encoders::dinov2::PosResize::is_default")]
+    pub pos_resize: crate::encoders::dinov2::PosResize,
     /// Camera images per ground sample, each resized to `input_size` squared on its own
     /// and joined side by side (the official nuScenes-AG loader: 6, 224 x 1344 from six
     /// cameras, 1,536 patch tokens). 1 (the default): the sample's images joined first and

@@ -136,7 +136,9 @@ fn image_branch(
     seed: u64,
     device: &Device,
 ) -> Result<ImageEncoder> {
-    let mut vit = Dinov2::new(&Dinov2Config::preset(cfg.preset, cfg.registers), seed, device)?;
+    let mut arch = Dinov2Config::preset(cfg.preset, cfg.registers);
+    arch.pos_interpolation = cfg.pos_resize.interpolation(cfg.registers);
+    let mut vit = Dinov2::new(&arch, seed, device)?;
     if let (Some(name), Some(resolve)) = (&cfg.weights, resolve) {
         let path = resolve(name)?;
         vit = load_dinov2(vit, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;

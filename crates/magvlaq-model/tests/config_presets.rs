@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use magvlaq_model::config::ModelConfig;
-use magvlaq_model::encoders::dinov2::Dinov2Preset;
+use magvlaq_model::encoders::dinov2::{Dinov2Preset, PosResize};
 use magvlaq_model::encoders::utonia::{CurveOrder, PatchRule};
 use magvlaq_model::head::{AggregatorKind, MagVlaqHead};
 use magvlaq_model::preprocess::{Normalization, Preprocess};
@@ -26,6 +26,9 @@ fn paper_and_demo_presets_load() {
         "the official UtoniaFE: stem trainable, drop_path 0.1"
     );
     assert!(paper.head.gem_mlp, "the official auxiliary heads are GeM -> MLP");
+    for branch in [&paper.image, &paper.aerial] {
+        assert_eq!(branch.pos_resize, PosResize::TorchHub, "the official code's torch-hub DINOv2");
+    }
     let head = MagVlaqHead::new(&paper.head, &burn::tensor::Device::flex()).unwrap();
     assert!(head.image_only.mlp.is_some() && head.lidar_only.mlp.is_some());
     // The official KITTI360-AG loader: mean 0.5 / std 0.22 on both branches, tiles
@@ -35,6 +38,7 @@ fn paper_and_demo_presets_load() {
     assert_eq!(paper.aerial.preprocess(), kitti.with_center_crop(256));
     let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
     assert_eq!(demo.aerial.preprocess(), Preprocess::square(112), "the demo keeps ImageNet, no crop");
+    assert_eq!(demo.image.pos_resize, PosResize::Hf, "the demo keeps HF's grid resize");
     let demo = ModelConfig::load(&preset("demo"), &[]).unwrap();
     assert_eq!(demo.image.weights.as_deref(), Some("dinov2-small"));
     assert_eq!(demo.head.descriptor_dim, 256);

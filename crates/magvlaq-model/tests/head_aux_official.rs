@@ -3,16 +3,16 @@
 //! L2), the two-layer LiDAR projection (`UtoniaFE.projs` then `Chart3D`) and Utonia's
 //! stochastic depth (the rates of `utonia/model.py`, timm's per-point `DropPath`).
 
-use std::path::Path;
+mod common;
 
 use burn::module::Param;
-use burn::nn::Linear;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
+use common::{load, tensor, torch_linear as linear};
 use magvlaq_model::aggregate::{DeltaQConfig, Gem, VlaqConfig};
 use magvlaq_model::encoders::utonia::drop_path::{block_rates, mask, Branch, DropPathDraw};
 use magvlaq_model::fusion::OdeFusionConfig;
 use magvlaq_model::head::{AggregatorKind, HeadConfig, MagVlaqHead, PointTokens};
-use magvlaq_model::weights::state_dict::{read_safetensors, StateDict};
+use magvlaq_model::weights::state_dict::StateDict;
 
 /// The fixture's sizes (the script's B, IMG_C, H, W, LIDAR_C, PLANE, TOKEN, OUT, COUNTS).
 const B: usize = 2;
@@ -26,22 +26,11 @@ const COUNTS: [usize; 2] = [4, 2];
 const TOL: f32 = 1e-5;
 
 fn fixture() -> StateDict {
-    read_safetensors(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/head/aux.safetensors")).unwrap()
+    load("head/aux.safetensors")
 }
 
 fn get<const K: usize>(sd: &StateDict, key: &str, dev: &Device) -> Tensor<K> {
-    let t = &sd[key];
-    let shape: [usize; K] = t.shape.clone().try_into().unwrap();
-    Tensor::from_data(TensorData::new(t.data.clone(), shape), dev)
-}
-
-/// torch Linear stores [out, in]; burn [in, out].
-fn linear(sd: &StateDict, prefix: &str, dev: &Device) -> Linear {
-    let w: Tensor<2> = get(sd, &format!("{prefix}.weight"), dev);
-    Linear {
-        weight: Param::from_tensor(w.transpose()),
-        bias: Some(Param::from_tensor(get(sd, &format!("{prefix}.bias"), dev))),
-    }
+    tensor(&sd[key], dev)
 }
 
 /// mm.py's `MLP` (seq.0 Linear, seq.1 LayerNorm, seq.3 Linear) into a GeM head.

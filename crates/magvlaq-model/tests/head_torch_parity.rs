@@ -1,14 +1,14 @@
 //! VLAQ, DeltaQ (+ the scale-and-clamp), the ODE fusion and GeM against fixtures produced
 //! by the official MAG-VLAQ PyTorch modules (tools/make_head_fixtures.py).
 
-use std::path::Path;
+mod common;
 
 use burn::module::Param;
-use burn::nn::Linear;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
+use common::{load, tensor, torch_linear as linear};
 use magvlaq_model::aggregate::{DeltaQ, DeltaQConfig, Gem, GemConfig, Vlaq, VlaqConfig};
 use magvlaq_model::fusion::{OdeFusion, OdeFusionConfig};
-use magvlaq_model::weights::state_dict::{read_safetensors, StateDict};
+use magvlaq_model::weights::state_dict::StateDict;
 
 const B: usize = 2;
 const N: usize = 5;
@@ -20,22 +20,11 @@ const R: usize = 3;
 const TOL: f32 = 1e-5;
 
 fn fixture() -> StateDict {
-    read_safetensors(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/head/head.safetensors")).unwrap()
+    load("head/head.safetensors")
 }
 
 fn get<const K: usize>(sd: &StateDict, key: &str, dev: &Device) -> Tensor<K> {
-    let t = &sd[key];
-    let shape: [usize; K] = t.shape.clone().try_into().unwrap();
-    Tensor::from_data(TensorData::new(t.data.clone(), shape), dev)
-}
-
-/// torch Linear stores [out, in]; burn [in, out].
-fn linear(sd: &StateDict, prefix: &str, dev: &Device) -> Linear {
-    let w: Tensor<2> = get(sd, &format!("{prefix}.weight"), dev);
-    Linear {
-        weight: Param::from_tensor(w.transpose()),
-        bias: Some(Param::from_tensor(get(sd, &format!("{prefix}.bias"), dev))),
-    }
+    tensor(&sd[key], dev)
 }
 
 fn assert_close<const K: usize>(got: Tensor<K>, want: Tensor<K>, what: &str) {

@@ -166,3 +166,32 @@ fn lidar_positions_reach_the_head() {
     assert_eq!(d.dims(), [2, 64]);
     unit_rows(d);
 }
+
+/// `image.pos_resize` / `aerial.pos_resize` reach the encoders (torch-hub's scale-factor
+/// rule, the paper preset's), change the ground tokens, and key the frozen-prefix cache
+/// apart; the default (HF's rule) keeps the cache keys of earlier builds.
+#[test]
+fn the_position_grid_rule_reaches_the_encoders_and_the_cache() {
+    use magvlaq_model::cache::PrefixCache;
+    use magvlaq_model::encoders::dinov2::PosInterpolation;
+    let dev = Device::flex();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny.toml");
+    let hub = ["image.pos_resize=\"torch_hub\"".into(), "aerial.pos_resize=\"torch_hub\"".into()];
+    let hf_model = MagVlaq::new(&ModelConfig::load(&path, &[]).unwrap(), None, &dev).unwrap();
+    let hub_model = MagVlaq::new(&ModelConfig::load(&path, &hub).unwrap(), None, &dev).unwrap();
+    assert_eq!(hf_model.image.vit.embeddings.interpolation, PosInterpolation::Size);
+    for enc in [&hub_model.image, &hub_model.aerial] {
+        assert_eq!(enc.vit.embeddings.interpolation, PosInterpolation::ScaleOffset(0.1));
+    }
+    // 28 px = a 2 x 2 grid from the stored 37 x 37: the two rules give other tokens.
+    let x = images(1, 3, &dev);
+    let a = hf_model.image.tokens(x.clone()).unwrap().pop().unwrap().into_data().try_to_vec::<f32>().unwrap();
+    let b = hub_model.image.tokens(x.clone()).unwrap().pop().unwrap().into_data().try_to_vec::<f32>().unwrap();
+    assert!(a.iter().zip(&b).any(|(p, q)| (p - q).abs() > 1e-3), "the rule changes the tokens");
+    let key = |model: &MagVlaq| {
+        let mut cache = PrefixCache::in_memory("test");
+        cache.bind(&model.image, model.image.frozen_prefix());
+        cache.key(x.clone().into_data()).unwrap()
+    };
+    assert_ne!(key(&hf_model), key(&hub_model), "cached features of one rule never serve the other");
+}

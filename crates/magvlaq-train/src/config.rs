@@ -12,6 +12,7 @@ use magvlaq_model::embed::Drop;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::optim::{PlateauSettings, ReduceLrOnPlateau};
 use crate::run::EpochRecord;
 
 /// Temperature of the contrastive term: 0.07, MoCo's and SupCon's default.
@@ -131,6 +132,16 @@ impl PlateauConfig {
         let now = of(current)?;
         let started = history.iter().chain(std::iter::once(current)).filter_map(of).any(|m| m >= self.start_at);
         started.then_some(now)
+    }
+
+    /// A fresh scheduler with these settings (mode max, torch's threshold, cooldown and eps).
+    pub fn scheduler(&self) -> Result<ReduceLrOnPlateau> {
+        ReduceLrOnPlateau::with_settings(PlateauSettings {
+            factor: self.factor,
+            patience: self.patience,
+            min_lr: self.min_lr,
+            ..PlateauSettings::default()
+        })
     }
 }
 

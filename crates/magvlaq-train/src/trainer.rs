@@ -19,7 +19,7 @@ use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
 use crate::mining::{random_triplets, select_triplets, tiles_to_embed, MiningPlan, NegativeMining, Rows, Triplet};
-use crate::optim::{GroupedAdam, ParamGroup, PlateauSettings, ReduceLrOnPlateau, WeightEma};
+use crate::optim::{GroupedAdam, ParamGroup, WeightEma};
 use crate::rng::Rng;
 use crate::run::{EpochRecord, MetricsLog, RunDir, RunState, EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE};
 use crate::step::{train_step, StepContext};
@@ -299,12 +299,7 @@ pub fn train(
                 best_score: None,
                 best_epoch: None,
                 epochs_since_best: 0,
-                plateau: ReduceLrOnPlateau::with_settings(PlateauSettings {
-                    factor: t.plateau.factor,
-                    patience: t.plateau.patience,
-                    min_lr: t.plateau.min_lr,
-                    ..PlateauSettings::default()
-                })?,
+                plateau: t.plateau.scheduler()?,
                 history: Vec::new(),
                 finished: false,
                 stop_reason: None,

@@ -60,8 +60,8 @@ impl ImageEncoder {
         self.mode.first_trainable_block(self.vit.blocks.len()).min(last + 1)
     }
 
-    /// Patch tokens of each output block, final-normed (all, or the deepest only with
-    /// [`FinalNorm::LastBlock`]), CLS and registers dropped.
+    /// Patch tokens of each output block, final-normed (all, or only the network's last
+    /// block with [`FinalNorm::LastBlock`]), CLS and registers dropped.
     /// images: [B, 3, H, W] -> one [B, N, C] per output block, N = (H/14)(W/14)
     pub fn tokens(&self, images: Tensor<4>) -> Result<Vec<Tensor<3>>> {
         self.vit.tokens_with(images, &self.out_blocks, self.final_norm)

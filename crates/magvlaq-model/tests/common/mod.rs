@@ -23,6 +23,17 @@ pub fn tensor<const D: usize>(t: &RawTensor, device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(t.data.clone(), shape), device)
 }
 
+/// A torch `nn.Linear` of a fixture (`{prefix}.weight` `[out, in]`, `{prefix}.bias`) as a
+/// burn Linear (`[in, out]`).
+pub fn torch_linear(sd: &StateDict, prefix: &str, device: &Device) -> magvlaq_model::burn::nn::Linear {
+    use magvlaq_model::burn::module::Param;
+    let w: Tensor<2> = tensor(&sd[&format!("{prefix}.weight")], device);
+    magvlaq_model::burn::nn::Linear {
+        weight: Param::from_tensor(w.transpose()),
+        bias: Some(Param::from_tensor(tensor(&sd[&format!("{prefix}.bias")], device))),
+    }
+}
+
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32")
 }

@@ -8,7 +8,7 @@ pub mod fast;
 pub mod model;
 pub mod train_op;
 
-pub use config::{Dinov2Config, Dinov2Preset, FfnKind, FinalNorm, PosInterpolation};
+pub use config::{Dinov2Config, Dinov2Preset, FfnKind, FinalNorm, PosInterpolation, PosResize};
 pub use model::{Dinov2, FastBlocks};
 
 /// Token layout of one input size: `prefix` CLS/register tokens, then an `h x w` patch grid.

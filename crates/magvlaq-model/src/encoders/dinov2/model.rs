@@ -197,7 +197,8 @@ impl Dinov2 {
     }
 
     /// Orders kept raw block outputs and drops CLS and registers; `norm` says which pass
-    /// through the final LayerNorm (every one, or only the deepest of `out_blocks`).
+    /// through the final LayerNorm (every one, or only the network's last block when kept:
+    /// the official `ImageFE.forward_dino` tests `i == len(blocks) - 1`).
     pub fn select_with(
         &self,
         kept: Vec<(usize, Tensor<3>)>,
@@ -205,12 +206,12 @@ impl Dinov2 {
         out_blocks: &[usize],
         norm: FinalNorm,
     ) -> Vec<Tensor<3>> {
-        let deepest = out_blocks.iter().copied().max();
+        let network_last = self.blocks.len().checked_sub(1);
         out_blocks
             .iter()
             .filter_map(|b| kept.iter().find(|(i, _)| i == b))
             .map(|(b, x)| match norm {
-                FinalNorm::LastBlock if Some(*b) != deepest => x.clone().narrow(1, grid.prefix, grid.h * grid.w),
+                FinalNorm::LastBlock if Some(*b) != network_last => x.clone().narrow(1, grid.prefix, grid.h * grid.w),
                 _ => self.patch_tokens(x.clone(), grid),
             })
             .collect()
