@@ -218,14 +218,22 @@ fn fused_patch_attention_matches_burn_attention() {
             [PatchGroup { len: 37, count: 2 }, PatchGroup { len: 5, count: 1 }, PatchGroup { len: 16, count: 1 }];
         let p: usize = groups.iter().map(|g| g.len * g.count).sum();
         let qkv = Tensor::<2>::random([p, 3 * c], Distribution::Normal(0.0, 2.0), &device);
-        let fused = patch_attention(&values(qkv.clone()), heads, d, &groups);
-        let portable = patch_attention_with(Kernel::Portable, &values(qkv.clone()), heads, d, &groups);
+        let x = values(qkv.clone());
         let reference = values(burn_patch_attention(qkv, heads, d, &groups));
-        let err = max_abs_diff(&fused, &reference);
+        let err = max_abs_diff(&patch_attention(&x, heads, d, &groups), &reference);
         assert!(err < 1e-5, "heads {heads} dim {d}: {err}");
-        let err = max_abs_diff(&portable, &reference);
-        assert!(err < 1e-5, "portable kernel, heads {heads} dim {d}: {err}");
+        // Every kernel this CPU can run, each against the reference and the portable one.
+        let portable = patch_attention_with(Kernel::Portable, &x, heads, d, &groups);
+        for kernel in [Kernel::Portable, Kernel::Avx2, Kernel::Avx512].into_iter().filter(|k| k.available()) {
+            let out = patch_attention_with(kernel, &x, heads, d, &groups);
+            let err = max_abs_diff(&out, &reference);
+            assert!(err < 1e-5, "{kernel:?} kernel, heads {heads} dim {d}: {err}");
+            assert!(max_abs_diff(&out, &portable) < 1e-5, "{kernel:?} against the portable kernel");
+        }
     }
+    let tested: Vec<Kernel> =
+        [Kernel::Portable, Kernel::Avx2, Kernel::Avx512].into_iter().filter(|k| k.available()).collect();
+    eprintln!("attention kernels tested on this CPU: {tested:?} (Auto = {:?})", Kernel::Auto.resolved());
 }
 
 #[test]

@@ -3,8 +3,11 @@
 //! projection output `[P, 3, H, d]` row-major (q and k already rotated where a model
 //! rotates them); the result is `softmax(q k^T / sqrt(d)) v` per group and head,
 //! `[P, H * d]`. (group, head) jobs run on the rayon pool; the AVX-512 kernel is used
-//! where the CPU has it, else the portable one.
+//! where the CPU has it, else the AVX2 + FMA one, else the portable one.
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
 mod avx512;
 mod portable;
 
@@ -18,10 +21,35 @@ use crate::kernels::SharedMut;
 /// Which kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
-    /// Picked from the CPU at run time.
+    /// Picked from the CPU at run time: AVX-512, else AVX2 + FMA, else portable.
     Auto,
     /// The auto-vectorised kernel (compiled for AVX2 + FMA where available).
     Portable,
+    /// The 8-lane AVX2 + FMA kernel (x86-64 CPUs that have both).
+    Avx2,
+    /// The 16-lane AVX-512F kernel (x86-64 CPUs that have it).
+    Avx512,
+}
+
+impl Kernel {
+    /// Whether this CPU can run the kernel (Auto and Portable always).
+    pub fn available(self) -> bool {
+        match self {
+            Kernel::Auto | Kernel::Portable => true,
+            Kernel::Avx2 => has_avx2_fma(),
+            Kernel::Avx512 => has_avx512(),
+        }
+    }
+
+    /// The kernel [`Kernel::Auto`] resolves to on this CPU (others: themselves).
+    pub fn resolved(self) -> Kernel {
+        match self {
+            Kernel::Auto if has_avx512() => Kernel::Avx512,
+            Kernel::Auto if has_avx2_fma() => Kernel::Avx2,
+            Kernel::Auto => Kernel::Portable,
+            k => k,
+        }
+    }
 }
 
 /// One (patch, head) job of a kernel: `len` slots from slot `start` of `qkv` `[P, 3, H, d]`.
@@ -110,17 +138,31 @@ pub fn patch_attention_into(
     let (jobs, slots) = jobs(groups, heads);
     assert!(qkv.len() >= slots * 3 * c, "qkv has {} values for {slots} slots of 3 x {c}", qkv.len());
     crate::kernels::dense::sized(out, slots * c);
-    if kernel == Kernel::Auto && has_avx512() {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let ptr = SharedMut::new(out);
-            jobs.par_iter().for_each_init(avx512::Scratch::new, |scratch, &(start, len, head)| {
-                let job = Job { qkv, start, len, head, heads, d };
-                // SAFETY: AVX-512F was detected; `out` is [slots, C] and jobs write
-                // disjoint (rows, head) blocks.
-                unsafe { avx512::head_job(job, ptr.get(), scratch) };
-            });
-            return;
+    let kernel = kernel.resolved();
+    assert!(kernel.available(), "the {kernel:?} attention kernel needs a CPU that has it");
+    #[cfg(target_arch = "x86_64")]
+    {
+        let ptr = SharedMut::new(out);
+        match kernel {
+            Kernel::Avx512 => {
+                jobs.par_iter().for_each_init(avx512::Scratch::new, |scratch, &(start, len, head)| {
+                    let job = Job { qkv, start, len, head, heads, d };
+                    // SAFETY: AVX-512F was detected (asserted above); `out` is [slots, C]
+                    // and jobs write disjoint (rows, head) blocks.
+                    unsafe { avx512::head_job(job, ptr.get(), scratch) };
+                });
+                return;
+            }
+            Kernel::Avx2 => {
+                jobs.par_iter().for_each_init(avx2::Scratch::new, |scratch, &(start, len, head)| {
+                    let job = Job { qkv, start, len, head, heads, d };
+                    // SAFETY: AVX2 and FMA were detected (asserted above); `out` is
+                    // [slots, C] and jobs write disjoint (rows, head) blocks.
+                    unsafe { avx2::head_job(job, ptr.get(), scratch) };
+                });
+                return;
+            }
+            Kernel::Auto | Kernel::Portable => {}
         }
     }
     let avx2 = has_avx2_fma();
