@@ -180,6 +180,14 @@ fn i32s(st: &SafeTensors, key: &str) -> (Vec<usize>, Vec<i32>) {
     (v.shape().to_vec(), v.data().chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().unwrap())).collect())
 }
 
+/// The preprocess file of a world made fresh from `world` (in a temporary folder).
+fn preprocess_fresh_world(world: &SynthConfig, dataset: &str, extra: &[&str]) -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("world");
+    generate(world, &root, &|_| {}).unwrap();
+    preprocess(dataset, &root, &dir.path().join("sample.safetensors"), extra).unwrap()
+}
+
 /// How far magvlaq's tensors may be from the official loader's.
 struct Tolerance {
     /// Max |difference| of the normalised images.
@@ -251,9 +259,6 @@ fn assert_matches_official(ours_bytes: &[u8], fixture: &str, tol: &Tolerance) {
 /// magvlaq writes the same tensors, images and points bit for bit.
 #[test]
 fn a_kitti_sample_equals_the_official_loaders_tensors() {
-    let dir = tempfile::tempdir().unwrap();
-    let world = dir.path().join("world");
-    generate(&SynthConfig::preset(Preset::Tiny, 2), &world, &|_| {}).unwrap();
     let sets = [
         "--set",
         "image.normalization=\"MagVlaqLoader\"",
@@ -266,7 +271,7 @@ fn a_kitti_sample_equals_the_official_loaders_tensors() {
         "--index",
         "3",
     ];
-    let ours = preprocess("kitti360-ag", &world, &dir.path().join("s.safetensors"), &sets).unwrap();
+    let ours = preprocess_fresh_world(&SynthConfig::preset(Preset::Tiny, 2), "kitti360-ag", &sets);
     assert_matches_official(&ours, "official_kitti360_sample.safetensors", &EXACT);
 }
 
@@ -277,11 +282,9 @@ fn a_kitti_sample_equals_the_official_loaders_tensors() {
 /// the same tensors, up to the JPEG decoders.
 #[test]
 fn a_nuscenes_sample_equals_the_official_loaders_tensors() {
-    let dir = tempfile::tempdir().unwrap();
-    let world = dir.path().join("world");
-    generate(&SynthConfig::preset_for(Preset::Tiny, Layout::NuscenesAg, 0), &world, &|_| {}).unwrap();
     let sets = ["--index", "0", "--set", "image.panels=6"];
-    let ours = preprocess("nuscenes-ag", &world, &dir.path().join("n.safetensors"), &sets).unwrap();
+    let ours =
+        preprocess_fresh_world(&SynthConfig::preset_for(Preset::Tiny, Layout::NuscenesAg, 0), "nuscenes-ag", &sets);
     assert_matches_official(&ours, "official_nuscenes_sample.safetensors", &JPEG);
 }
 

@@ -6,6 +6,9 @@
 //! where the CPU has it, else the AVX2 + FMA one, else the portable one.
 
 #[cfg(target_arch = "x86_64")]
+#[macro_use]
+mod lanes;
+#[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
