@@ -40,6 +40,11 @@ export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 cargo test --release --workspace "$@"
 
+# Which SIMD paths the kernel tests ran on this CPU (the test prints them; cargo keeps a
+# passing test's output to itself).
+cargo test --release -p magvlaq-model --test utonia_ops fused_patch_attention_matches_burn_attention \
+    -- --nocapture 2>&1 | grep "attention kernels tested" || true
+
 # One feature set (crates/magvlaq-hack): after the tests, building the demo's binary or one
 # crate's examples alone must compile nothing. If it does, a dependency's features differ
 # between commands: regenerate the hack crate (README, Workspace).

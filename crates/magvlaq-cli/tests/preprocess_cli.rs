@@ -98,24 +98,29 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
+/// Test query 3 of the tiny KITTI360-AG world with the official loader's statistics, a 40 px
+/// centre crop of the tiles (the tiny preset's 28 px input) and, last, the fisheye pair's
+/// colours.
+const KITTI_OFFICIAL: [&str; 10] = [
+    "--index",
+    "3",
+    "--set",
+    "image.normalization=\"MagVlaqLoader\"",
+    "--set",
+    "aerial.normalization=\"MagVlaqLoader\"",
+    "--set",
+    "aerial.center_crop=40",
+    "--set",
+    "lidar.colours=\"fisheye_pair\"",
+];
+
 #[test]
 fn a_kitti_sample_is_what_the_official_transforms_make_of_its_files() {
     let dir = tempfile::tempdir().unwrap();
     let world = dir.path().join("world");
     generate(&SynthConfig::preset(Preset::Tiny, 2), &world, &|_| {}).unwrap();
     let out = dir.path().join("s.safetensors");
-    let crop = "40";
-    let sets = [
-        "--set",
-        "image.normalization=\"MagVlaqLoader\"",
-        "--set",
-        "aerial.normalization=\"MagVlaqLoader\"",
-        "--set",
-        &format!("aerial.center_crop={crop}"),
-        "--index",
-        "3",
-    ];
-    let bytes = preprocess("kitti360-ag", &world, &out, &sets).unwrap();
+    let bytes = preprocess("kitti360-ag", &world, &out, &KITTI_OFFICIAL[..8]).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let m = meta(&bytes);
     assert_eq!(m["format"], "magvlaq-preprocess-v1");
@@ -259,19 +264,7 @@ fn assert_matches_official(ours_bytes: &[u8], fixture: &str, tol: &Tolerance) {
 /// magvlaq writes the same tensors, images and points bit for bit.
 #[test]
 fn a_kitti_sample_equals_the_official_loaders_tensors() {
-    let sets = [
-        "--set",
-        "image.normalization=\"MagVlaqLoader\"",
-        "--set",
-        "aerial.normalization=\"MagVlaqLoader\"",
-        "--set",
-        "aerial.center_crop=40",
-        "--set",
-        "lidar.colours=\"fisheye_pair\"",
-        "--index",
-        "3",
-    ];
-    let ours = preprocess_fresh_world(&SynthConfig::preset(Preset::Tiny, 2), "kitti360-ag", &sets);
+    let ours = preprocess_fresh_world(&SynthConfig::preset(Preset::Tiny, 2), "kitti360-ag", &KITTI_OFFICIAL);
     assert_matches_official(&ours, "official_kitti360_sample.safetensors", &EXACT);
 }
 
