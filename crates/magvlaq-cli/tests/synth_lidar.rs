@@ -98,7 +98,8 @@ fn nuscenes_points_take_their_colours_from_the_six_cameras() {
     assert!(lit * 4 > want.len(), "the six cameras see much of the scan: {lit} of {}", want.len());
     // `none`, a dropped camera, or no colouring asked: no colours.
     assert!(load_ground_raw(&view, 0, None, Some(PointColours::Uncoloured)).unwrap().colours.is_none());
-    let no_cam = load_ground_raw(&view, 0, Some(magvlaq_model::embed::Drop::Camera), Some(PointColours::GroundCamera));
+    let no_cam =
+        load_ground_raw(&view, 0, Some(magvlaq_model::embed::SensorDrop::Camera), Some(PointColours::GroundCamera));
     assert!(no_cam.unwrap().colours.is_none());
     // The fisheye pair is KITTI's: refused on nuScenes, not silently ignored.
     let e = load_ground_raw(&view, 0, None, Some(PointColours::FisheyePair)).unwrap_err().to_string();

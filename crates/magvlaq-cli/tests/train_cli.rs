@@ -7,11 +7,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use magvlaq_localize::TrainedModel;
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::encoders::utonia::weights::utonia_state_dict;
 use magvlaq_model::weights::state_dict::read_safetensors;
 use magvlaq_synth::{generate, Preset, SynthConfig};
-use magvlaq_train::localize::TrainedModel;
 
 const EPOCHS: usize = 4;
 /// Longest wait for the run to reach the second epoch.

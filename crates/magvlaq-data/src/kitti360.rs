@@ -53,6 +53,18 @@ pub enum KittiCamera {
     Fisheye0203,
 }
 
+impl std::str::FromStr for KittiCamera {
+    type Err = DataError;
+    /// `image00` (or `00`) and `fisheye0203` (or `0203`).
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "image00" | "00" => Ok(Self::Image00),
+            "fisheye0203" | "0203" => Ok(Self::Fisheye0203),
+            other => Err(DataError::BadConfig(format!("unknown camera {other:?} (image00 | fisheye0203)"))),
+        }
+    }
+}
+
 /// Options of the KITTI360-AG reader.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

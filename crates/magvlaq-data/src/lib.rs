@@ -26,6 +26,7 @@ pub mod nuscenes;
 pub mod nuscenes_camera;
 pub mod oxts;
 pub mod points;
+pub mod rng;
 pub mod split;
 pub mod tiles;
 pub mod types;

@@ -145,6 +145,19 @@ pub enum PointFormat {
     NuScenes5,
 }
 
+impl FromStr for PointFormat {
+    type Err = DataError;
+    /// `xyz`, `xyzi` or `nuscenes5` (any case, surrounding blanks ignored).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "xyz" => Ok(Self::Xyz),
+            "xyzi" => Ok(Self::Xyzi),
+            "nuscenes5" => Ok(Self::NuScenes5),
+            other => Err(DataError::BadConfig(format!("unknown point format {other:?} (xyz | xyzi | nuscenes5)"))),
+        }
+    }
+}
+
 impl PointFormat {
     /// float32 values per point.
     pub fn floats(&self) -> usize {
@@ -205,4 +218,31 @@ pub struct TileRecord {
     pub zone: UtmZone,
     /// One image per selected map type, in `MapSelection::types()` order.
     pub images: Vec<(MapType, PathBuf)>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kitti360::KittiCamera;
+
+    /// Every name a user, a config or the service's form may give parses to one variant,
+    /// serde's own name included; anything else is an error naming the choices.
+    #[test]
+    fn point_formats_and_cameras_parse_from_their_names() {
+        for (name, want) in
+            [("xyz", PointFormat::Xyz), (" XYZI ", PointFormat::Xyzi), ("nuscenes5", PointFormat::NuScenes5)]
+        {
+            assert_eq!(name.parse::<PointFormat>().expect("parses"), want);
+            let serde_name = serde_json::to_string(&want).expect("json");
+            assert_eq!(serde_name.trim_matches('"').parse::<PointFormat>().expect("serde's name"), want);
+        }
+        let e = "xyzrgb".parse::<PointFormat>().expect_err("unknown");
+        assert!(e.to_string().contains("xyz | xyzi | nuscenes5"), "{e}");
+        for (name, want) in
+            [("image00", KittiCamera::Image00), ("00", KittiCamera::Image00), ("0203", KittiCamera::Fisheye0203)]
+        {
+            assert_eq!(name.parse::<KittiCamera>().expect("parses"), want);
+        }
+        assert!("fisheye".parse::<KittiCamera>().is_err());
+    }
 }

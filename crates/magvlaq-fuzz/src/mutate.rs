@@ -2,21 +2,17 @@
 //! interesting values, inserts, deletes, copies, splices with other corpus entries) plus
 //! number swaps for text formats. Deterministic: the same seed gives the same inputs.
 
-/// SplitMix64: small, fast, seedable.
+/// The workspace's SplitMix64 stream ([`magvlaq_data::rng`]), seeded directly.
 #[derive(Debug, Clone)]
-pub struct Rng(u64);
+pub struct Rng(magvlaq_data::rng::SplitMix64);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self(seed)
+        Self(magvlaq_data::rng::SplitMix64::from_state(seed))
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in `0..n` (`n > 0`).

@@ -72,6 +72,77 @@ impl<V: Clone> SharedMap<V> {
     }
 }
 
+/// Subdirectory of a disk cache's source memo: one file per source, holding its entry key.
+const SOURCES_DIR: &str = "sources";
+/// Length of an entry key (BLAKE3, hex).
+const KEY_HEX_LEN: usize = 64;
+
+/// Where entries came from: a *source* (a string naming every file and setting an input
+/// is prepared from, with each file's size and modification time) mapped to the key of
+/// the entry it gave under one context, so that a later lookup serves the entry before
+/// the input is read, decoded or prepared. In memory (shared by clones) and, for a disk
+/// cache, one small file per source under `sources/` (a later process skips the read
+/// too). An unreadable memo file is a miss, never an error.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SourceMemo {
+    /// Source index key -> entry key.
+    keys: SharedMap<String>,
+    /// `<cache dir>/sources` (none: memory only).
+    dir: Option<PathBuf>,
+}
+
+impl SourceMemo {
+    /// A memo in memory, and under `<disk>/sources` when given.
+    pub(crate) fn new(disk: Option<&Path>) -> Self {
+        Self { keys: SharedMap::default(), dir: disk.map(|d| d.join(SOURCES_DIR)) }
+    }
+
+    /// The index key of `source` under `context`.
+    fn index(context: &str, source: &str) -> String {
+        let mut h = blake3::Hasher::new();
+        h.update(context.as_bytes());
+        h.update(b"\0source\0");
+        h.update(source.as_bytes());
+        h.finalize().to_hex().to_string()
+    }
+
+    fn path(&self, index: &str) -> Option<PathBuf> {
+        self.dir.as_ref().map(|d| d.join(format!("{index}.key")))
+    }
+
+    /// The entry key `source` gave under `context`, from memory or disk.
+    pub(crate) fn get(&self, context: &str, source: &str) -> Option<String> {
+        let index = Self::index(context, source);
+        if let Some(key) = self.keys.get(&index) {
+            return Some(key);
+        }
+        let text = std::fs::read_to_string(self.path(&index)?).ok()?;
+        let key = text.trim();
+        let valid = key.len() == KEY_HEX_LEN && key.bytes().all(|b| b.is_ascii_hexdigit());
+        valid.then(|| {
+            self.keys.insert(index, key.to_string());
+            key.to_string()
+        })
+    }
+
+    /// Remembers that `source` gave the entry `key` under `context` (memory, and disk
+    /// when the cache is on disk; written atomically).
+    pub(crate) fn remember(&self, context: &str, source: &str, key: &str) -> Result<()> {
+        let index = Self::index(context, source);
+        if self.keys.get(&index).as_deref() == Some(key) {
+            return Ok(());
+        }
+        if let Some(path) = self.path(&index) {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+            }
+            crate::weights::state_dict::write_file_atomic(&path, key.as_bytes())?;
+        }
+        self.keys.insert(index, key.to_string());
+        Ok(())
+    }
+}
+
 /// Hit/miss counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct CacheStats {
@@ -91,6 +162,8 @@ pub struct PrefixCache {
     disk: Option<PathBuf>,
     /// Shared by clones (several runs, or threads, serve from one store).
     memory: SharedMap<CachedPrefix>,
+    /// Which entry each image file gave (see [`lookup_source`](Self::lookup_source)).
+    sources: SourceMemo,
     /// Parameter ids + prefix length of the encoder the fingerprint was computed for.
     bound_ids: Vec<u64>,
     context: String,
@@ -123,6 +196,7 @@ impl PrefixCache {
             preprocess_hash: preprocess_hash.to_string(),
             disk: None,
             memory: SharedMap::default(),
+            sources: SourceMemo::default(),
             bound_ids: Vec::new(),
             context: String::new(),
             stats: CacheStats::default(),
@@ -144,6 +218,7 @@ impl PrefixCache {
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
         let mut cache = Self::in_memory(preprocess_hash);
         cache.disk = Some(dir.to_path_buf());
+        cache.sources = SourceMemo::new(Some(dir));
         Ok(cache)
     }
 
@@ -229,23 +304,49 @@ impl PrefixCache {
 
     /// Looks an entry up in memory, then on disk.
     pub fn get(&mut self, key: &str) -> Result<Option<CachedPrefix>> {
+        let found = self.fetch(key);
+        match found {
+            Some(_) => self.stats.hits += 1,
+            None => self.stats.misses += 1,
+        }
+        Ok(found)
+    }
+
+    /// The entry of `key` from memory or disk, uncounted.
+    fn fetch(&self, key: &str) -> Option<CachedPrefix> {
         if let Some(e) = self.memory.get(key) {
-            self.stats.hits += 1;
-            return Ok(Some(e));
+            return Some(e);
         }
-        if let Some(path) = self.path(key).filter(|p| p.is_file()) {
-            // A torn or foreign file is a miss: the entry is recomputed and rewritten.
-            let dict = read_safetensors(&path)
-                .map_err(|e| tracing::warn!("image cache entry {} unreadable ({e}); recomputing it", path.display()))
-                .ok();
-            if let Some(entry) = dict.as_ref().and_then(decode_entry) {
-                self.stats.hits += 1;
-                self.memory.insert(key.to_string(), entry.clone());
-                return Ok(Some(entry));
-            }
+        let path = self.path(key).filter(|p| p.is_file())?;
+        // A torn or foreign file is a miss: the entry is recomputed and rewritten.
+        let dict = read_safetensors(&path)
+            .map_err(|e| tracing::warn!("image cache entry {} unreadable ({e}); recomputing it", path.display()))
+            .ok()?;
+        let entry = decode_entry(&dict)?;
+        self.memory.insert(key.to_string(), entry.clone());
+        Some(entry)
+    }
+
+    /// The entry that the image of `source` gave before under the bound context (see
+    /// [`bind`](Self::bind)), in memory or on disk, or None: never seen, the entry is
+    /// gone or unreadable, or nothing is bound. A hit lets the caller skip reading and
+    /// preprocessing the image (a 320 px tile's PNG decode and resize cost about as much
+    /// as the rest of its share of a cached training step).
+    pub fn lookup_source(&mut self, source: &str) -> Option<CachedPrefix> {
+        if self.context.is_empty() {
+            return None;
         }
-        self.stats.misses += 1;
-        Ok(None)
+        let entry = self.fetch(&self.sources.get(&self.context, source)?)?;
+        self.stats.hits += 1;
+        Some(entry)
+    }
+
+    /// Remembers that the image of `source` has the entry `key` under the bound context.
+    pub fn remember_source(&self, source: &str, key: &str) -> Result<()> {
+        if self.context.is_empty() {
+            return Ok(());
+        }
+        self.sources.remember(&self.context, source, key)
     }
 
     /// Stores an entry (and writes it to disk for a disk cache).

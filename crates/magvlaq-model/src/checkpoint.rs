@@ -28,6 +28,47 @@ pub struct CheckpointMeta {
     pub generator: String,
 }
 
+/// The weights file of a checkpoint folder (a run's `best/`, an epoch checkpoint).
+pub const MODEL_FILE: &str = "model.safetensors";
+/// A run folder's best-validation model.
+pub const BEST_DIR: &str = "best";
+/// Where a run writes its next `best/` before swapping it in.
+pub const BEST_STAGING_DIR: &str = "best.new";
+
+/// A run folder's best model: `best/model.safetensors`, or, when a crash cut the swap of
+/// a new best model between its two renames (no `best/`), the complete staged copy in
+/// `best.new/`.
+pub fn best_model(run: &Path) -> PathBuf {
+    let best = run.join(BEST_DIR);
+    let staged = run.join(BEST_STAGING_DIR);
+    if !best.exists() && staged.join(MODEL_FILE).is_file() {
+        return staged.join(MODEL_FILE);
+    }
+    best.join(MODEL_FILE)
+}
+
+/// A checkpoint path as users give it, to its weights file: a weights file itself
+/// (`model.safetensors` with its `model.json`), a run folder (its best model, see
+/// [`best_model`]) or a folder holding `model.safetensors`. The one place every command
+/// that loads a trained model (embed, eval, index, localize, serve) resolves its path.
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.is_dir() {
+        return Err(ModelError::Checkpoint { path: path.to_path_buf(), reason: "no such file or folder".into() });
+    }
+    for candidate in [best_model(path), path.join(MODEL_FILE)] {
+        if candidate.is_file() {
+            return Ok(candidate);
+        }
+    }
+    Err(ModelError::Checkpoint {
+        path: path.to_path_buf(),
+        reason: format!("no {MODEL_FILE} in it or in its {BEST_DIR}/ folder (is the run finished?)"),
+    })
+}
+
 /// The JSON path beside a weights path.
 pub fn meta_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")

@@ -1,9 +1,11 @@
 //! Descriptors of a whole dataset split, ground or aerial side, batch by batch: the
 //! library call behind `magvlaq embed` (and the evaluation that follows it).
 
+use std::path::Path;
+
 use burn::tensor::{Device, Tensor};
 use magvlaq_data::calib::Kitti360Calib;
-use magvlaq_data::imageio::{hconcat, RgbImage};
+use magvlaq_data::imageio::{hconcat, read_rgb, RgbImage};
 use magvlaq_data::kitti360::FISHEYE_SUBDIR;
 use magvlaq_data::lidar::colour::{
     colour_points, colour_points_pinhole, split_fisheye_pair, ColourSource, PointColours,
@@ -19,7 +21,7 @@ use crate::error::{ModelError, Result};
 use crate::lidar_cache::Scan;
 use crate::magvlaq::{BranchCaches, MagVlaq};
 use crate::preprocess::Preprocess;
-use crate::scan_source::load_ground_scans;
+use crate::scan_source::{file_identity, load_ground_scans};
 
 /// Which branch embeds the split.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -32,7 +34,7 @@ pub enum Side {
 /// A sensor dropped at test time (the paper's "camera fail" / "LiDAR fail").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Drop {
+pub enum SensorDrop {
     Camera,
     Lidar,
 }
@@ -41,7 +43,7 @@ pub enum Drop {
 #[derive(Debug, Clone, PartialEq)]
 pub struct EmbedOptions {
     pub batch: usize,
-    pub drop: Option<Drop>,
+    pub drop: Option<SensorDrop>,
     /// Sampling and channels; the voxel size is always the model's (`lidar.voxel_m`).
     pub lidar: UtoniaInputConfig,
     /// Colour the points from the ground camera when calibration allows it.
@@ -94,10 +96,10 @@ pub struct GroundRaw {
 pub fn load_ground_raw(
     view: &SplitView,
     i: usize,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     colour: Option<PointColours>,
 ) -> Result<GroundRaw> {
-    let modalities = Modalities { camera: drop != Some(Drop::Camera), lidar: drop != Some(Drop::Lidar) };
+    let modalities = Modalities { camera: drop != Some(SensorDrop::Camera), lidar: drop != Some(SensorDrop::Lidar) };
     // A failed camera gives no point colours either (the RGB channels are zeros).
     let colour = colour.filter(|c| *c != PointColours::Uncoloured && modalities.lidar && modalities.camera);
     let obs = view.load_query(i, modalities).map_err(data_err)?;
@@ -266,7 +268,7 @@ pub fn scan_input(
 pub fn load_ground_batch(
     view: &SplitView,
     rows: &[usize],
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     colour: Option<PointColours>,
     lidar: &UtoniaInputConfig,
 ) -> Result<(Vec<RgbImage>, Vec<UtoniaInput>)> {
@@ -364,10 +366,7 @@ pub fn embed_rows(
                     }
                 }
             }
-            Side::Aerial => {
-                let tensors = tile_batch(view, chunk, &pre, device)?;
-                model.aerial_cached(&tensors, caches.as_deref_mut())?
-            }
+            Side::Aerial => aerial_rows(model, view, chunk, &pre, caches.as_deref_mut(), device)?,
         };
         out.data.extend(to_rows(desc)?);
         for &i in chunk {
@@ -388,6 +387,53 @@ pub fn embed_rows(
         progress(((chunk_no + 1) * opts.batch).min(rows.len()), rows.len());
     }
     Ok(out)
+}
+
+/// The aerial descriptors of tile `rows` of `view` (preprocessed by `pre`), the frozen
+/// DINOv2 blocks served from `caches` when given. With caches, each tile is first looked
+/// up by its file (path, size, modification time; see
+/// [`MagVlaq::aerial_sources`]): a tile whose features the caches hold is not read or
+/// resized, and only the others are decoded (the same descriptors either way).
+/// rows: B tile rows -> [B, D]
+pub fn aerial_rows(
+    model: &MagVlaq,
+    view: &SplitView,
+    rows: &[usize],
+    pre: &Preprocess,
+    caches: Option<&mut BranchCaches>,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    let Some(caches) = caches else {
+        return model.aerial(&tile_batch(view, rows, pre, device)?);
+    };
+    let types = view.maps.types().len();
+    let mut paths: Vec<Vec<&Path>> = vec![Vec::with_capacity(rows.len()); types];
+    for &r in rows {
+        let tile = view
+            .tiles
+            .get(r)
+            .ok_or_else(|| ModelError::Config(format!("tile {r} out of range ({})", view.tiles.len())))?;
+        if tile.images.len() != types {
+            return Err(ModelError::Config(format!(
+                "tile {} has {} map images, the split selects {types}",
+                tile.name,
+                tile.images.len()
+            )));
+        }
+        for (k, (_, p)) in tile.images.iter().enumerate() {
+            paths[k].push(p.as_path());
+        }
+    }
+    // A file that cannot be stat'ed has no source: it is read, and the read says why.
+    let sources: Vec<Vec<Option<String>>> =
+        paths.iter().map(|of_type| of_type.iter().map(|p| file_identity(p)).collect()).collect();
+    let mut load = |k: usize, missing: &[usize]| -> Result<Tensor<4>> {
+        // Decoded in parallel, kept in row order.
+        let images =
+            missing.par_iter().map(|&j| read_rgb(paths[k][j]).map_err(data_err)).collect::<Result<Vec<_>>>()?;
+        pre.batch(&images, device)
+    };
+    model.aerial_sources(&sources, &mut load, caches, device)
 }
 
 /// Tiles `rows` of `view` as one `[B, 3, H, W]` tensor per map type.

@@ -38,6 +38,14 @@ fn join_listed<T: std::fmt::Display>(items: &[T]) -> String {
 /// Errors of the model crate.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
+    /// A path given as a checkpoint names no weights.
+    #[error("{}: {reason}", path.display())]
+    Checkpoint {
+        /// The path as given.
+        path: PathBuf,
+        /// What is missing.
+        reason: String,
+    },
     /// A tensor did not have the expected shape.
     #[error("shape mismatch: expected {expected}, found {found}")]
     Shape {

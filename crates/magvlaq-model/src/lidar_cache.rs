@@ -22,7 +22,7 @@ use magvlaq_data::lidar::features::UTONIA_IN_CHANNELS;
 use magvlaq_data::lidar::UtoniaInput;
 use rayon::prelude::*;
 
-use crate::cache::{CacheStats, Fingerprint, SharedMap};
+use crate::cache::{CacheStats, Fingerprint, SharedMap, SourceMemo};
 use crate::encoders::utonia::{CurveOrder, DropPathDraw, PatchRule, StageOutput, UtoniaEncoder};
 use crate::error::{ModelError, Result};
 use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor, StateDict};
@@ -31,10 +31,6 @@ use crate::weights::state_dict::{read_safetensors, write_safetensors, RawTensor,
 const STAGE_PREFIX: &str = "stage.";
 /// Key prefix of one output stage's token coordinates (`coord.<s>`, `[n_s, 3]`).
 const COORD_PREFIX: &str = "coord.";
-/// Subdirectory of the source index: one file per source, holding its entry's key.
-const SOURCES_DIR: &str = "sources";
-/// Length of an entry key (BLAKE3, hex).
-const KEY_HEX_LEN: usize = 64;
 
 /// One output stage of one cloud: `[n_s, c_s]` features and `[n_s]` scaled coordinates.
 #[derive(Debug, Clone)]
@@ -85,8 +81,8 @@ impl Scan {
 pub struct LidarCache {
     /// Shared by clones.
     memory: SharedMap<Entry>,
-    /// Source index key -> entry key (shared by clones).
-    sources: SharedMap<String>,
+    /// Which entry each scan's source gave (shared by clones).
+    sources: SourceMemo,
     /// Directory of the disk entries (none: memory only).
     disk: Option<PathBuf>,
     bound_ids: Vec<u64>,
@@ -109,7 +105,7 @@ impl LidarCache {
     /// A memory cache backed by one file per cloud under `dir` (created).
     pub fn on_disk(dir: &Path) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
-        Ok(Self { disk: Some(dir.to_path_buf()), ..Self::default() })
+        Ok(Self { disk: Some(dir.to_path_buf()), sources: SourceMemo::new(Some(dir)), ..Self::default() })
     }
 
     fn path(&self, key: &str) -> Option<PathBuf> {
@@ -130,19 +126,6 @@ impl LidarCache {
         decode_entry(&dict, stages, channels)
     }
 
-    /// The index key of `source` under the bound weights.
-    fn source_key(&self, source: &str) -> String {
-        let mut h = blake3::Hasher::new();
-        h.update(self.context.as_bytes());
-        h.update(b"\0source\0");
-        h.update(source.as_bytes());
-        h.finalize().to_hex().to_string()
-    }
-
-    fn source_path(&self, index_key: &str) -> Option<PathBuf> {
-        self.disk.as_ref().map(|d| d.join(SOURCES_DIR).join(format!("{index_key}.key")))
-    }
-
     /// Binds `encoder` and says whether its tokens can be served (see
     /// [`applies`](Self::applies)); call before [`lookup_source`](Self::lookup_source).
     pub fn prepare(&mut self, encoder: &UtoniaEncoder) -> bool {
@@ -160,35 +143,18 @@ impl LidarCache {
         if self.context.is_empty() {
             return None;
         }
-        let index = self.source_key(source);
-        let key = self.sources.get(&index).or_else(|| {
-            let text = std::fs::read_to_string(self.source_path(&index)?).ok()?;
-            let key = text.trim();
-            (key.len() == KEY_HEX_LEN && key.bytes().all(|b| b.is_ascii_hexdigit())).then(|| key.to_string())
-        })?;
+        let key = self.sources.get(&self.context, source)?;
         let entry = self.memory.get(&key).or_else(|| {
             let entry = self.read_disk(&key, &encoder.out_stages, &encoder.model.config.channels)?;
             self.memory.insert(key.clone(), entry.clone());
             Some(entry)
         })?;
-        self.sources.insert(index, key);
         Some(CachedScan(entry))
     }
 
     /// Remembers that `source` gave the entry `key` (memory, and disk when on disk).
     fn remember_source(&self, source: &str, key: &str) -> Result<()> {
-        let index = self.source_key(source);
-        if self.sources.get(&index).as_deref() == Some(key) {
-            return Ok(());
-        }
-        if let Some(path) = self.source_path(&index) {
-            if let Some(dir) = path.parent() {
-                std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
-            }
-            crate::weights::state_dict::write_file_atomic(&path, key.as_bytes())?;
-        }
-        self.sources.insert(index, key.to_string());
-        Ok(())
+        self.sources.remember(&self.context, source, key)
     }
 
     pub fn len(&self) -> usize {

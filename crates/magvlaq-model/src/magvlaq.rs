@@ -278,6 +278,28 @@ impl MagVlaq {
         self.head.aerial(&tokens)
     }
 
+    /// As [`aerial_cached`](Self::aerial_cached), each tile named by its source
+    /// (`sources[k][i]`: tile i's file of map type k, see
+    /// [`ImageEncoder::tokens_cached_sources`]): tiles the caches hold by source are not
+    /// read; `load(k, rows)` reads and preprocesses the others of map type k.
+    /// sources: one list of B per map type -> [B, out]
+    pub fn aerial_sources(
+        &self,
+        sources: &[Vec<Option<String>>],
+        load: &mut dyn FnMut(usize, &[usize]) -> Result<Tensor<4>>,
+        caches: &mut BranchCaches,
+        device: &Device,
+    ) -> Result<Tensor<2>> {
+        let mut tokens = Vec::with_capacity(sources.len() * self.head.aerial_scales);
+        for (k, of_type) in sources.iter().enumerate() {
+            let encoder = self.aerial_encoder(k);
+            let cache = caches.aerial_for(self.aerial_slot(k));
+            let v = encoder.tokens_cached_sources(of_type, &mut |rows| load(k, rows), cache, device)?;
+            tokens.extend(aerial_scales_of(v, self.head.aerial_scales)?);
+        }
+        self.head.aerial(&tokens)
+    }
+
     /// The encoder of map type `k`: its own with `aerial.encoder_per_map_type`, else the
     /// shared one.
     pub fn aerial_encoder(&self, k: usize) -> &ImageEncoder {

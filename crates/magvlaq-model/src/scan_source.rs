@@ -14,14 +14,14 @@ use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::{DatasetKind, Modalities, SplitView};
 use rayon::prelude::*;
 
-use crate::embed::{cloud_of, ground_image, heading_of, load_ground_raw, Drop};
+use crate::embed::{cloud_of, ground_image, heading_of, load_ground_raw, SensorDrop};
 use crate::encoders::utonia::UtoniaEncoder;
 use crate::error::{ModelError, Result};
 use crate::lidar_cache::{LidarCache, Scan};
 
 /// `path` as `path|size|modified (ns since the epoch)`, or None when it cannot be read
 /// (the load then reports it).
-fn file_identity(path: &Path) -> Option<String> {
+pub(crate) fn file_identity(path: &Path) -> Option<String> {
     let meta = std::fs::metadata(path).ok()?;
     let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?.as_nanos();
     Some(format!("{}|{}|{modified}", path.display(), meta.len()))
@@ -36,11 +36,11 @@ fn file_identity(path: &Path) -> Option<String> {
 pub fn scan_source(
     view: &SplitView,
     i: usize,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     colour: Option<PointColours>,
     cfg: &UtoniaInputConfig,
 ) -> Option<String> {
-    if drop == Some(Drop::Lidar) {
+    if drop == Some(SensorDrop::Lidar) {
         return None;
     }
     let q = view.queries.get(i)?;
@@ -49,7 +49,7 @@ pub fn scan_source(
     // query names, whichever one colours it, and the calibration it is projected through
     // (KITTI: the root's; nuScenes: each camera's view).
     let coloured =
-        colour.filter(|c| *c != PointColours::Uncoloured && drop != Some(Drop::Camera) && !q.images.is_empty());
+        colour.filter(|c| *c != PointColours::Uncoloured && drop != Some(SensorDrop::Camera) && !q.images.is_empty());
     let calibration = match view.kind {
         DatasetKind::Kitti360Ag => view.calib.as_ref().map(|c| format!("{c:?}")),
         DatasetKind::NuscenesAg => Some(format!("{:?}", q.camera_views)),
@@ -75,7 +75,7 @@ pub fn scan_source(
 pub fn load_ground_scans(
     view: &SplitView,
     rows: &[usize],
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     colour: Option<PointColours>,
     lidar: &UtoniaInputConfig,
     cache: Option<(&LidarCache, &UtoniaEncoder)>,
@@ -86,7 +86,7 @@ pub fn load_ground_scans(
             let source = cache.and_then(|_| scan_source(view, i, drop, colour, lidar));
             let found = cache.zip(source.as_deref()).and_then(|((c, enc), s)| c.lookup_source(s, enc));
             if let Some(found) = found {
-                let modalities = Modalities { camera: drop != Some(Drop::Camera), lidar: false };
+                let modalities = Modalities { camera: drop != Some(SensorDrop::Camera), lidar: false };
                 let obs = view.load_query(i, modalities).map_err(|e| ModelError::Config(e.to_string()))?;
                 return Ok((Some(Scan::Cached(found)), ground_image(&obs.images)));
             }

@@ -122,6 +122,61 @@ fn each_map_type_can_have_its_own_aerial_encoder() {
     assert!(MagVlaq::new(&bad, None, &dev).unwrap_err().to_string().contains("aerial.encoder_per_map_type"));
 }
 
+/// Tiles named by source: the first call loads every tile of each map type, a second
+/// loads only those without a source (the rest are served from the caches), and the
+/// descriptors are the uncached ones either way.
+#[test]
+fn aerial_tiles_found_by_source_are_not_loaded_again() {
+    use burn::tensor::Int;
+    use magvlaq_model::magvlaq::BranchCaches;
+    use std::cell::RefCell;
+    let dev = Device::flex();
+    let mut cfg = tiny_config();
+    cfg.head.map_types = 2;
+    cfg.aerial.encoder_per_map_type = true;
+    let model = MagVlaq::new(&cfg, None, &dev).unwrap();
+    let tiles = [images(3, 7, &dev), images(3, 8, &dev)];
+    let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+    let want = values(model.aerial(&tiles).unwrap());
+    let named = |s: &[Option<&str>]| s.iter().map(|s| s.map(str::to_string)).collect::<Vec<_>>();
+    let sources =
+        [named(&[Some("sat/0"), Some("sat/1"), None]), named(&[Some("road/0"), Some("road/1"), Some("road/2")])];
+    let loads = RefCell::new(Vec::new());
+    let mut load = |k: usize, rows: &[usize]| {
+        loads.borrow_mut().push((k, rows.to_vec()));
+        let idx: Vec<i64> = rows.iter().map(|&r| r as i64).collect();
+        Ok(tiles[k].clone().select(0, Tensor::<1, Int>::from_data(TensorData::new(idx, [rows.len()]), &dev)))
+    };
+    let mut caches = BranchCaches::in_memory(&cfg);
+    let first = values(model.aerial_sources(&sources, &mut load, &mut caches, &dev).unwrap());
+    assert!(first.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5), "by source = uncached");
+    assert_eq!(loads.take(), vec![(0, vec![0, 1, 2]), (1, vec![0, 1, 2])]);
+    let again = values(model.aerial_sources(&sources, &mut load, &mut caches, &dev).unwrap());
+    assert_eq!(again, first);
+    assert_eq!(loads.take(), vec![(0, vec![2])], "only the tile without a source is loaded");
+    // Another source (a changed file) is loaded, then found by its content.
+    let moved = [named(&[Some("sat/0*"), Some("sat/1"), Some("sat/2")]), sources[1].clone()];
+    let misses = caches.aerial.stats.misses;
+    assert_eq!(values(model.aerial_sources(&moved, &mut load, &mut caches, &dev).unwrap()), first);
+    assert_eq!(loads.take(), vec![(0, vec![0, 2])]);
+    assert_eq!(caches.aerial.stats.misses, misses, "content already cached");
+    // Other weights (another seed): nothing is served by an old source.
+    let mut reseeded = cfg.clone();
+    reseeded.head.seed += 1;
+    let other = MagVlaq::new(&reseeded, None, &dev).unwrap();
+    assert_ne!(values(other.aerial(&tiles).unwrap()), want, "other weights");
+    other.aerial_sources(&sources, &mut load, &mut caches, &dev).unwrap();
+    assert_eq!(loads.take(), vec![(0, vec![0, 1, 2]), (1, vec![0, 1, 2])]);
+    // A loader that gives another number of tiles than asked is an error.
+    let mut short = |_: usize, _: &[usize]| Ok(images(1, 9, &dev));
+    let fresh = [named(&[Some("x"), Some("y")])];
+    let mut one_type = tiny_config();
+    one_type.aerial.adapt = magvlaq_model::adapt::AdaptMode::Frozen;
+    let single = MagVlaq::new(&one_type, None, &dev).unwrap();
+    let err = single.aerial_sources(&fresh, &mut short, &mut BranchCaches::in_memory(&one_type), &dev).unwrap_err();
+    assert!(err.to_string().contains("2 images"), "{err}");
+}
+
 #[test]
 fn paper_preset_parameter_count() {
     let dev = Device::flex();

@@ -57,15 +57,12 @@ fn multipart_error(e: MultipartError) -> ApiError {
 
 /// Parses a `points_format` value.
 pub(crate) fn parse_point_format(s: &str) -> Result<PointFormat, ApiError> {
-    match s.trim().to_ascii_lowercase().as_str() {
-        "xyz" => Ok(PointFormat::Xyz),
-        "xyzi" => Ok(PointFormat::Xyzi),
-        "nuscenes5" => Ok(PointFormat::NuScenes5),
-        other => Err(ApiError::bad_request(format!(
+    s.parse().map_err(|_| {
+        ApiError::bad_request(format!(
             "field `{FIELD_POINTS_FORMAT}`: unknown format `{}` (expected xyz, xyzi or nuscenes5)",
-            echo(other)
-        ))),
-    }
+            echo(&s.trim().to_ascii_lowercase())
+        ))
+    })
 }
 
 /// Parses a `k` value against `1..=max_k`.

@@ -9,7 +9,7 @@ use axum::http::{header, request::Parts, HeaderMap, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use magvlaq_train::localize::{DecodeLimits, Localization, LocalizeError, QueryInput};
+use magvlaq_localize::{DecodeLimits, Localization, LocalizeError, QueryInput};
 use tokio::time::Instant;
 
 use crate::api_error::ApiError;

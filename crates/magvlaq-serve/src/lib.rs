@@ -51,7 +51,7 @@ use axum::Router;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 pub use magvlaq_data::types::PointFormat;
-pub use magvlaq_train::localize::{
+pub use magvlaq_localize::{
     DecodeLimits, Localization, LocalizeError, QueryInput, DEFAULT_MAX_IMAGES, DEFAULT_MAX_PIXELS,
 };
 use tokio::net::TcpStream;

@@ -4,16 +4,8 @@
 //! and a fixed tag path, or from [`hash_unit`] keyed by the same, so that the output does
 //! not depend on thread scheduling.
 
-const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
-/// 2^-53, turning 53 random bits into a float in [0, 1).
-const UNIT_53: f64 = 1.0 / (1u64 << 53) as f64;
-
-/// SplitMix64 finaliser: a strong 64-bit mix.
-pub fn mix64(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use magvlaq_data::rng::mix64;
+use magvlaq_data::rng::{SplitMix64, GOLDEN_GAMMA as GOLDEN, UNIT_53};
 
 /// Hash of a key path.
 pub fn hash_keys(keys: &[u64]) -> u64 {
@@ -55,24 +47,23 @@ pub mod tag {
 /// A small seeded generator (SplitMix64).
 #[derive(Debug, Clone)]
 pub struct Rng {
-    state: u64,
+    stream: SplitMix64,
 }
 
 impl Rng {
     /// A generator for a key path (seed first).
     pub fn derive(keys: &[u64]) -> Self {
-        Self { state: hash_keys(keys) }
+        Self { stream: SplitMix64::from_state(hash_keys(keys)) }
     }
 
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(GOLDEN);
-        mix64(self.state)
+        self.stream.next_u64()
     }
 
     /// Uniform in [0, 1).
     pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * UNIT_53
+        self.stream.unit()
     }
 
     /// Uniform in [lo, hi).

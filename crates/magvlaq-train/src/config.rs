@@ -8,7 +8,7 @@ use std::path::Path;
 use magvlaq_data::lidar::augment::LidarAugment;
 pub use magvlaq_model::config::TRAIN_TABLE;
 use magvlaq_model::config::{merge_missing, set_key, ModelConfig};
-use magvlaq_model::embed::Drop;
+use magvlaq_model::embed::SensorDrop;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -160,11 +160,11 @@ pub enum Sensors {
 
 impl Sensors {
     /// The sensor dropped at every step and evaluation.
-    pub fn dropped(self) -> Option<Drop> {
+    pub fn dropped(self) -> Option<SensorDrop> {
         match self {
             Sensors::Both => None,
-            Sensors::Camera => Some(Drop::Lidar),
-            Sensors::Lidar => Some(Drop::Camera),
+            Sensors::Camera => Some(SensorDrop::Lidar),
+            Sensors::Lidar => Some(SensorDrop::Camera),
         }
     }
 }
@@ -493,9 +493,9 @@ mod tests {
             &["train.sensors=\"camera\"".into(), "train.negative_mining=\"semi-hard\"".into()],
         )
         .expect("config");
-        assert_eq!(cfg.train.sensors.dropped(), Some(Drop::Lidar));
+        assert_eq!(cfg.train.sensors.dropped(), Some(SensorDrop::Lidar));
         assert_eq!(cfg.train.negative_mining, crate::mining::NegativeMining::SemiHard);
-        assert_eq!(Sensors::Lidar.dropped(), Some(Drop::Camera));
+        assert_eq!(Sensors::Lidar.dropped(), Some(SensorDrop::Camera));
         assert_eq!(TrainConfig::default().sensors.dropped(), None);
         let back = RunConfig::from_toml(&cfg.to_toml().expect("toml"), "resolved", &[]).expect("reparse");
         assert_eq!(back, cfg);

@@ -10,7 +10,7 @@
 use burn::tensor::Device;
 use magvlaq_data::SplitView;
 use magvlaq_model::config::ModelConfig;
-use magvlaq_model::embed::{cloud_of, load_ground_raw, Drop};
+use magvlaq_model::embed::{cloud_of, load_ground_raw, SensorDrop};
 use magvlaq_model::explain::{ground_attention, vlaq_of};
 use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_retrieval::CollapseReport;
@@ -62,7 +62,7 @@ pub fn sensor_mass(
     model: &MagVlaq,
     view: &SplitView,
     cfg: &ModelConfig,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     n: usize,
     device: &Device,
 ) -> Result<Option<SensorMass>> {

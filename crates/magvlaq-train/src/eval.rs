@@ -4,7 +4,7 @@
 use burn::tensor::Device;
 use magvlaq_data::{MapSelection, Split, SplitView};
 use magvlaq_model::config::ModelConfig;
-use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Embeddings, Side};
+use magvlaq_model::embed::{embed_rows, EmbedOptions, Embeddings, SensorDrop, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_retrieval::{recall_from_positions, DescriptorStore, KnnConfig, KnnResult, RecallOptions, RecallReport};
 use serde::{Deserialize, Serialize};
@@ -17,7 +17,7 @@ use crate::error::Result;
 pub struct EvalSetting {
     pub split: Split,
     pub maps: MapSelection,
-    pub drop: Option<Drop>,
+    pub drop: Option<SensorDrop>,
 }
 
 impl EvalSetting {
@@ -30,8 +30,8 @@ impl EvalSetting {
         };
         let drop = match self.drop {
             None => String::new(),
-            Some(Drop::Camera) => ", camera fails".into(),
-            Some(Drop::Lidar) => ", LiDAR fails".into(),
+            Some(SensorDrop::Camera) => ", camera fails".into(),
+            Some(SensorDrop::Lidar) => ", LiDAR fails".into(),
         };
         format!("{}, {maps}{drop}", self.split)
     }
@@ -45,8 +45,8 @@ impl EvalSetting {
         };
         let drop = match self.drop {
             None => "",
-            Some(Drop::Camera) => "-no-camera",
-            Some(Drop::Lidar) => "-no-lidar",
+            Some(SensorDrop::Camera) => "-no-camera",
+            Some(SensorDrop::Lidar) => "-no-lidar",
         };
         format!("{}-{maps}{drop}", self.split)
     }

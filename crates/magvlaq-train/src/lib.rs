@@ -9,7 +9,6 @@ pub mod diagnostics;
 pub mod error;
 pub mod eval;
 pub mod input_stats;
-pub mod localize;
 pub mod losses;
 pub mod mining;
 pub mod optim;

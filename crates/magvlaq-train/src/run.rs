@@ -26,13 +26,10 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const DATA_FILE: &str = "data.json";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const STATE_FILE: &str = "state.json";
-pub const MODEL_FILE: &str = "model.safetensors";
+pub use magvlaq_model::checkpoint::{BEST_DIR, BEST_STAGING_DIR, MODEL_FILE};
 pub const OPTIM_FILE: &str = "optim.safetensors";
 /// The weight average of an epoch checkpoint (`train.ema_decay > 0`).
 pub const EMA_FILE: &str = "ema.safetensors";
-pub const BEST_DIR: &str = "best";
-/// Where the next `best/` is written before it is swapped in.
-pub const BEST_STAGING_DIR: &str = "best.new";
 /// Where the previous `best/` waits during the swap.
 pub const BEST_OLD_DIR: &str = "best.old";
 pub const CHECKPOINT_DIR: &str = "checkpoint";
@@ -91,12 +88,7 @@ impl RunDir {
     /// [`Self::publish_best`] between its two renames (no `best/`), the complete staged
     /// copy in `best.new/`.
     pub fn best_model(&self) -> PathBuf {
-        let best = self.root.join(BEST_DIR);
-        let staged = self.root.join(BEST_STAGING_DIR);
-        if !best.exists() && staged.join(MODEL_FILE).is_file() {
-            return staged.join(MODEL_FILE);
-        }
-        best.join(MODEL_FILE)
+        magvlaq_model::checkpoint::best_model(&self.root)
     }
 
     /// Replaces `best/` by the model that `write` puts at the path it is given (weights and

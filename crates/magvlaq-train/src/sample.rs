@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor};
 use magvlaq_data::lidar::colour::PointColours;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::SplitView;
-use magvlaq_model::embed::{tile_batch, Drop};
+use magvlaq_model::embed::{tile_batch, SensorDrop};
 use magvlaq_model::lidar_cache::Scan;
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq};
 use magvlaq_model::preprocess::Preprocess;
@@ -26,7 +26,7 @@ pub(crate) fn rows_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
 pub(crate) struct Sample {
     pub queries: Vec<usize>,
     pub tiles: Vec<usize>,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     ground: Preprocess,
     aerial: Preprocess,
     lidar: UtoniaInputConfig,

@@ -8,7 +8,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use magvlaq_data::lidar::augment::LidarAugment;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::SplitView;
-use magvlaq_model::embed::{cloud_of, load_ground_raw, tile_batch, Drop};
+use magvlaq_model::embed::{aerial_rows, cloud_of, load_ground_raw, SensorDrop};
 use magvlaq_model::encoders::utonia::DropPathDraw;
 use magvlaq_model::lidar_cache::Scan;
 use magvlaq_model::magvlaq::{BranchCaches, GroundForward, MagVlaq};
@@ -37,7 +37,7 @@ pub struct StepTerms {
     /// triplet, aux_aerial, aux_ground, aux_image, aux_lidar, query_shift (present ones).
     pub terms: BTreeMap<String, f64>,
     pub grad_norm: Option<f64>,
-    pub dropped: Option<Drop>,
+    pub dropped: Option<SensorDrop>,
 }
 
 fn scalar(t: &Tensor<1>) -> Result<f64> {
@@ -51,16 +51,16 @@ fn scalar(t: &Tensor<1>) -> Result<f64> {
 }
 
 /// Whole-modality dropout of a step: the batch loses its camera or its LiDAR.
-pub fn modality_drop(p: f32, seed: u64, epoch: usize, step: u64) -> Option<Drop> {
+pub fn modality_drop(p: f32, seed: u64, epoch: usize, step: u64) -> Option<SensorDrop> {
     if p <= 0.0 {
         return None;
     }
     let mut r = Rng::derive(seed, &[STREAM_MODALITY, epoch as u64, step]);
     let u = r.uniform();
     if u < p as f64 / 2.0 {
-        Some(Drop::Camera)
+        Some(SensorDrop::Camera)
     } else if u < p as f64 {
-        Some(Drop::Lidar)
+        Some(SensorDrop::Lidar)
     } else {
         None
     }
@@ -131,7 +131,7 @@ fn micro_grads(
     model: &MagVlaq,
     caches: &mut BranchCaches,
     batch: &[Triplet],
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     (epoch, step): (usize, u64),
     first: usize,
 ) -> Result<(GradientsParams, StepTerms)> {
@@ -165,8 +165,7 @@ fn micro_grads(
     let layout = rows.clone();
     rows.sort_unstable();
     rows.dedup();
-    let tiles = tile_batch(ctx.view, &rows, &ctx.aerial_pre, ctx.device)?;
-    let aerial_unique = model.aerial_cached(&tiles, Some(&mut *caches))?;
+    let aerial_unique = aerial_rows(model, ctx.view, &rows, &ctx.aerial_pre, Some(&mut *caches), ctx.device)?;
     let gather: Vec<i64> = layout.iter().map(|r| rows.binary_search(r).unwrap_or(0) as i64).collect();
     let idx = Tensor::<1, Int>::from_data(TensorData::new(gather, [layout.len()]), ctx.device);
     let aerial = aerial_unique.clone().select(0, idx); // [B * (1 + K), D]
@@ -243,7 +242,7 @@ fn augmented_ground(
     model: &MagVlaq,
     caches: &mut BranchCaches,
     batch: &[Triplet],
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     (epoch, step): (usize, u64),
     first: usize,
     (want_aux, drop_path): (bool, Option<DropPathDraw>),

@@ -9,7 +9,7 @@ use std::fs::File;
 use std::time::{Duration, SystemTime};
 
 use burn::tensor::Device;
-use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Side};
+use magvlaq_model::embed::{embed_rows, EmbedOptions, SensorDrop, Side};
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_model::scan_source::scan_source;
 use magvlaq_train::{build_model, RunConfig};
@@ -74,7 +74,7 @@ fn no_source_without_a_scan_to_read() {
     let lidar = cfg.model.lidar.input_config(Default::default());
     let colours = Some(cfg.model.lidar.colours);
     let with = scan_source(&view, 0, None, colours, &lidar).expect("a scan file");
-    assert!(scan_source(&view, 0, Some(Drop::Lidar), colours, &lidar).is_none(), "LiDAR dropped");
+    assert!(scan_source(&view, 0, Some(SensorDrop::Lidar), colours, &lidar).is_none(), "LiDAR dropped");
     // Every setting of the preparation is part of the source.
     let coarser = magvlaq_data::lidar::UtoniaInputConfig { voxel_m: lidar.voxel_m * 2.0, ..lidar };
     assert_ne!(scan_source(&view, 0, None, colours, &coarser).expect("scan"), with);

@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use magvlaq_data::{MapSelection, Split, SplitConfig};
 use magvlaq_model::burn::tensor::Device;
-use magvlaq_model::embed::Drop;
+use magvlaq_model::embed::SensorDrop;
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::eval::{evaluate, EvalSetting};
@@ -403,7 +403,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         for r in results.iter().filter(|r| r.ablation == a) {
             row.add(&r.test, Some(&r.run));
             for (drop, rep) in &r.failures {
-                let slot = if *drop == Drop::Camera { 0 } else { 1 };
+                let slot = if *drop == SensorDrop::Camera { 0 } else { 1 };
                 failure_rows[slot].add(rep, Some(&r.run));
             }
             if let Some(c) = &r.csls {
@@ -428,7 +428,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         super::train::plot_run(&run)?;
         let setting = EvalSetting { split: Split::Test, maps: MapSelection::Satellite, drop: None };
         let out = r.run.join("eval").join(setting.slug());
-        super::eval::eval_run(&run, setting, None, &out, None)?;
+        // Inside this phase: its own progress is not shown.
+        super::eval::eval_run(&run, setting, None, &out, None, &Ui::detect(true))?;
         let where_ = format!("{} and {}", run.root.join("plots").display(), out.display());
         phases.push(("pictures".into(), phase.finish(&where_)));
     }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use magvlaq_data::Split;
 use magvlaq_model::burn::tensor::Device;
-use magvlaq_model::embed::{embed_rows, Drop, EmbedOptions, Side};
+use magvlaq_model::embed::{embed_rows, EmbedOptions, SensorDrop, Side};
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_train::eval::{evaluate_run, with_csls, EvalSetting};
 use magvlaq_train::trainer::build_model;
@@ -28,7 +28,7 @@ pub(super) struct JobOut {
     /// Its run folder (for a run read from a record: the record).
     pub(super) run: PathBuf,
     pub(super) test: Scored,
-    pub(super) failures: Vec<(Drop, Scored)>,
+    pub(super) failures: Vec<(SensorDrop, Scored)>,
     /// The test split re-ranked with CSLS (default model only).
     pub(super) csls: Option<Scored>,
     /// The build that trained it, when it was read from a `--records` record.
@@ -166,7 +166,7 @@ pub(super) fn job(
         magvlaq_train::report::write_results(&dir.join("eval").join(slug), &[&corrected], out.state.best_epoch)?;
         csls = Some(Scored::of(corrected));
         let view = spec.open(Split::Test)?;
-        for drop in [Drop::Camera, Drop::Lidar] {
+        for drop in [SensorDrop::Camera, SensorDrop::Lidar] {
             let setting = EvalSetting { split: Split::Test, maps: ab.maps, drop: Some(drop) };
             let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|_, _| {})?;
             magvlaq_train::report::write_results(&dir.join("eval").join(setting.slug()), &[&e], out.state.best_epoch)?;
@@ -181,9 +181,10 @@ pub(super) fn job(
     let test = Scored::of(test_eval);
     // Trained here while a record of the same config and data exists: the two must agree.
     if let Recorded::Matching(f) = &recorded {
-        let failures_of = |v: &[(Drop, Scored)], d: Drop| v.iter().find(|(x, _)| *x == d).map(|(_, s)| s.clone());
+        let failures_of =
+            |v: &[(SensorDrop, Scored)], d: SensorDrop| v.iter().find(|(x, _)| *x == d).map(|(_, s)| s.clone());
         let mut pairs = vec![("test".to_string(), Some(test.clone()), Some(f.test.clone()))];
-        for d in [Drop::Camera, Drop::Lidar] {
+        for d in [SensorDrop::Camera, SensorDrop::Lidar] {
             pairs.push((format!("{d:?} fails"), failures_of(&failures, d), failures_of(&f.failures, d)));
         }
         pairs.push(("CSLS".to_string(), csls.clone(), f.csls.clone()));

@@ -7,7 +7,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use magvlaq_model::embed::Drop;
+use magvlaq_model::embed::SensorDrop;
 use magvlaq_train::DataSpec;
 use serde::{Deserialize, Serialize};
 
@@ -25,7 +25,7 @@ pub struct FinishedRun {
     pub config: String,
     pub data: DataSpec,
     pub test: Scored,
-    pub failures: Vec<(Drop, Scored)>,
+    pub failures: Vec<(SensorDrop, Scored)>,
     pub csls: Option<Scored>,
 }
 

@@ -5,13 +5,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::{DatasetKind, Split};
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::embed::{embed_split, EmbedOptions, Side};
 use magvlaq_model::magvlaq::MagVlaq;
 use serde::Serialize;
+
+use crate::ui::Ui;
 
 /// Options of `magvlaq embed`.
 #[derive(Args, Debug)]
@@ -22,7 +23,8 @@ pub struct EmbedArgs {
     /// Override config keys: --set head.vlaq.dropout=0.1 (repeatable).
     #[arg(long = "set")]
     pub set: Vec<String>,
-    /// Trained weights (model.safetensors with model.json beside it). Without one the
+    /// Trained weights: model.safetensors (with model.json beside it), a run folder (its
+    /// best model) or a folder holding model.safetensors. Without one the
     /// encoders use the pretrained weights the config names and the head is untrained.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -82,8 +84,9 @@ pub fn load_model(cfg: &ModelConfig, checkpoint: Option<&Path>, device: &Device)
     let mut model = MagVlaq::new(cfg, Some(&resolve_weights), device).context("building the model")?;
     match checkpoint {
         Some(k) => {
-            magvlaq_model::checkpoint::load(&mut model, cfg, k)
-                .with_context(|| format!("loading the checkpoint {}", k.display()))?;
+            let weights = magvlaq_model::checkpoint::resolve(k)?;
+            magvlaq_model::checkpoint::load(&mut model, cfg, &weights)
+                .with_context(|| format!("loading the checkpoint {}", weights.display()))?;
         }
         None => tracing::warn!("no --checkpoint: the head is untrained (random); descriptors are a baseline only"),
     }
@@ -104,15 +107,12 @@ pub fn run(args: &EmbedArgs) -> Result<()> {
     let device = Device::flex();
     let model = load_model(&cfg, args.checkpoint.as_deref(), &device)?;
     let n = if side == Side::Ground { view.queries.len() } else { view.tiles.len() };
-    let bar = ProgressBar::new(n as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")?.progress_chars("=> "),
-    );
-    bar.set_message(format!("embed {}", args.side));
+    let ui = Ui::detect(false);
+    let phase = ui.phase(&format!("embed {}", args.side), n as u64);
     let opts = EmbedOptions { batch: args.batch, drop, ..Default::default() };
-    let emb = embed_split(&model, &cfg, &view, side, &opts, &device, &|done, _| bar.set_position(done as u64))
+    let emb = embed_split(&model, &cfg, &view, side, &opts, &device, &|done, _| phase.set(done as u64, n as u64))
         .context("embedding the split")?;
-    bar.finish_and_clear();
+    phase.finish(&format!("{} descriptors", emb.ids.len()));
     magvlaq_retrieval::npy::write_npy(&args.out, &emb.data, emb.ids.len(), emb.dim)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let rows = Rows {

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use magvlaq_data::{MapSelection, Split, SplitView};
 use magvlaq_model::burn::tensor::Device;
-use magvlaq_model::embed::{load_ground_raw, tile_batch, Drop};
+use magvlaq_model::embed::{load_ground_raw, tile_batch, SensorDrop};
 use magvlaq_model::explain::{aerial_attention, ground_attention};
 use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_train::eval::{evaluate_run, EvalSetting, Evaluation};
@@ -60,11 +60,11 @@ pub struct EvalArgs {
 }
 
 /// Parses `--drop`.
-pub fn parse_drop(s: Option<&str>) -> Result<Option<Drop>> {
+pub fn parse_drop(s: Option<&str>) -> Result<Option<SensorDrop>> {
     match s {
         None => Ok(None),
-        Some("camera") => Ok(Some(Drop::Camera)),
-        Some("lidar") => Ok(Some(Drop::Lidar)),
+        Some("camera") => Ok(Some(SensorDrop::Camera)),
+        Some("lidar") => Ok(Some(SensorDrop::Lidar)),
         Some(other) => anyhow::bail!("--drop {other:?}: camera or lidar"),
     }
 }
@@ -110,7 +110,7 @@ pub fn heatmaps(
     model: &MagVlaq,
     cfg: &RunConfig,
     view: &SplitView,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     n: usize,
     device: &Device,
     dir: &Path,
@@ -148,13 +148,15 @@ pub fn heatmaps(
     Ok(written)
 }
 
-/// Evaluates a run in one setting and writes everything; returns the evaluation.
+/// Evaluates a run in one setting and writes everything, its progress on `ui`; returns
+/// the evaluation.
 pub fn eval_run(
     run: &RunDir,
     setting: EvalSetting,
     checkpoint: Option<&Path>,
     out: &Path,
     args: Option<&EvalArgs>,
+    ui: &crate::ui::Ui,
 ) -> Result<Evaluation> {
     let (cfg, mut spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
     if let Some(root) = args.and_then(|a| a.root.as_ref()) {
@@ -164,21 +166,18 @@ pub fn eval_run(
         .open_with_maps(setting.split, setting.maps)
         .with_context(|| format!("opening the {} split of {}", setting.split, spec.root.display()))?;
     let device = Device::flex();
-    let weights = checkpoint.map(Path::to_path_buf).unwrap_or_else(|| run.best_model());
+    let weights = match checkpoint {
+        Some(c) => magvlaq_model::checkpoint::resolve(c)?,
+        None => run.best_model(),
+    };
     let model =
         build_model(&cfg, None, Some(&weights), &device).with_context(|| format!("loading {}", weights.display()))?;
     let mut caches = super::feature_caches(&cfg.model, args.and_then(|a| a.feature_cache.as_deref()))?;
     let t = &cfg.train;
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} eta {eta}")?.progress_chars("=> "),
-    );
-    bar.set_message(format!("eval {}", setting.label()));
-    let e = evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|d, n| {
-        bar.set_length(n as u64);
-        bar.set_position(d as u64);
-    })?;
-    bar.finish_and_clear();
+    let phase = ui.phase(&format!("eval {}", setting.label()), 0);
+    let e =
+        evaluate_run(&model, &cfg, &view, setting, Some(&mut caches), &device, &|d, n| phase.set(d as u64, n as u64))?;
+    phase.finish(&format!("R@1 {:.1}", e.report.recall_at.get("1").unwrap_or(f64::NAN)));
     magvlaq_train::report::write_results(out, &[&e], None)?;
     let curve: Vec<(usize, f64)> =
         e.report.recall_at.iter().filter_map(|(k, v)| k.parse::<usize>().ok().map(|k| (k, v))).collect();
@@ -213,7 +212,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         None => setting.slug(),
     };
     let out = args.out.clone().unwrap_or_else(|| run.root.join("eval").join(slug));
-    let e = eval_run(&run, setting, args.checkpoint.as_deref(), &out, Some(args))?;
+    let e = eval_run(&run, setting, args.checkpoint.as_deref(), &out, Some(args), &crate::ui::Ui::detect(false))?;
     let recall: Vec<String> = e.report.recall_at.iter().map(|(k, v)| format!("R@{k} {v:.1}")).collect();
     let on = args.root.as_ref().map(|r| format!(" on {}", r.display())).unwrap_or_default();
     println!(

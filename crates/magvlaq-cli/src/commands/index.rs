@@ -4,13 +4,14 @@ use std::path::PathBuf;
 use std::sync::Mutex;
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
+use magvlaq_localize::build::{build_index, tiles_of_folder, tiles_of_view, BuildOptions};
+use magvlaq_localize::TrainedModel;
 use magvlaq_model::burn::tensor::Device;
 use magvlaq_retrieval::hnsw::HnswParams;
 use magvlaq_retrieval::index::{Dtype, HnswPolicy, Index, StatsOptions};
-use magvlaq_train::localize::build::{build_index, tiles_of_folder, tiles_of_view, BuildOptions};
-use magvlaq_train::localize::TrainedModel;
+
+use crate::ui::Ui;
 
 /// Index subcommands.
 #[derive(clap::Subcommand, Debug)]
@@ -135,25 +136,20 @@ fn build(a: &BuildArgs) -> Result<()> {
     };
     let model = TrainedModel::load(&a.checkpoint, &Device::flex())
         .with_context(|| format!("loading the checkpoint {}", a.checkpoint.display()))?;
-    let bar = ProgressBar::new(tiles.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{msg:>6} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
+    let ui = Ui::detect(false);
+    let phase = ui.phase("index", tiles.len() as u64);
     let stage = Mutex::new(String::new());
     let progress = |name: &str, done: usize, total: usize| {
         let mut s = stage.lock().unwrap_or_else(|p| p.into_inner());
         if *s != name {
             *s = name.to_string();
-            bar.set_message(name.to_string());
-            bar.set_length(total as u64);
+            phase.note(name);
         }
-        bar.set_position(done as u64);
+        phase.set(done as u64, total as u64);
     };
     let index = build_index(&model, tiles, &a.out, &opts, &progress)
         .with_context(|| format!("building the index {}", a.out.display()))?;
-    bar.finish_and_clear();
+    phase.finish(&format!("{} rows", index.len()));
     let s = index.schema();
     println!(
         "{} {} rows of dimension {} ({:?}{}) -> {}",

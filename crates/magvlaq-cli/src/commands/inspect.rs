@@ -45,16 +45,15 @@ pub struct InspectArgs {
 impl InspectArgs {
     /// The dataset configuration these flags describe.
     pub fn config(&self) -> Result<DatasetConfig> {
-        let camera = match self.camera.as_str() {
-            "image00" | "00" => KittiCamera::Image00,
-            "fisheye0203" | "0203" => KittiCamera::Fisheye0203,
-            other => anyhow::bail!("unknown camera {other:?} (image00 | fisheye0203)"),
-        };
-        let point_format = match self.points.as_str() {
-            "xyz" => PointFormat::Xyz,
-            "xyzi" => PointFormat::Xyzi,
-            other => anyhow::bail!("unknown point format {other:?} (xyz | xyzi)"),
-        };
+        let camera: KittiCamera = self
+            .camera
+            .parse()
+            .map_err(|_| anyhow::anyhow!("unknown camera {:?} (image00 | fisheye0203)", self.camera))?;
+        let point_format: PointFormat =
+            self.points.parse().map_err(|_| anyhow::anyhow!("unknown point format {:?} (xyz | xyzi)", self.points))?;
+        if point_format == PointFormat::NuScenes5 {
+            anyhow::bail!("point format nuscenes5 is nuScenes' own: a KITTI360-AG tree has xyz or xyzi");
+        }
         let mut cfg = DatasetConfig {
             maps: self.maps,
             split: self.split.config(),

@@ -4,13 +4,14 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
+use magvlaq_localize::evaluate::localize_split;
+use magvlaq_localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
 use magvlaq_retrieval::index::SearchMode;
-use magvlaq_train::localize::evaluate::localize_split;
-use magvlaq_train::localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
+
+use crate::ui::Ui;
 
 /// Options shared by `localize` and `serve`: what to load and how to search.
 #[derive(clap::Args, Debug, Clone)]
@@ -35,7 +36,7 @@ pub struct LocalizerArgs {
     #[arg(long)]
     pub ef: Option<usize>,
     /// Hits within this distance of the top-1 tile refine the position estimate (metres).
-    #[arg(long, default_value_t = magvlaq_train::localize::DEFAULT_CONSENSUS_RADIUS_M)]
+    #[arg(long, default_value_t = magvlaq_localize::DEFAULT_CONSENSUS_RADIUS_M)]
     pub consensus_radius: f64,
 }
 
@@ -113,12 +114,7 @@ pub struct LocalizeArgs {
 
 /// Parses a point-record layout name.
 pub fn parse_point_format(s: &str) -> Result<PointFormat> {
-    Ok(match s {
-        "xyz" => PointFormat::Xyz,
-        "xyzi" => PointFormat::Xyzi,
-        "nuscenes5" => PointFormat::NuScenes5,
-        other => bail!("point format {other:?}: xyz, xyzi or nuscenes5"),
-    })
+    s.parse().map_err(|_| anyhow::anyhow!("point format {s:?}: xyz, xyzi or nuscenes5"))
 }
 
 fn read(path: &Path) -> Result<Vec<u8>> {
@@ -167,15 +163,12 @@ fn run_split(a: &LocalizeArgs, kind: DatasetKind, root: &Path) -> Result<()> {
     };
     let cfg = DatasetConfig { maps, kitti: a.sequences.kitti(), ..Default::default() };
     let view = super::open_split(kind, root, a.split, &cfg, true)?;
-    let bar = ProgressBar::new(view.queries.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template("localize [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    let report = localize_split(&mut localizer, &view, drop, a.k, &|done, _| bar.set_position(done as u64))
+    let ui = Ui::detect(false);
+    let n = view.queries.len() as u64;
+    let phase = ui.phase("localize", n);
+    let report = localize_split(&mut localizer, &view, drop, a.k, &|done, _| phase.set(done as u64, n))
         .context("localising the split")?;
-    bar.finish_and_clear();
+    phase.finish(&format!("{n} queries"));
     if let Some(out) = &a.out {
         magvlaq_data::atomic::write_atomic(out, &serde_json::to_vec_pretty(&report)?)
             .with_context(|| format!("writing {}", out.display()))?;

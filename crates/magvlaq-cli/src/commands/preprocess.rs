@@ -131,7 +131,7 @@ fn sample_tensors(
     cfg: &RunConfig,
     view: &SplitView,
     q: usize,
-    drop: Option<magvlaq_model::embed::Drop>,
+    drop: Option<magvlaq_model::embed::SensorDrop>,
 ) -> Result<(Vec<Named>, serde_json::Value)> {
     let device = Device::flex();
     cfg.model.check_cameras(view.kind)?;

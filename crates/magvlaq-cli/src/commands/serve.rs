@@ -5,8 +5,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
+use magvlaq_localize::{Localization, LocalizeError, Localizer, QueryInput, MAX_K};
 use magvlaq_serve::{Backend, ServeConfig};
-use magvlaq_train::localize::{Localization, LocalizeError, Localizer, QueryInput, MAX_K};
 
 use super::localize::LocalizerArgs;
 

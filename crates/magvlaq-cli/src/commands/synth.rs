@@ -5,8 +5,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 use magvlaq_synth::{generate, write_preview, Layout, Preset, Progress, Stage, SynthConfig};
+
+use crate::ui::Ui;
 
 /// Size preset of the generated world.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -148,23 +149,16 @@ pub fn run(args: &SynthArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&cfg).context("serialising the config")?);
         return Ok(());
     }
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} {msg:>14} [{bar:40}] {pos}/{len} ({eta})")
-            .context("progress bar template")?
-            .progress_chars("=> "),
-    );
+    let ui = Ui::detect(false);
+    let phase = ui.phase("synth", 0);
     let start = Instant::now();
     let progress = |p: Progress| {
-        if bar.length() != Some(p.total as u64) {
-            bar.set_length(p.total as u64);
-        }
-        bar.set_position(p.done as u64);
-        bar.set_message(format!("seq {} {}", p.sequence, stage_name(p.stage)));
+        phase.note(&format!("seq {} {}", p.sequence, stage_name(p.stage)));
+        phase.set(p.done as u64, p.total as u64);
     };
     let summary = generate(&cfg, &args.out, &progress)
         .with_context(|| format!("generating a synthetic world under {}", args.out.display()))?;
-    bar.finish_and_clear();
+    phase.finish(&format!("{} sequences", summary.sequences.len()));
     println!(
         "wrote {} frames and {} tile pairs in {} sequences to {} in {:.1} s (seed {})",
         summary.frames(),

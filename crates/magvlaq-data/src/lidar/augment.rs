@@ -9,6 +9,7 @@
 //! A draw is a pure function of a u64 seed (SplitMix64), so a training run can replay
 //! the augmentation of any sample.
 
+use crate::rng::SplitMix64;
 use std::f64::consts::{PI, TAU};
 
 use serde::{Deserialize, Serialize};
@@ -25,30 +26,13 @@ pub const DEFAULT_DROP_RGB: f32 = 0.3;
 /// Probability of dropping the normal channels.
 pub const DEFAULT_DROP_NORMALS: f32 = 0.3;
 
-/// SplitMix64's increment (the golden-ratio constant).
-const SPLITMIX_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
-/// 2^-53: a 53-bit integer times this is uniform in [0, 1).
-const UNIT_53: f64 = 1.0 / (1u64 << 53) as f64;
-
-/// SplitMix64 (Steele, Lea and Flood 2014): a tiny, well-mixed generator.
-#[derive(Debug, Clone)]
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(SPLITMIX_GAMMA);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * UNIT_53
-    }
-
+/// The draws' generator, with the signed uniform they use.
+trait Signed {
     /// Uniform in [-1, 1).
+    fn signed(&mut self) -> f64;
+}
+
+impl Signed for SplitMix64 {
     fn signed(&mut self) -> f64 {
         2.0 * self.unit() - 1.0
     }
@@ -182,7 +166,7 @@ impl LidarAugment {
     /// axes' scales, so switching one part off (or changing the scale law) leaves the
     /// others as they were.
     pub fn draw(&self, seed: u64) -> AugmentDraw {
-        let mut rng = SplitMix64(seed);
+        let mut rng = SplitMix64::from_state(seed);
         let (u_yaw, u_roll, u_pitch, u_scale) = (rng.unit(), rng.signed(), rng.signed(), rng.signed());
         let (u_rgb, u_normals) = (rng.unit(), rng.unit());
         let u_axes = [rng.signed(), rng.signed(), rng.signed()];

@@ -5,8 +5,8 @@ use std::sync::Arc;
 
 use axum::body::Body;
 use axum::http::{header, Request};
+use magvlaq_localize::{Hit, PositionEstimate, Timing};
 use magvlaq_serve::{Backend, Localization, LocalizeError, QueryInput, ServeConfig};
-use magvlaq_train::localize::{Hit, PositionEstimate, Timing};
 use tower::ServiceExt;
 
 use super::setup;

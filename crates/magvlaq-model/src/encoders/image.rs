@@ -73,40 +73,84 @@ impl ImageEncoder {
     /// changed.
     /// images: [B, 3, H, W] -> one [B, N, C] per output block
     pub fn tokens_cached(&self, images: Tensor<4>, cache: &mut PrefixCache) -> Result<Vec<Tensor<3>>> {
-        let grid = self.vit.grid(images.dims())?;
+        let b = images.dims()[0];
+        let device = images.device();
+        let mut images = Some(images);
+        // No sources: every image is "missing", so `load` is asked for all of them.
+        let mut load = |_: &[usize]| images.take().ok_or_else(|| ModelError::Config("images asked for twice".into()));
+        self.tokens_cached_sources(&vec![None; b], &mut load, cache, &device)
+    }
+
+    /// As [`tokens_cached`](Self::tokens_cached), each image named by its *source*
+    /// (`sources[i]`: a string naming the file(s) it is read from, with their size and
+    /// modification time, or None): an image whose source the cache remembers is served
+    /// without being read. `load(rows)` reads and preprocesses the others, rows of the
+    /// batch in increasing order, as one `[rows.len(), 3, H, W]` tensor; their sources
+    /// are remembered with the entries they give.
+    /// sources: B -> one [B, N, C] per output block
+    pub fn tokens_cached_sources(
+        &self,
+        sources: &[Option<String>],
+        load: &mut dyn FnMut(&[usize]) -> Result<Tensor<4>>,
+        cache: &mut PrefixCache,
+        device: &Device,
+    ) -> Result<Vec<Tensor<3>>> {
         let prefix = self.frozen_prefix();
         cache.bind(self, prefix);
-        let [b, _, _, _] = images.dims();
-        let device = images.device();
-        let keys = cache.keys(images.clone().into_data())?;
-        let mut entries: Vec<Option<CachedPrefix>> = Vec::with_capacity(b);
-        let mut missing = Vec::new();
-        for (i, key) in keys.iter().enumerate() {
-            let hit = cache.get(key)?;
-            if hit.is_none() {
-                missing.push(i);
+        let b = sources.len();
+        let mut entries: Vec<Option<CachedPrefix>> =
+            sources.iter().map(|s| s.as_deref().and_then(|s| cache.lookup_source(s))).collect();
+        let missing: Vec<usize> = (0..b).filter(|&i| entries[i].is_none()).collect();
+        let mut grid = entries.iter().flatten().map(|e| e.grid).next();
+        if !missing.is_empty() || b == 0 {
+            let images = load(&missing)?;
+            let dims = images.dims();
+            if dims[0] != missing.len() {
+                return Err(ModelError::Shape {
+                    expected: format!("{} images", missing.len()),
+                    found: format!("{dims:?}"),
+                });
             }
-            entries.push(hit);
+            let loaded = self.vit.grid(dims)?;
+            grid = Some(loaded);
+            let keys = cache.keys(images.clone().into_data())?;
+            // One image at a time: an entry's values must not depend on which other
+            // images happened to miss with it (a resumed run fills the cache in other
+            // batches). The frozen blocks' weights are converted for the fused path once
+            // per call.
+            let mut fast = FastBlocks::default();
+            for (j, (&i, key)) in missing.iter().zip(&keys).enumerate() {
+                let entry = match cache.get(key)? {
+                    Some(hit) => hit,
+                    None => {
+                        let one = images.clone().narrow(0, j, 1);
+                        let (x, _) = self.vit.embed(one)?;
+                        let mut kept = Vec::new();
+                        let x = self.vit.run_blocks_with(x, loaded, 0..prefix, &self.out_blocks, &mut kept, &mut fast);
+                        let entry = CachedPrefix {
+                            grid: loaded,
+                            hidden: to_f32(x)?,
+                            kept: kept.into_iter().map(|(k, t)| Ok((k, to_f32(t)?))).collect::<Result<_>>()?,
+                        };
+                        cache.insert(key, entry.clone())?;
+                        entry
+                    }
+                };
+                if let Some(source) = &sources[i] {
+                    cache.remember_source(source, key)?;
+                }
+                entries[i] = Some(entry);
+            }
         }
-        // One image at a time: an entry's values must not depend on which other images
-        // happened to miss with it (a resumed run fills the cache in other batches).
-        // The frozen blocks' weights are converted for the fused path once per call.
-        let mut fast = FastBlocks::default();
-        for &i in &missing {
-            let one = images.clone().narrow(0, i, 1);
-            let (x, _) = self.vit.embed(one)?;
-            let mut kept = Vec::new();
-            let x = self.vit.run_blocks_with(x, grid, 0..prefix, &self.out_blocks, &mut kept, &mut fast);
-            let entry = CachedPrefix {
-                grid,
-                hidden: to_f32(x)?,
-                kept: kept.into_iter().map(|(k, t)| Ok((k, to_f32(t)?))).collect::<Result<_>>()?,
-            };
-            cache.insert(&keys[i], entry.clone())?;
-            entries[i] = Some(entry);
-        }
+        let grid = grid.ok_or_else(|| ModelError::Config("no image and no cached entry".into()))?;
         let entries: Vec<CachedPrefix> = entries.into_iter().flatten().collect();
-        self.finish(entries, grid, prefix, &device)
+        if let Some(other) = entries.iter().find(|e| e.grid != grid) {
+            return Err(ModelError::Shape {
+                expected: format!("every image of the batch on one token grid {grid:?}"),
+                found: format!("{:?}", other.grid),
+            });
+        }
+        self.finish(entries, grid, prefix, device)
     }
 
     fn finish(

@@ -8,8 +8,8 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use magvlaq_localize::{Hit, PositionEstimate, Timing};
 use magvlaq_serve::{Backend, Localization, LocalizeError, QueryInput, ServeConfig};
-use magvlaq_train::localize::{Hit, PositionEstimate, Timing};
 use reqwest::blocking::multipart::{Form, Part};
 
 /// Largest k the fake accepts.

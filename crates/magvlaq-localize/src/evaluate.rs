@@ -3,11 +3,11 @@
 
 use magvlaq_data::kitti360::FISHEYE_SUBDIR;
 use magvlaq_data::SplitView;
-use magvlaq_model::embed::{load_ground_raw, Drop};
+use magvlaq_model::embed::{load_ground_raw, SensorDrop};
 use serde::{Deserialize, Serialize};
 
 use super::{CameraModel, Localization, Localizer, QueryInput};
-use crate::error::{Result, TrainError};
+use crate::error::{Error, Result};
 
 /// The protocol's test radius: a hit within it is a correct place (metres).
 pub const CORRECT_RADIUS_M: f64 = 25.0;
@@ -58,12 +58,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn localize_split(
     loc: &mut Localizer,
     view: &SplitView,
-    drop: Option<Drop>,
+    drop: Option<SensorDrop>,
     k: usize,
     progress: &dyn Fn(usize, usize),
 ) -> Result<SplitLocalization> {
     if view.queries.is_empty() {
-        return Err(TrainError::Invalid("the split has no queries".into()));
+        return Err(Error::Invalid("the split has no queries".into()));
     }
     if loc.opts.calib.is_none() {
         loc.opts.calib = view.calib.clone();
@@ -75,7 +75,7 @@ pub fn localize_split(
         // Colours come from the localiser (as for a live query), not from the loader.
         let raw = load_ground_raw(view, i, drop, None)?;
         let input = QueryInput { images: raw.image.into_iter().collect(), points: raw.xyz, heading: raw.heading.ok() };
-        let answer = loc.localize(&input, k).map_err(|e| TrainError::Invalid(format!("query {i}: {e}")))?;
+        let answer = loc.localize(&input, k).map_err(|e| Error::Invalid(format!("query {i}: {e}")))?;
         let err = |e: f64, n: f64| (e - q.utm[0]).hypot(n - q.utm[1]);
         outcomes.push(QueryOutcome {
             id: format!("{}/{}", q.sequence, q.frame),

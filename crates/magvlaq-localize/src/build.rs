@@ -12,7 +12,7 @@ use magvlaq_retrieval::hnsw::HnswParams;
 use magvlaq_retrieval::index::{Dtype, HnswPolicy, Index, IndexSpec, TileMeta};
 
 use super::model::TrainedModel;
-use crate::error::{Result, TrainError};
+use crate::error::{Error, Result};
 
 /// Image extensions a tile folder may hold.
 const TILE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
@@ -55,7 +55,7 @@ fn type_folder(dir: &Path, map: MapType, types: usize) -> Result<PathBuf> {
     } else if types == 1 {
         Ok(dir.to_path_buf())
     } else {
-        Err(TrainError::Invalid(format!("{}: no {} folder (needed for --maps both)", dir.display(), map.suffix())))
+        Err(Error::Invalid(format!("{}: no {} folder (needed for --maps both)", dir.display(), map.suffix())))
     }
 }
 
@@ -65,15 +65,15 @@ fn type_folder(dir: &Path, map: MapType, types: usize) -> Result<PathBuf> {
 /// naming the file.
 pub fn tiles_of_folder(dir: &Path, maps: MapSelection) -> Result<Vec<TileInput>> {
     if !dir.is_dir() {
-        return Err(TrainError::Invalid(format!("tile folder {} does not exist", dir.display())));
+        return Err(Error::Invalid(format!("tile folder {} does not exist", dir.display())));
     }
     let types = maps.types();
     let mut by_name: BTreeMap<String, Vec<Option<PathBuf>>> = BTreeMap::new();
     for (k, &map) in types.iter().enumerate() {
         let folder = type_folder(dir, map, types.len())?;
-        let entries = std::fs::read_dir(&folder).map_err(|e| TrainError::io(&folder, e))?;
+        let entries = std::fs::read_dir(&folder).map_err(|e| Error::io(&folder, e))?;
         for entry in entries {
-            let path = entry.map_err(|e| TrainError::io(&folder, e))?.path();
+            let path = entry.map_err(|e| Error::io(&folder, e))?.path();
             let is_image = path
                 .extension()
                 .and_then(|e| e.to_str())
@@ -82,13 +82,13 @@ pub fn tiles_of_folder(dir: &Path, maps: MapSelection) -> Result<Vec<TileInput>>
                 continue;
             }
             let Some(stem) = path.file_stem().and_then(|s| s.to_str()).map(str::to_string) else {
-                return Err(TrainError::Invalid(format!("{}: file name is not UTF-8", path.display())));
+                return Err(Error::Invalid(format!("{}: file name is not UTF-8", path.display())));
             };
             by_name.entry(stem).or_insert_with(|| vec![None; types.len()])[k] = Some(path);
         }
     }
     if by_name.is_empty() {
-        return Err(TrainError::Invalid(format!(
+        return Err(Error::Invalid(format!(
             "{}: no tile images (*.png, *.jpg) named <id>@<east>@<north>@<lat>@<lon>",
             dir.display()
         )));
@@ -100,7 +100,7 @@ pub fn tiles_of_folder(dir: &Path, maps: MapSelection) -> Result<Vec<TileInput>>
             match p {
                 Some(p) => images.push(p),
                 None => {
-                    return Err(TrainError::Invalid(format!(
+                    return Err(Error::Invalid(format!(
                         "tile {stem}: no {} image (every tile needs one per map type)",
                         types[k].suffix()
                     )))
@@ -109,8 +109,8 @@ pub fn tiles_of_folder(dir: &Path, maps: MapSelection) -> Result<Vec<TileInput>>
         }
         let first = &images[0];
         let name = parse_tile_name(first, None)?;
-        let zone = UtmZone::for_latlon(name.lat, name.lon)
-            .map_err(|e| TrainError::Invalid(format!("{}: {e}", first.display())))?;
+        let zone =
+            UtmZone::for_latlon(name.lat, name.lon).map_err(|e| Error::Invalid(format!("{}: {e}", first.display())))?;
         // Checks that east/north are in that zone and agree with lat/lon.
         parse_tile_name(first, Some(zone))?;
         out.push(TileInput {
@@ -159,11 +159,11 @@ pub fn embed_tiles(
     progress: BuildProgress<'_>,
 ) -> Result<Vec<f32>> {
     if batch == 0 {
-        return Err(TrainError::Invalid("batch must be at least 1".into()));
+        return Err(Error::Invalid("batch must be at least 1".into()));
     }
     let cfg = &model.config;
     if let Some(t) = tiles.iter().find(|t| t.images.len() != cfg.head.map_types) {
-        return Err(TrainError::Invalid(format!(
+        return Err(Error::Invalid(format!(
             "tile {}: {} map type(s) given, the model fuses {} (choose --maps accordingly)",
             t.meta.id,
             t.images.len(),
@@ -181,7 +181,7 @@ pub fn embed_tiles(
             tensors.push(pre.batch(&images, &model.device)?);
         }
         let desc = model.model.aerial(&tensors)?;
-        let rows = desc.into_data().try_to_vec::<f32>().map_err(|e| TrainError::Invalid(format!("readback: {e:?}")))?;
+        let rows = desc.into_data().try_to_vec::<f32>().map_err(|e| Error::Invalid(format!("readback: {e:?}")))?;
         out.extend(rows);
         done += chunk.len();
         progress("embed", done, tiles.len());
@@ -199,7 +199,7 @@ pub fn build_index(
     progress: BuildProgress<'_>,
 ) -> Result<Index> {
     if tiles.is_empty() {
-        return Err(TrainError::Invalid("no tiles to index".into()));
+        return Err(Error::Invalid("no tiles to index".into()));
     }
     let map_types = tiles[0].meta.map_types.clone();
     // Refuse before the (long) embedding what the index would refuse after it.
@@ -207,7 +207,7 @@ pub fn build_index(
         let mut index = Index::open(out)?;
         index.require_model(&model.stamp.hash)?;
         if index.schema().map_types != map_types {
-            return Err(TrainError::Invalid(format!(
+            return Err(Error::Invalid(format!(
                 "index {} holds {:?} tiles, these are {:?}",
                 out.display(),
                 index.schema().map_types,
@@ -215,13 +215,13 @@ pub fn build_index(
             )));
         }
         if let Some(t) = tiles.iter().find(|t| index.row_of(&t.meta.id).is_some()) {
-            return Err(TrainError::Invalid(format!("tile {} is already in the index {}", t.meta.id, out.display())));
+            return Err(Error::Invalid(format!("tile {} is already in the index {}", t.meta.id, out.display())));
         }
         index.set_hnsw_policy(opts.hnsw, Some(opts.hnsw_params.clone()));
         Some(index)
     } else {
         if out.join(magvlaq_retrieval::index::SCHEMA_FILE).exists() {
-            return Err(TrainError::Invalid(format!(
+            return Err(Error::Invalid(format!(
                 "{} already holds an index: pass --append to add tiles to it, or choose another --out",
                 out.display()
             )));

@@ -9,32 +9,13 @@ use magvlaq_model::config::ModelConfig;
 use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_retrieval::index::ModelStamp;
 
-use crate::error::{Result, TrainError};
-use crate::run::RunDir;
-
-/// The weights file inside a folder given as a checkpoint.
-const MODEL_FILE: &str = "model.safetensors";
+use crate::error::{Error, Result};
 
 /// A checkpoint path as users give it: a weights file (`model.safetensors` with its
-/// `model.json`), a run directory (its `best/` model) or a folder holding the file.
+/// `model.json`), a run directory (its `best/` model) or a folder holding the file (see
+/// [`magvlaq_model::checkpoint::resolve`], which every command uses).
 pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
-    if path.is_file() {
-        return Ok(path.to_path_buf());
-    }
-    if path.is_dir() {
-        let best = RunDir::new(path).best_model();
-        let direct = path.join(MODEL_FILE);
-        for candidate in [best, direct] {
-            if candidate.is_file() {
-                return Ok(candidate);
-            }
-        }
-        return Err(TrainError::Invalid(format!(
-            "{}: no {MODEL_FILE} in it or in its best/ folder (is the run finished?)",
-            path.display()
-        )));
-    }
-    Err(TrainError::Invalid(format!("checkpoint {} does not exist", path.display())))
+    Ok(checkpoint::resolve(path)?)
 }
 
 /// A checkpoint's metadata and the stamp an index built with it carries.
@@ -65,7 +46,7 @@ impl TrainedModel {
         let weights = resolve_checkpoint(path)?;
         let (meta, stamp) = checkpoint_stamp(&weights)?;
         let config: ModelConfig = serde_json::from_value(meta.config.clone()).map_err(|e| {
-            TrainError::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
+            Error::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
         })?;
         // Every tensor comes from the checkpoint: no pretrained weights are fetched.
         let mut model = MagVlaq::new(&config, None, device)?;

@@ -4,7 +4,7 @@
 //! [`build`] makes the index (`magvlaq index build`).
 //!
 //! ```no_run
-//! use magvlaq_train::localize::{Localizer, LocalizerOptions, QueryInput};
+//! use magvlaq_localize::{Localizer, LocalizerOptions, QueryInput};
 //! let loc = Localizer::load("index".as_ref(), "runs/a".as_ref(), LocalizerOptions::default())?;
 //! let query = QueryInput { images: vec![image::open("q.png").unwrap().to_rgb8()], points: None, heading: None };
 //! let answer = loc.localize(&query, 10)?;
@@ -13,6 +13,7 @@
 //! ```
 
 pub mod build;
+pub mod error;
 mod estimate;
 pub mod evaluate;
 mod model;
@@ -37,7 +38,7 @@ pub use types::{
     DEFAULT_MAX_PIXELS,
 };
 
-use crate::error::{Result, TrainError};
+pub use crate::error::{Error, Result};
 
 /// Largest k a query may ask for.
 pub const MAX_K: usize = 1000;
@@ -105,7 +106,7 @@ impl Localizer {
     pub fn new(model: TrainedModel, index: Index, opts: LocalizerOptions) -> Result<Self> {
         index.require_model(&model.stamp.hash)?;
         if model.config.head.descriptor_dim != index.dim() {
-            return Err(TrainError::Invalid(format!(
+            return Err(Error::Invalid(format!(
                 "the model makes {}-d descriptors, the index {} holds {}-d ones",
                 model.config.head.descriptor_dim,
                 index.dir().display(),
