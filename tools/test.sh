@@ -42,8 +42,7 @@ cargo test --release --workspace "$@"
 
 # Which SIMD paths the kernel tests ran on this CPU (the test prints them; cargo keeps a
 # passing test's output to itself).
-cargo test --release -p magvlaq-model --test utonia_ops fused_patch_attention_matches_burn_attention \
-    -- --nocapture 2>&1 | grep "attention kernels tested" || true
+cargo test --release -p magvlaq-kernels -- --nocapture 2>&1 | grep -E "(kernels|loops) tested|cpu probe" || true
 
 # One feature set (crates/magvlaq-hack): after the tests, building the demo's binary or one
 # crate's examples alone must compile nothing. If it does, a dependency's features differ

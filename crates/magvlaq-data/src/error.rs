@@ -11,6 +11,8 @@ pub enum DataError {
     MissingFile { path: PathBuf, hint: String },
     #[error("cannot read {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("cannot write {path}: {source}")]
+    Write { path: PathBuf, source: std::io::Error },
     #[error("count mismatch in sequence {sequence}: {detail}")]
     CountMismatch { sequence: String, detail: String },
     #[error("malformed tile name {path}: {reason} (expected <id>@<east>@<north>@<lat>@<lon>.png)")]
@@ -37,6 +39,12 @@ pub enum DataError {
     BadConfig(String),
     #[error("geo error for {path}: {source}")]
     Geo { path: PathBuf, source: magvlaq_geo::GeoError },
+}
+
+impl From<magvlaq_io::Error> for DataError {
+    fn from(e: magvlaq_io::Error) -> Self {
+        Self::Write { path: e.path, source: e.source }
+    }
 }
 
 impl DataError {

@@ -25,8 +25,8 @@ use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use gemm::{gemm, Parallelism};
 use half::f16;
+use magvlaq_kernels::gemm::inner_products;
 use magvlaq_retrieval::npy::write_npy;
 use magvlaq_retrieval::{
     exact_knn_rows, l2_normalise_rows, recall_against, squared_norms_rows, Descriptors, Hnsw, HnswParams, KnnConfig,
@@ -156,31 +156,7 @@ fn products_only(db: &[f32], queries: &[f32]) {
         for d in db.chunks(DEFAULT_BLOCK_ROWS * DIM) {
             let n = d.len() / DIM;
             let out = &mut scores[..m * n];
-            // SAFETY: out is m x n row-major, q m x DIM row-major, d n x DIM row-major read
-            // as DIM x n (column stride DIM); the lengths match by construction.
-            unsafe {
-                gemm(
-                    m,
-                    n,
-                    DIM,
-                    out.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    q.as_ptr(),
-                    1,
-                    DIM as isize,
-                    d.as_ptr(),
-                    DIM as isize,
-                    1,
-                    0.0f32,
-                    1.0f32,
-                    false,
-                    false,
-                    false,
-                    Parallelism::None,
-                );
-            }
+            inner_products(q, d, DIM, out, 1);
             black_box(&scores);
         }
     });

@@ -11,7 +11,7 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use gemm::{gemm, Parallelism};
+use magvlaq_kernels::gemm::inner_products;
 use magvlaq_retrieval::{exact_knn, l2_normalise_rows, DescriptorStore, Descriptors, KnnConfig, ParallelStrategy};
 use rayon::prelude::*;
 
@@ -56,35 +56,9 @@ fn best_of(repeats: usize, mut f: impl FnMut()) -> Duration {
         .unwrap_or_default()
 }
 
+/// The bare product `Q D^T` on `threads` threads (the kernels crate's block product).
 fn gemm_full(db: &[f32], queries: &[f32], out: &mut [f32], threads: usize) {
-    let par = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
-    let (m, n) = (queries.len() / DIM, db.len() / DIM);
-    assert_eq!(out.len(), m * n);
-    // SAFETY: out is m x n row-major, queries m x DIM row-major, db n x DIM row-major read
-    // as DIM x n (column stride DIM); all lengths were checked.
-    unsafe {
-        gemm(
-            m,
-            n,
-            DIM,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            queries.as_ptr(),
-            1,
-            DIM as isize,
-            db.as_ptr(),
-            DIM as isize,
-            1,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
+    inner_products(queries, db, DIM, out, threads);
 }
 
 /// Sum with independent lanes so that the loop vectorises and is bound by memory, not by
@@ -101,32 +75,7 @@ fn lane_sum(x: &[f32]) -> f32 {
 }
 
 fn gemm_part(db: &[f32], queries: &[f32], out: &mut [f32]) {
-    let (m, n) = (queries.len() / DIM, db.len() / DIM);
-    assert_eq!(out.len(), m * n);
-    // SAFETY: as in gemm_full.
-    unsafe {
-        gemm(
-            m,
-            n,
-            DIM,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            queries.as_ptr(),
-            1,
-            DIM as isize,
-            db.as_ptr(),
-            DIM as isize,
-            1,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            Parallelism::None,
-        );
-    }
+    inner_products(queries, db, DIM, out, 1);
 }
 
 fn ms(d: Duration) -> f64 {

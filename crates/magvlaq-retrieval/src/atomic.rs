@@ -1,12 +1,15 @@
-//! Atomic file writes: a reader sees the old content or the new, never a torn file.
+//! Atomic file writes through magvlaq-io's one writer: a reader sees the old content or
+//! the new, never a torn file; results, indexes and stores are written durably.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+use magvlaq_io::Durability;
 
 use crate::error::{Result, RetrievalError};
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RetrievalError + '_ {
-    move |source| RetrievalError::Io { path: path.to_path_buf(), source }
+fn io_err(e: magvlaq_io::Error) -> RetrievalError {
+    RetrievalError::Io { path: e.path, source: e.source }
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory is
@@ -14,7 +17,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RetrievalError + '_ {
 /// synced so that the rename itself survives a crash. On failure the temporary file is
 /// removed and `path` is untouched.
 pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<()> {
-    write_atomic_with(path, &mut |w: &mut dyn Write| w.write_all(bytes))
+    magvlaq_io::write_atomic(path, bytes).map_err(io_err)
 }
 
 /// As [`write_atomic`], the content produced by `write` (through a buffer), so that large
@@ -23,23 +26,7 @@ pub fn write_atomic_with(
     path: impl AsRef<Path>,
     write: &mut dyn FnMut(&mut dyn Write) -> std::io::Result<()>,
 ) -> Result<()> {
-    let path = path.as_ref();
-    let dir: PathBuf = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let mut tmp =
-        tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".tmp").tempfile_in(&dir).map_err(io_err(&dir))?;
-    {
-        let mut buffered = std::io::BufWriter::new(tmp.as_file_mut());
-        write(&mut buffered).and_then(|()| buffered.flush()).map_err(io_err(path))?;
-    }
-    tmp.as_file().sync_all().map_err(io_err(path))?;
-    tmp.persist(path).map_err(|e| RetrievalError::Io { path: path.to_path_buf(), source: e.error })?;
-    #[cfg(unix)]
-    std::fs::File::open(&dir).and_then(|d| d.sync_all()).map_err(io_err(&dir))?;
-    Ok(())
+    magvlaq_io::write_atomic_with(path, Durability::Durable, write).map_err(io_err)
 }
 
 #[cfg(test)]

@@ -27,23 +27,16 @@
 //! paths sum products in different orders, so their distances may differ in the last
 //! bits (the neighbours only where two distances are that close).
 
-use gemm::Parallelism;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::block::inner_products;
 use crate::error::{Result, RetrievalError};
 use crate::rows::{check_finite, squared_norms, Descriptors};
 pub use crate::rows::{squared_norms_rows, RowData};
 use crate::topk::TopK;
+use magvlaq_kernels::gemm::inner_products;
 
-mod kernel;
 mod stream;
-
-/// The path the exact k-NN dot blocks take on this CPU (for `magvlaq doctor`).
-pub fn kernel_path() -> &'static str {
-    kernel::Kernel::detect().name()
-}
 
 /// Default database rows per block.
 pub const DEFAULT_BLOCK_ROWS: usize = 1024;
@@ -329,7 +322,7 @@ impl Job<'_> {
 
     /// Scores query rows `queries` against database rows `rows`, block by block, into
     /// `tops` (one buffer per query), with the given product parallelism.
-    fn scan(&self, queries: std::ops::Range<usize>, rows: std::ops::Range<usize>, tops: &mut [TopK], par: Parallelism) {
+    fn scan(&self, queries: std::ops::Range<usize>, rows: std::ops::Range<usize>, tops: &mut [TopK], threads: usize) {
         let dim = self.dim;
         let q = &self.queries.data()[queries.start * dim..queries.end * dim];
         let m = queries.len();
@@ -342,14 +335,15 @@ impl Job<'_> {
             let end = (start + block).min(rows.end);
             let n = end - start;
             let s = &mut scores[..m * n];
-            inner_products(q, self.data.rows_f32(start..end, dim, &mut wide), dim, s, par);
+            inner_products(q, self.data.rows_f32(start..end, dim, &mut wide), dim, s, threads);
             let offer = |(top, row): (&mut TopK, &[f32])| match self.config.metric {
                 Metric::L2 => top.offer_l2(row, &self.norms[start..end], start),
                 Metric::InnerProduct => top.offer_inner_product(row, start),
             };
-            match par {
-                Parallelism::None => tops.iter_mut().zip(s.chunks(n)).for_each(offer),
-                _ => tops.par_iter_mut().zip(s.par_chunks(n)).for_each(offer),
+            if threads > 1 {
+                tops.par_iter_mut().zip(s.par_chunks(n)).for_each(offer);
+            } else {
+                tops.iter_mut().zip(s.chunks(n)).for_each(offer);
             }
             start = end;
         }
@@ -373,7 +367,7 @@ impl Job<'_> {
                 let queries = c * chunk..((c + 1) * chunk).min(nq);
                 let rows = (s * shard_rows).min(nd)..((s + 1) * shard_rows).min(nd);
                 let mut tops = vec![TopK::new(self.k); queries.len()];
-                self.scan(queries, rows, &mut tops, Parallelism::None);
+                self.scan(queries, rows, &mut tops, 1);
                 tops
             })
             .collect();
@@ -394,13 +388,12 @@ impl Job<'_> {
 
     fn run_gemm_threads(&self) -> Vec<TopK> {
         let threads = rayon::current_num_threads().max(1);
-        let par = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
         let (nq, nd) = (self.queries.rows(), self.rows);
         let mut tops = vec![TopK::new(self.k); nq];
         let chunk = self.config.query_chunk.min(nq);
         for (c, t) in tops.chunks_mut(chunk).enumerate() {
             let queries = c * chunk..(c * chunk + t.len());
-            self.scan(queries, 0..nd, t, par);
+            self.scan(queries, 0..nd, t, threads);
         }
         tops
     }

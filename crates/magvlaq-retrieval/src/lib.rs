@@ -36,7 +36,6 @@
 //! ```
 
 pub mod atomic;
-mod block;
 pub mod brute;
 pub mod collapse;
 pub mod error;

@@ -3,9 +3,6 @@
 
 use crate::error::{Result, RetrievalError};
 
-/// Lanes summed independently so that the compiler vectorises the reductions.
-const LANES: usize = 8;
-
 /// Norms below this are treated as zero by [`l2_normalise_rows`] (the row is left as is).
 pub const MIN_NORM: f32 = 1e-12;
 
@@ -170,18 +167,8 @@ pub fn check_finite(what: &'static str, data: &[f32], dim: usize) -> Result<()> 
     }
 }
 
-/// Dot product of two equal-length slices, f32 with 8 independent partial sums.
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ac, ar) = (a.chunks_exact(LANES), a.len() - a.len() % LANES);
-    for (x, y) in ac.zip(b.chunks_exact(LANES)) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let tail: f32 = a[ar..].iter().zip(&b[ar..]).map(|(x, y)| x * y).sum();
-    acc.iter().sum::<f32>() + tail
-}
+/// Dot product of two equal-length slices (the kernels crate's, 8 partial sums).
+pub use magvlaq_kernels::knn::dot;
 
 /// Squared L2 norm of every row of a `[rows, dim]` buffer: `[rows]`. Fails when a norm
 /// overflows f32 (such rows would make distances NaN).

@@ -1,22 +1,21 @@
-//! Atomic file writes (temporary file in the target directory, then rename) and PNG /
-//! JPEG encoding.
+//! Atomic file writes (magvlaq-io's writer, without syncs) and PNG / JPEG encoding.
 
 use std::io::Write;
 use std::path::Path;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
+use magvlaq_io::Durability;
 
 use crate::error::SynthError;
 
-/// Writes `bytes` to `path` atomically; the parent directory must exist.
+/// Writes `bytes` to `path` atomically, without syncing to disk: a generated world is
+/// regenerated from its seed, and the two syncs would cost ~1.2 ms per file, about 30 s of
+/// the demo's 25,000-file world (magvlaq-io's [`Durability::Regenerable`]). The parent
+/// directory must exist.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
-    let dir = path.parent().unwrap_or_else(|| Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| SynthError::io(dir, e))?;
-    tmp.write_all(bytes).map_err(|e| SynthError::io(path, e))?;
-    tmp.flush().map_err(|e| SynthError::io(path, e))?;
-    tmp.persist(path).map_err(|e| SynthError::io(path, e.error))?;
-    Ok(())
+    magvlaq_io::write_atomic_with(path, Durability::Regenerable, &mut |w: &mut dyn Write| w.write_all(bytes))
+        .map_err(|e| SynthError::io(e.path, e.source))
 }
 
 /// PNG bytes of an RGB8 image.

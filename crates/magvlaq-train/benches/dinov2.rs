@@ -15,7 +15,7 @@
 //! `DINOV2_BENCH_SERVE=<case>` (serve mode: one step per `step` line on stdin, for the
 //! step-by-step paired comparison of `tools/bench_dinov2_paired.py`). Run:
 //! `cargo bench -p magvlaq-train --bench dinov2` (gemm's AVX-512 kernels are in: the
-//! `x86v4` feature is a default of magvlaq-model and magvlaq-retrieval).
+//! `x86v4` feature is a default of magvlaq-kernels).
 
 use std::error::Error;
 use std::process::Command;
@@ -176,9 +176,9 @@ fn main() -> Res<()> {
     }
     let wanted = std::env::var("DINOV2_BENCH_CASES").unwrap_or_else(|_| CASES.join(","));
     println!(
-        "# burn-flex DINOv2, {DEFAULT_SIZE}x{DEFAULT_SIZE}, batch {BATCH}, best of {} (x86v4 feature: {})",
+        "# burn-flex DINOv2, {DEFAULT_SIZE}x{DEFAULT_SIZE}, batch {BATCH}, best of {} (SIMD level: {})",
         reps(),
-        cfg!(feature = "x86v4")
+        magvlaq_model::kernels::cpu::isa().level()
     );
     let exe = std::env::current_exe()?;
     for case in wanted.split(',').map(str::trim).filter(|c| !c.is_empty()) {

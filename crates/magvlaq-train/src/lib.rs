@@ -10,6 +10,7 @@ pub mod error;
 pub mod eval;
 pub mod input_stats;
 pub mod losses;
+pub mod metrics;
 pub mod mining;
 pub mod optim;
 pub mod query_init;

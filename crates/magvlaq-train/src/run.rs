@@ -220,8 +220,9 @@ impl MetricsLog {
         Ok(Self { file, path })
     }
 
-    pub fn write(&mut self, value: &serde_json::Value) -> Result<()> {
-        let mut line = serde_json::to_string(value).map_err(|e| TrainError::Config(e.to_string()))?;
+    /// Appends one record.
+    pub fn write(&mut self, record: &crate::metrics::MetricsLine) -> Result<()> {
+        let mut line = serde_json::to_string(record).map_err(|e| TrainError::Config(e.to_string()))?;
         line.push('\n');
         self.file.write_all(line.as_bytes()).map_err(|e| TrainError::io(&self.path, e))?;
         self.file.flush().map_err(|e| TrainError::io(&self.path, e))

@@ -12,12 +12,12 @@ use magvlaq_geo::MiningRadii;
 use magvlaq_model::checkpoint;
 use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
-use serde_json::json;
 
 use crate::config::{GroupLrs, RunConfig};
 use crate::data::{DataSpec, TrainData};
 use crate::error::{Result, TrainError};
 use crate::eval::{evaluate_run, selection_score, EvalSetting, Evaluation};
+use crate::metrics::{EpochLine, MetricsLine, StepLine};
 use crate::mining::{random_triplets, select_triplets, tiles_to_embed, MiningPlan, NegativeMining, Rows, Triplet};
 use crate::optim::{GroupedAdam, ParamGroup, WeightEma};
 use crate::rng::Rng;
@@ -93,8 +93,9 @@ pub fn param_groups(cfg: &RunConfig) -> Vec<ParamGroup> {
     groups
 }
 
-fn lr_json(adam: &GroupedAdam) -> serde_json::Value {
-    json!(adam.lrs().into_iter().collect::<std::collections::BTreeMap<String, f64>>())
+/// The learning rate of each parameter group, by name.
+fn lr_map(adam: &GroupedAdam) -> std::collections::BTreeMap<String, f64> {
+    adam.lrs().into_iter().collect()
 }
 
 /// Builds the model, from a checkpoint when given (weights of every branch).
@@ -355,11 +356,15 @@ pub fn train(
                 let sps = batch.len() as f64 / dt.max(1e-9);
                 loss_sum += terms.loss;
                 steps += 1;
-                metrics.write(&json!({
-                    "kind": "step", "epoch": epoch, "step": state.steps_done, "loss": terms.loss,
-                    "terms": terms.terms, "lr": lr_json(&adam), "samples_per_s": sps,
-                    "grad_norm": terms.grad_norm,
-                    "dropped": terms.dropped,
+                metrics.write(&MetricsLine::Step(StepLine {
+                    epoch,
+                    step: state.steps_done,
+                    loss: terms.loss,
+                    terms: terms.terms,
+                    lr: lr_map(&adam),
+                    samples_per_s: Some(sps),
+                    grad_norm: terms.grad_norm,
+                    dropped: terms.dropped,
                 }))?;
                 (hooks.event)(&Event::Step {
                     epoch,
@@ -406,11 +411,17 @@ pub fn train(
                 (hooks.event)(&Event::Note(format!("validation plateau: learning rates x{}", t.plateau.factor)));
             }
         }
-        metrics.write(&json!({
-            "kind": "epoch", "epoch": epoch, "train_loss": train_loss, "val": record.val, "score": score,
-            "val_diagnostics": record.val_diagnostics,
-            "lr": lr_json(&adam), "seconds": started.elapsed().as_secs_f64(),
-            "mining_s": mining_s, "steps_s": steps_s, "validation_s": val_s,
+        metrics.write(&MetricsLine::Epoch(EpochLine {
+            epoch,
+            train_loss,
+            val: record.val.clone(),
+            score,
+            val_diagnostics: record.val_diagnostics.clone(),
+            lr: lr_map(&adam),
+            seconds: Some(started.elapsed().as_secs_f64()),
+            mining_s: Some(mining_s),
+            steps_s: Some(steps_s),
+            validation_s: Some(val_s),
         }))?;
         state.history.push(record.clone());
         state.epochs_done = epoch + 1;

@@ -44,48 +44,6 @@ const NEEDS: [(&str, &str); 7] = [
     ("weights get utonia-tiny-synth", "nothing: shipped inside the binary"),
 ];
 
-/// x86 and ARM features that decide a kernel path or a future one.
-fn simd_features() -> Vec<(&'static str, bool)> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        vec![
-            ("avx2", is_x86_feature_detected!("avx2")),
-            ("fma", is_x86_feature_detected!("fma")),
-            ("f16c", is_x86_feature_detected!("f16c")),
-            ("avx512f", is_x86_feature_detected!("avx512f")),
-            ("avx512bw", is_x86_feature_detected!("avx512bw")),
-            ("avx512bf16", is_x86_feature_detected!("avx512bf16")),
-            ("avxvnni", is_x86_feature_detected!("avxvnni")),
-        ]
-    }
-    #[cfg(target_arch = "aarch64")]
-    {
-        vec![
-            ("neon", std::arch::is_aarch64_feature_detected!("neon")),
-            ("bf16", std::arch::is_aarch64_feature_detected!("bf16")),
-            ("fp16", std::arch::is_aarch64_feature_detected!("fp16")),
-        ]
-    }
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-    {
-        Vec::new()
-    }
-}
-
-/// The widest SIMD level the kernels use here, in one word.
-fn simd_level(features: &[(&str, bool)]) -> &'static str {
-    let has = |n: &str| features.iter().any(|(f, on)| *f == n && *on);
-    if has("avx512f") && has("avx2") && has("fma") {
-        "AVX-512"
-    } else if has("avx2") && has("fma") {
-        "AVX2+FMA"
-    } else if has("neon") {
-        "NEON (the kernels run their portable path)"
-    } else {
-        "none (portable kernels)"
-    }
-}
-
 /// A `key: value` field of a `/proc` file, e.g. `("/proc/meminfo", "MemAvailable")`.
 fn proc_field(file: &str, key: &str) -> Option<String> {
     let text = std::fs::read_to_string(file).ok()?;
@@ -144,15 +102,14 @@ fn report() -> Vec<Section> {
     build.add("profile", if cfg!(debug_assertions) { "debug (slow: build with --release)" } else { "release" });
 
     let mut cpu = Section::new("cpu");
-    let features = simd_features();
+    let features = magvlaq_kernels::cpu::features();
     cpu.add("model", proc_field("/proc/cpuinfo", "model name").unwrap_or_else(|| "unknown (no /proc/cpuinfo)".into()));
-    cpu.add("SIMD level", simd_level(&features));
+    cpu.add("SIMD level", magvlaq_kernels::cpu::isa().level());
     let list: Vec<String> = features.iter().map(|(f, on)| format!("{f} {}", if *on { "yes" } else { "no" })).collect();
     cpu.add("features", list.join(", "));
-    for (family, path) in magvlaq_model::kernels::paths() {
+    for (family, path) in magvlaq_kernels::paths() {
         cpu.add(format!("kernel: {family}"), path);
     }
-    cpu.add("kernel: k-NN dot blocks", magvlaq_retrieval::knn::kernel_path());
     let cores = std::thread::available_parallelism().map_or("unknown".to_string(), |n| n.to_string());
     cpu.add("cores available", cores);
     let rayon_env = std::env::var("RAYON_NUM_THREADS").map_or("unset".to_string(), |v| v);
@@ -226,13 +183,6 @@ mod tests {
     fn meminfo_values_in_gib() {
         assert_eq!(kib_to_gib("2097152 kB"), "2.0 GiB");
         assert_eq!(kib_to_gib("n/a"), "n/a");
-    }
-
-    #[test]
-    fn simd_level_names_the_widest_path() {
-        assert_eq!(simd_level(&[("avx2", true), ("fma", true), ("avx512f", true)]), "AVX-512");
-        assert_eq!(simd_level(&[("avx2", true), ("fma", true), ("avx512f", false)]), "AVX2+FMA");
-        assert_eq!(simd_level(&[("avx2", true), ("fma", false)]), "none (portable kernels)");
     }
 
     #[test]

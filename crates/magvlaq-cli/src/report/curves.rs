@@ -1,7 +1,8 @@
 //! Training curves from a run's `metrics.jsonl`: losses per step, validation recall per
 //! epoch, and Recall@K against K for one or several settings.
 //!
-//! `metrics.jsonl` holds one JSON object a line, told apart by `kind`:
+//! `metrics.jsonl` holds one JSON object a line, told apart by `kind`
+//! (`magvlaq_train::metrics::MetricsLine`, the trainer's own types, read here):
 //! - `{"kind":"step","epoch":0,"step":12,"loss":0.31,"terms":{"triplet":0.2,...},
 //!   "lr":{"image":1e-6,...},"samples_per_s":3.2}` (terms may lack a dropped modality's);
 //! - `{"kind":"epoch","epoch":0,"train_loss":0.3,"val":{"1":12.5,"5":40.0,...},
@@ -14,8 +15,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use magvlaq_train::metrics::{MetricsLine, KINDS};
 use plotters::prelude::*;
-use serde::{Deserialize, Deserializer};
+use serde::Deserialize;
 
 /// Figure size in pixels.
 pub const CURVE_W: u32 = 900;
@@ -48,56 +50,10 @@ const CAPTION_PX: u32 = 20;
 const EPOCH_PAD: f64 = 0.5;
 const AXIS_PX: u32 = 14;
 
-fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
-}
-
-fn map_nan_if_null<'de, D: Deserializer<'de>, K: Ord + Deserialize<'de>>(
-    d: D,
-) -> std::result::Result<BTreeMap<K, f64>, D::Error> {
-    let m = Option::<BTreeMap<K, Option<f64>>>::deserialize(d)?.unwrap_or_default();
-    Ok(m.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
-}
-
-/// One optimisation step.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct StepRecord {
-    pub epoch: usize,
-    pub step: usize,
-    /// Total loss.
-    #[serde(deserialize_with = "nan_if_null")]
-    pub loss: f64,
-    /// Loss terms by name (a dropped modality's terms are missing).
-    #[serde(default, deserialize_with = "map_nan_if_null")]
-    pub terms: BTreeMap<String, f64>,
-    /// Learning rate per parameter group.
-    #[serde(default, deserialize_with = "map_nan_if_null")]
-    pub lr: BTreeMap<String, f64>,
-    #[serde(default)]
-    pub samples_per_s: Option<f64>,
-}
-
-/// One finished epoch.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct EpochRecord {
-    pub epoch: usize,
-    #[serde(default)]
-    pub train_loss: Option<f64>,
-    /// Validation Recall@K in percent, by K (absent when the epoch was not validated;
-    /// labels that are not a K, such as "1%", are left out).
-    #[serde(default, deserialize_with = "recall_by_k")]
-    pub val: Option<BTreeMap<usize, f64>>,
-    #[serde(default, deserialize_with = "map_nan_if_null")]
-    pub lr: BTreeMap<String, f64>,
-    #[serde(default)]
-    pub seconds: Option<f64>,
-}
-
-fn recall_by_k<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Option<BTreeMap<usize, f64>>, D::Error> {
-    let raw: Option<BTreeMap<String, Option<f64>>> = Option::deserialize(d)?;
-    Ok(raw
-        .map(|m| m.into_iter().filter_map(|(k, v)| Some((k.parse::<usize>().ok()?, v.unwrap_or(f64::NAN)))).collect()))
-}
+/// One finished epoch (the trainer's own record type).
+pub use magvlaq_train::metrics::EpochLine as EpochRecord;
+/// One optimisation step (the trainer's own record type).
+pub use magvlaq_train::metrics::StepLine as StepRecord;
 
 /// The records of one `metrics.jsonl`, in file order.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -109,7 +65,7 @@ pub struct Metrics {
 impl Metrics {
     /// Whether any epoch carries validation recalls.
     pub fn has_val(&self) -> bool {
-        self.epochs.iter().any(|e| e.val.as_ref().is_some_and(|v| !v.is_empty()))
+        self.epochs.iter().any(|e| !e.recall_by_k().is_empty())
     }
 }
 
@@ -147,10 +103,13 @@ pub fn read_metrics(path: &Path) -> Result<Metrics> {
 fn parse_line(line: &str, m: &mut Metrics) -> Result<()> {
     let value: serde_json::Value = serde_json::from_str(line).context("not a JSON object")?;
     let kind: Kind = serde_json::from_value(value.clone()).context("no \"kind\" field")?;
-    match kind.kind.as_str() {
-        "step" => m.steps.push(serde_json::from_value(value).context("a bad step record")?),
-        "epoch" => m.epochs.push(serde_json::from_value(value).context("a bad epoch record")?),
-        other => tracing::warn!("skipping a metrics record of kind {other:?}"),
+    if !KINDS.contains(&kind.kind.as_str()) {
+        tracing::warn!("skipping a metrics record of kind {:?}", kind.kind);
+        return Ok(());
+    }
+    match serde_json::from_value(value).with_context(|| format!("a bad {} record", kind.kind))? {
+        MetricsLine::Step(s) => m.steps.push(s),
+        MetricsLine::Epoch(e) => m.epochs.push(e),
     }
     Ok(())
 }
@@ -243,7 +202,8 @@ pub fn plot_losses(m: &Metrics, out: &Path) -> Result<()> {
     let n = m.steps.len();
     // x: the logged step when it grows through the file, else the record's position.
     let monotonic = m.steps.windows(2).all(|w| w[1].step > w[0].step);
-    let xs: Vec<f64> = m.steps.iter().enumerate().map(|(i, s)| if monotonic { s.step } else { i } as f64).collect();
+    let xs: Vec<f64> =
+        m.steps.iter().enumerate().map(|(i, s)| if monotonic { s.step as f64 } else { i as f64 }).collect();
     let mut series: Vec<(String, Vec<f64>)> = vec![("total".into(), m.steps.iter().map(|s| s.loss).collect())];
     let names: std::collections::BTreeSet<&String> = m.steps.iter().flat_map(|s| s.terms.keys()).collect();
     for name in names {
@@ -313,8 +273,8 @@ pub fn plot_losses(m: &Metrics, out: &Path) -> Result<()> {
 /// Validation Recall@1/5/10 (percent) per epoch, the best epoch (largest R@1 + R@5 + R@10)
 /// marked.
 pub fn plot_val_recall(m: &Metrics, out: &Path) -> Result<()> {
-    let rows: Vec<(usize, &BTreeMap<usize, f64>)> =
-        m.epochs.iter().filter_map(|e| e.val.as_ref().filter(|v| !v.is_empty()).map(|v| (e.epoch, v))).collect();
+    let rows: Vec<(usize, BTreeMap<usize, f64>)> =
+        m.epochs.iter().map(|e| (e.epoch, e.recall_by_k())).filter(|(_, v)| !v.is_empty()).collect();
     if rows.is_empty() {
         bail!("no epoch carries validation recalls");
     }
@@ -323,7 +283,7 @@ pub fn plot_val_recall(m: &Metrics, out: &Path) -> Result<()> {
         bail!("the validation recalls hold none of R@{VAL_KS:?}");
     }
     let score = |v: &BTreeMap<usize, f64>| ks.iter().filter_map(|k| v.get(k)).filter(|x| x.is_finite()).sum::<f64>();
-    let best = rows.iter().max_by(|a, b| score(a.1).total_cmp(&score(b.1))).map(|r| r.0);
+    let best = rows.iter().max_by(|a, b| score(&a.1).total_cmp(&score(&b.1))).map(|r| r.0);
     let e0 = rows.iter().map(|r| r.0).min().unwrap_or(0) as f64;
     let e1 = (rows.iter().map(|r| r.0).max().unwrap_or(0) as f64).max(e0 + 1.0);
     let mut buf = vec![255u8; (CURVE_W * CURVE_H * 3) as usize];
@@ -481,7 +441,7 @@ mod tests {
         assert_eq!(m.epochs.len(), 3, "the truncated fourth epoch is skipped");
         assert_eq!(m.steps[3].terms.get("aux_image"), None);
         assert_eq!(m.steps[0].lr["head"], 1e-5);
-        assert_eq!(m.epochs[0].val.as_ref().unwrap()[&5], 40.0);
+        assert_eq!(m.epochs[0].recall_by_k()[&5], 40.0);
         assert!(m.epochs[1].val.is_none());
         assert!(m.has_val());
     }

@@ -14,6 +14,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::GradientCheckpointingStrategy;
 use burn::tensor::{Tensor, TensorData};
+use magvlaq_kernels::multiversion;
 use rayon::prelude::*;
 
 use super::attention::{exp_clamped, ln_normal};

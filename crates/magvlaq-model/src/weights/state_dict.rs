@@ -142,7 +142,9 @@ pub fn write_safetensors(path: &Path, dict: &StateDict) -> Result<()> {
 /// take each other's temporary file away; the last rename wins.
 pub(crate) fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| match e {
-        magvlaq_data::DataError::Io { path, source } => ModelError::io(path, source),
+        magvlaq_data::DataError::Io { path, source } | magvlaq_data::DataError::Write { path, source } => {
+            ModelError::io(path, source)
+        }
         other => ModelError::Config(other.to_string()),
     })
 }

@@ -13,10 +13,10 @@
 
 use rayon::prelude::*;
 
-use super::kernel::{dot_block, dot_block_f16, Kernel};
 use super::Metric;
 use crate::rows::RowData;
 use crate::topk::TopK;
+use magvlaq_kernels::knn::{dot_block, dot_block_f16, Kernel};
 
 /// Rows scored per kernel call (128 KiB of f32 at D = 512: in L2, the tile in L1).
 pub(crate) const STREAM_BLOCK_ROWS: usize = 64;

@@ -12,7 +12,9 @@ use super::block::Block;
 use crate::adapt::lora::Projection;
 use crate::encoders::utonia::patches::PatchGroup;
 use crate::error::Result;
-use crate::kernels::dense::{gelu_inplace, silu_gate_into, tensor_values, DenseLinear, DenseNorm};
+use crate::kernels::dense::{
+    dense_linear_from, dense_norm, gelu_inplace, silu_gate_into, tensor_values, DenseLinear, DenseNorm,
+};
 use crate::kernels::{patch_attention_into, Kernel};
 
 /// A snapshot of one block's weights for the fused path.
@@ -36,7 +38,7 @@ fn dense(p: &Projection) -> Result<DenseLinear> {
         Some(l) => p.base.weight.val() + l.a.val().matmul(l.b.val()) * l.scale,
         None => p.base.weight.val(),
     };
-    DenseLinear::from_tensors(weight, p.base.bias.as_ref().map(|b| b.val()))
+    dense_linear_from(weight, p.base.bias.as_ref().map(|b| b.val()))
 }
 
 impl FastBlock {
@@ -51,10 +53,10 @@ impl FastBlock {
         let mut fc2 = dense(&block.mlp.fc2)?;
         fc2.scale_outputs(&tensor_values(block.ls2.val())?);
         Ok(Some(Self {
-            norm1: DenseNorm::new(&block.norm1, eps)?,
+            norm1: dense_norm(&block.norm1, eps)?,
             qkv: dense(&block.attn.qkv)?,
             proj,
-            norm2: DenseNorm::new(&block.norm2, eps)?,
+            norm2: dense_norm(&block.norm2, eps)?,
             fc1: dense(&block.mlp.fc1)?,
             fc2,
             heads: block.attn.heads,

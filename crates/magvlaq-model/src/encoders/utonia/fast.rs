@@ -10,7 +10,8 @@ use super::geometry::StageGeometry;
 use super::neighbours::{NeighbourMap, CENTRE};
 use crate::error::Result;
 use crate::kernels::dense::{
-    gelu_inplace, linear_bias_into, matmul_into, sized, tensor_values, DenseLinear, DenseNorm as Norm,
+    dense_linear, dense_norm, gelu_inplace, linear_bias_into, matmul_into, sized, tensor_values, DenseLinear,
+    DenseNorm as Norm,
 };
 use crate::kernels::{add_assign, gather_rows_into, patch_attention_into, Kernel, SharedMut};
 
@@ -98,14 +99,14 @@ impl FastBlock {
         Ok(Self {
             conv_weight: tensor_values(block.cpe.conv.weight.val())?,
             conv_bias: tensor_values(block.cpe.conv.bias.val())?,
-            cpe_linear: DenseLinear::from_linear(&block.cpe.linear)?,
-            cpe_norm: Norm::new(&block.cpe.norm, eps)?,
-            norm1: Norm::new(&block.norm1, eps)?,
-            qkv: DenseLinear::from_linear(&block.attn.qkv)?,
-            proj: DenseLinear::from_linear(&block.attn.proj)?,
-            norm2: Norm::new(&block.norm2, eps)?,
-            fc1: DenseLinear::from_linear(&block.mlp.fc1)?,
-            fc2: DenseLinear::from_linear(&block.mlp.fc2)?,
+            cpe_linear: dense_linear(&block.cpe.linear)?,
+            cpe_norm: dense_norm(&block.cpe.norm, eps)?,
+            norm1: dense_norm(&block.norm1, eps)?,
+            qkv: dense_linear(&block.attn.qkv)?,
+            proj: dense_linear(&block.attn.proj)?,
+            norm2: dense_norm(&block.norm2, eps)?,
+            fc1: dense_linear(&block.mlp.fc1)?,
+            fc2: dense_linear(&block.mlp.fc2)?,
             heads: block.attn.heads,
             order_index: block.order_index,
             channels: c,

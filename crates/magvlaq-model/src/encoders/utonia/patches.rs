@@ -18,14 +18,9 @@ pub enum PatchRule {
     PerCloud,
 }
 
-/// `count` consecutive patches of `len` slots.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct PatchGroup {
-    /// Slots per patch.
-    pub len: usize,
-    /// Number of patches.
-    pub count: usize,
-}
+/// `count` consecutive patches of `len` slots (the attention kernels' grouping, defined
+/// where they are).
+pub use magvlaq_kernels::PatchGroup;
 
 /// The padded sequence of one serialisation.
 #[derive(Debug, Clone, PartialEq, Eq)]

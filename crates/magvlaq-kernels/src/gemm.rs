@@ -11,7 +11,7 @@
 //! N and the pool's size, so results stay deterministic for a given thread count.
 
 /// Below this many multiply-adds a product runs on one thread.
-pub(crate) const PARALLEL_MACS: usize = 1 << 21;
+pub const PARALLEL_MACS: usize = 1 << 21;
 /// Narrowest column strip worth a thread of its own; narrower, `gemm` splits instead.
 const MIN_STRIP_COLS: usize = 128;
 /// Strip widths are multiples of this (a whole number of 16-float AVX-512 vectors).
@@ -19,7 +19,7 @@ const STRIP_ALIGN: usize = 16;
 
 /// A strided matrix view: element (i, j) at `ptr + i * rs + j * cs`.
 #[derive(Clone, Copy)]
-pub(crate) struct View {
+pub struct View {
     pub ptr: *const f32,
     pub rs: isize,
     pub cs: isize,
@@ -48,7 +48,7 @@ impl View {
 
 /// An output view (as [`View`], writable).
 #[derive(Clone, Copy)]
-pub(crate) struct ViewMut {
+pub struct ViewMut {
     pub ptr: *mut f32,
     pub rs: isize,
     pub cs: isize,
@@ -66,7 +66,7 @@ unsafe impl Sync for ViewMut {}
 
 /// How a product may use threads.
 #[derive(Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Threads {
+pub enum Threads {
     /// On the calling thread (the caller is itself one of many parallel tasks).
     One,
     /// Column strips (or `gemm`'s own split) on the rayon pool, for large products.
@@ -79,7 +79,7 @@ pub(crate) enum Threads {
 /// Every element addressed through the views is inside its buffer; `dst` aliases neither
 /// operand.
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn product(
+pub unsafe fn product(
     m: usize,
     n: usize,
     k: usize,
@@ -117,6 +117,43 @@ pub(crate) unsafe fn product(
     let parallelism = if large { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
     // SAFETY: forwarded from the caller.
     unsafe { call(m, n, k, dst, accumulate, lhs, rhs, scale, parallelism) }
+}
+
+/// `scores[i * n + j] = queries[i] . rows[j]` for `queries` `[m, dim]` and `rows` `[n, dim]`
+/// (both row-major), `scores` `[m, n]` row-major: the product `Q R^T` of a k-NN block, on
+/// `threads` rayon threads (`gemm`'s own split; 0 or 1: the calling thread).
+///
+/// # Panics
+/// When the slice lengths do not match `m`, `n` and `dim`: an internal invariant of the
+/// callers, checked here because it guards the unchecked product.
+pub fn inner_products(queries: &[f32], rows: &[f32], dim: usize, scores: &mut [f32], threads: usize) {
+    assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
+    let m = queries.len() / dim;
+    let n = rows.len() / dim;
+    assert_eq!(scores.len(), m * n, "score block shape");
+    if m == 0 || n == 0 {
+        return;
+    }
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    let dst = ViewMut { ptr: scores.as_mut_ptr(), rs: n as isize, cs: 1 };
+    // SAFETY: dst is m x n with row stride n and column stride 1 inside `scores`
+    // (m * n elements); lhs is m x dim with row stride dim inside `queries`; rhs is
+    // dim x n with row stride 1 and column stride dim, i.e. R^T inside `rows` (n * dim
+    // elements). The lengths were checked above, the buffers do not alias (one is &mut),
+    // and accumulate = false so the destination's prior content is never read.
+    unsafe {
+        call(
+            m,
+            n,
+            dim,
+            dst,
+            false,
+            View::rows(queries.as_ptr(), dim),
+            View::transposed(rows.as_ptr(), dim),
+            1.0,
+            parallelism,
+        )
+    }
 }
 
 /// One `gemm` call (`gemm` names column strides before row strides).
@@ -175,6 +212,18 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn inner_products_match_loops() {
+        let dim = 3;
+        let q = [1.0, 2.0, 3.0, -1.0, 0.0, 1.0];
+        let r = [1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 2.0, 0.5, 0.0, -1.0];
+        for threads in [1, 2] {
+            let mut s = vec![0.0; 8];
+            inner_products(&q, &r, dim, &mut s, threads);
+            assert_eq!(s, vec![1.0, 5.0, 12.0, -2.5, -1.0, 1.0, 0.0, -1.5]);
+        }
     }
 
     fn values(len: usize, seed: usize) -> Vec<f32> {

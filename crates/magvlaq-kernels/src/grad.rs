@@ -5,12 +5,10 @@
 
 use rayon::prelude::*;
 
-use super::attention::exp_neg;
-use super::attention::jobs;
-use super::dense::{erf, sized};
-use super::gemm::{self, Threads, View, ViewMut};
-use super::{fresh, SharedMut};
-use crate::encoders::utonia::patches::PatchGroup;
+use crate::attention::{exp_neg, jobs, PatchGroup};
+use crate::gemm::{self, Threads, View, ViewMut};
+use crate::rows::{erf, sized};
+use crate::{fresh, SharedMut};
 use std::mem::MaybeUninit;
 
 /// Rows per rayon task of the row-wise operations.
@@ -227,7 +225,7 @@ multiversion!(softmax_grad_rows_v => softmax_grad_rows(ds: &mut [f32], p: &[f32]
 
 /// Lanes of the split reductions (one AVX-512 register; the auto-vectoriser keeps one
 /// accumulator per lane, where a single running sum would be a serial chain).
-pub(crate) const LANES: usize = 16;
+pub const LANES: usize = 16;
 
 /// Row-wise softmax in place over rows of `len`: max, exp, sum and scale each over whole
 /// 16-lane chunks plus a scalar tail, so every pass vectorises.

@@ -14,12 +14,22 @@ mod avx2;
 mod avx512;
 mod portable;
 
-pub(crate) use portable::{exp_clamped, exp_neg, ln_normal};
+pub use portable::{exp_clamped, exp_neg, ln_normal};
 
 use rayon::prelude::*;
 
-use crate::encoders::utonia::patches::PatchGroup;
-use crate::kernels::SharedMut;
+use crate::cpu::{self, Isa};
+use crate::SharedMut;
+
+/// `count` consecutive patches (groups of rows attending to each other) of `len` slots:
+/// a padded sequence is a list of these, partitioning its slots in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PatchGroup {
+    /// Slots per patch.
+    pub len: usize,
+    /// Number of patches.
+    pub count: usize,
+}
 
 /// Which kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,18 +49,18 @@ impl Kernel {
     pub fn available(self) -> bool {
         match self {
             Kernel::Auto | Kernel::Portable => true,
-            Kernel::Avx2 => has_avx2_fma(),
-            Kernel::Avx512 => has_avx512(),
+            Kernel::Avx2 => cpu::supports(Isa::Avx2),
+            Kernel::Avx512 => cpu::supports(Isa::Avx512),
         }
     }
 
     /// The kernel [`Kernel::Auto`] resolves to on this CPU (others: themselves).
     pub fn resolved(self) -> Kernel {
-        match self {
-            Kernel::Auto if has_avx512() => Kernel::Avx512,
-            Kernel::Auto if has_avx2_fma() => Kernel::Avx2,
-            Kernel::Auto => Kernel::Portable,
-            k => k,
+        match (self, cpu::isa()) {
+            (Kernel::Auto, Isa::Avx512) => Kernel::Avx512,
+            (Kernel::Auto, Isa::Avx2) => Kernel::Avx2,
+            (Kernel::Auto, Isa::Portable) => Kernel::Portable,
+            (k, _) => k,
         }
     }
 }
@@ -67,7 +77,7 @@ struct Job<'a> {
 }
 
 /// (first slot, length, head) of every (group, head) job, and the slots in all.
-pub(crate) fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, usize)>, usize) {
+pub fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, usize)>, usize) {
     let mut jobs = Vec::new();
     let mut start = 0;
     for g in groups {
@@ -83,35 +93,7 @@ pub(crate) fn jobs(groups: &[PatchGroup], heads: usize) -> (Vec<(usize, usize, u
 
 /// The path [`Kernel::Auto`] takes on this CPU.
 pub fn path_name() -> &'static str {
-    if has_avx512() {
-        "avx512 (16 lanes)"
-    } else if has_avx2_fma() {
-        "avx2+fma (8 lanes)"
-    } else {
-        "portable"
-    }
-}
-
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    cpu::isa().path()
 }
 
 /// Attention of a padded sequence: `qkv` `[P, 3, H, d]`, `groups` partition the P slots
@@ -140,7 +122,7 @@ pub fn patch_attention_into(
     let c = heads * d;
     let (jobs, slots) = jobs(groups, heads);
     assert!(qkv.len() >= slots * 3 * c, "qkv has {} values for {slots} slots of 3 x {c}", qkv.len());
-    crate::kernels::dense::sized(out, slots * c);
+    crate::rows::sized(out, slots * c);
     let kernel = kernel.resolved();
     assert!(kernel.available(), "the {kernel:?} attention kernel needs a CPU that has it");
     #[cfg(target_arch = "x86_64")]
@@ -168,7 +150,7 @@ pub fn patch_attention_into(
             Kernel::Auto | Kernel::Portable => {}
         }
     }
-    let avx2 = has_avx2_fma();
+    let avx2 = cpu::supports(Isa::Avx2);
     let mut outs = vec![Vec::new(); jobs.len()];
     outs.par_iter_mut().zip(jobs.par_iter()).for_each_init(
         portable::Scratch::new,

@@ -53,7 +53,7 @@ macro_rules! lane_kernel {
         use super::Job;
 
         /// Query rows per block: one per vector lane.
-        pub(in crate::kernels::attention) const LANES: usize = $lanes;
+        pub(in crate::attention) const LANES: usize = $lanes;
         /// Keys scored together in phase 1 (independent accumulator chains).
         const KEYS: usize = $keys;
         /// Register chunk widths of dims, widest first.
@@ -62,7 +62,7 @@ macro_rules! lane_kernel {
         const EXACT_CHUNKS: &[usize] = &[$($exact),*];
 
         /// Scratch of one worker.
-        pub(in crate::kernels::attention) struct Scratch {
+        pub(in crate::attention) struct Scratch {
             /// `[d][LANES]` scaled queries of the block, transposed.
             qt: Vec<f32>,
             /// `[len][LANES]` scores, then probabilities, transposed.
@@ -72,7 +72,7 @@ macro_rules! lane_kernel {
         }
 
         impl Scratch {
-            pub(in crate::kernels::attention) fn new() -> Self {
+            pub(in crate::attention) fn new() -> Self {
                 Self { qt: Vec::new(), st: Vec::new(), ot: Vec::new() }
             }
         }
@@ -189,7 +189,7 @@ macro_rules! lane_kernel {
         /// The CPU has the kernel's features; `out` points at a `[P, H * d]` buffer with
         /// `P >= start + len`, and no other thread writes this job's (rows, head) block.
         #[target_feature(enable = $feature)]
-        pub(in crate::kernels::attention) unsafe fn head_job(job: Job<'_>, out: *mut f32, s: &mut Scratch) {
+        pub(in crate::attention) unsafe fn head_job(job: Job<'_>, out: *mut f32, s: &mut Scratch) {
             let Job { qkv, start, len, head, heads, d } = job;
             let c = heads * d;
             let rs = 3 * c;

@@ -18,11 +18,28 @@
 
 use half::f16;
 
-use crate::rows::dot;
+use crate::cpu::{self, Isa};
+
+/// Independent partial sums of [`dot`] (the compiler keeps one register each).
+const DOT_LANES: usize = 8;
+
+/// Dot product of two equal-length slices, f32 with 8 independent partial sums.
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; DOT_LANES];
+    let (ac, ar) = (a.chunks_exact(DOT_LANES), a.len() - a.len() % DOT_LANES);
+    for (x, y) in ac.zip(b.chunks_exact(DOT_LANES)) {
+        for l in 0..DOT_LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let tail: f32 = a[ar..].iter().zip(&b[ar..]).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
+}
 
 /// Which implementation the CPU supports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Kernel {
+pub enum Kernel {
     /// 16 f32 lanes, fused multiply-add, masked tails.
     #[cfg(target_arch = "x86_64")]
     Avx512,
@@ -35,25 +52,34 @@ pub(crate) enum Kernel {
 }
 
 impl Kernel {
-    /// The fastest kernel this CPU runs (feature detection is cached by std).
-    pub(crate) fn detect() -> Self {
+    /// The fastest kernel this CPU runs (the crate's one probe, [`cpu::isa`]).
+    pub fn detect() -> Self {
+        match cpu::isa() {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => Self::Avx512,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => Self::Avx2Fma,
+            _ => Self::Portable,
+        }
+    }
+
+    /// Every kernel this CPU runs, portable first (for tests that compare them).
+    pub fn available() -> Vec<Self> {
+        let mut k = vec![Self::Portable];
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Self::Avx512;
+            if cpu::supports(Isa::Avx2) {
+                k.push(Self::Avx2Fma);
             }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-                && std::arch::is_x86_feature_detected!("f16c")
-            {
-                return Self::Avx2Fma;
+            if cpu::supports(Isa::Avx512) {
+                k.push(Self::Avx512);
             }
         }
-        Self::Portable
+        k
     }
 
     /// Its name, as `magvlaq doctor` prints it.
-    pub(crate) fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => "avx512 (16 lanes)",
@@ -65,7 +91,7 @@ impl Kernel {
 
     /// Queries per register tile. With more queries than this, every row is loaded
     /// once per query group, so f16 rows are better widened once per block first.
-    pub(crate) fn tile_queries(self) -> usize {
+    pub fn tile_queries(self) -> usize {
         match self {
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => x86::TILE_QUERIES_512,
@@ -76,7 +102,7 @@ impl Kernel {
     }
 
     /// Whether [`dot_block_f16`] runs on this kernel (else widen the rows first).
-    pub(crate) fn reads_f16(self) -> bool {
+    pub fn reads_f16(self) -> bool {
         match self {
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => true,
@@ -93,7 +119,7 @@ impl Kernel {
 /// # Panics
 /// When the slice lengths do not match `m`, `n` and `dim` (an internal invariant; the
 /// lengths guard the raw-pointer kernels).
-pub(crate) fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usize, scores: &mut [f32]) {
+pub fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usize, scores: &mut [f32]) {
     assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
     let (m, n) = (queries.len() / dim, rows.len() / dim);
     assert_eq!(scores.len(), m * n, "score block shape");
@@ -119,7 +145,7 @@ pub(crate) fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usiz
 ///
 /// # Panics
 /// When the shapes do not match (as [`dot_block`]) or `kernel.reads_f16()` is false.
-pub(crate) fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, scores: &mut [f32]) {
+pub fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, scores: &mut [f32]) {
     assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
     let (m, n) = (queries.len() / dim, rows.len() / dim);
     assert_eq!(scores.len(), m * n, "score block shape");
@@ -399,23 +425,16 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testutil::XorShift;
 
-    fn kernels() -> Vec<Kernel> {
-        let mut k = vec![Kernel::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-                && std::arch::is_x86_feature_detected!("f16c")
-            {
-                k.push(Kernel::Avx2Fma);
-            }
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                k.push(Kernel::Avx512);
-            }
-        }
-        k
+    /// `n` integers in [-3, 3] as f32 (every product and sum is exact in f32), from a
+    /// seeded linear congruential sequence.
+    fn small_ints(state: &mut u64, n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                *state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                ((*state >> 33) % 7) as f32 - 3.0
+            })
+            .collect()
     }
 
     /// Integer data: every kernel equals the f64 loops exactly, for every tail and tile
@@ -423,12 +442,14 @@ mod tests {
     /// the f16 kernels equal the f32 ones.
     #[test]
     fn kernels_equal_loops_on_all_shapes() {
-        let mut rng = XorShift::new(11);
-        for kernel in kernels() {
+        let mut rng = 11u64;
+        let kernels = Kernel::available();
+        println!("k-NN kernels tested on this CPU: {kernels:?}");
+        for kernel in kernels {
             for dim in [1, 3, 8, 15, 16, 17, 31, 33, 64, 100] {
                 for (m, n) in [(1, 1), (1, 7), (2, 4), (3, 9), (5, 13), (9, 2)] {
-                    let q = rng.small_ints(m * dim);
-                    let r = rng.small_ints(n * dim);
+                    let q = small_ints(&mut rng, m * dim);
+                    let r = small_ints(&mut rng, n * dim);
                     let mut s = vec![f32::NAN; m * n];
                     dot_block(kernel, &q, &r, dim, &mut s);
                     if kernel.reads_f16() {

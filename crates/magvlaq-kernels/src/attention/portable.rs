@@ -25,7 +25,7 @@ pub(super) const MANTISSA_BITS: u32 = 23;
 /// e^x for x <= 0 (relative error ~1e-7), branch-free and cast-free (round-to-nearest by
 /// the 1.5 * 2^23 trick, 2^n by integer bit arithmetic) so that loops over it vectorise.
 #[inline(always)]
-pub(crate) fn exp_neg(x: f32) -> f32 {
+pub fn exp_neg(x: f32) -> f32 {
     exp_in_range(x.max(EXP_MIN))
 }
 
@@ -35,7 +35,7 @@ pub(super) const EXP_MAX: f32 = 88.0;
 /// e^x for any x, clamped to [e^-87, e^88] (relative error ~1e-7 in between), as
 /// [`exp_neg`] vectorisable.
 #[inline(always)]
-pub(crate) fn exp_clamped(x: f32) -> f32 {
+pub fn exp_clamped(x: f32) -> f32 {
     exp_in_range(x.clamp(EXP_MIN, EXP_MAX))
 }
 
@@ -73,7 +73,7 @@ const MANTISSA_MASK: u32 = (1 << MANTISSA_BITS) - 1;
 /// NaN are the caller's to avoid), branch-free so that loops over it vectorise: x = m 2^e
 /// with m in [sqrt(1/2), sqrt(2)), then Cephes' polynomial in m - 1.
 #[inline(always)]
-pub(crate) fn ln_normal(x: f32) -> f32 {
+pub fn ln_normal(x: f32) -> f32 {
     let bits = x.to_bits();
     let m = f32::from_bits((bits & MANTISSA_MASK) | (EXP_BIAS << MANTISSA_BITS)); // [1, 2)
     let big = m > std::f32::consts::SQRT_2;
