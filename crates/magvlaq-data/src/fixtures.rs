@@ -291,3 +291,20 @@ pub fn nuscenes_tile_utm(location: &str, spec: &NuscenesFixture, j: usize) -> Re
     local_to_utm(location, j as f64 * spec.tile_step_m, 0.0)
         .ok_or_else(|| DataError::BadConfig(format!("unknown location {location}")))
 }
+
+/// Where an installed Python package keeps a file: `<site>/<rel>` for the first `python3`
+/// on PATH that imports `package`, if that file exists (None without python3 or the
+/// package). Runs `python3 -c` once, never pip: for the parity tests, which need
+/// tools/ci_python_deps.sh's packages, and for the CLI's `weights get`.
+pub fn python_package_file(package: &str, rel: &str) -> Option<PathBuf> {
+    let probe = format!(
+        "import importlib.util, os; s = importlib.util.find_spec({package:?}); \
+         print(os.path.dirname(os.path.dirname(s.origin)) if s and s.origin else '')"
+    );
+    let out = std::process::Command::new("python3").args(["-c", &probe]).output().ok()?;
+    let site = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    if !out.status.success() || site.is_empty() {
+        return None;
+    }
+    Some(PathBuf::from(site).join(rel)).filter(|p| p.is_file())
+}

@@ -66,7 +66,7 @@ pub fn ids_path(npy: &Path) -> PathBuf {
 pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
     static RESOLVED: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
     let first = !RESOLVED.lock().is_ok_and(|r| r.iter().any(|n| n == name));
-    let path = magvlaq_model::weights::fetch::resolve_weights(name, &mut |line| {
+    let path = super::weights_fetch::fetch_or_path(name, &mut |line| {
         if first {
             tracing::info!("{line}");
         }

@@ -19,6 +19,7 @@ pub mod serve;
 pub mod synth;
 pub mod train;
 pub mod weights;
+pub mod weights_fetch;
 
 /// The split options shared by `inspect` and `train` (the reference split by default).
 #[derive(clap::Args, Debug, Clone)]
