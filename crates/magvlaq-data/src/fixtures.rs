@@ -14,7 +14,7 @@ use crate::error::{DataError, Result};
 use crate::kitti360::{self, sequence_name};
 use crate::nuscenes::{self, local_to_utm, CAMERAS, LIDAR_CHANNEL};
 use crate::points::{encode_points, PointCloud};
-use crate::tiles::format_tile_name;
+use crate::tiles::{format_tile_name, tile_id};
 use crate::types::{MapType, PointFormat};
 
 /// Start of the KITTI fixture tracks (Karlsruhe, UTM 32U).
@@ -131,7 +131,7 @@ pub fn write_kitti(root: &Path, spec: &KittiFixture) -> Result<()> {
             mkdir(d)?;
         }
         for i in 0..spec.frames {
-            let frame = format!("{i:010}");
+            let frame = kitti360::frame_name(i);
             let u = kitti_frame_utm(spec, s, i)?;
             let ll = utm_to_latlon(&u).map_err(|e| DataError::BadConfig(e.to_string()))?;
             let line = format!("{:.12} {:.12} 116.0 0.0 0.0 0.0{}\n", ll.lat, ll.lon, " 0".repeat(24));
@@ -156,7 +156,7 @@ pub fn write_kitti(root: &Path, spec: &KittiFixture) -> Result<()> {
             for j in 0..spec.tiles {
                 let u = kitti_tile_utm(spec, s, j)?;
                 let ll = utm_to_latlon(&u).map_err(|e| DataError::BadConfig(e.to_string()))?;
-                let name = format_tile_name(&format!("{j:07}"), u.easting, u.northing, ll.lat, ll.lon);
+                let name = format_tile_name(&tile_id(j), u.easting, u.northing, ll.lat, ll.lon);
                 save_png(&dir.join(name), &tiny_image(8, 8, j as u32))?;
             }
         }
@@ -263,7 +263,7 @@ fn write_nuscenes_version(root: &Path, version: &str, spec: &NuscenesFixture) ->
                 let u = nuscenes_tile_utm(loc, spec, j)?;
                 let ll = utm_to_latlon(&u).map_err(|e| DataError::BadConfig(e.to_string()))?;
                 save_png(
-                    &dir.join(format_tile_name(&format!("{j:07}"), u.easting, u.northing, ll.lat, ll.lon)),
+                    &dir.join(format_tile_name(&tile_id(j), u.easting, u.northing, ll.lat, ll.lon)),
                     &tiny_image(8, 8, j as u32),
                 )?;
             }

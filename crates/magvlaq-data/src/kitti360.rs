@@ -35,6 +35,16 @@ pub const FISHEYE_SUBDIR: &str = "image_0203/data_rgb";
 pub const CALIB_DIR: &str = "calibration";
 /// Aerial tiles at scale 1, zoom 20, 320 px.
 pub const AERIAL_PREFIX: &str = "data_aerial_1_20_320_";
+/// The two aerial folders ([`AERIAL_PREFIX`] + the map type's suffix).
+pub const SATELLITE_DIR: &str = "data_aerial_1_20_320_satellite";
+pub const ROADMAP_DIR: &str = "data_aerial_1_20_320_roadmap";
+/// Digits of a frame's file name (`0000000042.bin`).
+pub const FRAME_DIGITS: usize = 10;
+
+/// The file stem of frame `k` ([`FRAME_DIGITS`] digits).
+pub fn frame_name(k: usize) -> String {
+    format!("{k:0width$}", width = FRAME_DIGITS)
+}
 /// The sequences the paper uses (2013_05_28_drive_XXXX_sync).
 pub const REFERENCE_SEQUENCES: [&str; 7] = ["0000", "0003", "0004", "0005", "0006", "0007", "0010"];
 
@@ -110,7 +120,11 @@ fn seq_dirs(root: &Path, seq: &str) -> SeqDirs {
 
 /// The folder of one map type's tiles of a sequence.
 pub fn aerial_dir(root: &Path, map: MapType, seq: &str) -> PathBuf {
-    root.join(format!("{AERIAL_PREFIX}{}", map.suffix())).join(seq)
+    let top = match map {
+        MapType::Satellite => SATELLITE_DIR,
+        MapType::Roadmap => ROADMAP_DIR,
+    };
+    root.join(top).join(seq)
 }
 
 /// The sequences a reader uses and those found under `data_poses` that it leaves out
@@ -347,5 +361,20 @@ pub fn read_calibration(root: &Path) -> Result<Option<Kitti360Calib>> {
         Kitti360Calib::read(&dir).map(Some)
     } else {
         Ok(None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folder_names_follow_the_layout() {
+        for (map, dir) in [(MapType::Satellite, SATELLITE_DIR), (MapType::Roadmap, ROADMAP_DIR)] {
+            assert_eq!(dir, format!("{AERIAL_PREFIX}{}", map.suffix()));
+            assert_eq!(aerial_dir(Path::new("/r"), map, "s"), Path::new("/r").join(dir).join("s"));
+        }
+        assert_eq!(frame_name(42), "0000000042");
+        assert_eq!(sequence_name("0003"), "2013_05_28_drive_0003_sync");
     }
 }

@@ -39,6 +39,11 @@ pub const LOCATION_ORIGINS: [(&str, f64, f64); 4] = [
     ("singapore-queenstown", 1.2782562240223188, 103.76741409301758),
 ];
 
+/// Both devkit versions, trainval first.
+pub const VERSIONS: [&str; 2] = [TRAINVAL_VERSION, TEST_VERSION];
+/// The one location whose map frame is rotated ([`BOSTON_ROTATION_DEG`]).
+pub const BOSTON: &str = "boston-seaport";
+
 /// The folder of one version, location and map type's tiles.
 pub fn aerial_dir(root: &Path, version: &str, location: &str, map: crate::types::MapType) -> PathBuf {
     root.join(format!("aerial_{version}_{location}_1_20_320_{}", map.suffix()))
@@ -135,17 +140,50 @@ fn lookup<'a, T>(map: &'a HashMap<&str, &'a T>, token: &str, table: &Path, what:
     })
 }
 
+/// UTM of a location's map origin (None for a location that is not one of the four).
+pub fn location_origin(location: &str) -> Option<Utm> {
+    let (_, lat0, lon0) = LOCATION_ORIGINS.iter().find(|(l, _, _)| *l == location)?;
+    latlon_to_utm(*lat0, *lon0).ok()
+}
+
+/// (sin, cos) of the rotation between a location's map frame and UTM (no rotation but in
+/// Boston).
+fn map_rotation(location: &str) -> (f64, f64) {
+    if location == BOSTON {
+        BOSTON_ROTATION_DEG.to_radians().sin_cos()
+    } else {
+        (0.0, 1.0)
+    }
+}
+
 /// UTM of a local map position: the reference's origin + (Boston-rotated) translation.
 pub fn local_to_utm(location: &str, x: f64, y: f64) -> Option<Utm> {
-    let (_, lat0, lon0) = LOCATION_ORIGINS.iter().find(|(l, _, _)| *l == location)?;
-    let origin = latlon_to_utm(*lat0, *lon0).ok()?;
+    let origin = location_origin(location)?;
     let (mut x, mut y) = (x, y);
-    if location == "boston-seaport" {
+    if location == BOSTON {
         // Row vector times [[c, -s], [s, c]]: a clockwise rotation.
-        let (s, c) = BOSTON_ROTATION_DEG.to_radians().sin_cos();
+        let (s, c) = map_rotation(location);
         (x, y) = (x * c + y * s, -x * s + y * c);
     }
     Some(Utm { easting: origin.easting + x, northing: origin.northing + y, zone: origin.zone })
+}
+
+/// The inverse of [`local_to_utm`]: the map-frame position of a UTM (east, north), as a
+/// writer of the layout places its samples.
+pub fn utm_to_local(location: &str, east: f64, north: f64) -> Option<[f64; 2]> {
+    let o = location_origin(location)?;
+    let (dx, dy) = (east - o.easting, north - o.northing);
+    let (s, c) = map_rotation(location);
+    Some([dx * c - dy * s, dx * s + dy * c])
+}
+
+/// The map-frame yaw of a heading measured from UTM east (radians).
+pub fn local_yaw(location: &str, utm_yaw: f64) -> f64 {
+    if location == BOSTON {
+        utm_yaw + BOSTON_ROTATION_DEG.to_radians()
+    } else {
+        utm_yaw
+    }
 }
 
 fn version_for(split: Split) -> &'static str {

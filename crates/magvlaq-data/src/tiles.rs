@@ -54,9 +54,23 @@ pub fn parse_tile_name(path: &Path, zone: Option<UtmZone>) -> Result<TileName> {
     Ok(t)
 }
 
-/// Formats a tile name as the datasets do (used by writers and tests).
+/// Digits of the zero-padded running index that names of written tiles start with.
+pub const TILE_INDEX_DIGITS: usize = 7;
+
+/// Formats a tile name as the datasets do (used by writers and tests): east/north in mm,
+/// lat/lon to 1e-10 degrees (about 10 micrometres).
 pub fn format_tile_name(id: &str, east: f64, north: f64, lat: f64, lon: f64) -> String {
-    format!("{id}@{east:.3}@{north:.3}@{lat:.9}@{lon:.9}.png")
+    format!("{id}@{east:.3}@{north:.3}@{lat:.10}@{lon:.10}.png")
+}
+
+/// The id field of the `index`-th tile a writer names ([`TILE_INDEX_DIGITS`] digits).
+pub fn tile_id(index: usize) -> String {
+    format!("{index:0width$}", width = TILE_INDEX_DIGITS)
+}
+
+/// The running index in a tile name's id field (None when the field is not a number).
+pub fn tile_index(path: &Path) -> Option<usize> {
+    path.file_stem()?.to_str()?.split(TILE_FIELD_SEPARATOR).next()?.parse().ok()
 }
 
 #[cfg(test)]
@@ -68,8 +82,10 @@ mod tests {
     #[test]
     fn round_trip_and_checks() {
         let u = latlon_to_utm(48.98, 8.39).unwrap();
-        let name = format_tile_name("0000012", u.easting, u.northing, 48.98, 8.39);
+        let name = format_tile_name(&tile_id(12), u.easting, u.northing, 48.98, 8.39);
+        assert!(name.starts_with("0000012@") && name.ends_with("@48.9800000000@8.3900000000.png"), "{name}");
         let t = parse_tile_name(&PathBuf::from(&name), Some(u.zone)).unwrap();
+        assert_eq!(tile_index(&PathBuf::from(&name)), Some(12));
         assert!((t.east - u.easting).abs() < 1e-3 && (t.lat - 48.98).abs() < 1e-9);
         // An empty id field, as in `@e@n@lat@lon.png`, is fine.
         let name = format!("@{}@{}@48.98@8.39.png", u.easting, u.northing);

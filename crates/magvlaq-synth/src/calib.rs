@@ -3,6 +3,8 @@
 
 use std::path::Path;
 
+use magvlaq_data::calib::{CAM_TO_POSE_FILE, CAM_TO_VELO_FILE, FISHEYE_FILES, PERSPECTIVE_FILE};
+
 use crate::camera::{Mei, Pinhole};
 use crate::error::SynthError;
 use crate::io::{sci, write_atomic};
@@ -63,10 +65,11 @@ pub fn fisheye_yaml(name: &str, m: &Mei) -> String {
 /// Writes the whole `calibration/` folder.
 pub fn write_all(dir: &Path, rig: &Rig, cam: &Pinhole, fisheye: &Mei) -> Result<(), SynthError> {
     crate::io::mkdirs(dir)?;
-    write_atomic(&dir.join("calib_cam_to_velo.txt"), cam_to_velo(rig).as_bytes())?;
-    write_atomic(&dir.join("calib_cam_to_pose.txt"), cam_to_pose(rig).as_bytes())?;
-    write_atomic(&dir.join("perspective.txt"), perspective(cam).as_bytes())?;
-    write_atomic(&dir.join("image_02.yaml"), fisheye_yaml("image_02", fisheye).as_bytes())?;
-    write_atomic(&dir.join("image_03.yaml"), fisheye_yaml("image_03", fisheye).as_bytes())?;
+    write_atomic(&dir.join(CAM_TO_VELO_FILE), cam_to_velo(rig).as_bytes())?;
+    write_atomic(&dir.join(CAM_TO_POSE_FILE), cam_to_pose(rig).as_bytes())?;
+    write_atomic(&dir.join(PERSPECTIVE_FILE), perspective(cam).as_bytes())?;
+    for (camera, file) in FISHEYE_FILES {
+        write_atomic(&dir.join(file), fisheye_yaml(camera, fisheye).as_bytes())?;
+    }
     Ok(())
 }

@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use magvlaq_data::tiles::{format_tile_name, tile_id};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -17,36 +18,32 @@ use crate::lidar;
 use crate::oxts::{self, Oxts};
 use crate::rig::Rig;
 use crate::rng::{hash_keys, tag, Rng};
-use crate::tile_name::TileName;
 use crate::world::World;
 use crate::{Progress, SequenceSummary, Stage, SynthSummary};
 
-/// KITTI-360 drive numbers, in order; more sequences continue from the last.
-const DRIVES: [u32; 7] = [0, 3, 4, 5, 6, 7, 10];
 /// Most sequences a config may ask for.
 pub const MAX_SEQUENCES: usize = 64;
 /// Folder names of the tree.
-pub const VELODYNE_DIR: &str = "data_3d_voxel0.5";
-pub const POSES_DIR: &str = "data_poses";
-pub const IMAGE00_DIR: &str = "data_2d_raw_resize320";
-pub const FISHEYE_DIR: &str = "data_2d_cat0203";
-pub const SATELLITE_DIR: &str = "data_aerial_1_20_320_satellite";
-pub const ROADMAP_DIR: &str = "data_aerial_1_20_320_roadmap";
-pub const CALIB_DIR: &str = "calibration";
+pub use magvlaq_data::kitti360::{
+    frame_name, CALIB_DIR, FISHEYE_DIR, IMAGE00_DIR, LIDAR_DIR as VELODYNE_DIR, POSES_DIR, ROADMAP_DIR, SATELLITE_DIR,
+};
+use magvlaq_data::kitti360::{FISHEYE_SUBDIR, IMAGE00_SUBDIR, LIDAR_SUBDIR, POSES_SUBDIR, REFERENCE_SEQUENCES};
 /// The summary file.
 pub const SUMMARY_FILE: &str = "synth.json";
 /// Folders a previous run may have left (removed before writing again).
 const OWN_DIRS: [&str; 7] = [VELODYNE_DIR, POSES_DIR, IMAGE00_DIR, FISHEYE_DIR, SATELLITE_DIR, ROADMAP_DIR, CALIB_DIR];
 
-/// The name of sequence `k`.
+/// The name of sequence `k`: the paper's seven drives in order
+/// ([`REFERENCE_SEQUENCES`]), then drive numbers counting on from the last.
 pub fn sequence_name(k: usize) -> String {
-    let drive = DRIVES.get(k).copied().unwrap_or(DRIVES[DRIVES.len() - 1] + (k + 1 - DRIVES.len()) as u32);
-    format!("2013_05_28_drive_{drive:04}_sync")
-}
-
-/// The name of frame `k`.
-pub fn frame_name(k: usize) -> String {
-    format!("{k:010}")
+    let drive = match REFERENCE_SEQUENCES.get(k) {
+        Some(d) => d.to_string(),
+        None => {
+            let last: usize = REFERENCE_SEQUENCES[REFERENCE_SEQUENCES.len() - 1].parse().unwrap_or_default();
+            format!("{:04}", last + k + 1 - REFERENCE_SEQUENCES.len())
+        }
+    };
+    magvlaq_data::kitti360::sequence_name(&drive)
 }
 
 /// Paths of one frame's files.
@@ -61,10 +58,10 @@ pub struct FramePaths {
 pub fn frame_paths(root: &Path, seq: &str, k: usize) -> FramePaths {
     let f = frame_name(k);
     FramePaths {
-        velodyne: root.join(VELODYNE_DIR).join(seq).join("velodyne_points/data").join(format!("{f}.bin")),
-        oxts: root.join(POSES_DIR).join(seq).join("oxts/data").join(format!("{f}.txt")),
-        image00: root.join(IMAGE00_DIR).join(seq).join("image_00/data_rect").join(format!("{f}.png")),
-        fisheye: root.join(FISHEYE_DIR).join(seq).join("image_0203/data_rgb").join(format!("{f}.png")),
+        velodyne: root.join(VELODYNE_DIR).join(seq).join(LIDAR_SUBDIR).join(format!("{f}.bin")),
+        oxts: root.join(POSES_DIR).join(seq).join(POSES_SUBDIR).join(format!("{f}.txt")),
+        image00: root.join(IMAGE00_DIR).join(seq).join(IMAGE00_SUBDIR).join(format!("{f}.png")),
+        fisheye: root.join(FISHEYE_DIR).join(seq).join(FISHEYE_SUBDIR).join(format!("{f}.png")),
     }
 }
 
@@ -282,7 +279,7 @@ fn write_tile(
     let east = seq.origin[0] + tile.x;
     let north = seq.origin[1] + tile.y;
     let ll = magvlaq_geo::utm_to_latlon(&magvlaq_geo::Utm { easting: east, northing: north, zone })?;
-    let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
+    let name = format_tile_name(&tile_id(tile.index), east, north, ll.lat, ll.lon);
     let sat = aerial::render_satellite(&seq.world, &cfg.aerial, tile, gsd, hash_keys(&[seq.seq_seed, tag::SAT_NOISE]));
     write_png(&sat_dir.join(&name), &sat, cfg.aerial.tile_px, cfg.aerial.tile_px)?;
     let map = aerial::render_roadmap(&seq.world, &cfg.aerial, tile, gsd);

@@ -32,7 +32,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use magvlaq_geo::{latlon_to_utm, utm_to_latlon, Utm, UtmZone};
+use magvlaq_data::nuscenes::{local_to_utm, local_yaw, location_origin, utm_to_local};
+use magvlaq_data::tiles::{format_tile_name, tile_id};
+use magvlaq_data::types::MapType;
+use magvlaq_geo::{utm_to_latlon, Utm, UtmZone};
 use serde::{Deserialize, Serialize};
 
 use crate::aerial::{self, TileSpec};
@@ -45,36 +48,20 @@ use crate::lidar;
 use crate::math::{mat3_to_quat, Mat3};
 use crate::rig::Mount;
 use crate::rng::{hash_keys, mix64, tag, Rng};
-use crate::tile_name::TileName;
 use crate::world::World;
 use crate::{Progress, SequenceSummary, Stage, SynthSummary};
 
-/// Devkit versions.
-pub const TRAINVAL_VERSION: &str = "v1.0-trainval";
-pub const TEST_VERSION: &str = "v1.0-test";
-pub const VERSIONS: [&str; 2] = [TRAINVAL_VERSION, TEST_VERSION];
-/// Channels.
-pub const LIDAR_CHANNEL: &str = "LIDAR_TOP";
-pub const CAMERAS: [&str; 6] =
-    ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"];
+/// The layout's names and constants, owned by the reader (magvlaq-data).
+pub use magvlaq_data::nuscenes::{
+    BOSTON, BOSTON_ROTATION_DEG, CAMERAS, CAMERA_SIZE_SUFFIX, LIDAR_CHANNEL, LOCATION_ORIGINS, TEST_VERSION,
+    TRAINVAL_VERSION, VERSIONS,
+};
 /// Mounting yaw of each camera (degrees, counter-clockwise from forward).
 pub const CAMERA_YAWS_DEG: [f64; 6] = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0];
 /// Camera positions in the ego frame (x forward, y left; m), roughly nuScenes'.
 const CAMERA_XY_M: [[f64; 2]; 6] = [[1.52, 0.49], [1.70, 0.0], [1.55, -0.49], [1.04, 0.48], [0.03, 0.0], [1.04, -0.48]];
 /// LIDAR_TOP position in the ego frame (x forward; m); its height is configured.
 const LIDAR_X_M: f64 = 0.94;
-/// The resized camera folders carry this suffix.
-pub const CAMERA_SIZE_SUFFIX: &str = "_size256";
-/// Boston's map frame is rotated clockwise by this angle relative to UTM.
-pub const BOSTON_ROTATION_DEG: f64 = 1.5;
-pub const BOSTON: &str = "boston-seaport";
-/// Map origins (lat, lon) of the four locations (the reader's constants).
-pub const LOCATION_ORIGINS: [(&str, f64, f64); 4] = [
-    ("boston-seaport", 42.336849169438615, -71.05785369873047),
-    ("singapore-onenorth", 1.2882100868743724, 103.78475189208984),
-    ("singapore-hollandvillage", 1.2993652317780957, 103.78217697143555),
-    ("singapore-queenstown", 1.2782562240223188, 103.76741409301758),
-];
 /// Drives start this far east and north of every map origin of their zone (m).
 const PLACEMENT_MARGIN_M: f64 = 300.0;
 /// Gap between the areas of consecutive drives of a zone (m).
@@ -110,21 +97,15 @@ pub fn owns_dir(name: &str) -> bool {
     VERSIONS.contains(&name) || name == "samples" || (name.starts_with("aerial_v1.0-") && name.contains("_1_20_320_"))
 }
 
-/// A tile folder: `aerial_<version>_<location>_1_20_320_{satellite,roadmap}`.
+/// A tile folder: `aerial_<version>_<location>_1_20_320_{satellite,roadmap}` (the
+/// reader's [`magvlaq_data::nuscenes::aerial_dir`]).
 pub fn aerial_dir(root: &Path, version: &str, location: &str, satellite: bool) -> PathBuf {
-    let kind = if satellite { "satellite" } else { "roadmap" };
-    root.join(format!("aerial_{version}_{location}_1_20_320_{kind}"))
+    let map = if satellite { MapType::Satellite } else { MapType::Roadmap };
+    magvlaq_data::nuscenes::aerial_dir(root, version, location, map)
 }
 
 /// Where the image of a camera `sample_data.filename` is written (`_size256` folder).
-pub fn resized_camera_path(root: &Path, filename: &str) -> PathBuf {
-    let mut parts: Vec<String> = filename.split('/').map(str::to_string).collect();
-    let n = parts.len();
-    if n >= 2 {
-        parts[n - 2].push_str(CAMERA_SIZE_SUFFIX);
-    }
-    root.join(parts.join("/"))
-}
+pub use magvlaq_data::nuscenes::resized_camera_path;
 
 fn unknown_location(location: &str) -> SynthError {
     SynthError::BadConfig {
@@ -136,41 +117,22 @@ fn unknown_location(location: &str) -> SynthError {
 
 /// UTM of a location's map origin.
 pub fn map_origin(location: &str) -> Result<Utm, SynthError> {
-    let (_, lat, lon) =
-        LOCATION_ORIGINS.iter().find(|(l, _, _)| *l == location).ok_or_else(|| unknown_location(location))?;
-    Ok(latlon_to_utm(*lat, *lon)?)
-}
-
-fn boston_sin_cos(location: &str) -> (f64, f64) {
-    if location == BOSTON {
-        BOSTON_ROTATION_DEG.to_radians().sin_cos()
-    } else {
-        (0.0, 1.0)
-    }
+    location_origin(location).ok_or_else(|| unknown_location(location))
 }
 
 /// The reader's rule: UTM (east, north) of a map-frame position.
 pub fn map_to_utm(location: &str, x: f64, y: f64) -> Result<[f64; 2], SynthError> {
-    let o = map_origin(location)?;
-    let (s, c) = boston_sin_cos(location);
-    Ok([o.easting + x * c + y * s, o.northing - x * s + y * c])
+    local_to_utm(location, x, y).map(|u| [u.easting, u.northing]).ok_or_else(|| unknown_location(location))
 }
 
 /// The inverse of [`map_to_utm`]: the map-frame position of a UTM (east, north).
 pub fn utm_to_map(location: &str, east: f64, north: f64) -> Result<[f64; 2], SynthError> {
-    let o = map_origin(location)?;
-    let (dx, dy) = (east - o.easting, north - o.northing);
-    let (s, c) = boston_sin_cos(location);
-    Ok([dx * c - dy * s, dx * s + dy * c])
+    utm_to_local(location, east, north).ok_or_else(|| unknown_location(location))
 }
 
 /// The map-frame yaw of a heading measured from UTM east (radians).
 pub fn map_yaw(location: &str, utm_yaw: f64) -> f64 {
-    if location == BOSTON {
-        utm_yaw + BOSTON_ROTATION_DEG.to_radians()
-    } else {
-        utm_yaw
-    }
+    local_yaw(location, utm_yaw)
 }
 
 /// One drive's share of a [`NuscenesSequence`].
@@ -652,7 +614,7 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: &dyn Fn(Progress)) -> R
             let east = drive.utm_origin[0] + tile.x;
             let north = drive.utm_origin[1] + tile.y;
             let ll = utm_to_latlon(&Utm { easting: east, northing: north, zone: drive.zone })?;
-            let name = TileName { index: tile.index, east, north, lat: ll.lat, lon: ll.lon }.file_name();
+            let name = format_tile_name(&tile_id(tile.index), east, north, ll.lat, ll.lon);
             let sat = aerial::render_satellite(
                 &drive.world,
                 &cfg.aerial,

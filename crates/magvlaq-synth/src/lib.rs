@@ -42,7 +42,6 @@ pub mod rig;
 pub mod rng;
 pub mod roads;
 pub mod shading;
-pub mod tile_name;
 pub mod trajectory;
 pub mod world;
 
@@ -57,7 +56,6 @@ pub use config::{
 pub use error::SynthError;
 pub use presets::Preset;
 pub use preview::write_preview;
-pub use tile_name::TileName;
 pub use world::{HitKind, World};
 
 /// The generator's stage, for progress reports.

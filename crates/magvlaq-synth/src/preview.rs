@@ -5,12 +5,12 @@
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
+use magvlaq_data::tiles::parse_tile_name;
 
 use crate::error::SynthError;
 use crate::io::write_png;
 use crate::layout_kitti::{frame_paths, FISHEYE_DIR, IMAGE00_DIR, ROADMAP_DIR, SATELLITE_DIR};
 use crate::lidar::from_bin;
-use crate::tile_name::TileName;
 
 /// Cell side of the sheet (px).
 const CELL: u32 = 320;
@@ -160,7 +160,7 @@ pub fn write_preview(out_root: &Path, png: &Path, frames: usize) -> Result<(), S
             .into_iter()
             .filter_map(|p| {
                 let name = p.file_name()?.to_string_lossy().into_owned();
-                let t = TileName::parse(&name)?;
+                let t = parse_tile_name(Path::new(&name), None).ok()?;
                 Some(((t.east - utm.easting).hypot(t.north - utm.northing), t, name))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0));

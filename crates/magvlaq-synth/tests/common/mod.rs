@@ -3,8 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
+use magvlaq_data::tiles::{parse_tile_name, tile_index};
 use magvlaq_synth::layout_kitti::{self, SATELLITE_DIR};
-use magvlaq_synth::{Preset, SynthConfig, TileName};
+use magvlaq_synth::{Preset, SynthConfig};
 
 /// A config smaller than `tiny` for tests that generate twice.
 pub fn micro(seed: u64) -> SynthConfig {
@@ -61,13 +62,26 @@ pub fn frame_utm(root: &Path, seq: &str, k: usize) -> [f64; 2] {
     magvlaq_geo::latlon_to_utm(lat, lon).expect("utm").en()
 }
 
-/// Parsed tiles of a sequence in sorted-name order.
-pub fn tiles(root: &Path, seq: &str) -> Vec<(String, TileName)> {
+/// A tile name's fields: running index, UTM east/north, lat/lon.
+#[derive(Debug, Clone, Copy)]
+#[allow(dead_code)] // not every test crate that includes this module reads every field
+pub struct Tile {
+    pub index: usize,
+    pub east: f64,
+    pub north: f64,
+    pub lat: f64,
+    pub lon: f64,
+}
+
+/// Parsed tiles of a sequence in sorted-name order (the reader's parser).
+pub fn tiles(root: &Path, seq: &str) -> Vec<(String, Tile)> {
     names(&root.join(SATELLITE_DIR).join(seq))
         .into_iter()
         .map(|n| {
-            let t = TileName::parse(&n).unwrap_or_else(|| panic!("bad tile name {n}"));
-            (n, t)
+            let path = Path::new(&n);
+            let t = parse_tile_name(path, None).unwrap_or_else(|e| panic!("bad tile name {n}: {e}"));
+            let index = tile_index(path).unwrap_or_else(|| panic!("no running index in {n}"));
+            (n, Tile { index, east: t.east, north: t.north, lat: t.lat, lon: t.lon })
         })
         .collect()
 }
