@@ -295,39 +295,68 @@ pub fn invert_rigid(m: &Mat4) -> Mat4 {
     out
 }
 
-/// Writes a calibration folder in KITTI-360's format (fixtures and the synthetic world).
+/// C-style scientific notation with 16 fraction digits (`2.2134047507854890e+00`), as
+/// KITTI-360's own calibration files write numbers; 17 significant digits, so a written
+/// value reads back exactly.
+pub fn sci(x: f64) -> String {
+    let s = format!("{x:.16e}");
+    match s.split_once('e') {
+        Some((mantissa, exp)) => {
+            let e: i32 = exp.parse().unwrap_or(0);
+            let sign = if e < 0 { '-' } else { '+' };
+            format!("{mantissa}e{sign}{:02}", e.abs())
+        }
+        None => s,
+    }
+}
+
+fn sci_join(values: impl IntoIterator<Item = f64>) -> String {
+    values.into_iter().map(sci).collect::<Vec<_>>().join(" ")
+}
+
+/// A fisheye YAML in KITTI-360's OpenCV style.
+pub fn fisheye_yaml(camera: &str, m: &MeiCamera) -> String {
+    format!(
+        "%YAML:1.0\n---\nmodel_type: MEI\ncamera_name: {camera}\nimage_width: {}\nimage_height: {}\nmirror_parameters:\n   xi: {}\ndistortion_parameters:\n   k1: {}\n   k2: {}\n   p1: {}\n   p2: {}\nprojection_parameters:\n   gamma1: {}\n   gamma2: {}\n   u0: {}\n   v0: {}\n",
+        m.width,
+        m.height,
+        sci(m.xi),
+        sci(m.k1),
+        sci(m.k2),
+        sci(m.p1),
+        sci(m.p2),
+        sci(m.gamma1),
+        sci(m.gamma2),
+        sci(m.u0),
+        sci(m.v0)
+    )
+}
+
+/// Writes a calibration folder in KITTI-360's format (fixtures and the synthetic world):
+/// `calib_cam_to_velo.txt`, and where `calib` has them `calib_cam_to_pose.txt`,
+/// `perspective.txt` and the fisheye YAMLs; numbers in [`sci`] notation. Returns the files
+/// written.
 pub fn write_calibration(dir: &Path, calib: &Kitti360Calib) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-    let row34 = |m: &Mat4| -> String {
-        (0..3)
-            .flat_map(|r| (0..4).map(move |c| (r, c)))
-            .map(|(r, c)| format!("{:.9e}", m[r][c]))
-            .collect::<Vec<_>>()
-            .join(" ")
-    };
+    let row34 = |m: &Mat4| sci_join(m.iter().take(3).flatten().copied());
     let mut files = vec![(dir.join(CAM_TO_VELO_FILE), format!("{}\n", row34(&calib.cam0_to_velo)))];
     if !calib.cam_to_pose.is_empty() {
         let text: String = calib.cam_to_pose.iter().map(|(k, m)| format!("{k}: {}\n", row34(m))).collect();
         files.push((dir.join(CAM_TO_POSE_FILE), text));
     }
     if let Some(p) = &calib.perspective {
-        let join = |v: Vec<f64>| v.iter().map(|x| format!("{x:.9e}")).collect::<Vec<_>>().join(" ");
         let text = format!(
             "S_rect_00: {} {}\nR_rect_00: {}\nP_rect_00: {}\n",
-            p.size[0],
-            p.size[1],
-            join(p.r_rect.iter().flatten().copied().collect()),
-            join(p.p_rect.iter().flatten().copied().collect())
+            sci(f64::from(p.size[0])),
+            sci(f64::from(p.size[1])),
+            sci_join(p.r_rect.iter().flatten().copied()),
+            sci_join(p.p_rect.iter().flatten().copied())
         );
         files.push((dir.join(PERSPECTIVE_FILE), text));
     }
     for (cam, file) in FISHEYE_FILES {
         if let Some(m) = calib.fisheye.get(cam) {
-            let text = format!(
-                "%YAML:1.0\n---\nmodel_type: MEI\ncamera_name: {cam}\nimage_width: {}\nimage_height: {}\nmirror_parameters:\n   xi: {:e}\ndistortion_parameters:\n   k1: {:e}\n   k2: {:e}\n   p1: {:e}\n   p2: {:e}\nprojection_parameters:\n   gamma1: {:e}\n   gamma2: {:e}\n   u0: {:e}\n   v0: {:e}\n",
-                m.width, m.height, m.xi, m.k1, m.k2, m.p1, m.p2, m.gamma1, m.gamma2, m.u0, m.v0
-            );
-            files.push((dir.join(file), text));
+            files.push((dir.join(file), fisheye_yaml(cam, m)));
         }
     }
     let mut written = Vec::new();
@@ -337,6 +366,8 @@ pub fn write_calibration(dir: &Path, calib: &Kitti360Calib) -> Result<Vec<PathBu
     }
     Ok(written)
 }
+
+mod mei;
 
 #[cfg(test)]
 mod tests;

@@ -20,6 +20,9 @@ pub enum SynthError {
     /// Serialising the summary failed.
     #[error("json error: {0}")]
     Json(#[from] serde_json::Error),
+    /// Writing through the dataset layout (magvlaq-data) failed.
+    #[error("{0}")]
+    Data(#[from] magvlaq_data::DataError),
     /// A coordinate conversion failed.
     #[error("geo error: {0}")]
     Geo(#[from] magvlaq_geo::GeoError),

@@ -49,26 +49,3 @@ pub fn write_jpeg(path: &Path, rgb: &[u8], width: u32, height: u32) -> Result<()
 pub fn mkdirs(path: &Path) -> Result<(), SynthError> {
     std::fs::create_dir_all(path).map_err(|e| SynthError::io(path, e))
 }
-
-/// C-style scientific notation with 16 fraction digits (`2.2134047507854890e+00`).
-pub fn sci(x: f64) -> String {
-    let s = format!("{x:.16e}");
-    match s.split_once('e') {
-        Some((mantissa, exp)) => {
-            let e: i32 = exp.parse().unwrap_or(0);
-            let sign = if e < 0 { '-' } else { '+' };
-            format!("{mantissa}e{sign}{:02}", e.abs())
-        }
-        None => s,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn sci_is_c_style() {
-        assert_eq!(super::sci(2.213_404_750_785_489), "2.2134047507854890e+00");
-        assert_eq!(super::sci(-4.5e-4), "-4.4999999999999999e-04");
-        assert_eq!(super::sci(0.0), "0.0000000000000000e+00");
-    }
-}

@@ -96,3 +96,10 @@ fn malformed_files_are_named() {
     let e = Kitti360Calib::read(dir.path()).unwrap_err().to_string();
     assert!(e.contains("missing key") && e.contains("image_02.yaml"), "{e}");
 }
+
+#[test]
+fn sci_is_c_style() {
+    assert_eq!(sci(2.213_404_750_785_489), "2.2134047507854890e+00");
+    assert_eq!(sci(-4.5e-4), "-4.4999999999999999e-04");
+    assert_eq!(sci(0.0), "0.0000000000000000e+00");
+}
