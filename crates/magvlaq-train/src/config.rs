@@ -415,7 +415,7 @@ impl RunConfig {
 mod tests {
     use super::*;
 
-    const TINY: &str = include_str!("../../../configs/tiny.toml");
+    const TINY: &str = include_str!("../configs/tiny.toml");
 
     fn epoch(r1: f64, score: f64) -> EpochRecord {
         let val = [("1".to_string(), r1), ("5".to_string(), score - r1)].into_iter().collect();
@@ -441,7 +441,7 @@ mod tests {
 
     #[test]
     fn the_paper_preset_trains_as_the_official_code() {
-        let cfg = RunConfig::from_toml(include_str!("../../../configs/paper.toml"), "paper.toml", &[]).expect("paper");
+        let cfg = RunConfig::from_toml(include_str!("../configs/paper.toml"), "paper.toml", &[]).expect("paper");
         let t = &cfg.train;
         assert_eq!((t.lr.image, t.lr.aerial, t.lr.lidar, t.lr.head), (1e-6, 1e-6, 1e-6, 1e-5));
         assert_eq!((t.lr.deltaq, t.lr.lidar_head), (Some(1e-4), Some(1e-4)));

@@ -13,6 +13,7 @@ pub mod losses;
 pub mod metrics;
 pub mod mining;
 pub mod optim;
+pub mod presets;
 pub mod query_init;
 pub mod report;
 pub mod rng;

@@ -10,7 +10,7 @@ use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 mod common;
 use common::step_losses;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 const QUERIES: usize = 6;
 
 fn config(batch: usize, accumulate: usize) -> RunConfig {

@@ -20,7 +20,7 @@ use magvlaq_train::eval::{chance_recall, evaluate, EvalSetting};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 
-const DEMO: &str = include_str!("../../../configs/demo.toml");
+const DEMO: &str = include_str!("../configs/demo.toml");
 /// The world: seed, drives, frames per drive.
 const WORLD_SEED: u64 = 11;
 const SEQUENCES: usize = 2;

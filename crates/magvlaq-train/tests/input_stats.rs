@@ -12,7 +12,7 @@ use magvlaq_train::{build_model, RunConfig};
 
 mod common;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 const ON: &str = "head.standardise_inputs=true";
 
 fn vec1(t: Tensor<1>) -> Vec<f32> {

@@ -5,7 +5,7 @@ use burn::tensor::Device;
 use magvlaq_train::optim::{param_paths, GroupedAdam};
 use magvlaq_train::{build_model, param_groups, RunConfig};
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 
 fn config(sets: &[&str]) -> RunConfig {
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();

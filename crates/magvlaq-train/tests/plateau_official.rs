@@ -12,7 +12,7 @@ use magvlaq_train::run::EpochRecord;
 use magvlaq_train::RunConfig;
 use serde_json::Value;
 
-const PAPER: &str = include_str!("../../../configs/paper.toml");
+const PAPER: &str = include_str!("../configs/paper.toml");
 
 fn floats(v: &Value) -> Vec<f64> {
     v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()

@@ -10,7 +10,7 @@ use magvlaq_train::{build_model, RunConfig};
 
 mod common;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 
 fn queries(model: &magvlaq_model::magvlaq::MagVlaq) -> Vec<f32> {
     let v = model.head.vlaq.as_ref().expect("a VLAQ head");

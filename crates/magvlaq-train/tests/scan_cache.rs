@@ -16,7 +16,7 @@ use magvlaq_train::{build_model, RunConfig};
 
 mod common;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 
 #[test]
 fn cached_scans_are_not_read_and_a_changed_file_is() {

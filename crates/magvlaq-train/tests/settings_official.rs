@@ -14,8 +14,8 @@ use magvlaq_train::optim::{param_paths, GroupedAdam};
 use magvlaq_train::{build_model, param_groups, RunConfig};
 use serde_json::Value;
 
-const PAPER: &str = include_str!("../../../configs/paper.toml");
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const PAPER: &str = include_str!("../configs/paper.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 
 fn fixture() -> Value {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/official_settings.json");

@@ -15,7 +15,7 @@ use magvlaq_train::{build_model, RunConfig};
 
 mod common;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 
 #[test]
 fn cached_tiles_are_not_read_and_a_changed_file_is() {

@@ -10,7 +10,7 @@ use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::run::{EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE, STATE_FILE};
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 const EPOCHS: usize = 3;
 
 fn overrides() -> Vec<String> {

@@ -13,7 +13,7 @@ use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 mod common;
 use common::step_losses;
 
-const TINY: &str = include_str!("../../../configs/tiny.toml");
+const TINY: &str = include_str!("../configs/tiny.toml");
 const QUERIES: usize = 4;
 
 fn config(train_stem: bool, drop_path: f32) -> RunConfig {

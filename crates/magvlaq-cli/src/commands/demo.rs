@@ -17,6 +17,7 @@ use magvlaq_model::embed::SensorDrop;
 use magvlaq_model::magvlaq::BranchCaches;
 use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::eval::{evaluate, EvalSetting};
+use magvlaq_train::presets::{DEMO_TOML, TINY_TOML};
 use magvlaq_train::trainer::build_model;
 use magvlaq_train::{DataSpec, RunConfig, RunDir};
 use serde::Serialize;
@@ -29,8 +30,6 @@ use super::demo_unseen::{prepare_unseen, unseen_rows, UNSEEN_WORLD_SEED};
 use super::embed::resolve_weights;
 use crate::ui::{duration, Ui};
 
-const DEMO_TOML: &str = include_str!("../../../../configs/demo.toml");
-const TINY_TOML: &str = include_str!("../../../../configs/tiny.toml");
 /// The seed of the synthetic world.
 const WORLD_SEED: u64 = 0;
 /// Seeds per ablation by default (`--seeds 3` gives the spreads); with `--full`, 3.

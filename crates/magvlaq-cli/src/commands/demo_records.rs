@@ -96,7 +96,7 @@ mod tests {
     use super::*;
     use magvlaq_data::{DatasetKind, MapSelection};
 
-    const TINY: &str = include_str!("../../../../configs/tiny.toml");
+    const TINY: &str = magvlaq_train::presets::TINY_TOML;
 
     fn scored(r1: f64, distinct: usize) -> Scored {
         serde_json::from_value(serde_json::json!({
