@@ -71,10 +71,6 @@ fn to_rows(t: Tensor<2>) -> Result<Vec<f32>> {
     t.into_data().try_to_vec::<f32>().map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
 }
 
-fn data_err(e: magvlaq_data::DataError) -> ModelError {
-    ModelError::Config(e.to_string())
-}
-
 /// One ground sample as read from disk, before the LiDAR preprocessing: the
 /// (concatenated) camera image and the scan with its per-point colours.
 #[derive(Debug, Clone)]
@@ -102,7 +98,7 @@ pub fn load_ground_raw(
     let modalities = Modalities { camera: drop != Some(SensorDrop::Camera), lidar: drop != Some(SensorDrop::Lidar) };
     // A failed camera gives no point colours either (the RGB channels are zeros).
     let colour = colour.filter(|c| *c != PointColours::Uncoloured && modalities.lidar && modalities.camera);
-    let obs = view.load_query(i, modalities).map_err(data_err)?;
+    let obs = view.load_query(i, modalities).map_err(ModelError::Data)?;
     let q = &view.queries[i];
     let colours = match (view.kind, &obs.points, colour) {
         (_, None, _) | (_, _, None) => None,
@@ -143,7 +139,7 @@ fn colour_kitti(
                     view.root.display()
                 ))
             })?;
-            let pair = magvlaq_data::imageio::read_rgb(path).map_err(data_err)?;
+            let pair = magvlaq_data::imageio::read_rgb(path).map_err(ModelError::Data)?;
             colour_from_camera(xyz, &pair, calib, true)
         }
     }
@@ -234,7 +230,7 @@ pub fn colour_from_camera(
     } else {
         colour_points(xyz, ColourSource::Perspective(image), calib)
     };
-    c.map_err(data_err)
+    c.map_err(ModelError::Data)
 }
 
 /// The Utonia input of a raw sample (None without LiDAR).
@@ -260,7 +256,7 @@ pub fn scan_input(
     } else {
         utonia_input(xyz, colours, cfg)
     };
-    cloud.map_err(data_err)
+    cloud.map_err(ModelError::Data)
 }
 
 /// The camera images and Utonia inputs of queries `rows` of `view`, in row order, read
@@ -430,7 +426,7 @@ pub fn aerial_rows(
     let mut load = |k: usize, missing: &[usize]| -> Result<Tensor<4>> {
         // Decoded in parallel, kept in row order.
         let images =
-            missing.par_iter().map(|&j| read_rgb(paths[k][j]).map_err(data_err)).collect::<Result<Vec<_>>>()?;
+            missing.par_iter().map(|&j| read_rgb(paths[k][j]).map_err(ModelError::Data)).collect::<Result<Vec<_>>>()?;
         pre.batch(&images, device)
     };
     model.aerial_sources(&sources, &mut load, caches, device)
@@ -441,7 +437,7 @@ pub fn tile_batch(view: &SplitView, rows: &[usize], pre: &Preprocess, device: &D
     let types = view.maps.types().len();
     let mut per_type: Vec<Vec<RgbImage>> = vec![Vec::new(); types];
     // Decoded in parallel, kept in row order.
-    let tiles = rows.par_iter().map(|&i| view.load_tile(i).map_err(data_err)).collect::<Result<Vec<_>>>()?;
+    let tiles = rows.par_iter().map(|&i| view.load_tile(i).map_err(ModelError::Data)).collect::<Result<Vec<_>>>()?;
     for tile in tiles {
         for (k, (_, img)) in tile.images.into_iter().enumerate() {
             per_type[k].push(img);

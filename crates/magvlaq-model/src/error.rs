@@ -80,6 +80,9 @@ pub enum ModelError {
     /// An invalid configuration value.
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// Reading the dataset failed (the data layer's own error, kept whole).
+    #[error(transparent)]
+    Data(#[from] magvlaq_data::DataError),
     /// A file could not be parsed.
     #[error("cannot parse {path}: {reason}")]
     Format {

@@ -87,7 +87,7 @@ pub fn load_ground_scans(
             let found = cache.zip(source.as_deref()).and_then(|((c, enc), s)| c.lookup_source(s, enc));
             if let Some(found) = found {
                 let modalities = Modalities { camera: drop != Some(SensorDrop::Camera), lidar: false };
-                let obs = view.load_query(i, modalities).map_err(|e| ModelError::Config(e.to_string()))?;
+                let obs = view.load_query(i, modalities).map_err(ModelError::Data)?;
                 return Ok((Some(Scan::Cached(found)), ground_image(&obs.images)));
             }
             let raw = load_ground_raw(view, i, drop, colour)?;

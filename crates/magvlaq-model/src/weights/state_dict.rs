@@ -145,7 +145,7 @@ pub(crate) fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         magvlaq_data::DataError::Io { path, source } | magvlaq_data::DataError::Write { path, source } => {
             ModelError::io(path, source)
         }
-        other => ModelError::Config(other.to_string()),
+        other => ModelError::Data(other),
     })
 }
 
