@@ -93,7 +93,7 @@ fn main() -> Res<()> {
             PointTokens::new(Tensor::from_data(TensorData::new(v, [total, c]), &device), offsets)
         })
         .collect::<Result<_, _>>()?;
-    println!("simd: {}", if std::is_x86_feature_detected!("avx512f") { "avx512f" } else { "avx2 or less" });
+    println!("simd: {}", magvlaq_model::kernels::cpu::isa().level());
     for name in aggregators.split(',').filter(|a| !a.is_empty()) {
         let kind: AggregatorKind = serde_json::from_value(serde_json::Value::String(name.to_string()))?;
         let head = MagVlaqHead::new(&demo_head(kind), &device)?;
