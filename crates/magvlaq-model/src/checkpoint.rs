@@ -6,11 +6,12 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use burn::store::{ApplyError, KeyRemapper, ModuleSnapshot, SafetensorsStore};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{MismatchedKey, ModelError, Result};
+use crate::head::aggregator::LEGACY_PREFIXES;
 use crate::weights::import_onnx::{sha256_file, sha256_hex};
 
 /// Version of the checkpoint layout.
@@ -220,6 +221,24 @@ fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {
     value
 }
 
+/// The renames of [`LEGACY_PREFIXES`] as a store's key remapper.
+fn legacy_remapper() -> Result<KeyRemapper> {
+    LEGACY_PREFIXES.iter().try_fold(KeyRemapper::new(), |r, (old, new)| {
+        r.add_pattern(format!("^{}", regex_escape(old)), *new)
+            .map_err(|e| ModelError::Config(format!("legacy name pattern {old:?}: {e}")))
+    })
+}
+
+/// `text` with regex metacharacters escaped (module paths hold only `.` of them).
+fn regex_escape(text: &str) -> String {
+    text.chars()
+        .flat_map(|c| if "\\.+*?()|[]{}^$".contains(c) { vec!['\\', c] } else { vec![c] })
+        .collect()
+}
+
+/// Loads the weights at `weights` into `module`, after checking that they were saved
+/// with `config` (up to init-only keys) and that the file is intact. Parameters saved
+/// under a name of [`LEGACY_PREFIXES`] load under their current name.
 pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
     module: &mut M,
     config: &C,
@@ -245,7 +264,8 @@ pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
         return Err(ModelError::Checksum { path: weights.to_path_buf(), expected: meta.weights_sha256, found });
     }
     // Partial loads are allowed at the store so the result can be reported as one error.
-    let mut store = SafetensorsStore::from_file(weights).allow_partial(true);
+    // Parameter names of older checkpoints are read under their current names.
+    let mut store = SafetensorsStore::from_file(weights).allow_partial(true).remap(legacy_remapper()?);
     let res = module
         .load_from(&mut store)
         .map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;

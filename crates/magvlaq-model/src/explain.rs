@@ -85,7 +85,7 @@ pub struct TokenAlpha {
 
 /// The VLAQ aggregator of the head, or an error naming why there is none.
 pub fn vlaq_of(model: &MagVlaq) -> Result<&Vlaq> {
-    model.head.vlaq.as_ref().ok_or_else(|| {
+    model.head.aggregator.vlaq().ok_or_else(|| {
         ModelError::Config(
             "attention maps need a VLAQ aggregator (vlaq or odec-vlaq); this head aggregates with GeM or BoQ, \
              which have no per-token query weights"

@@ -65,7 +65,7 @@ fn head_with_boq() {
         ..Default::default()
     };
     let head = MagVlaqHead::new(&hc, &dev).unwrap();
-    assert!(head.vlaq.is_none() && head.boq.is_some());
+    assert!(matches!(head.aggregator, magvlaq_model::head::Aggregator::Boq(_)));
     let img: Vec<Tensor<3>> = (0..2).map(|i| rand3([2, 4, 8], i, &dev)).collect();
     let pts: Vec<PointTokens> = [5, 6]
         .iter()

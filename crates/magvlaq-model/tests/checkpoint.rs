@@ -169,3 +169,57 @@ fn input_statistics_travel_with_the_weights() {
     assert_eq!(aerial(&a, &dev), aerial(&b, &dev), "loaded statistics give the same descriptor");
     assert!(!b.aerial_input[0].mean.is_require_grad(), "loaded statistics stay frozen");
 }
+
+/// A model whose head sits at `head`, as in [`magvlaq_model::magvlaq::MagVlaq`], so
+/// its parameter paths are the saved model's.
+#[derive(burn::module::Module, Debug)]
+struct WithHead {
+    head: MagVlaqHead,
+}
+
+/// `bytes` (a safetensors file) with each tensor name's prefix `from` replaced by `to`.
+fn renamed(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let header: serde_json::Map<String, serde_json::Value> = header
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix(from).map(|rest| format!("{to}{rest}")).unwrap_or(k), v))
+        .collect();
+    let mut text = serde_json::to_vec(&header).unwrap();
+    while text.len() % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = (text.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
+/// Checkpoints from before the aggregator enum (`head.vlaq.*`, `head.gem.*`) load
+/// under today's names (`head.aggregator.Vlaq.*`, `head.aggregator.Gem.*`).
+#[test]
+fn a_checkpoint_with_the_old_aggregator_names_loads() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    for (kind, old, new) in [
+        (AggregatorKind::OdecVlaq, "head.vlaq.", "head.aggregator.Vlaq."),
+        (AggregatorKind::Gem, "head.gem.", "head.aggregator.Gem."),
+    ] {
+        let config = |seed| HeadConfig { aggregator: kind, ..cfg(seed) };
+        let path = dir.path().join(format!("{kind:?}.safetensors"));
+        let a = WithHead { head: MagVlaqHead::new(&config(1), &dev).unwrap() };
+        save(&a, &config(1), &path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let old_bytes = renamed(&bytes, new, old);
+        assert_ne!(old_bytes, bytes, "{kind:?}: the file names {new}*");
+        std::fs::write(&path, &old_bytes).unwrap();
+        let meta = meta_path(&path);
+        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+        json["weights_sha256"] = serde_json::Value::String(magvlaq_model::weights::import_onnx::sha256_hex(&old_bytes));
+        std::fs::write(&meta, serde_json::to_vec(&json).unwrap()).unwrap();
+        let mut b = WithHead { head: MagVlaqHead::new(&config(2), &dev).unwrap() };
+        assert_ne!(aerial(&a.head, &dev), aerial(&b.head, &dev));
+        load(&mut b, &config(1), &path).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+        assert_eq!(aerial(&a.head, &dev), aerial(&b.head, &dev), "{kind:?}");
+    }
+}

@@ -125,7 +125,7 @@ fn sensor_failure_drops_tokens_not_zero_fills() {
     assert_unit(&lid);
     // Camera-only = the aggregator over the projected, normed image tokens alone.
     let z = head.image_norm.as_ref().unwrap().forward(head.image_proj[2].forward(img[2].clone()));
-    let manual = vals(head.vlaq.as_ref().unwrap().forward(z, None, None).unwrap());
+    let manual = vals(head.aggregator.vlaq().unwrap().forward(z, None, None).unwrap());
     for (x, y) in cam.iter().zip(&manual) {
         assert!((x - y).abs() < 1e-5);
     }
@@ -165,7 +165,7 @@ fn modality_balance_gives_each_sensor_half_the_mass_at_equal_scores() {
     // Zero queries: every score is 0, so alpha is the prior alone.
     let zero_q = vec![0.0f32; 4 * 4];
     let mut head = MagVlaqHead::new(&balanced(AggregatorKind::Vlaq), &dev).unwrap();
-    head.vlaq = Some(head.vlaq.take().unwrap().with_queries(&zero_q).unwrap());
+    head.aggregator = head.aggregator.with_queries(&zero_q).unwrap();
     let (img, pts) = inputs(&dev, &[9, 4]);
     let t = head.ground_tokens(Some(&img), Some(&pts)).unwrap();
     assert_eq!((t.n_image, t.n_lidar), (6, 9));
@@ -181,7 +181,7 @@ fn modality_balance_gives_each_sensor_half_the_mass_at_equal_scores() {
         };
         assert!((p - want).abs() < 1e-6, "prior[{b}, {n}] = {p}, want {want}");
     }
-    let vlaq = head.vlaq.as_ref().unwrap();
+    let vlaq = head.aggregator.vlaq().unwrap();
     let alpha = vlaq
         .attention_with_prior(t.tokens.clone(), Some(t.mask.clone()), None, t.log_prior.clone())
         .unwrap()
@@ -257,7 +257,7 @@ fn balanced_gem_weighs_each_sensor_equally() {
     }
     // The balanced pool is the mean of the two sensors' own GeM means of x^p.
     let t = bal.ground_tokens(Some(&img), Some(&pts)).unwrap();
-    let gem = bal.gem.as_ref().unwrap();
+    let gem = bal.aggregator.gem().unwrap();
     let weights = t.mask.clone() * t.log_prior.clone().unwrap().exp();
     let pooled = vals(gem.pool(t.tokens.clone(), Some(weights)));
     let p = vals(gem.p.val().unsqueeze_dim::<2>(0))[0];

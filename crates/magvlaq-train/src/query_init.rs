@@ -33,16 +33,14 @@ pub fn init_queries(
     caches: Option<&mut BranchCaches>,
     device: &Device,
 ) -> Result<MagVlaq> {
-    let Some(vlaq) = model.head.vlaq.as_ref() else { return Ok(model) };
+    let Some(vlaq) = model.head.aggregator.vlaq() else { return Ok(model) };
     if cfg.model.head.vlaq.query_init != QueryInit::Kmeans {
         return Ok(model);
     }
     let rows = sample_rows(&model, cfg, view, caches, device)?;
     let centres = kmeans(&rows, vlaq.query_dim, vlaq.n_queries, KMEANS_ITERS, cfg.train.seed)?;
     let mut model = model;
-    if let Some(v) = model.head.vlaq.take() {
-        model.head.vlaq = Some(v.with_queries(&centres)?);
-    }
+    model.head.aggregator = model.head.aggregator.with_queries(&centres)?;
     Ok(model)
 }
 
@@ -55,7 +53,7 @@ pub fn sample_rows(
     mut caches: Option<&mut BranchCaches>,
     device: &Device,
 ) -> Result<Vec<f32>> {
-    let vlaq = model.head.vlaq.as_ref().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
+    let vlaq = model.head.aggregator.vlaq().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
     let dim = vlaq.query_dim;
     let sample = Sample::draw(cfg, view, STREAM_QUERY_INIT, INIT_ITEMS);
     let (mut image, mut lidar, mut aerial) = (Vec::new(), Vec::new(), Vec::new());

@@ -472,3 +472,67 @@ fn plateau_cooldown_min_lr_mode_min_and_serde() {
     let cfg: PlateauSettings = toml::from_str("patience = 5\nmode = \"min\"").unwrap();
     assert_eq!((cfg.patience, cfg.mode, cfg.factor), (5, PlateauMode::Min, 0.5));
 }
+
+/// The head of a model saved before the aggregator enum: its VLAQ at `head.vlaq`.
+#[derive(Module, Debug)]
+struct OldHead {
+    vlaq: Block,
+}
+
+#[derive(Module, Debug)]
+struct OldModel {
+    head: OldHead,
+}
+
+/// Today's head: the aggregator is an enum module (`head.aggregator.Vlaq`).
+#[derive(Module, Debug)]
+enum Aggregator {
+    Vlaq(Block),
+}
+
+#[derive(Module, Debug)]
+struct NewHead {
+    aggregator: Aggregator,
+}
+
+#[derive(Module, Debug)]
+struct NewModel {
+    head: NewHead,
+}
+
+fn block_grads(b: &Block, t: usize, dev: &Device) -> GradientsParams {
+    let mut g = GradientsParams::new();
+    g.register::<2>(b.w.id, Tensor::from_data(TensorData::new(grad_values(6, t, 0.0), [2, 3]), dev));
+    g.register::<1>(b.b.id, Tensor::from_data(TensorData::new(grad_values(2, t, 1.0), [2]), dev));
+    g
+}
+
+/// An optimiser state saved under the old names (`head.vlaq.*`) resumes a model that
+/// names the same parameters `head.aggregator.Vlaq.*`, bit for bit.
+#[test]
+fn a_state_with_the_old_aggregator_names_resumes_the_new_model() {
+    let dev = Device::flex();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("optim.safetensors");
+    let groups = vec![ParamGroup::new("head", ["head"], 1e-2)];
+    let mut adam = GroupedAdam::new(groups.clone(), AdamSettings::default()).unwrap();
+    let mut old = OldModel { head: OldHead { vlaq: block(0.4, &dev) } };
+    for t in 0..2 {
+        let g = block_grads(&old.head.vlaq, t, &dev);
+        old = adam.step(old, g).unwrap();
+    }
+    adam.save(&path).unwrap();
+    assert!(param_paths(&old).iter().all(|p| p.path.starts_with("head.vlaq.")));
+    let mut loaded = GroupedAdam::load(&path, &groups).unwrap();
+    let mut new = NewModel { head: NewHead { aggregator: Aggregator::Vlaq(old.head.vlaq.clone()) } };
+    assert!(param_paths(&new).iter().all(|p| p.path.starts_with("head.aggregator.Vlaq.")));
+    for t in 2..5 {
+        let g = block_grads(&old.head.vlaq, t, &dev);
+        old = adam.step(old, g).unwrap();
+        let Aggregator::Vlaq(b) = &new.head.aggregator;
+        let g = block_grads(b, t, &dev);
+        new = loaded.step(new, g).unwrap();
+    }
+    let Aggregator::Vlaq(b) = &new.head.aggregator;
+    assert_eq!([bits(&old.head.vlaq.w), bits(&old.head.vlaq.b)], [bits(&b.w), bits(&b.b)]);
+}

@@ -13,7 +13,7 @@ mod common;
 const TINY: &str = include_str!("../configs/tiny.toml");
 
 fn queries(model: &magvlaq_model::magvlaq::MagVlaq) -> Vec<f32> {
-    let v = model.head.vlaq.as_ref().expect("a VLAQ head");
+    let v = model.head.aggregator.vlaq().expect("a VLAQ head");
     v.queries().into_data().try_to_vec::<f32>().expect("f32")
 }
 
@@ -47,7 +47,7 @@ fn kmeans_queries_fit_the_tokens() {
     )
     .expect("config");
     let m = build_model(&km, None, None, &dev).expect("model");
-    let dim = m.head.vlaq.as_ref().expect("vlaq").query_dim;
+    let dim = m.head.aggregator.vlaq().expect("vlaq").query_dim;
     let rows = sample_rows(&m, &km, &view, None, &dev).expect("rows");
     assert!(rows.len() >= dim * km.model.head.vlaq.n_queries, "{} rows", rows.len() / dim);
     let init = init_queries(m, &km, &view, None, &dev).expect("k-means");

@@ -69,7 +69,7 @@ const MODULES: [(&str, &[&str]); 14] = [
     ("vox_proj", &["head.lidar_only.proj.", "head.lidar_only.mlp."]),
     ("fuseblocktoshallow", &["head.fusion."]),
     ("delta_q", &["head.deltaq."]),
-    ("vlaq", &["head.vlaq."]),
+    ("vlaq", &["head.aggregator.Vlaq."]),
 ];
 
 #[test]

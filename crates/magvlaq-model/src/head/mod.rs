@@ -15,12 +15,14 @@
 //!
 //! A missing modality (sensor failure) contributes no tokens and no fusion term.
 
+pub mod aggregator;
 pub mod config;
 pub mod input_norm;
 pub mod model;
 pub mod positions;
 pub mod tokens;
 
+pub use aggregator::Aggregator;
 pub use config::{AggregatorKind, HeadConfig};
 pub use input_norm::InputNorm;
 pub use model::{GroundOutput, MagVlaqHead};

@@ -4,9 +4,10 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::aggregate::{Boq, DeltaQ, Gem, Vlaq};
+use crate::aggregate::{DeltaQ, Gem};
 use crate::error::{ModelError, Result};
 use crate::fusion::OdeFusion;
+use crate::head::aggregator::Aggregator;
 use crate::head::config::{AggregatorKind, HeadConfig};
 use crate::head::input_norm::InputNorm;
 use crate::head::positions::fourier_positions;
@@ -17,14 +18,12 @@ use crate::ops::l2_normalize;
 
 /// LayerNorm epsilon of the token norms (PyTorch default).
 const TOKEN_LN_EPS: f64 = 1e-5;
-/// Seed offsets of the head's parts, so each gets its own stream.
-const SEED_VLAQ: u64 = 1;
+/// Seed offsets of the head's parts, so each gets its own stream (the aggregator's are
+/// in [`crate::head::aggregator`]: 1, 4 and 7).
 const SEED_DELTAQ: u64 = 2;
 const SEED_FUSION: u64 = 3;
-const SEED_GEM: u64 = 4;
 const SEED_IMAGE_ONLY: u64 = 5;
 const SEED_LIDAR_ONLY: u64 = 6;
-const SEED_BOQ: u64 = 7;
 
 /// Where each ground token slot reads its row, sample-major, built on the host: token
 /// sets (an image scale, a LiDAR stage) one after another along the token axis, each
@@ -138,9 +137,8 @@ pub struct MagVlaqHead {
     pub image_norm: Option<LayerNorm>,
     pub lidar_norm: Option<LayerNorm>,
     pub aerial_norm: Option<LayerNorm>,
-    pub vlaq: Option<Vlaq>,
-    pub gem: Option<Gem>,
-    pub boq: Option<Boq>,
+    /// VLAQ, GeM or BoQ (`head.aggregator`).
+    pub aggregator: Aggregator,
     pub deltaq: Option<DeltaQ>,
     pub fusion: Option<OdeFusion>,
     /// Image-only and LiDAR-only pooling heads (raw last-scale tokens -> out; the LiDAR
@@ -175,9 +173,8 @@ impl MagVlaqHead {
         let aerial_proj = (0..aerial_sets).map(|_| linear(cfg.aerial_dim, cfg.token_dim, &mut rng, device)).collect();
         let norm =
             || cfg.token_norm.then(|| LayerNormConfig::new(cfg.token_dim).with_epsilon(TOKEN_LN_EPS).init(device));
-        let uses_vlaq = matches!(cfg.aggregator, AggregatorKind::Vlaq | AggregatorKind::OdecVlaq);
         let odec = cfg.aggregator == AggregatorKind::OdecVlaq;
-        let vlaq = if uses_vlaq { Some(Vlaq::new(&cfg.vlaq, cfg.seed.wrapping_add(SEED_VLAQ), device)?) } else { None };
+        let aggregator = Aggregator::new(cfg, device)?;
         let deltaq = if odec {
             Some(DeltaQ::new(
                 &cfg.deltaq,
@@ -191,16 +188,6 @@ impl MagVlaqHead {
         };
         let fusion = if odec {
             Some(OdeFusion::new(&cfg.fusion_config(), cfg.seed.wrapping_add(SEED_FUSION), device)?)
-        } else {
-            None
-        };
-        let gem = if cfg.aggregator == AggregatorKind::Gem {
-            Some(Gem::new(&cfg.gem_config(), cfg.seed.wrapping_add(SEED_GEM), device)?)
-        } else {
-            None
-        };
-        let boq = if cfg.aggregator == AggregatorKind::Boq {
-            Some(Boq::new(&cfg.boq, cfg.seed.wrapping_add(SEED_BOQ), device)?)
         } else {
             None
         };
@@ -225,9 +212,7 @@ impl MagVlaqHead {
             image_norm: norm(),
             lidar_norm: norm(),
             aerial_norm: norm(),
-            vlaq,
-            gem,
-            boq,
+            aggregator,
             deltaq,
             fusion,
             image_only: only(cfg.image_dim, cfg.seed.wrapping_add(SEED_IMAGE_ONLY))?,
@@ -306,38 +291,12 @@ impl MagVlaqHead {
         Self::norm3(norm, x.reshape([1, n, c])).reshape([n, c])
     }
 
-    fn aggregate(
-        &self,
-        tokens: Tensor<3>,
-        mask: Option<Tensor<2>>,
-        shift: Option<Tensor<3>>,
-        log_prior: Option<Tensor<2>>,
-    ) -> Result<Tensor<2>> {
-        if log_prior.is_some() && self.vlaq.is_none() && self.gem.is_none() {
-            return Err(ModelError::Config("a token prior needs the VLAQ or GeM aggregator".into()));
-        }
-        match (&self.vlaq, &self.gem, &self.boq) {
-            (Some(v), _, _) => v.forward_with_prior(tokens, mask, shift, log_prior),
-            // GeM: the prior masses weigh the mean of x^p (padding keeps weight 0).
-            (None, Some(g), _) => {
-                let weights = match (mask, log_prior) {
-                    (Some(m), Some(p)) => Some(m * p.exp()),
-                    (None, Some(p)) => Some(p.exp()),
-                    (m, None) => m,
-                };
-                Ok(g.forward(tokens, weights))
-            }
-            (None, None, Some(b)) => b.forward(tokens, mask),
-            (None, None, None) => Err(ModelError::Config("the head has no aggregator".into())),
-        }
-    }
-
     /// The ground descriptor from the available modalities.
     /// image: L x [B, N_l, C_img] (shallow first), lidar: L stages of [N_s, C_s] with
     /// offsets -> [B, out]
     pub fn ground(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundOutput> {
         let t = self.ground_tokens(image, lidar)?;
-        let descriptor = self.aggregate(t.tokens, Some(t.mask), t.query_shift.clone(), t.log_prior)?;
+        let descriptor = self.aggregator.forward(t.tokens, Some(t.mask), t.query_shift.clone(), t.log_prior)?;
         Ok(GroundOutput { descriptor, query_shift: t.query_shift })
     }
 
@@ -401,7 +360,7 @@ impl MagVlaqHead {
             })
             .transpose()?;
         // Fusion -> query shift.
-        let query_shift = match (&self.fusion, &self.deltaq, &self.vlaq) {
+        let query_shift = match (&self.fusion, &self.deltaq, self.aggregator.vlaq()) {
             (Some(fusion), Some(dq), Some(vlaq)) => {
                 let img_sum: Option<Vec<Tensor<2>>> =
                     z_img.as_ref().map(|z| z.iter().map(|t| t.clone().mean_dim(1).squeeze_dim(1)).collect());
@@ -463,7 +422,7 @@ impl MagVlaqHead {
     pub fn aerial(&self, tiles: &[Tensor<3>]) -> Result<Tensor<2>> {
         let mut sum: Option<Tensor<2>> = None;
         for z in self.aerial_tokens(tiles)? {
-            let d = self.aggregate(z, None, None, None)?;
+            let d = self.aggregator.forward(z, None, None, None)?;
             sum = Some(match sum {
                 Some(s) => s + d,
                 None => d,

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use super::adam::AutodiffContext;
 use super::paths::PathStack;
-use super::state::{read_f32_file, StateTensor};
+use super::state::{current_paths, read_f32_file, StateTensor};
 use crate::error::{Result, TrainError};
 
 /// Safetensors metadata key of the description.
@@ -212,7 +212,7 @@ impl WeightEma {
         }
         let mut ema = Self::new(meta.decay).map_err(|e| bad(e.to_string()))?;
         ema.updates = meta.updates;
-        ema.avg = avg;
+        ema.avg = current_paths(avg, false).map_err(bad)?;
         Ok(ema)
     }
 

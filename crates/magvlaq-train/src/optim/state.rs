@@ -9,6 +9,8 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use magvlaq_model::head::aggregator::current_param_path;
+
 use super::adam::{listed, AdamSettings, GroupedAdam, ParamGroup, ParamState};
 use super::exact_f64;
 use crate::error::{Result, TrainError};
@@ -48,6 +50,28 @@ pub struct OptimStateDict {
 /// The JSON text under `key` in a safetensors file's metadata and its tensors, every one
 /// f32 (the optimiser state and the weight average are both written so); `what` names the
 /// kind of file in the errors.
+/// `map` with its keys' parameter paths under their current names (older files name a
+/// few modules differently: `magvlaq_model::head::aggregator::LEGACY_PREFIXES`). A key
+/// is `<kind>.<path>` when `kinded`, else the path. Two keys that name one parameter are
+/// an error, not one dropped.
+pub(super) fn current_paths<V>(
+    map: BTreeMap<String, V>,
+    kinded: bool,
+) -> std::result::Result<BTreeMap<String, V>, String> {
+    let mut out = BTreeMap::new();
+    for (key, value) in map {
+        let renamed = match key.split_once('.') {
+            Some((kind, path)) if kinded => format!("{kind}.{}", current_param_path(path)),
+            _ if kinded => key.clone(),
+            _ => current_param_path(&key).into_owned(),
+        };
+        if out.insert(renamed.clone(), value).is_some() {
+            return Err(format!("{key} and another entry both name {renamed}"));
+        }
+    }
+    Ok(out)
+}
+
 pub(super) fn read_f32_file(
     bytes: &[u8],
     key: &str,
@@ -225,6 +249,7 @@ impl GroupedAdam {
         let bad = |e: String| TrainError::Invalid(format!("optimiser state: {e}"));
         let (json, tensors) = read_f32_file(bytes, META_KEY, "an optimiser state").map_err(bad)?;
         let meta: MetaRepr = serde_json::from_str(&json).map_err(|e| bad(e.to_string()))?;
+        let signature = meta.signature.map(|s| current_paths(s, false)).transpose().map_err(bad)?;
         Self::from_state_dict(OptimStateDict {
             format: meta.format,
             groups: meta
@@ -239,9 +264,9 @@ impl GroupedAdam {
                 weight_decay: meta.settings.weight_decay,
             },
             steps: meta.steps,
-            param_steps: meta.param_steps,
-            signature: meta.signature,
-            tensors,
+            param_steps: current_paths(meta.param_steps, false).map_err(bad)?,
+            signature,
+            tensors: current_paths(tensors, true).map_err(bad)?,
         })
     }
 
@@ -270,5 +295,25 @@ impl GroupedAdam {
         let adam = Self::read(path)?;
         adam.check_groups(groups).map_err(|e| TrainError::format(path, e))?;
         Ok(adam)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saved_paths_are_read_under_their_current_names() {
+        let kinded: BTreeMap<String, u8> =
+            [("exp_avg.head.vlaq.queries".to_string(), 1), ("exp_avg_sq.head.deltaq.w".to_string(), 2)].into();
+        let got = current_paths(kinded, true).unwrap();
+        assert_eq!(got.keys().collect::<Vec<_>>(), ["exp_avg.head.aggregator.Vlaq.queries", "exp_avg_sq.head.deltaq.w"]);
+        let plain: BTreeMap<String, u8> = [("head.gem.p".to_string(), 1), ("image.x".to_string(), 2)].into();
+        let got = current_paths(plain, false).unwrap();
+        assert_eq!(got.keys().collect::<Vec<_>>(), ["head.aggregator.Gem.p", "image.x"]);
+        // An old and a new name of one parameter: refused, not one of them dropped.
+        let both: BTreeMap<String, u8> = [("head.boq.a".to_string(), 1), ("head.aggregator.Boq.a".to_string(), 2)].into();
+        let e = current_paths(both, false).unwrap_err();
+        assert!(e.contains("head.aggregator.Boq.a"), "{e}");
     }
 }
