@@ -1,4 +1,7 @@
-//! The one atomic file writer of magvlaq: a reader sees the old content or the new, never
+//! magvlaq's file primitives: the one atomic file writer, and [`FileError`], the error
+//! of a file that cannot be read or holds the wrong thing.
+//!
+//! The atomic writer: a reader sees the old content or the new, never
 //! a torn file, and a failed write leaves what was at the path as it was.
 //!
 //! [`write_atomic_with`] writes a temporary file in the target's folder (named after the
@@ -12,6 +15,9 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+
+mod file_error;
+pub use file_error::FileError;
 
 /// A failed write: the file or folder and the OS error.
 #[derive(Debug, thiserror::Error)]

@@ -8,6 +8,7 @@ use magvlaq_data::imageio::read_rgb;
 use magvlaq_data::tiles::parse_tile_name;
 use magvlaq_data::{MapSelection, MapType, SplitView};
 use magvlaq_geo::UtmZone;
+use magvlaq_io::FileError;
 use magvlaq_retrieval::hnsw::HnswParams;
 use magvlaq_retrieval::index::{Dtype, HnswPolicy, Index, IndexSpec, TileMeta};
 
@@ -71,9 +72,9 @@ pub fn tiles_of_folder(dir: &Path, maps: MapSelection) -> Result<Vec<TileInput>>
     let mut by_name: BTreeMap<String, Vec<Option<PathBuf>>> = BTreeMap::new();
     for (k, &map) in types.iter().enumerate() {
         let folder = type_folder(dir, map, types.len())?;
-        let entries = std::fs::read_dir(&folder).map_err(|e| Error::io(&folder, e))?;
+        let entries = std::fs::read_dir(&folder).map_err(|e| FileError::io(&folder, e))?;
         for entry in entries {
-            let path = entry.map_err(|e| Error::io(&folder, e))?.path();
+            let path = entry.map_err(|e| FileError::io(&folder, e))?.path();
             let is_image = path
                 .extension()
                 .and_then(|e| e.to_str())

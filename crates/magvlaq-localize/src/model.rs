@@ -4,12 +4,13 @@
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
+use magvlaq_io::FileError;
 use magvlaq_model::checkpoint::{self, CheckpointMeta};
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::magvlaq::MagVlaq;
 use magvlaq_retrieval::index::ModelStamp;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 /// A checkpoint path as users give it: a weights file (`model.safetensors` with its
 /// `model.json`), a run directory (its `best/` model) or a folder holding the file (see
@@ -46,7 +47,7 @@ impl TrainedModel {
         let weights = resolve_checkpoint(path)?;
         let (meta, stamp) = checkpoint_stamp(&weights)?;
         let config: ModelConfig = serde_json::from_value(meta.config.clone()).map_err(|e| {
-            Error::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
+            FileError::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
         })?;
         // Every tensor comes from the checkpoint: no pretrained weights are fetched.
         let mut model = MagVlaq::new(&config, None, device)?;

@@ -77,9 +77,9 @@ pub fn meta_path(weights: &Path) -> PathBuf {
 
 /// sha256 of a config's canonical JSON (serde_json writes struct fields in order).
 pub fn config_hash<C: Serialize>(config: &C) -> Result<(String, serde_json::Value)> {
-    let value =
-        serde_json::to_value(config).map_err(|e| ModelError::Config(format!("config is not serialisable: {e}")))?;
-    let text = serde_json::to_string(&value).map_err(|e| ModelError::Config(e.to_string()))?;
+    let bad = |e: serde_json::Error| ModelError::Serialise { what: "the config as JSON", reason: e.to_string() };
+    let value = serde_json::to_value(config).map_err(bad)?;
+    let text = serde_json::to_string(&value).map_err(bad)?;
     Ok((sha256_hex(text.as_bytes()), value))
 }
 
@@ -107,7 +107,8 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
         weights_sha256: sha256_hex(&bytes),
         generator: format!("magvlaq-model {}", env!("CARGO_PKG_VERSION")),
     };
-    let json = serde_json::to_vec_pretty(&meta).map_err(|e| ModelError::Config(e.to_string()))?;
+    let json = serde_json::to_vec_pretty(&meta)
+        .map_err(|e| ModelError::Serialise { what: "the checkpoint's metadata", reason: e.to_string() })?;
     write_atomic(&meta_path(weights), &json)?;
     Ok(meta)
 }
@@ -225,15 +226,13 @@ fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {
 fn legacy_remapper() -> Result<KeyRemapper> {
     LEGACY_PREFIXES.iter().try_fold(KeyRemapper::new(), |r, (old, new)| {
         r.add_pattern(format!("^{}", regex_escape(old)), *new)
-            .map_err(|e| ModelError::Config(format!("legacy name pattern {old:?}: {e}")))
+            .map_err(|e| ModelError::Internal(format!("legacy name pattern {old:?}: {e}")))
     })
 }
 
 /// `text` with regex metacharacters escaped (module paths hold only `.` of them).
 fn regex_escape(text: &str) -> String {
-    text.chars()
-        .flat_map(|c| if "\\.+*?()|[]{}^$".contains(c) { vec!['\\', c] } else { vec![c] })
-        .collect()
+    text.chars().flat_map(|c| if "\\.+*?()|[]{}^$".contains(c) { vec!['\\', c] } else { vec![c] }).collect()
 }
 
 /// Loads the weights at `weights` into `module`, after checking that they were saved
@@ -253,11 +252,7 @@ pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
     if !same {
         let mut keys = Vec::new();
         differing_keys(&without_init_only(meta.config.clone()), &asked, "", &mut keys);
-        return Err(ModelError::Config(format!(
-            "checkpoint {} was saved with another config (differing keys: {})",
-            weights.display(),
-            if keys.is_empty() { "unknown".to_string() } else { keys.join(", ") }
-        )));
+        return Err(ModelError::CheckpointConfig { path: weights.to_path_buf(), differing: keys });
     }
     let found = sha256_file(weights)?;
     if found != meta.weights_sha256 {

@@ -170,7 +170,7 @@ fn bad(path: &str, reason: impl std::fmt::Display) -> ModelError {
 pub fn set_key(root: &mut toml::Table, assignment: &str) -> Result<()> {
     let (key, raw) = assignment
         .split_once('=')
-        .ok_or_else(|| ModelError::Config(format!("override {assignment:?} is not key=value")))?;
+        .ok_or_else(|| ModelError::Override { assignment: assignment.into(), reason: "not key=value".into() })?;
     let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
         Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
@@ -180,20 +180,25 @@ pub fn set_key(root: &mut toml::Table, assignment: &str) -> Result<()> {
     for (i, p) in parts.iter().enumerate() {
         if i + 1 == parts.len() {
             if !table.contains_key(*p) {
-                return Err(ModelError::Config(format!(
-                    "override {key:?}: no key {p:?} here (known: {})",
-                    keys(table)
-                )));
+                return Err(ModelError::Override {
+                    assignment: assignment.into(),
+                    reason: format!("no key {p:?} here (known: {})", keys(table)),
+                });
             }
             table.insert((*p).to_string(), value);
             return Ok(());
         }
         table = match table.get_mut(*p) {
             Some(toml::Value::Table(t)) => t,
-            _ => return Err(ModelError::Config(format!("override {key:?}: {p:?} is not a table of the config"))),
+            _ => {
+                return Err(ModelError::Override {
+                    assignment: assignment.into(),
+                    reason: format!("{p:?} is not a table of the config"),
+                })
+            }
         };
     }
-    Err(ModelError::Config(format!("override {assignment:?} has an empty key")))
+    Err(ModelError::Override { assignment: assignment.into(), reason: "empty key".into() })
 }
 
 fn keys(t: &toml::Table) -> String {
@@ -256,7 +261,8 @@ impl ModelConfig {
 
     /// The resolved config as TOML (saved beside every run).
     pub fn to_toml(&self) -> Result<String> {
-        toml::to_string_pretty(self).map_err(|e| ModelError::Config(e.to_string()))
+        toml::to_string_pretty(self)
+            .map_err(|e| ModelError::Serialise { what: "the config as TOML", reason: e.to_string() })
     }
 
     /// The pieces must agree: token widths, scale counts, input sizes.

@@ -68,7 +68,7 @@ pub struct Embeddings {
 }
 
 fn to_rows(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data().try_to_vec::<f32>().map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data().try_to_vec::<f32>().map_err(ModelError::readback)
 }
 
 /// One ground sample as read from disk, before the LiDAR preprocessing: the
@@ -131,7 +131,7 @@ fn colour_kitti(
         PointColours::FisheyePair if ground_is_fisheye => colour_from_camera(xyz, img, calib, true),
         PointColours::FisheyePair => {
             let path = q.fisheye_pair.as_ref().ok_or_else(|| {
-                ModelError::Config(format!(
+                ModelError::MissingData(format!(
                     "lidar.colours = \"fisheye_pair\": frame {} of {} has no fisheye pair image \
                      (data_2d_cat0203 missing under {})",
                     q.frame,
@@ -155,14 +155,14 @@ fn colour_nuscenes(
     source: PointColours,
 ) -> Result<Vec<[f32; 3]>> {
     if source == PointColours::FisheyePair {
-        return Err(ModelError::Config(
+        return Err(ModelError::Unsupported(
             "lidar.colours = \"fisheye_pair\" is KITTI360-AG's fisheye pair; nuScenes-AG points are coloured \
              from its cameras (`ground_camera`) or not at all (`none`)"
                 .into(),
         ));
     }
     if images.len() != q.camera_views.len() {
-        return Err(ModelError::Config(format!(
+        return Err(ModelError::MissingData(format!(
             "sample {} of {}: {} camera images but {} camera calibrations",
             q.frame,
             view.root.display(),
@@ -176,7 +176,7 @@ fn colour_nuscenes(
         .zip(magvlaq_data::nuscenes::CAMERAS)
         .map(|((img, v), cam)| {
             v.as_ref().map(|v| (img, v)).ok_or_else(|| {
-                ModelError::Config(format!(
+                ModelError::MissingData(format!(
                     "sample {} of {}: {cam} has no complete calibration (calibrated_sensor rotation, \
                      translation and camera_intrinsic; ego_pose rotation), so its points cannot be \
                      coloured; set lidar.colours = \"none\" to leave them uncoloured",
@@ -250,7 +250,7 @@ pub fn scan_input(
 ) -> Result<UtoniaInput> {
     let cloud = if cfg.north_up {
         let yaw = heading.map_err(|why| {
-            ModelError::Config(format!("lidar.north_up needs each scan's heading, and this one has none: {why}"))
+            ModelError::MissingData(format!("lidar.north_up needs each scan's heading, and this one has none: {why}"))
         })?;
         utonia_input(&rotate_north_up(xyz, yaw), colours, cfg)
     } else {
@@ -274,7 +274,7 @@ pub fn load_ground_batch(
         .into_iter()
         .map(|s| match s {
             Scan::Loaded { cloud, .. } => Ok(cloud),
-            Scan::Cached(_) => Err(ModelError::Config("a scan was served by a cache that was not given".into())),
+            Scan::Cached(_) => Err(ModelError::Cache("a scan was served by a cache that was not given".into())),
         })
         .collect::<Result<Vec<_>>>()?;
     Ok((images, clouds))
@@ -314,7 +314,7 @@ pub fn embed_rows(
     progress: &dyn Fn(usize, usize),
 ) -> Result<Embeddings> {
     if opts.batch == 0 {
-        return Err(ModelError::Config("batch must be >= 1".into()));
+        return Err(ModelError::Input("batch must be >= 1".into()));
     }
     cfg.check_cameras(view.kind)?;
     let (n, pre) = match side {
@@ -322,10 +322,10 @@ pub fn embed_rows(
         Side::Aerial => (view.tiles.len(), cfg.aerial.preprocess()),
     };
     if let Some(&bad) = rows.iter().find(|&&r| r >= n) {
-        return Err(ModelError::Config(format!("row {bad} out of range: the split has {n}")));
+        return Err(ModelError::Input(format!("row {bad} out of range: the split has {n}")));
     }
     if side == Side::Aerial && view.maps.types().len() != cfg.head.map_types {
-        return Err(ModelError::Config(format!(
+        return Err(ModelError::Input(format!(
             "the model fuses {} map types, the split was opened with {} ({:?})",
             cfg.head.map_types,
             view.maps.types().len(),
@@ -408,9 +408,9 @@ pub fn aerial_rows(
         let tile = view
             .tiles
             .get(r)
-            .ok_or_else(|| ModelError::Config(format!("tile {r} out of range ({})", view.tiles.len())))?;
+            .ok_or_else(|| ModelError::Input(format!("tile {r} out of range ({})", view.tiles.len())))?;
         if tile.images.len() != types {
-            return Err(ModelError::Config(format!(
+            return Err(ModelError::Input(format!(
                 "tile {} has {} map images, the split selects {types}",
                 tile.name,
                 tile.images.len()

@@ -77,9 +77,69 @@ pub enum ModelError {
         /// What is wrong with it.
         source: Box<ModelError>,
     },
-    /// An invalid configuration value.
+    /// A configuration value the model cannot be built with (a width, a block list, a
+    /// rate; the message names the key).
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// A `--set key=value` override that does not apply to the config.
+    #[error("override {assignment:?}: {reason}")]
+    Override {
+        /// The override as given.
+        assignment: String,
+        /// Why it does not apply.
+        reason: String,
+    },
+    /// A checkpoint saved with another config than the one asked for.
+    #[error("checkpoint {} was saved with another config (differing keys: {})", path.display(), if differing.is_empty() { "unknown".to_string() } else { differing.join(", ") })]
+    CheckpointConfig {
+        /// The weights file.
+        path: PathBuf,
+        /// The config keys whose values differ (empty when none could be named).
+        differing: Vec<String>,
+    },
+    /// Inputs a forward or embedding call cannot take: an empty batch, no sensor at all,
+    /// a row out of range, a cloud with no points, non-finite values.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// An operation this model does not have in its configuration (attention maps of a
+    /// GeM head, LiDAR colours the dataset does not provide).
+    #[error("not supported: {0}")]
+    Unsupported(String),
+    /// A dataset sample lacks what the configured model needs from it (a calibration,
+    /// a heading, a fisheye image).
+    #[error("missing data: {0}")]
+    MissingData(String),
+    /// A feature cache that cannot serve what was asked of it.
+    #[error("feature cache: {0}")]
+    Cache(String),
+    /// A tensor could not be read back from its device.
+    #[error("cannot read a tensor back from the device: {0}")]
+    Readback(String),
+    /// A value that cannot be written as JSON or TOML.
+    #[error("cannot serialise {what}: {reason}")]
+    Serialise {
+        /// What was being written.
+        what: &'static str,
+        /// The serialiser's message.
+        reason: String,
+    },
+    /// A weights name this build does not know.
+    #[error("unknown weights {name:?}; known: {}", known.join(", "))]
+    UnknownWeights {
+        /// The name asked for.
+        name: String,
+        /// The names this build knows.
+        known: Vec<String>,
+    },
+    /// No folder for the weights cache could be found.
+    #[error("no weights cache folder: set {env} or HOME")]
+    NoCache {
+        /// The environment variable that names the cache.
+        env: &'static str,
+    },
+    /// A broken invariant of this crate (a bug: please report it with the message).
+    #[error("internal error (please report): {0}")]
+    Internal(String),
     /// Reading the dataset failed (the data layer's own error, kept whole).
     #[error(transparent)]
     Data(#[from] magvlaq_data::DataError),
@@ -137,6 +197,11 @@ impl ModelError {
     /// This error, about the contents of `path`.
     pub fn in_file(self, path: impl Into<PathBuf>) -> Self {
         Self::InFile { path: path.into(), source: Box::new(self) }
+    }
+
+    /// A tensor read back from the device, as an error of this crate.
+    pub fn readback(e: impl std::fmt::Debug) -> Self {
+        Self::Readback(format!("{e:?}"))
     }
 
     /// A shape error from two displayable shapes.

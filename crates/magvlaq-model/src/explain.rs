@@ -13,7 +13,7 @@
 //! [`MagVlaq::aerial`] aggregate (through [`MagVlaqHead::ground_tokens`] and
 //! [`MagVlaqHead::aerial_tokens`]) and the weights [`Vlaq::forward`] uses (through
 //! [`Vlaq::attention`]). GeM and BoQ heads have no per-token query weights: every function
-//! returns a [`ModelError::Config`] for them.
+//! returns a [`ModelError::Unsupported`] for them.
 //!
 //! [`MagVlaqHead::ground_tokens`]: crate::head::MagVlaqHead::ground_tokens
 //! [`MagVlaqHead::aerial_tokens`]: crate::head::MagVlaqHead::aerial_tokens
@@ -86,7 +86,7 @@ pub struct TokenAlpha {
 /// The VLAQ aggregator of the head, or an error naming why there is none.
 pub fn vlaq_of(model: &MagVlaq) -> Result<&Vlaq> {
     model.head.aggregator.vlaq().ok_or_else(|| {
-        ModelError::Config(
+        ModelError::Unsupported(
             "attention maps need a VLAQ aggregator (vlaq or odec-vlaq); this head aggregates with GeM or BoQ, \
              which have no per-token query weights"
                 .into(),
@@ -102,10 +102,7 @@ pub fn patch_grid(encoder: &ImageEncoder, dims: [usize; 4]) -> Result<(usize, us
 }
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)
 }
 
 fn check_single(dims: [usize; 4], what: &str) -> Result<()> {
@@ -176,13 +173,13 @@ pub fn ground_alpha_cached(
     let (pts, lidar_coord) = match scan {
         Some(s) => {
             if matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty()) {
-                return Err(ModelError::Config("the LiDAR cloud is empty after grid sampling".into()));
+                return Err(ModelError::Input("the LiDAR cloud is empty after grid sampling".into()));
             }
             let stages = match (s, caches) {
                 (s, Some(c)) => c.lidar.tokens_for(&model.lidar, &[s], device, None)?,
                 (ScanRef::Loaded { cloud, .. }, None) => model.lidar.tokens(std::slice::from_ref(cloud), device)?,
                 (ScanRef::Cached(_), None) => {
-                    return Err(ModelError::Config("a scan found in a cache needs that cache".into()))
+                    return Err(ModelError::Cache("a scan found in a cache needs that cache".into()))
                 }
             };
             let read = model.head.ground_scales(stages.len());
@@ -279,7 +276,7 @@ pub fn aerial_attention(model: &MagVlaq, tiles: &[Tensor<4>]) -> Result<Vec<f32>
             None => imp,
         });
     }
-    let sum = mean.ok_or_else(|| ModelError::Config("no aerial map type".into()))?;
+    let sum = mean.ok_or_else(|| ModelError::Input("no aerial map type".into()))?;
     let n = tiles.len() as f32;
     Ok(sum.into_iter().map(|v| v / n).collect())
 }

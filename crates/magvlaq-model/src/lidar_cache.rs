@@ -91,10 +91,7 @@ pub struct LidarCache {
 }
 
 fn floats(t: Tensor<2>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)
 }
 
 impl LidarCache {
@@ -278,7 +275,7 @@ impl LidarCache {
             .par_iter()
             .map(|&i| {
                 let (ScanRef::Loaded { cloud, .. }, Some(key)) = (&scans[i], &keys[i]) else {
-                    return Err(ModelError::Config("LiDAR cache: a found entry was missing".into()));
+                    return Err(ModelError::Internal("LiDAR cache: a found entry was missing".into()));
                 };
                 let out = encoder.tokens(std::slice::from_ref(*cloud), device)?;
                 let stages = out
@@ -298,7 +295,7 @@ impl LidarCache {
         let mut entries = Vec::with_capacity(scans.len());
         for ((scan, key), entry) in scans.iter().zip(keys).zip(found) {
             let (entry, store) =
-                entry.ok_or_else(|| ModelError::Config("LiDAR cache: a cloud was not computed".into()))?;
+                entry.ok_or_else(|| ModelError::Internal("LiDAR cache: a cloud was not computed".into()))?;
             if let Some(key) = key {
                 if let ScanRef::Loaded { source: Some(source), .. } = scan {
                     self.remember_source(source, &key)?;
@@ -317,9 +314,9 @@ impl LidarCache {
             let channels = encoder.model.config.channels[stage];
             let mut rows = 0;
             for e in &entries {
-                let s = e.stages.get(k).ok_or_else(|| ModelError::Config("LiDAR cache entry lacks a stage".into()))?;
+                let s = e.stages.get(k).ok_or_else(|| ModelError::Cache("LiDAR cache entry lacks a stage".into()))?;
                 if s.stage != stage {
-                    return Err(ModelError::Config(format!("LiDAR cache entry holds stage {}, not {stage}", s.stage)));
+                    return Err(ModelError::Cache(format!("LiDAR cache entry holds stage {}, not {stage}", s.stage)));
                 }
                 rows += s.feat.len() / channels.max(1);
                 offsets.push(rows);
@@ -377,7 +374,9 @@ fn loaded_clouds(scans: &[ScanRef<'_>]) -> Result<Vec<UtoniaInput>> {
         .iter()
         .map(|s| match s {
             ScanRef::Loaded { cloud, .. } => Ok((*cloud).clone()),
-            ScanRef::Cached(_) => Err(ModelError::Config("cached LiDAR tokens given to a Utonia that trains".into())),
+            ScanRef::Cached(_) => {
+                Err(ModelError::Unsupported("cached LiDAR tokens given to a Utonia that trains".into()))
+            }
         })
         .collect()
 }

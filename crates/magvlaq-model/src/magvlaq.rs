@@ -227,7 +227,7 @@ impl MagVlaq {
         draw: Option<DropPathDraw>,
     ) -> Result<Vec<PointTokens>> {
         if clouds.iter().any(|c| c.is_empty()) {
-            return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
+            return Err(ModelError::Input("a LiDAR cloud is empty after grid sampling".into()));
         }
         let stages = match cache {
             Some(c) => c.tokens(&self.lidar, clouds, device, draw)?,
@@ -246,7 +246,7 @@ impl MagVlaq {
         draw: Option<DropPathDraw>,
     ) -> Result<Vec<PointTokens>> {
         if scans.iter().any(|s| matches!(s, ScanRef::Loaded { cloud, .. } if cloud.is_empty())) {
-            return Err(ModelError::Config("a LiDAR cloud is empty after grid sampling".into()));
+            return Err(ModelError::Input("a LiDAR cloud is empty after grid sampling".into()));
         }
         let stages = cache.tokens_for(&self.lidar, scans, device, draw)?;
         point_tokens(stages, self.head.lidar_position_octaves > 0)

@@ -203,7 +203,7 @@ impl Preprocess {
     /// Images -> [B, 3, height, width], each resized and normalised (B = images.len() > 0).
     pub fn batch(&self, images: &[RgbImage], device: &Device) -> Result<Tensor<4>> {
         if images.is_empty() {
-            return Err(ModelError::Config("preprocess needs at least one image".into()));
+            return Err(ModelError::Input("preprocess needs at least one image".into()));
         }
         let plane = self.height * self.width;
         // Resized in parallel (bilinear resampling of camera panoramas is per image).
@@ -308,8 +308,8 @@ pub fn resize_bilinear_pil(image: &RgbImage, width: usize, height: usize) -> Res
             format!("{in_w}x{in_h} -> {width}x{height}"),
         ));
     }
-    let out_w = u32::try_from(width).map_err(|_| ModelError::Config(format!("width {width} too large")))?;
-    let out_h = u32::try_from(height).map_err(|_| ModelError::Config(format!("height {height} too large")))?;
+    let out_w = u32::try_from(width).map_err(|_| ModelError::Input(format!("width {width} too large")))?;
+    let out_h = u32::try_from(height).map_err(|_| ModelError::Input(format!("height {height} too large")))?;
     let src = image.as_raw();
     // Horizontal pass (only when the width changes), over all rows.
     let (row_data, row_w) = if width != in_w {

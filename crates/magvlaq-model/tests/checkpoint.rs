@@ -1,25 +1,14 @@
 //! Checkpoint round trip, config mismatch, damage and mis-fitting weights.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use magvlaq_model::aggregate::{DeltaQConfig, VlaqConfig};
 use magvlaq_model::checkpoint::{load, meta_path, save};
-use magvlaq_model::fusion::OdeFusionConfig;
 use magvlaq_model::head::{AggregatorKind, HeadConfig, MagVlaqHead};
 use magvlaq_model::ModelError;
 
+mod common;
+
 fn cfg(seed: u64) -> HeadConfig {
-    HeadConfig {
-        token_dim: 8,
-        image_dim: 6,
-        aerial_dim: 6,
-        lidar_dims: vec![4, 5],
-        descriptor_dim: 10,
-        vlaq: VlaqConfig { n_queries: 3, query_dim: 4, token_dim: 8, out_dim: 10, ..Default::default() },
-        deltaq: DeltaQConfig { state_dim: 8, rank: 2, ..Default::default() },
-        fusion: OdeFusionConfig { dim: 8, ..Default::default() },
-        seed,
-        ..Default::default()
-    }
+    common::small_head_config(seed)
 }
 
 fn aerial(head: &MagVlaqHead, dev: &Device) -> Vec<f32> {
@@ -186,7 +175,7 @@ fn renamed(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
         .map(|(k, v)| (k.strip_prefix(from).map(|rest| format!("{to}{rest}")).unwrap_or(k), v))
         .collect();
     let mut text = serde_json::to_vec(&header).unwrap();
-    while text.len() % 8 != 0 {
+    while !text.len().is_multiple_of(8) {
         text.push(b' ');
     }
     let mut out = (text.len() as u64).to_le_bytes().to_vec();

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use magvlaq_data::lidar::augment::LidarAugment;
+use magvlaq_io::FileError;
 pub use magvlaq_model::config::TRAIN_TABLE;
 use magvlaq_model::config::{merge_missing, set_key, ModelConfig};
 use magvlaq_model::embed::SensorDrop;
@@ -362,11 +363,11 @@ impl RunConfig {
     /// `origin` names the source in errors.
     pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self> {
         let mut table: toml::Table =
-            text.parse().map_err(|e: toml::de::Error| TrainError::format(origin, e.to_string()))?;
+            text.parse().map_err(|e: toml::de::Error| FileError::format(origin, e.to_string()))?;
         let mut train = match table.remove(TRAIN_TABLE) {
             None => toml::Table::new(),
             Some(toml::Value::Table(t)) => t,
-            Some(_) => return Err(TrainError::format(origin, "[train] must be a table")),
+            Some(_) => return Err(FileError::format(origin, "[train] must be a table").into()),
         };
         // Fill the defaults so that every key can be overridden.
         let defaults = toml::Table::try_from(TrainConfig::default()).map_err(|e| TrainError::Config(e.to_string()))?;
@@ -391,14 +392,14 @@ impl RunConfig {
         let model = ModelConfig::from_toml(&model_text, origin, &model_overrides)?;
         let train: TrainConfig = toml::Value::Table(train)
             .try_into()
-            .map_err(|e: toml::de::Error| TrainError::format(origin, format!("[train]: {e}")))?;
+            .map_err(|e: toml::de::Error| FileError::format(origin, format!("[train]: {e}")))?;
         train.validate()?;
         Ok(Self { model, train })
     }
 
     /// Reads a preset file.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| FileError::io(path, e))?;
         Self::from_toml(&text, &path.display().to_string(), overrides)
     }
 

@@ -53,7 +53,8 @@ pub fn sample_rows(
     mut caches: Option<&mut BranchCaches>,
     device: &Device,
 ) -> Result<Vec<f32>> {
-    let vlaq = model.head.aggregator.vlaq().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
+    let vlaq =
+        model.head.aggregator.vlaq().ok_or_else(|| TrainError::Config("k-means queries need a VLAQ head".into()))?;
     let dim = vlaq.query_dim;
     let sample = Sample::draw(cfg, view, STREAM_QUERY_INIT, INIT_ITEMS);
     let (mut image, mut lidar, mut aerial) = (Vec::new(), Vec::new(), Vec::new());

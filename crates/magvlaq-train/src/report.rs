@@ -8,6 +8,7 @@
 
 use std::path::Path;
 
+use magvlaq_io::FileError;
 use magvlaq_retrieval::{markdown_table, NamedReport, RecallReport};
 use serde::Serialize;
 
@@ -33,13 +34,13 @@ pub struct ResultsFile<'a> {
 }
 
 fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| TrainError::format(path, e))
+    Ok(magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| FileError::format(path, e))?)
 }
 
 /// Writes `dir/results.json` (one object for one evaluation, an array for several) and
 /// `dir/results.md`.
 pub fn write_results(dir: &Path, evals: &[&Evaluation], epoch: Option<usize>) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
+    std::fs::create_dir_all(dir).map_err(|e| FileError::io(dir, e))?;
     let files: Vec<ResultsFile<'_>> = evals
         .iter()
         .map(|e| ResultsFile {

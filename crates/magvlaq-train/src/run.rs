@@ -16,6 +16,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use magvlaq_io::FileError;
 use serde::{Deserialize, Serialize};
 
 use crate::config::RunConfig;
@@ -71,7 +72,7 @@ pub struct RunDir {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| TrainError::format(path, e))
+    Ok(magvlaq_data::atomic::write_atomic(path, bytes).map_err(|e| FileError::format(path, e))?)
 }
 
 impl RunDir {
@@ -106,7 +107,7 @@ impl RunDir {
         }
         remove_dir_if_present(&staged)?;
         remove_dir_if_present(&old)?;
-        std::fs::create_dir_all(&staged).map_err(|e| TrainError::io(&staged, e))?;
+        std::fs::create_dir_all(&staged).map_err(|e| FileError::io(&staged, e))?;
         write(&staged.join(MODEL_FILE))?;
         if best.exists() {
             rename(&best, &old)?;
@@ -123,7 +124,7 @@ impl RunDir {
                 self.root.display()
             )));
         }
-        std::fs::create_dir_all(&self.root).map_err(|e| TrainError::io(&self.root, e))?;
+        std::fs::create_dir_all(&self.root).map_err(|e| FileError::io(&self.root, e))?;
         write_atomic(&self.path(CONFIG_FILE), cfg.to_toml()?.as_bytes())?;
         let json = serde_json::to_vec_pretty(data).map_err(|e| TrainError::Config(e.to_string()))?;
         write_atomic(&self.path(DATA_FILE), &json)
@@ -133,8 +134,8 @@ impl RunDir {
     pub fn load_setup(&self) -> Result<(RunConfig, DataSpec)> {
         let cfg = RunConfig::load(&self.path(CONFIG_FILE), &[])?;
         let path = self.path(DATA_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-        let data = serde_json::from_str(&text).map_err(|e| TrainError::format(&path, e))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| FileError::io(&path, e))?;
+        let data = serde_json::from_str(&text).map_err(|e| FileError::format(&path, e))?;
         Ok((cfg, data))
     }
 
@@ -143,8 +144,8 @@ impl RunDir {
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-        serde_json::from_str(&text).map(Some).map_err(|e| TrainError::format(&path, e))
+        let text = std::fs::read_to_string(&path).map_err(|e| FileError::io(&path, e))?;
+        Ok(serde_json::from_str(&text).map(Some).map_err(|e| FileError::format(&path, e))?)
     }
 
     pub fn save_state(&self, state: &RunState) -> Result<()> {
@@ -160,7 +161,7 @@ impl RunDir {
         for e in entries.flatten() {
             let p = e.path();
             if p.is_dir() && p != keep_dir {
-                std::fs::remove_dir_all(&p).map_err(|err| TrainError::io(&p, err))?;
+                std::fs::remove_dir_all(&p).map_err(|err| FileError::io(&p, err))?;
             }
         }
         Ok(())
@@ -172,7 +173,7 @@ impl RunDir {
     pub fn remove_checkpoints(&self) -> Result<()> {
         let dir = self.root.join(CHECKPOINT_DIR);
         match std::fs::remove_dir_all(&dir) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(TrainError::io(&dir, e)),
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(FileError::io(&dir, e).into()),
             _ => Ok(()),
         }
     }
@@ -196,13 +197,13 @@ impl RunDir {
 
 /// Renames a folder, naming it in the error.
 fn rename(from: &Path, to: &Path) -> Result<()> {
-    std::fs::rename(from, to).map_err(|e| TrainError::io(from, e))
+    Ok(std::fs::rename(from, to).map_err(|e| FileError::io(from, e))?)
 }
 
 /// Removes a folder and what it holds; nothing to do when it is not there.
 fn remove_dir_if_present(dir: &Path) -> Result<()> {
     match std::fs::remove_dir_all(dir) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(TrainError::io(dir, e)),
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(FileError::io(dir, e).into()),
         _ => Ok(()),
     }
 }
@@ -216,7 +217,7 @@ pub struct MetricsLog {
 impl MetricsLog {
     pub fn open(path: PathBuf) -> Result<Self> {
         let file =
-            std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| TrainError::io(&path, e))?;
+            std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| FileError::io(&path, e))?;
         Ok(Self { file, path })
     }
 
@@ -224,8 +225,8 @@ impl MetricsLog {
     pub fn write(&mut self, record: &crate::metrics::MetricsLine) -> Result<()> {
         let mut line = serde_json::to_string(record).map_err(|e| TrainError::Config(e.to_string()))?;
         line.push('\n');
-        self.file.write_all(line.as_bytes()).map_err(|e| TrainError::io(&self.path, e))?;
-        self.file.flush().map_err(|e| TrainError::io(&self.path, e))
+        self.file.write_all(line.as_bytes()).map_err(|e| FileError::io(&self.path, e))?;
+        Ok(self.file.flush().map_err(|e| FileError::io(&self.path, e))?)
     }
 }
 

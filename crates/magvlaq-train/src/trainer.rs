@@ -9,6 +9,7 @@ use burn::tensor::Device;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::Split;
 use magvlaq_geo::MiningRadii;
+use magvlaq_io::FileError;
 use magvlaq_model::checkpoint;
 use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
@@ -434,7 +435,7 @@ pub fn train(
         }
         // Checkpoint: files of this epoch first, the state naming them last.
         let dir = run.epoch_dir(epoch);
-        std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
+        std::fs::create_dir_all(&dir).map_err(|e| FileError::io(&dir, e))?;
         checkpoint::save(&model, &cfg.model, &dir.join(MODEL_FILE))?;
         adam.save(&dir.join(OPTIM_FILE))?;
         if let Some(e) = &ema {

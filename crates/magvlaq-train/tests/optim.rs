@@ -7,6 +7,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::optim::GradientsParams;
 use burn::store::{ModuleSnapshot, ModuleStore, SafetensorsStore};
 use burn::tensor::{Device, Tensor, TensorData};
+use magvlaq_io::FileError;
 use magvlaq_train::optim::{
     add_grads, clip_grad_norm, param_paths, path_matches_prefix, scale_grads, AdamSettings, GroupedAdam, ParamGroup,
     PlateauMode, PlateauSettings, ReduceLrOnPlateau,
@@ -293,7 +294,7 @@ fn save_load_continue_is_bit_identical() {
 
     // The config check refuses other groups or settings.
     let other = vec![ParamGroup::new("all", [""], 1e-2)];
-    assert!(matches!(GroupedAdam::load(&path, &other), Err(TrainError::Format { .. })));
+    assert!(matches!(GroupedAdam::load(&path, &other), Err(TrainError::File(FileError::Format { .. }))));
     assert!(loaded.check_config(&groups, &AdamSettings::default()).is_err());
     assert_eq!(loaded.lrs(), vec![("enc".to_string(), 0.1 + 0.2), ("rest".to_string(), 1e-2)]);
 }
@@ -345,7 +346,7 @@ fn damaged_or_foreign_files_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("x.safetensors");
     std::fs::write(&path, b"not a safetensors file").unwrap();
-    assert!(matches!(GroupedAdam::read(&path), Err(TrainError::Format { .. })));
+    assert!(matches!(GroupedAdam::read(&path), Err(TrainError::File(FileError::Format { .. }))));
     // A weights file (no optimiser metadata).
     let dev = Device::flex();
     let mut store = SafetensorsStore::from_bytes(None);
@@ -353,7 +354,7 @@ fn damaged_or_foreign_files_are_refused() {
     std::fs::write(&path, store.get_bytes().unwrap()).unwrap();
     let err = GroupedAdam::read(&path).unwrap_err().to_string();
     assert!(err.contains("magvlaq.optim"), "{err}");
-    assert!(matches!(GroupedAdam::read(&dir.path().join("missing")), Err(TrainError::Io { .. })));
+    assert!(matches!(GroupedAdam::read(&dir.path().join("missing")), Err(TrainError::File(FileError::Io { .. }))));
 }
 
 #[test]

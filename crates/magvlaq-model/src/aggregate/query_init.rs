@@ -43,14 +43,14 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 /// Deterministic for a seed.
 pub fn kmeans(rows: &[f32], dim: usize, k: usize, iters: usize, seed: u64) -> Result<Vec<f32>> {
     if dim == 0 || k == 0 || !rows.len().is_multiple_of(dim) {
-        return Err(ModelError::Config(format!("k-means: {} values are not rows of {dim}, k = {k}", rows.len())));
+        return Err(ModelError::Input(format!("k-means: {} values are not rows of {dim}, k = {k}", rows.len())));
     }
     let m = rows.len() / dim;
     if m < k {
-        return Err(ModelError::Config(format!("k-means: {m} rows cannot make {k} clusters")));
+        return Err(ModelError::Input(format!("k-means: {m} rows cannot make {k} clusters")));
     }
     if rows.iter().any(|v| !v.is_finite()) {
-        return Err(ModelError::Config("k-means: non-finite token values".into()));
+        return Err(ModelError::Input("k-means: non-finite token values".into()));
     }
     let row = |i: usize| &rows[i * dim..(i + 1) * dim];
     let mut rng = SeededRng::new(seed);

@@ -26,10 +26,7 @@ pub struct ImageEncoder {
 }
 
 fn to_f32(t: Tensor<3>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)
 }
 
 impl ImageEncoder {
@@ -77,7 +74,7 @@ impl ImageEncoder {
         let device = images.device();
         let mut images = Some(images);
         // No sources: every image is "missing", so `load` is asked for all of them.
-        let mut load = |_: &[usize]| images.take().ok_or_else(|| ModelError::Config("images asked for twice".into()));
+        let mut load = |_: &[usize]| images.take().ok_or_else(|| ModelError::Internal("images asked for twice".into()));
         self.tokens_cached_sources(&vec![None; b], &mut load, cache, &device)
     }
 
@@ -142,7 +139,7 @@ impl ImageEncoder {
                 entries[i] = Some(entry);
             }
         }
-        let grid = grid.ok_or_else(|| ModelError::Config("no image and no cached entry".into()))?;
+        let grid = grid.ok_or_else(|| ModelError::Cache("no image and no cached entry".into()))?;
         let entries: Vec<CachedPrefix> = entries.into_iter().flatten().collect();
         if let Some(other) = entries.iter().find(|e| e.grid != grid) {
             return Err(ModelError::Shape {
@@ -171,7 +168,7 @@ impl ImageEncoder {
         for &blk in self.out_blocks.iter().filter(|&&k| k < prefix) {
             let rows: Option<Vec<&[f32]>> =
                 entries.iter().map(|e| e.kept.iter().find(|(k, _)| *k == blk).map(|(_, v)| v.as_slice())).collect();
-            let rows = rows.ok_or_else(|| ModelError::Config(format!("cache lacks block {blk}")))?;
+            let rows = rows.ok_or_else(|| ModelError::Cache(format!("cache lacks block {blk}")))?;
             kept.push((blk, stack(rows)));
         }
         let last = self.out_blocks.iter().copied().max().unwrap_or(0);

@@ -150,12 +150,12 @@ impl OdeFusion {
             .or(lidar)
             .and_then(|v| v.first())
             .map(|t| t.dims()[0])
-            .ok_or_else(|| ModelError::Config("ODE fusion needs at least one modality".into()))?;
+            .ok_or_else(|| ModelError::Input("ODE fusion needs at least one modality".into()))?;
         let device = image
             .or(lidar)
             .and_then(|v| v.first())
             .map(|t| t.device())
-            .ok_or_else(|| ModelError::Config("ODE fusion needs at least one modality".into()))?;
+            .ok_or_else(|| ModelError::Input("ODE fusion needs at least one modality".into()))?;
         let apply = |p: &Option<Linear>, x: Tensor<2>| match p {
             Some(p) => p.forward(x),
             None => x,

@@ -86,7 +86,10 @@ impl Aggregator {
     pub fn with_queries(self, queries: &[f32]) -> Result<Self> {
         match self {
             Self::Vlaq(v) => Ok(Self::Vlaq(v.with_queries(queries)?)),
-            other => Err(ModelError::Config(format!("only VLAQ has queries to set, this head aggregates with {}", other.name()))),
+            other => Err(ModelError::Unsupported(format!(
+                "only VLAQ has queries to set, this head aggregates with {}",
+                other.name()
+            ))),
         }
     }
 
@@ -121,7 +124,7 @@ impl Aggregator {
             }
             Self::Boq(b) => {
                 if log_prior.is_some() {
-                    return Err(ModelError::Config("a token prior needs the VLAQ or GeM aggregator".into()));
+                    return Err(ModelError::Input("a token prior needs the VLAQ or GeM aggregator".into()));
                 }
                 b.forward(tokens, mask)
             }

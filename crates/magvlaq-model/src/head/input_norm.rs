@@ -54,7 +54,7 @@ impl InputNorm {
             return Err(ModelError::shape([c, c], [mean.len(), std.len()]));
         }
         if let Some(bad) = mean.iter().chain(std).find(|v| !v.is_finite()) {
-            return Err(ModelError::Config(format!("input statistics must be finite, got {bad}")));
+            return Err(ModelError::Input(format!("input statistics must be finite, got {bad}")));
         }
         let device = self.mean.val().device();
         let inv: Vec<f32> = std.iter().map(|s| (1.0 / f64::from(*s).max(MIN_STD)) as f32).collect();

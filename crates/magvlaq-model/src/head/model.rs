@@ -254,9 +254,8 @@ impl MagVlaqHead {
         if self.lidar_position_octaves == 0 {
             return Ok(feat);
         }
-        let pos = pos.ok_or_else(|| {
-            ModelError::Config("head.lidar_position_octaves needs LiDAR tokens with positions".into())
-        })?;
+        let pos = pos
+            .ok_or_else(|| ModelError::Input("head.lidar_position_octaves needs LiDAR tokens with positions".into()))?;
         let enc = fourier_positions(pos.clone(), self.lidar_position_octaves, self.lidar_position_wavelength_m);
         Ok(Tensor::cat(vec![feat, enc], 1))
     }
@@ -318,7 +317,7 @@ impl MagVlaqHead {
     pub fn ground_tokens(&self, image: Option<&[Tensor<3>]>, lidar: Option<&[PointTokens]>) -> Result<GroundTokens> {
         let l = self.scales();
         if image.is_none() && lidar.is_none() {
-            return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into()));
+            return Err(ModelError::Input("a ground observation needs a camera or a LiDAR".into()));
         }
         if let Some(img) = image {
             if img.len() != l {
@@ -401,7 +400,7 @@ impl MagVlaqHead {
         }
         // At least one sensor's rows (checked at the top).
         let Some(first) = sources.first() else {
-            return Err(ModelError::Config("a ground observation needs a camera or a LiDAR".into()));
+            return Err(ModelError::Input("a ground observation needs a camera or a LiDAR".into()));
         };
         let (c, device) = (first.dims()[1], first.device());
         sources.push(Tensor::zeros([1, c], &device));
@@ -428,7 +427,7 @@ impl MagVlaqHead {
                 None => d,
             });
         }
-        let sum = sum.ok_or_else(|| ModelError::Config("no aerial map type".into()))?;
+        let sum = sum.ok_or_else(|| ModelError::Input("no aerial map type".into()))?;
         Ok(l2_normalize(sum.div_scalar((tiles.len() / self.aerial_scales.max(1)) as f64)))
     }
 

@@ -10,10 +10,7 @@ use crate::error::{ModelError, Result};
 
 /// A tensor's values as f32.
 pub fn tensor_values<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))
+    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)
 }
 
 /// The current values of `norm`, with its epsilon (a burn `LayerNorm` does not expose its

@@ -118,3 +118,22 @@ pub fn read_npy(path: &std::path::Path) -> (Vec<usize>, Vec<f32>) {
     let data = bytes[10 + hlen..].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     (shape, data)
 }
+
+/// A small head (8-wide tokens, two LiDAR stages, a 10-wide descriptor, ODE-C VLAQ) for
+/// checkpoint and error tests.
+pub fn small_head_config(seed: u64) -> magvlaq_model::head::HeadConfig {
+    use magvlaq_model::aggregate::{DeltaQConfig, VlaqConfig};
+    use magvlaq_model::fusion::OdeFusionConfig;
+    magvlaq_model::head::HeadConfig {
+        token_dim: 8,
+        image_dim: 6,
+        aerial_dim: 6,
+        lidar_dims: vec![4, 5],
+        descriptor_dim: 10,
+        vlaq: VlaqConfig { n_queries: 3, query_dim: 4, token_dim: 8, out_dim: 10, ..Default::default() },
+        deltaq: DeltaQConfig { state_dim: 8, rank: 2, ..Default::default() },
+        fusion: OdeFusionConfig { dim: 8, ..Default::default() },
+        seed,
+        ..Default::default()
+    }
+}

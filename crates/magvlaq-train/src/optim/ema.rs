@@ -14,6 +14,7 @@ use std::path::Path;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
+use magvlaq_io::FileError;
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 
@@ -224,13 +225,14 @@ impl WeightEma {
 
     /// Reads an average written by [`save`](Self::save); its decay must be `decay`.
     pub fn load(path: &Path, decay: f64) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
-        let ema = Self::from_bytes(&bytes).map_err(|e| TrainError::format(path, e.to_string()))?;
+        let bytes = std::fs::read(path).map_err(|e| FileError::io(path, e))?;
+        let ema = Self::from_bytes(&bytes).map_err(|e| FileError::format(path, e.to_string()))?;
         if ema.decay != decay {
-            return Err(TrainError::format(
+            return Err(FileError::format(
                 path,
                 format!("weight average with decay {}, the run's config says {decay}", ema.decay),
-            ));
+            )
+            .into());
         }
         Ok(ema)
     }

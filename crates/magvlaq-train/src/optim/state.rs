@@ -6,6 +6,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+use magvlaq_io::FileError;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
@@ -280,9 +281,9 @@ impl GroupedAdam {
     /// Reads a state written by [`save`](Self::save), whatever its groups. Whether it
     /// fits the model is checked at the next step (or by [`check`](Self::check)).
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| TrainError::io(path, e))?;
+        let bytes = std::fs::read(path).map_err(|e| FileError::io(path, e))?;
         Self::from_bytes(&bytes).map_err(|e| match e {
-            TrainError::Invalid(reason) | TrainError::Config(reason) => TrainError::format(path, reason),
+            TrainError::Invalid(reason) | TrainError::Config(reason) => FileError::format(path, reason).into(),
             other => other,
         })
     }
@@ -293,7 +294,7 @@ impl GroupedAdam {
     /// compare the settings as well.
     pub fn load(path: &Path, groups: &[ParamGroup]) -> Result<Self> {
         let adam = Self::read(path)?;
-        adam.check_groups(groups).map_err(|e| TrainError::format(path, e))?;
+        adam.check_groups(groups).map_err(|e| FileError::format(path, e))?;
         Ok(adam)
     }
 }
@@ -307,12 +308,16 @@ mod tests {
         let kinded: BTreeMap<String, u8> =
             [("exp_avg.head.vlaq.queries".to_string(), 1), ("exp_avg_sq.head.deltaq.w".to_string(), 2)].into();
         let got = current_paths(kinded, true).unwrap();
-        assert_eq!(got.keys().collect::<Vec<_>>(), ["exp_avg.head.aggregator.Vlaq.queries", "exp_avg_sq.head.deltaq.w"]);
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            ["exp_avg.head.aggregator.Vlaq.queries", "exp_avg_sq.head.deltaq.w"]
+        );
         let plain: BTreeMap<String, u8> = [("head.gem.p".to_string(), 1), ("image.x".to_string(), 2)].into();
         let got = current_paths(plain, false).unwrap();
         assert_eq!(got.keys().collect::<Vec<_>>(), ["head.aggregator.Gem.p", "image.x"]);
         // An old and a new name of one parameter: refused, not one of them dropped.
-        let both: BTreeMap<String, u8> = [("head.boq.a".to_string(), 1), ("head.aggregator.Boq.a".to_string(), 2)].into();
+        let both: BTreeMap<String, u8> =
+            [("head.boq.a".to_string(), 1), ("head.aggregator.Boq.a".to_string(), 2)].into();
         let e = current_paths(both, false).unwrap_err();
         assert!(e.contains("head.aggregator.Boq.a"), "{e}");
     }

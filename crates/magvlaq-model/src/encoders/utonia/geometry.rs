@@ -186,10 +186,10 @@ impl UtoniaBatch {
     pub fn new(inputs: &[UtoniaInput], config: &UtoniaConfig, stages: usize, device: &Device) -> Result<Self> {
         config.validate()?;
         if inputs.is_empty() {
-            return Err(ModelError::Config("an empty batch of clouds".into()));
+            return Err(ModelError::Input("an empty batch of clouds".into()));
         }
         if stages == 0 || stages > config.stages() {
-            return Err(ModelError::Config(format!("{stages} stages requested of {}", config.stages())));
+            return Err(ModelError::Input(format!("{stages} stages requested of {}", config.stages())));
         }
         let total: usize = inputs.iter().map(UtoniaInput::len).sum();
         let (mut grid, mut coord, mut feat) = (Vec::with_capacity(total), Vec::with_capacity(total), Vec::new());
@@ -197,7 +197,7 @@ impl UtoniaBatch {
         feat.reserve(total * config.in_channels);
         for (b, x) in inputs.iter().enumerate() {
             if x.is_empty() || x.grid.len() != x.len() || x.feat.len() != x.len() {
-                return Err(ModelError::Config(format!(
+                return Err(ModelError::Input(format!(
                     "cloud {b}: {} coords, {} voxels, {} feature rows (need equal and non-zero)",
                     x.coord.len(),
                     x.grid.len(),
@@ -206,7 +206,7 @@ impl UtoniaBatch {
             }
             for g in &x.grid {
                 if g.iter().any(|&v| v < 0) {
-                    return Err(ModelError::Config(format!("cloud {b}: negative voxel {g:?}")));
+                    return Err(ModelError::Input(format!("cloud {b}: negative voxel {g:?}")));
                 }
                 grid.push(g.map(|v| v as u32));
             }

@@ -133,7 +133,7 @@ impl Utonia {
         let mut x = match (&stage.down, &geo.pooled_from) {
             (Some(down), Some(clusters)) => down.forward(x, clusters)?,
             (None, None) => x,
-            _ => return Err(ModelError::Config(format!("stage {s}: pooling and geometry disagree"))),
+            _ => return Err(ModelError::Internal(format!("stage {s}: pooling and geometry disagree"))),
         };
         let [n, c] = x.dims();
         if n != geo.len() || c != self.config.channels[s] {
@@ -200,7 +200,7 @@ impl Utonia {
         drop: Option<(DropPathDraw, f32)>,
     ) -> Result<(Vec<StageOutput>, Tensor<2>)> {
         if last >= batch.stages.len() || last >= self.stages.len() {
-            return Err(ModelError::Config(format!(
+            return Err(ModelError::Input(format!(
                 "stage {last} requested; the batch has geometry for {} stages",
                 batch.stages.len()
             )));

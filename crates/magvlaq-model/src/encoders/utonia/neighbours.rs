@@ -87,9 +87,9 @@ impl NeighbourMap {
         for (b, &end) in offsets.iter().enumerate() {
             for (i, g) in grid.iter().enumerate().take(end).skip(start) {
                 let key = voxel_key(b, g.map(i64::from))
-                    .ok_or_else(|| ModelError::Config(format!("voxel {g:?} of cloud {b} outside 0..65536")))?;
+                    .ok_or_else(|| ModelError::Input(format!("voxel {g:?} of cloud {b} outside 0..65536")))?;
                 if map.insert(key, i as u32).is_some() {
-                    return Err(ModelError::Config(format!("cloud {b} has voxel {g:?} twice (grid-sample first)")));
+                    return Err(ModelError::Input(format!("cloud {b} has voxel {g:?} twice (grid-sample first)")));
                 }
                 cloud_of.push(b);
             }

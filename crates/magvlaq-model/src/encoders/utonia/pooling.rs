@@ -44,12 +44,7 @@ pub fn segment_max(h: Tensor<2>, clusters: &Clusters) -> Result<Tensor<2>> {
     if n != clusters.cluster_of.len() {
         return Err(ModelError::shape(clusters.cluster_of.len(), n));
     }
-    let values = h
-        .clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Config(format!("tensor readback: {e:?}")))?;
+    let values = h.clone().into_data().convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)?;
     let index = clusters.argmax(&values, c);
     let device = h.device();
     let index: Tensor<2, Int> = Tensor::from_data(TensorData::new(index, [clusters.len(), c]), &device);

@@ -99,7 +99,7 @@ pub fn hilbert3(g: [u32; 3], depth: u32) -> u64 {
 pub fn encode(curve: Curve, grid: &[[u32; 3]], offsets: &[usize], depth: u32) -> Result<Vec<u64>> {
     let batch_bits = usize::BITS - offsets.len().leading_zeros();
     if depth > MAX_DEPTH || 3 * depth + batch_bits > CODE_BITS {
-        return Err(ModelError::Config(format!(
+        return Err(ModelError::Input(format!(
             "serialisation depth {depth} with {} clouds exceeds {CODE_BITS} bits (max depth {MAX_DEPTH})",
             offsets.len()
         )));

@@ -106,8 +106,7 @@ pub fn utonia_state_dict(model: &Utonia) -> Result<StateDict> {
     };
     let raw = |data: burn::tensor::TensorData| -> Result<RawTensor> {
         let shape = data.shape().to_vec();
-        let v =
-            data.convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::Config(format!("readback: {e:?}")))?;
+        let v = data.convert::<f32>().try_into_vec::<f32>().map_err(ModelError::readback)?;
         RawTensor::new(shape, v)
     };
     let linear = |l: &Linear| -> Result<Vec<(String, RawTensor)>> {
