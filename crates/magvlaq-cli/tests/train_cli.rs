@@ -144,7 +144,7 @@ fn killed_run_resumes_to_the_same_end_and_evaluates() {
         "export-lidar",
     );
     assert!(out.contains("Utonia tensors"), "{out}");
-    let trained = TrainedModel::load(&full, &Device::flex()).expect("load");
+    let trained = TrainedModel::load(&full, None, &Device::flex()).expect("load");
     let want = utonia_state_dict(&trained.model.lidar.model).expect("state dict");
     let got = read_safetensors(&exported).expect("read the export");
     assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());

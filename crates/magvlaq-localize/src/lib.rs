@@ -5,7 +5,9 @@
 //!
 //! ```no_run
 //! use magvlaq_localize::{Localizer, LocalizerOptions, QueryInput};
-//! let loc = Localizer::load("index".as_ref(), "runs/a".as_ref(), LocalizerOptions::default())?;
+//! // No weights resolver: the checkpoint must hold every tensor (`train.compact_checkpoints
+//! // = false`); the CLI passes one that finds pretrained files in the weights cache.
+//! let loc = Localizer::load("index".as_ref(), "runs/a".as_ref(), None, LocalizerOptions::default())?;
 //! let query = QueryInput { images: vec![image::open("q.png").unwrap().to_rgb8()], points: None, heading: None };
 //! let answer = loc.localize(&query, 10)?;
 //! println!("{:.1} {:.1}", answer.estimate.east, answer.estimate.north);
@@ -28,6 +30,7 @@ use magvlaq_data::imageio::hconcat;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_geo::{utm_to_latlon, Utm};
 use magvlaq_model::embed::{colour_from_camera, scan_input};
+use magvlaq_model::magvlaq::WeightsResolver;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
 
@@ -92,12 +95,17 @@ pub struct Localizer {
 
 impl Localizer {
     /// Opens (and verifies) the index, refuses a checkpoint of another model before
-    /// loading it, then loads the model.
-    pub fn load(index: &Path, checkpoint: &Path, opts: LocalizerOptions) -> Result<Self> {
+    /// loading it, then loads the model (`resolve`: see [`TrainedModel::load`]).
+    pub fn load(
+        index: &Path,
+        checkpoint: &Path,
+        resolve: Option<WeightsResolver<'_>>,
+        opts: LocalizerOptions,
+    ) -> Result<Self> {
         let index = Index::open(index)?;
         let (_, stamp) = checkpoint_stamp(checkpoint)?;
         index.require_model(&stamp.hash)?;
-        let model = TrainedModel::load(checkpoint, &Device::flex())?;
+        let model = TrainedModel::load(checkpoint, resolve, &Device::flex())?;
         Self::new(model, index, opts)
     }
 

@@ -7,7 +7,7 @@ use burn::tensor::Device;
 use magvlaq_io::FileError;
 use magvlaq_model::checkpoint::{self, CheckpointMeta};
 use magvlaq_model::config::ModelConfig;
-use magvlaq_model::magvlaq::MagVlaq;
+use magvlaq_model::magvlaq::{MagVlaq, WeightsResolver};
 use magvlaq_retrieval::index::ModelStamp;
 
 use crate::error::Result;
@@ -42,16 +42,16 @@ pub struct TrainedModel {
 
 impl TrainedModel {
     /// Loads `path` (see [`resolve_checkpoint`]); the config comes from the checkpoint,
-    /// so no preset is needed, and the checkpoint's sha256 is verified.
-    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+    /// so no preset is needed, and the checkpoint's sha256 is verified. `resolve` finds
+    /// the pretrained files a compact checkpoint leaves out (none needed for one that
+    /// holds every tensor).
+    pub fn load(path: &Path, resolve: Option<WeightsResolver<'_>>, device: &Device) -> Result<Self> {
         let weights = resolve_checkpoint(path)?;
         let (meta, stamp) = checkpoint_stamp(&weights)?;
         let config: ModelConfig = serde_json::from_value(meta.config.clone()).map_err(|e| {
             FileError::format(checkpoint::meta_path(&weights), format!("the config it records is unreadable: {e}"))
         })?;
-        // Every tensor comes from the checkpoint: no pretrained weights are fetched.
-        let mut model = MagVlaq::new(&config, None, device)?;
-        checkpoint::load(&mut model, &config, &weights)?;
+        let model = MagVlaq::from_checkpoint(&config, &weights, resolve, device)?;
         Ok(Self { model, config, meta, stamp, device: device.clone() })
     }
 }

@@ -4,6 +4,7 @@
 //!
 //! `run/model.safetensors` + `run/model.json`; both written atomically.
 
+use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use burn::store::{ApplyError, KeyRemapper, ModuleSnapshot, SafetensorsStore};
@@ -12,10 +13,30 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{MismatchedKey, ModelError, Result};
 use crate::head::aggregator::LEGACY_PREFIXES;
+use crate::magvlaq::WeightsResolver;
 use crate::weights::import_onnx::{sha256_file, sha256_hex};
 
-/// Version of the checkpoint layout.
-pub const CHECKPOINT_FORMAT: u32 = 1;
+/// Version of the checkpoint layout that leaves out pretrained tensors: the frozen
+/// tensors of a branch whose weights come from a pretrained file are not stored, the
+/// file's sha256 is ([`CheckpointMeta::pretrained`]), and loading rebuilds them from the
+/// weights cache. Written when something is left out.
+pub const CHECKPOINT_FORMAT: u32 = 2;
+/// Version of the layout that holds every tensor (still read; written when nothing is
+/// left out: random-weight models, tests).
+pub const FULL_CHECKPOINT_FORMAT: u32 = 1;
+
+/// The tensors of one pretrained branch that a checkpoint leaves out.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PretrainedPart {
+    /// The config's `weights` entry the branch loads (a name `magvlaq weights get` knows,
+    /// or a path).
+    pub weights: String,
+    /// sha256 of the file it resolved to when the checkpoint was saved.
+    pub sha256: String,
+    /// Module paths of the tensors left out: frozen, and equal to what the file and the
+    /// config alone rebuild.
+    pub tensors: Vec<String>,
+}
 
 /// What the JSON beside the weights holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -27,6 +48,10 @@ pub struct CheckpointMeta {
     /// sha256 of the weights file.
     pub weights_sha256: String,
     pub generator: String,
+    /// Pretrained tensors left out of the weights file (format 2; empty: every tensor is
+    /// in the file).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pretrained: Vec<PretrainedPart>,
 }
 
 /// The weights file of a checkpoint folder (a run's `best/`, an epoch checkpoint).
@@ -90,7 +115,31 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Saves every tensor of `module` to `weights` and the config beside it.
 pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &Path) -> Result<CheckpointMeta> {
+    save_trained(module, config, weights, &[])
+}
+
+/// Saves the tensors of `module` but those of `pretrained` to `weights`, and the config
+/// and the parts left out beside it (format 2; with no parts, [`save`]'s format 1).
+/// Every tensor a part names must be one of the module's.
+pub fn save_trained<M: ModuleSnapshot, C: Serialize>(
+    module: &M,
+    config: &C,
+    weights: &Path,
+    pretrained: &[PretrainedPart],
+) -> Result<CheckpointMeta> {
     let mut store = SafetensorsStore::from_bytes(None);
+    if !pretrained.is_empty() {
+        let omit: HashSet<&str> = pretrained.iter().flat_map(|p| p.tensors.iter().map(String::as_str)).collect();
+        let all: Vec<String> = module.collect(None, None, false).into_iter().map(|t| t.name).collect();
+        let have: HashSet<&str> = all.iter().map(String::as_str).collect();
+        if let Some(stray) = omit.iter().find(|t| !have.contains(**t)) {
+            return Err(ModelError::Internal(format!(
+                "a pretrained part names {stray}, which the module does not have"
+            )));
+        }
+        let kept: Vec<String> = all.iter().filter(|t| !omit.contains(t.as_str())).cloned().collect();
+        store = store.with_full_paths(kept);
+    }
     module
         .save_into(&mut store)
         .map_err(|e| ModelError::Format { path: weights.to_path_buf(), reason: e.to_string() })?;
@@ -101,11 +150,12 @@ pub fn save<M: ModuleSnapshot, C: Serialize>(module: &M, config: &C, weights: &P
     write_atomic(weights, &bytes)?;
     let (hash, value) = config_hash(config)?;
     let meta = CheckpointMeta {
-        format: CHECKPOINT_FORMAT,
+        format: if pretrained.is_empty() { FULL_CHECKPOINT_FORMAT } else { CHECKPOINT_FORMAT },
         config_hash: hash,
         config: value,
         weights_sha256: sha256_hex(&bytes),
         generator: format!("magvlaq-model {}", env!("CARGO_PKG_VERSION")),
+        pretrained: pretrained.to_vec(),
     };
     let json = serde_json::to_vec_pretty(&meta)
         .map_err(|e| ModelError::Serialise { what: "the checkpoint's metadata", reason: e.to_string() })?;
@@ -167,10 +217,19 @@ pub fn read_meta(weights: &Path) -> Result<CheckpointMeta> {
     let text = std::fs::read_to_string(&p).map_err(|e| ModelError::io(&p, e))?;
     let meta: CheckpointMeta =
         serde_json::from_str(&text).map_err(|e| ModelError::Format { path: p.clone(), reason: e.to_string() })?;
-    if meta.format != CHECKPOINT_FORMAT {
+    if meta.format != CHECKPOINT_FORMAT && meta.format != FULL_CHECKPOINT_FORMAT {
         return Err(ModelError::Format {
             path: p,
-            reason: format!("checkpoint format {} (this build reads {CHECKPOINT_FORMAT})", meta.format),
+            reason: format!(
+                "checkpoint format {} (this build reads {FULL_CHECKPOINT_FORMAT} and {CHECKPOINT_FORMAT})",
+                meta.format
+            ),
+        });
+    }
+    if meta.format == FULL_CHECKPOINT_FORMAT && !meta.pretrained.is_empty() {
+        return Err(ModelError::Format {
+            path: p,
+            reason: format!("format {FULL_CHECKPOINT_FORMAT} holds every tensor, yet pretrained parts are listed"),
         });
     }
     Ok(meta)
@@ -222,6 +281,42 @@ fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {
     value
 }
 
+/// Checks that each pretrained file a checkpoint left out resolves (through `resolve`)
+/// to a file with the sha256 it was saved with. `weights`: the checkpoint, for messages.
+pub fn check_pretrained(meta: &CheckpointMeta, weights: &Path, resolve: Option<WeightsResolver<'_>>) -> Result<()> {
+    if meta.pretrained.is_empty() {
+        return Ok(());
+    }
+    let Some(resolve) = resolve else {
+        return Err(ModelError::NeedsPretrained {
+            checkpoint: weights.to_path_buf(),
+            weights: meta.pretrained.iter().map(|p| p.weights.clone()).collect(),
+        });
+    };
+    let mut digests: BTreeMap<PathBuf, String> = BTreeMap::new();
+    for part in &meta.pretrained {
+        let path = resolve(&part.weights)?;
+        let found = match digests.get(&path) {
+            Some(d) => d.clone(),
+            None => {
+                let d = sha256_file(&path)?;
+                digests.insert(path.clone(), d.clone());
+                d
+            }
+        };
+        if found != part.sha256 {
+            return Err(ModelError::PretrainedMismatch {
+                checkpoint: weights.to_path_buf(),
+                weights: part.weights.clone(),
+                path,
+                expected: part.sha256.clone(),
+                found,
+            });
+        }
+    }
+    Ok(())
+}
+
 /// The renames of [`LEGACY_PREFIXES`] as a store's key remapper.
 fn legacy_remapper() -> Result<KeyRemapper> {
     LEGACY_PREFIXES.iter().try_fold(KeyRemapper::new(), |r, (old, new)| {
@@ -237,13 +332,41 @@ fn regex_escape(text: &str) -> String {
 
 /// Loads the weights at `weights` into `module`, after checking that they were saved
 /// with `config` (up to init-only keys) and that the file is intact. Parameters saved
-/// under a name of [`LEGACY_PREFIXES`] load under their current name.
+/// under a name of [`LEGACY_PREFIXES`] load under their current name. A checkpoint that
+/// leaves out pretrained tensors is refused ([`ModelError::NeedsPretrained`]): see
+/// [`load_over_pretrained`].
 pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
     module: &mut M,
     config: &C,
     weights: &Path,
 ) -> Result<CheckpointMeta> {
     let meta = read_meta(weights)?;
+    if !meta.pretrained.is_empty() {
+        return Err(ModelError::NeedsPretrained {
+            checkpoint: weights.to_path_buf(),
+            weights: meta.pretrained.iter().map(|p| p.weights.clone()).collect(),
+        });
+    }
+    load_meta(module, config, weights, meta)
+}
+
+/// [`load`] for a `module` built from the pretrained files the checkpoint names (and
+/// checked with [`check_pretrained`]): the tensors it leaves out stay as `module` has
+/// them. `MagVlaq::from_checkpoint` does all three steps.
+pub fn load_over_pretrained<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
+    module: &mut M,
+    config: &C,
+    weights: &Path,
+) -> Result<CheckpointMeta> {
+    load_meta(module, config, weights, read_meta(weights)?)
+}
+
+fn load_meta<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
+    module: &mut M,
+    config: &C,
+    weights: &Path,
+    meta: CheckpointMeta,
+) -> Result<CheckpointMeta> {
     let (hash, value) = config_hash(config)?;
     let asked = without_init_only(value);
     // The stored config read back through `C` (new keys at their defaults).
@@ -274,12 +397,12 @@ pub fn load<M: ModuleSnapshot, C: Serialize + DeserializeOwned>(
             _ => None,
         })
         .collect();
-    if !res.missing.is_empty() || !res.unused.is_empty() || !res.errors.is_empty() {
-        return Err(ModelError::Weights {
-            missing: res.missing.iter().map(|(k, _)| k.clone()).collect(),
-            unexpected: res.unused.clone(),
-            mismatched,
-        });
+    // The pretrained tensors left out are the module's own (built from those files).
+    let left_out: HashSet<&str> = meta.pretrained.iter().flat_map(|p| p.tensors.iter().map(String::as_str)).collect();
+    let missing: Vec<String> =
+        res.missing.iter().map(|(k, _)| k.clone()).filter(|k| !left_out.contains(k.as_str())).collect();
+    if !missing.is_empty() || !res.unused.is_empty() || !res.errors.is_empty() {
+        return Err(ModelError::Weights { missing, unexpected: res.unused.clone(), mismatched });
     }
     Ok(meta)
 }

@@ -123,6 +123,29 @@ pub enum ModelError {
         /// The serialiser's message.
         reason: String,
     },
+    /// A checkpoint that leaves out pretrained tensors, loaded with no way to find the
+    /// pretrained files.
+    #[error("{} keeps only its trained tensors; the frozen ones come from {} (the weights cache): load it with a weights resolver (the CLI's commands do)", checkpoint.display(), weights.join(", "))]
+    NeedsPretrained {
+        /// The checkpoint's weights file.
+        checkpoint: PathBuf,
+        /// The pretrained weights it needs.
+        weights: Vec<String>,
+    },
+    /// The pretrained file a checkpoint was trained from is not the one found now.
+    #[error("{} was trained from {weights} with sha256 {expected}, but {} has sha256 {found}: its frozen tensors would differ", checkpoint.display(), path.display())]
+    PretrainedMismatch {
+        /// The checkpoint's weights file.
+        checkpoint: PathBuf,
+        /// The weights entry.
+        weights: String,
+        /// The file it resolved to now.
+        path: PathBuf,
+        /// The digest recorded in the checkpoint.
+        expected: String,
+        /// The digest of the file found.
+        found: String,
+    },
     /// A weights name this build does not know.
     #[error("unknown weights {name:?}; known: {}", known.join(", "))]
     UnknownWeights {

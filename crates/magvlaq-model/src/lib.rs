@@ -20,8 +20,10 @@ pub mod lidar_cache;
 pub mod magvlaq;
 pub mod memory;
 pub mod ops;
+pub mod params;
 pub mod preprocess;
 pub mod scan_source;
+pub mod trained;
 pub mod weights;
 
 pub use burn;

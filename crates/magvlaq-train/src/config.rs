@@ -223,6 +223,11 @@ pub struct TrainConfig {
     pub sensors: Sensors,
     /// Serve the frozen DINOv2 blocks from the prefix cache.
     pub prefix_cache: bool,
+    /// Checkpoints leave out the frozen tensors of branches loaded from pretrained
+    /// weights and record the files' sha256 instead (loading finds them in the weights
+    /// cache); off: every tensor in every checkpoint (self-contained, 177 MB for the demo
+    /// preset instead of its trained part).
+    pub compact_checkpoints: bool,
     /// Batch size of descriptor computation (mining, validation, test).
     pub eval_batch: usize,
     /// Recall@K values reported.
@@ -255,6 +260,7 @@ impl Default for TrainConfig {
             ema_decay: 0.0,
             sensors: Sensors::Both,
             prefix_cache: true,
+            compact_checkpoints: true,
             eval_batch: 8,
             recall_at: vec![1, 5, 10, 20],
         }

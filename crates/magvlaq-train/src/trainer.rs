@@ -10,7 +10,7 @@ use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_data::Split;
 use magvlaq_geo::MiningRadii;
 use magvlaq_io::FileError;
-use magvlaq_model::checkpoint;
+use magvlaq_model::checkpoint::{self, PretrainedPart};
 use magvlaq_model::embed::{embed_rows, EmbedOptions, Side};
 use magvlaq_model::magvlaq::{BranchCaches, MagVlaq, WeightsResolver};
 
@@ -99,7 +99,9 @@ fn lr_map(adam: &GroupedAdam) -> std::collections::BTreeMap<String, f64> {
     adam.lrs().into_iter().collect()
 }
 
-/// Builds the model, from a checkpoint when given (weights of every branch).
+/// Builds the model: from a checkpoint when given (its tensors, and the pretrained files
+/// it was trained from through `resolve` when it leaves their frozen tensors out), else
+/// fresh, loading the pretrained weights the config names through `resolve`.
 pub fn build_model(
     cfg: &RunConfig,
     resolve: Option<WeightsResolver<'_>>,
@@ -110,11 +112,10 @@ pub fn build_model(
     // and build under a lock, so that runs in parallel threads get their own draws.
     let _guard = BUILD_LOCK.lock().unwrap_or_else(|p| p.into_inner());
     device.seed(cfg.train.seed);
-    let mut model = MagVlaq::new(&cfg.model, if weights.is_some() { None } else { resolve }, device)?;
-    if let Some(w) = weights {
-        checkpoint::load(&mut model, &cfg.model, w)?;
-    }
-    Ok(model)
+    Ok(match weights {
+        Some(w) => MagVlaq::from_checkpoint(&cfg.model, w, resolve, device)?,
+        None => MagVlaq::new(&cfg.model, resolve, device)?,
+    })
 }
 
 struct Loop<'a> {
@@ -275,10 +276,14 @@ pub fn train(
     let mut caches = BranchCaches::reuse_or_new(caches, &cfg.model);
     // Model, optimiser, state: fresh or from the last finished epoch.
     let mut ema = None;
+    // The pretrained tensors checkpoints leave out (and the files' digests): found once
+    // on the fresh model, then carried by every checkpoint of the run.
+    let pretrained: Vec<PretrainedPart>;
     let (mut model, mut adam, mut state) = match state {
         Some(s) if s.epochs_done > 0 => {
             let dir = run.epoch_dir(s.epochs_done - 1);
-            let model = build_model(&cfg, None, Some(&dir.join(MODEL_FILE)), &device)?;
+            let model = build_model(&cfg, resolve, Some(&dir.join(MODEL_FILE)), &device)?;
+            pretrained = checkpoint::read_meta(&dir.join(MODEL_FILE))?.pretrained;
             let adam = GroupedAdam::load(&dir.join(OPTIM_FILE), &param_groups(&cfg))?;
             if t.ema_decay > 0.0 {
                 ema = Some(WeightEma::load(&dir.join(EMA_FILE), t.ema_decay)?);
@@ -289,7 +294,20 @@ pub fn train(
         }
         _ => {
             run.truncate_metrics(0)?;
+            // The probe first: build_model seeds the device afresh, so the model's draws
+            // are the same with compact checkpoints on or off.
+            let probe = match resolve {
+                Some(r) if cfg.train.compact_checkpoints => {
+                    let _guard = BUILD_LOCK.lock().unwrap_or_else(|p| p.into_inner());
+                    MagVlaq::pretrained_probe(&cfg.model, r, &device)?.map(|p| (p, r))
+                }
+                _ => None,
+            };
             let model = build_model(&cfg, resolve, None, &device)?;
+            pretrained = match probe {
+                Some((probe, r)) => model.pretrained_parts(&probe, &cfg.model, r)?,
+                None => Vec::new(),
+            };
             // Statistics first: the k-means queries cluster the standardised tokens. Both
             // read the frozen encoders' outputs from the caches.
             let model = crate::input_stats::init_input_stats(model, &cfg, &data.train, Some(&mut caches), &device)?;
@@ -436,7 +454,7 @@ pub fn train(
         // Checkpoint: files of this epoch first, the state naming them last.
         let dir = run.epoch_dir(epoch);
         std::fs::create_dir_all(&dir).map_err(|e| FileError::io(&dir, e))?;
-        checkpoint::save(&model, &cfg.model, &dir.join(MODEL_FILE))?;
+        checkpoint::save_trained(&model, &cfg.model, &dir.join(MODEL_FILE), &pretrained)?;
         adam.save(&dir.join(OPTIM_FILE))?;
         if let Some(e) = &ema {
             e.save(&dir.join(EMA_FILE))?;
@@ -446,7 +464,7 @@ pub fn train(
             run.publish_best(|best| {
                 if ema.is_some() {
                     // The average is not the epoch's weights: its own file.
-                    checkpoint::save(&eval_model, &cfg.model, best)?;
+                    checkpoint::save_trained(&eval_model, &cfg.model, best, &pretrained)?;
                 } else {
                     // The epoch's weights: the checkpoint just written, shared on disk.
                     checkpoint::share(&dir.join(MODEL_FILE), best)?;
@@ -465,7 +483,7 @@ pub fn train(
     }
 
     // The test split, once, with the best model.
-    let best = build_model(&cfg, None, Some(&run.best_model()), &lp.plain)?;
+    let best = build_model(&cfg, resolve, Some(&run.best_model()), &lp.plain)?;
     let test_view = spec.open(Split::Test)?;
     let setting = EvalSetting { split: Split::Test, maps: spec.maps, drop: t.sensors.dropped() };
     let ev = hooks.event;

@@ -10,6 +10,9 @@ use magvlaq_synth::{generate, Preset, SynthConfig};
 use magvlaq_train::run::{EMA_FILE, METRICS_FILE, MODEL_FILE, OPTIM_FILE, STATE_FILE};
 use magvlaq_train::{train, DataSpec, Hooks, RunConfig, RunDir};
 
+mod common;
+use common::{digest, step_lines};
+
 const TINY: &str = include_str!("../configs/tiny.toml");
 const EPOCHS: usize = 3;
 
@@ -32,40 +35,6 @@ fn overrides() -> Vec<String> {
         "train.weights.contrastive=0.5".into(),
     ]
     .into()
-}
-
-/// Every tensor of a safetensors file by name, as a short fingerprint of its bytes (the
-/// file's tensor order is not fixed, and an assertion on megabytes would print them).
-fn digest(p: &Path) -> Vec<(String, String)> {
-    let b = std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    let st = safetensors::SafeTensors::deserialize(&b).expect("safetensors");
-    let mut out: Vec<(String, String)> = st
-        .tensors()
-        .into_iter()
-        .map(|(name, view)| {
-            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-            for x in view.data() {
-                h = (h ^ u64::from(*x)).wrapping_mul(0x0100_0000_01b3);
-            }
-            (name, format!("{:?} {:016x}", view.shape(), h))
-        })
-        .collect();
-    out.sort();
-    out
-}
-
-fn step_lines(run: &Path) -> Vec<String> {
-    std::fs::read_to_string(run.join(METRICS_FILE))
-        .expect("metrics")
-        .lines()
-        .filter(|l| l.contains("\"kind\":\"step\""))
-        // samples/s is wall-clock; everything else must match.
-        .map(|l| {
-            let mut v: serde_json::Value = serde_json::from_str(l).expect("json");
-            v.as_object_mut().expect("object").remove("samples_per_s");
-            v.to_string()
-        })
-        .collect()
 }
 
 #[test]

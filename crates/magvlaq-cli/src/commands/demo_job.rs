@@ -152,7 +152,7 @@ pub(super) fn job(
     let mut csls = None;
     if ab.sensor_failures {
         let device = Device::flex();
-        let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
+        let model = build_model(&cfg, Some(&resolve_weights), Some(&run.best_model()), &device)?;
         // The hubness-corrected ranking: penalties from the validation queries (held out
         // from training, never the test queries).
         let val = spec.open(Split::Val)?;

@@ -84,7 +84,7 @@ pub(super) fn unseen_rows(
     for r in results.iter().filter(|r| abl[r.ablation].key == DEFAULT_ABLATION) {
         let run = RunDir::new(&r.run);
         let (cfg, _) = run.load_setup().with_context(|| format!("reading {}", r.run.display()))?;
-        let model = build_model(&cfg, None, Some(&run.best_model()), &device)?;
+        let model = build_model(&cfg, Some(&resolve_weights), Some(&run.best_model()), &device)?;
         let e = evaluate_run(&model, &cfg, &view, setting, Some(caches), &device, &|_, _| {})?;
         let slug = format!("{}@unseen-seed{UNSEEN_WORLD_SEED}", setting.slug());
         magvlaq_train::report::write_results(&r.run.join("eval").join(slug), &[&e], None)?;

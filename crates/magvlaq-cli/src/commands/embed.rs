@@ -81,16 +81,17 @@ pub fn resolve_weights(name: &str) -> magvlaq_model::Result<PathBuf> {
 
 /// Loads a model as configured, with a checkpoint when given.
 pub fn load_model(cfg: &ModelConfig, checkpoint: Option<&Path>, device: &Device) -> Result<MagVlaq> {
-    let mut model = MagVlaq::new(cfg, Some(&resolve_weights), device).context("building the model")?;
     match checkpoint {
         Some(k) => {
             let weights = magvlaq_model::checkpoint::resolve(k)?;
-            magvlaq_model::checkpoint::load(&mut model, cfg, &weights)
-                .with_context(|| format!("loading the checkpoint {}", weights.display()))?;
+            MagVlaq::from_checkpoint(cfg, &weights, Some(&resolve_weights), device)
+                .with_context(|| format!("loading the checkpoint {}", weights.display()))
         }
-        None => tracing::warn!("no --checkpoint: the head is untrained (random); descriptors are a baseline only"),
+        None => {
+            tracing::warn!("no --checkpoint: the head is untrained (random); descriptors are a baseline only");
+            MagVlaq::new(cfg, Some(&resolve_weights), device).context("building the model")
+        }
     }
-    Ok(model)
 }
 
 /// Runs `magvlaq embed`.

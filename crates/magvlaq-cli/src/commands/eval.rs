@@ -170,8 +170,8 @@ pub fn eval_run(
         Some(c) => magvlaq_model::checkpoint::resolve(c)?,
         None => run.best_model(),
     };
-    let model =
-        build_model(&cfg, None, Some(&weights), &device).with_context(|| format!("loading {}", weights.display()))?;
+    let model = build_model(&cfg, Some(&super::embed::resolve_weights), Some(&weights), &device)
+        .with_context(|| format!("loading {}", weights.display()))?;
     let mut caches = super::feature_caches(&cfg.model, args.and_then(|a| a.feature_cache.as_deref()))?;
     let t = &cfg.train;
     let phase = ui.phase(&format!("eval {}", setting.label()), 0);

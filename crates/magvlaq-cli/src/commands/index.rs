@@ -134,7 +134,7 @@ fn build(a: &BuildArgs) -> Result<()> {
         }
         _ => bail!("give the tiles: --tiles DIR, or --dataset D --root R [--split S]"),
     };
-    let model = TrainedModel::load(&a.checkpoint, &Device::flex())
+    let model = TrainedModel::load(&a.checkpoint, Some(&super::embed::resolve_weights), &Device::flex())
         .with_context(|| format!("loading the checkpoint {}", a.checkpoint.display()))?;
     let ui = Ui::detect(false);
     let phase = ui.phase("index", tiles.len() as u64);

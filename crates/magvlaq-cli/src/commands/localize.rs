@@ -63,7 +63,7 @@ impl LocalizerArgs {
             camera: if self.fisheye { CameraModel::FisheyePair } else { CameraModel::Perspective },
             ..Default::default()
         };
-        Localizer::load(&self.index, &self.checkpoint, opts).with_context(|| {
+        Localizer::load(&self.index, &self.checkpoint, Some(&super::embed::resolve_weights), opts).with_context(|| {
             format!("opening the index {} with the checkpoint {}", self.index.display(), self.checkpoint.display())
         })
     }

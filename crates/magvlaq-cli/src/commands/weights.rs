@@ -73,7 +73,7 @@ pub fn run(cmd: &WeightsCommand) -> anyhow::Result<()> {
             println!("{}", path.display());
         }
         WeightsCommand::ExportLidar { checkpoint, out } => {
-            let trained = TrainedModel::load(checkpoint, &Device::flex())
+            let trained = TrainedModel::load(checkpoint, Some(&super::embed::resolve_weights), &Device::flex())
                 .with_context(|| format!("loading the checkpoint {}", checkpoint.display()))?;
             let dict = utonia_state_dict(&trained.model.lidar.model).context("reading the Utonia weights")?;
             write_safetensors(out, &dict).with_context(|| format!("writing {}", out.display()))?;

@@ -14,8 +14,8 @@ use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::paths::{path_matches_prefix, PathStack};
 use crate::error::{Result, TrainError};
+use magvlaq_model::params::{path_matches_prefix, PathStack};
 
 /// Elements below which a parameter is updated on one thread.
 const PAR_MIN_LEN: usize = 1 << 14;

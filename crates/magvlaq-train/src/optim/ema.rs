@@ -19,9 +19,9 @@ use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::adam::AutodiffContext;
-use super::paths::PathStack;
 use super::state::{current_paths, read_f32_file, StateTensor};
 use crate::error::{Result, TrainError};
+use magvlaq_model::params::PathStack;
 
 /// Safetensors metadata key of the description.
 const META_KEY: &str = "magvlaq.ema";

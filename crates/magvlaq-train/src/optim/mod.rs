@@ -9,14 +9,13 @@
 mod adam;
 mod clip;
 mod ema;
-mod paths;
 mod plateau;
 mod state;
 
 pub use adam::{AdamSettings, GroupedAdam, ParamGroup};
 pub use clip::{add_grads, clip_grad_norm, scale_grads, CLIP_NORM_EPS};
 pub use ema::{WeightEma, EMA_FORMAT};
-pub use paths::{param_paths, path_matches_prefix, ParamInfo};
+pub use magvlaq_model::params::{param_paths, path_matches_prefix, ParamInfo};
 pub use plateau::{PlateauMode, PlateauSettings, ReduceLrOnPlateau};
 pub use state::{OptimStateDict, StateTensor, OPTIM_STATE_FORMAT};
 

@@ -1,4 +1,6 @@
-//! Module paths of float parameters, as `burn::store` names them.
+//! Module paths of float parameters, as `burn::store` names them: one traversal for the
+//! optimiser's groups, the weight average and the checkpoints that leave out pretrained
+//! tensors.
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::tensor::Tensor;
@@ -18,16 +20,19 @@ pub struct ParamInfo {
 /// the index for Vec / tuple / array containers, the variant for enums), exactly as
 /// burn-store's collector does with `skip_enum_variants = false`.
 #[derive(Debug, Default)]
-pub(crate) struct PathStack(Vec<String>);
+pub struct PathStack(Vec<String>);
 
 impl PathStack {
-    pub(crate) fn enter(&mut self, name: &str) {
+    /// Enters a module (a field name, an index or an enum variant).
+    pub fn enter(&mut self, name: &str) {
         self.0.push(name.to_string());
     }
-    pub(crate) fn exit(&mut self) {
+    /// Leaves the current module.
+    pub fn exit(&mut self) {
         self.0.pop();
     }
-    pub(crate) fn path(&self) -> String {
+    /// The `.`-joined path of the current module.
+    pub fn path(&self) -> String {
         self.0.join(".")
     }
 }
