@@ -58,3 +58,13 @@ for args in "-p magvlaq-cli --bins" "-p magvlaq-model --examples"; do
     fi
     echo "cargo build --release $args after the tests: nothing recompiled"
 done
+
+# The README's quick start runs `cargo run --release -- demo` at the root: cargo must pick
+# the magvlaq binary there (the workspace has two; default-members says which) and build
+# nothing more.
+quick=$(cargo run --release -- --version 2>&1) || { echo "error: cargo run --release -- --version failed: $quick" >&2; exit 1; }
+case "$quick" in
+    *Compiling*) echo "error: cargo run --release recompiled after the tests: $quick" >&2; exit 1 ;;
+    *"magvlaq "*) echo "cargo run --release at the root runs: ${quick##*$'\n'}" ;;
+    *) echo "error: cargo run --release -- --version printed: $quick" >&2; exit 1 ;;
+esac
