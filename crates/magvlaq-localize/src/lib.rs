@@ -35,7 +35,7 @@ use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
 
 pub use estimate::{estimate_position, DEFAULT_CONSENSUS_RADIUS_M, DEFAULT_WEIGHT_TEMPERATURE};
-pub use model::{checkpoint_stamp, resolve_checkpoint, TrainedModel};
+pub use model::{checkpoint_stamp, model_hash, resolve_checkpoint, TrainedModel};
 pub use types::{
     DecodeLimits, Hit, Localization, LocalizeError, PositionEstimate, QueryInput, Timing, DEFAULT_MAX_IMAGES,
     DEFAULT_MAX_PIXELS,

@@ -8,6 +8,7 @@ use magvlaq_io::FileError;
 use magvlaq_model::checkpoint::{self, CheckpointMeta};
 use magvlaq_model::config::ModelConfig;
 use magvlaq_model::magvlaq::{MagVlaq, WeightsResolver};
+use magvlaq_model::weights::import_onnx::sha256_hex;
 use magvlaq_retrieval::index::ModelStamp;
 
 use crate::error::Result;
@@ -19,12 +20,26 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     Ok(checkpoint::resolve(path)?)
 }
 
+/// The identity of a trained model an index records: its weights file's sha256, and for
+/// a compact checkpoint the pretrained files' digests as well (the same trained tensors
+/// over other pretrained weights are another model).
+pub fn model_hash(meta: &CheckpointMeta) -> String {
+    if meta.pretrained.is_empty() {
+        return meta.weights_sha256.clone();
+    }
+    let mut text = meta.weights_sha256.clone();
+    for part in &meta.pretrained {
+        text.push_str(&format!("\n{} {}", part.weights, part.sha256));
+    }
+    sha256_hex(text.as_bytes())
+}
+
 /// A checkpoint's metadata and the stamp an index built with it carries.
 pub fn checkpoint_stamp(path: &Path) -> Result<(CheckpointMeta, ModelStamp)> {
     let weights = resolve_checkpoint(path)?;
     let meta = checkpoint::read_meta(&weights)?;
     let stamp = ModelStamp {
-        hash: meta.weights_sha256.clone(),
+        hash: model_hash(&meta),
         config_hash: meta.config_hash.clone(),
         source: weights.display().to_string(),
     };
@@ -53,5 +68,38 @@ impl TrainedModel {
         })?;
         let model = MagVlaq::from_checkpoint(&config, &weights, resolve, device)?;
         Ok(Self { model, config, meta, stamp, device: device.clone() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magvlaq_model::checkpoint::{PretrainedPart, CHECKPOINT_FORMAT, FULL_CHECKPOINT_FORMAT};
+
+    fn meta(pretrained: Vec<PretrainedPart>) -> CheckpointMeta {
+        CheckpointMeta {
+            format: if pretrained.is_empty() { FULL_CHECKPOINT_FORMAT } else { CHECKPOINT_FORMAT },
+            config_hash: "c".repeat(64),
+            config: serde_json::Value::Null,
+            weights_sha256: "a".repeat(64),
+            generator: "test".into(),
+            pretrained,
+        }
+    }
+
+    fn part(sha256: &str) -> PretrainedPart {
+        PretrainedPart { weights: "dinov2-small".into(), sha256: sha256.into(), tensors: vec!["image.x".into()] }
+    }
+
+    #[test]
+    fn a_compact_checkpoint_is_identified_with_its_pretrained_files() {
+        // A full checkpoint: its weights file's digest, as indexes have always recorded.
+        assert_eq!(model_hash(&meta(Vec::new())), "a".repeat(64));
+        // The same trained tensors over other pretrained weights: another model.
+        let (one, two) =
+            (model_hash(&meta(vec![part(&"1".repeat(64))])), model_hash(&meta(vec![part(&"2".repeat(64))])));
+        assert_ne!(one, two);
+        assert_ne!(one, "a".repeat(64));
+        assert_eq!(one, model_hash(&meta(vec![part(&"1".repeat(64))])), "deterministic");
     }
 }

@@ -2,7 +2,9 @@
 //! config the weights belong to, its hash and the weights' sha256. Loading with another
 //! config, a damaged file, or weights that do not fit the module is a clear error.
 //!
-//! `run/model.safetensors` + `run/model.json`; both written atomically.
+//! `run/model.safetensors` + `run/model.json`; both written atomically. A compact
+//! checkpoint (format 2) leaves out the frozen tensors of pretrained branches and lists
+//! them with the files' sha256 ([`PretrainedPart`]; see [`crate::trained`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
