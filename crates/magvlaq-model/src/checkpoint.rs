@@ -283,6 +283,22 @@ fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {
     value
 }
 
+/// The sha256 of pretrained files, each read once (two branches often share one file).
+#[derive(Default)]
+pub(crate) struct Digests(BTreeMap<PathBuf, String>);
+
+impl Digests {
+    /// The sha256 of `path` (hex), hashed on its first request.
+    pub(crate) fn of(&mut self, path: &Path) -> Result<String> {
+        if let Some(d) = self.0.get(path) {
+            return Ok(d.clone());
+        }
+        let d = sha256_file(path)?;
+        self.0.insert(path.to_path_buf(), d.clone());
+        Ok(d)
+    }
+}
+
 /// Checks that each pretrained file a checkpoint left out resolves (through `resolve`)
 /// to a file with the sha256 it was saved with. `weights`: the checkpoint, for messages.
 pub fn check_pretrained(meta: &CheckpointMeta, weights: &Path, resolve: Option<WeightsResolver<'_>>) -> Result<()> {
@@ -295,17 +311,10 @@ pub fn check_pretrained(meta: &CheckpointMeta, weights: &Path, resolve: Option<W
             weights: meta.pretrained.iter().map(|p| p.weights.clone()).collect(),
         });
     };
-    let mut digests: BTreeMap<PathBuf, String> = BTreeMap::new();
+    let mut digests = Digests::default();
     for part in &meta.pretrained {
         let path = resolve(&part.weights)?;
-        let found = match digests.get(&path) {
-            Some(d) => d.clone(),
-            None => {
-                let d = sha256_file(&path)?;
-                digests.insert(path.clone(), d.clone());
-                d
-            }
-        };
+        let found = digests.of(&path)?;
         if found != part.sha256 {
             return Err(ModelError::PretrainedMismatch {
                 checkpoint: weights.to_path_buf(),
@@ -322,14 +331,10 @@ pub fn check_pretrained(meta: &CheckpointMeta, weights: &Path, resolve: Option<W
 /// The renames of [`LEGACY_PREFIXES`] as a store's key remapper.
 fn legacy_remapper() -> Result<KeyRemapper> {
     LEGACY_PREFIXES.iter().try_fold(KeyRemapper::new(), |r, (old, new)| {
-        r.add_pattern(format!("^{}", regex_escape(old)), *new)
+        // Module paths hold no regex metacharacter but `.`.
+        r.add_pattern(format!("^{}", old.replace('.', r"\.")), *new)
             .map_err(|e| ModelError::Internal(format!("legacy name pattern {old:?}: {e}")))
     })
-}
-
-/// `text` with regex metacharacters escaped (module paths hold only `.` of them).
-fn regex_escape(text: &str) -> String {
-    text.chars().flat_map(|c| if "\\.+*?()|[]{}^$".contains(c) { vec!['\\', c] } else { vec![c] }).collect()
 }
 
 /// Loads the weights at `weights` into `module`, after checking that they were saved

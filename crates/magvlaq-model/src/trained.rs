@@ -13,18 +13,17 @@
 //! bit-identical in the probe is the file's (or computed from the config); one that
 //! differs was drawn at random or changed after the build, and is kept.
 
-use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::collections::HashMap;
+use std::path::Path;
 
 use burn::store::ModuleSnapshot;
 use burn::tensor::Device;
 
-use crate::checkpoint::{self, PretrainedPart};
+use crate::checkpoint::{self, Digests, PretrainedPart};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::magvlaq::{MagVlaq, WeightsResolver};
 use crate::params::{param_paths, path_matches_prefix};
-use crate::weights::import_onnx::sha256_file;
 
 /// Offset of the probe model's seed from the head's (any other seed would do).
 const PROBE_SEED_OFFSET: u64 = 0x9E37_79B9_7F4A_7C15;
@@ -110,7 +109,7 @@ impl MagVlaq {
             .collect();
         let ours = tensor_bytes(self, &frozen)?;
         let theirs = tensor_bytes(probe, &frozen)?;
-        let mut digests: BTreeMap<PathBuf, String> = BTreeMap::new();
+        let mut digests = Digests::default();
         let mut parts = Vec::new();
         for (weights, prefixes) in branches {
             let tensors: Vec<String> = frozen
@@ -122,15 +121,7 @@ impl MagVlaq {
             if tensors.is_empty() {
                 continue;
             }
-            let path = resolve(weights)?;
-            let sha256 = match digests.get(&path) {
-                Some(d) => d.clone(),
-                None => {
-                    let d = sha256_file(&path)?;
-                    digests.insert(path, d.clone());
-                    d
-                }
-            };
+            let sha256 = digests.of(&resolve(weights)?)?;
             parts.push(PretrainedPart { weights: weights.to_string(), sha256, tensors });
         }
         Ok(parts)
