@@ -12,6 +12,7 @@
 //! - [`rows`]: row operations (LayerNorm, exact GELU, SiLU gate, column scaling) and the
 //!   dense layer [`rows::DenseLinear`].
 //! - [`knn`]: register-tiled dot blocks of queries against database rows (f32 and f16).
+//! - [`bf16`]: bf16 matrix products for frozen inference (AVX512-BF16, or emulated).
 //!
 //! The `unsafe` surface: the `#[target_feature]` kernels (each called only after
 //! [`cpu::isa`] found its features), raw views into buffers (each block states the
@@ -21,6 +22,7 @@
 #[macro_use]
 pub mod cpu;
 pub mod attention;
+pub mod bf16;
 pub mod gemm;
 pub mod grad;
 pub mod knn;
@@ -43,6 +45,7 @@ pub fn paths() -> Vec<(&'static str, &'static str)> {
         ("row operations (LayerNorm, GELU, softmax)", path),
         ("attention", attention::path_name()),
         ("k-NN dot blocks", knn::Kernel::detect().name()),
+        ("bf16 dense layers (frozen_precision = \"bf16\")", bf16::path_name()),
     ]
 }
 

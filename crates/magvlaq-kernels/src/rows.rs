@@ -6,6 +6,7 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
+use crate::bf16::PackedBf16;
 use crate::fresh;
 use crate::gemm::{self, Threads, View, ViewMut};
 
@@ -62,10 +63,11 @@ pub fn sized(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// A linear layer (a snapshot of a model's): `y = x W + b`, W `[d_in, d_out]` row-major.
+/// A linear layer (a snapshot of a model's): `y = x W + b`, W `[d_in, d_out]` row-major;
+/// in f32, or in bf16 after [`to_bf16`](DenseLinear::to_bf16).
 #[derive(Debug, Clone)]
 pub struct DenseLinear {
-    /// `[d_in, d_out]`.
+    /// `[d_in, d_out]` (empty once the layer runs in bf16).
     pub weight: Vec<f32>,
     /// `[d_out]`.
     pub bias: Option<Vec<f32>>,
@@ -73,6 +75,8 @@ pub struct DenseLinear {
     pub d_in: usize,
     /// Output width.
     pub d_out: usize,
+    /// The weight packed for bf16 products, when the layer runs in bf16.
+    pub bf16: Option<PackedBf16>,
 }
 
 impl DenseLinear {
@@ -80,11 +84,25 @@ impl DenseLinear {
     /// when the lengths do not fit that shape.
     pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Option<Self> {
         let fits = weight.len() == d_in * d_out && bias.as_ref().is_none_or(|b| b.len() == d_out);
-        fits.then_some(Self { weight, bias, d_in, d_out })
+        fits.then_some(Self { weight, bias, d_in, d_out, bf16: None })
+    }
+
+    /// Runs the layer in bf16 from now on ([`crate::bf16`]: the weight and each input
+    /// rounded to bf16, sums in f32); the f32 weight is released. Apply output scales
+    /// ([`scale_outputs`](Self::scale_outputs)) first.
+    pub fn to_bf16(&mut self) {
+        if self.bf16.is_none() {
+            self.bf16 = Some(PackedBf16::new(&self.weight, self.d_in, self.d_out));
+            self.weight = Vec::new();
+        }
     }
 
     /// Multiplies output column j (and its bias) by `scale[j]`, folding a LayerScale in.
+    ///
+    /// # Panics
+    /// On a layer already in bf16 (its f32 weight is gone): scale first.
     pub fn scale_outputs(&mut self, scale: &[f32]) {
+        assert!(self.bf16.is_none(), "scale_outputs after to_bf16");
         scale_cols(&mut self.weight, scale);
         if let Some(b) = &mut self.bias {
             scale_cols(b, scale);
@@ -101,6 +119,11 @@ impl DenseLinear {
     /// As [`forward`](Self::forward), into `out` (resized, every value overwritten).
     pub fn forward_into(&self, x: &[f32], out: &mut Vec<f32>) {
         let rows = x.len() / self.d_in;
+        if let Some(packed) = &self.bf16 {
+            sized(out, rows * self.d_out);
+            packed.product(x, self.bias.as_deref(), out, false);
+            return;
+        }
         match &self.bias {
             Some(b) => linear_bias_into(x, &self.weight, b, out),
             None => {
@@ -113,6 +136,10 @@ impl DenseLinear {
 
     /// dst += x W + b. x: [rows, d_in], dst: [rows, d_out]
     pub fn forward_add(&self, x: &[f32], dst: &mut [f32]) {
+        if let Some(packed) = &self.bf16 {
+            packed.product(x, self.bias.as_deref(), dst, true);
+            return;
+        }
         if let Some(b) = &self.bias {
             dst.par_chunks_mut(rows_per_task(self.d_out) * self.d_out).for_each(|chunk| add_bias_rows_v(chunk, b));
         }
@@ -458,7 +485,7 @@ mod tests {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 5.0).collect();
         let w: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) / 7.0).collect();
         let b: Vec<f32> = (0..n).map(|i| i as f32 / 10.0).collect();
-        let mut lin = DenseLinear { weight: w.clone(), bias: Some(b.clone()), d_in: k, d_out: n };
+        let mut lin = DenseLinear::new(w.clone(), Some(b.clone()), k, n).expect("shape");
         let y = lin.forward(&a);
         let mut residual = vec![1.0f32; m * n];
         let scale: Vec<f32> = (0..n).map(|j| 0.5 + j as f32 / n as f32).collect();
@@ -471,6 +498,38 @@ mod tests {
                 assert!((residual[i * n + j] - (1.0 + scale[j] * want)).abs() < 1e-4);
             }
         }
+    }
+
+    /// A layer in bf16 gives the bf16 product of its (scaled) weight, in both forms.
+    #[test]
+    fn bf16_layer_rounds_its_operands() {
+        use crate::bf16::round_bf16;
+        let (m, k, n) = (29, 21, 40);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 5.3).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) / 7.1).collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 / 10.0).collect();
+        let scale: Vec<f32> = (0..n).map(|j| 0.5 + j as f32 / n as f32).collect();
+        let mut lin = DenseLinear::new(w.clone(), Some(b.clone()), k, n).expect("shape");
+        lin.scale_outputs(&scale);
+        lin.to_bf16();
+        assert!(lin.weight.is_empty() && lin.bf16.is_some());
+        let y = lin.forward(&a);
+        let mut residual = vec![1.0f32; m * n];
+        lin.forward_add(&a, &mut residual);
+        let mut off_f32 = 0f32;
+        for i in 0..m {
+            for j in 0..n {
+                // scale_outputs scales the bias too.
+                let bias = b[j] * scale[j];
+                let exact: f32 = (0..k).map(|t| a[i * k + t] * w[t * n + j] * scale[j]).sum::<f32>() + bias;
+                let want: f32 =
+                    (0..k).map(|t| round_bf16(a[i * k + t]) * round_bf16(w[t * n + j] * scale[j])).sum::<f32>() + bias;
+                assert!((y[i * n + j] - want).abs() < 1e-4, "({i}, {j}): {} vs {want}", y[i * n + j]);
+                assert!((residual[i * n + j] - (1.0 + want)).abs() < 1e-4);
+                off_f32 = off_f32.max((want - exact).abs());
+            }
+        }
+        assert!(off_f32 > 1e-3, "bf16 rounding not visible ({off_f32})");
     }
 
     #[test]

@@ -69,6 +69,14 @@ impl TrainedModel {
         let model = MagVlaq::from_checkpoint(&config, &weights, resolve, device)?;
         Ok(Self { model, config, meta, stamp, device: device.clone() })
     }
+
+    /// The model with its frozen encoders computing in `precision` (its config says so
+    /// too). Its stamp stays: the weights are the same.
+    pub fn with_frozen_precision(mut self, precision: magvlaq_model::encoders::FrozenPrecision) -> Self {
+        self.model = self.model.with_frozen_precision(precision);
+        self.config.set_frozen_precision(precision);
+        self
+    }
 }
 
 #[cfg(test)]

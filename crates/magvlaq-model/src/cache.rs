@@ -164,7 +164,7 @@ pub struct PrefixCache {
     memory: SharedMap<CachedPrefix>,
     /// Which entry each image file gave (see [`lookup_source`](Self::lookup_source)).
     sources: SourceMemo,
-    /// Parameter ids + prefix length of the encoder the fingerprint was computed for.
+    /// Prefix length, frozen precision and parameter ids of the encoder the fingerprint was computed for.
     bound_ids: Vec<u64>,
     context: String,
     /// Counters.
@@ -239,7 +239,9 @@ impl PrefixCache {
     }
 
     fn prefix_params(encoder: &ImageEncoder, prefix: usize, hash: bool) -> Fingerprint {
-        let mut f = Fingerprint { ids: vec![prefix as u64], hasher: hash.then(blake3::Hasher::new) };
+        // The precision is among the ids, so a change of it alone rebinds.
+        let ids = vec![prefix as u64, encoder.vit.frozen_precision as u64];
+        let mut f = Fingerprint { ids, hasher: hash.then(blake3::Hasher::new) };
         encoder.vit.embeddings.visit(&mut f);
         for block in &encoder.vit.blocks[..prefix] {
             block.visit(&mut f);
@@ -261,6 +263,11 @@ impl PrefixCache {
         let interpolation = encoder.vit.embeddings.interpolation;
         if interpolation != PosInterpolation::Size {
             h.update(format!("|{interpolation:?}").as_bytes());
+        }
+        // So does the frozen blocks' arithmetic; f32's keys stay as they were.
+        let precision = encoder.vit.frozen_precision;
+        if !precision.is_default() {
+            h.update(format!("|frozen_precision={}", precision.name()).as_bytes());
         }
         self.context = h.finalize().to_hex().to_string();
         self.bound_ids = ids;

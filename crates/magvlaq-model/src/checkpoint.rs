@@ -262,10 +262,17 @@ fn differing_keys(a: &serde_json::Value, b: &serde_json::Value, prefix: &str, ou
 /// A checkpoint written before a config key existed loads when the key's default is
 /// the value asked for: the stored config is read back through `C` (filling new keys with
 /// their defaults) before the comparison.
-/// Keys that only choose the initial random weights, which a checkpoint overwrites: a
-/// config that differs from the stored one only there loads it. Paths from the config's
-/// root: the head's `seed` (a head config) and `head.seed` (a model config).
-pub const INIT_ONLY_KEYS: &[&[&str]] = &[&["seed"], &["head", "seed"]];
+/// Keys that no stored tensor depends on: the initial random weights, which a checkpoint
+/// overwrites, and the arithmetic of frozen inference. A config that differs from the
+/// stored one only there loads it. Paths from the config's root: the head's `seed` (a
+/// head config), `head.seed` and each branch's `frozen_precision` (a model config).
+pub const INIT_ONLY_KEYS: &[&[&str]] = &[
+    &["seed"],
+    &["head", "seed"],
+    &["image", "frozen_precision"],
+    &["aerial", "frozen_precision"],
+    &["lidar", "frozen_precision"],
+];
 
 /// `value` without the [`INIT_ONLY_KEYS`].
 fn without_init_only(mut value: serde_json::Value) -> serde_json::Value {

@@ -66,6 +66,13 @@ pub struct ImageBranchConfig {
     /// false (the default): one encoder shared by the map types.
     #[serde(default)]
     pub encoder_per_map_type: bool,
+    /// The arithmetic of the frozen blocks' dense layers in inference and in the frozen
+    /// prefix of training: `f32` (the default) or `bf16` (operands rounded to bfloat16,
+    /// sums in f32; about twice as fast on CPUs with AVX512-BF16, `magvlaq doctor` says
+    /// whether this one has it). Trainable blocks always compute in f32. Left out of the
+    /// saved config when default.
+    #[serde(default, skip_serializing_if = "crate::encoders::FrozenPrecision::is_default")]
+    pub frozen_precision: crate::encoders::FrozenPrecision,
 }
 
 fn one_panel() -> usize {
@@ -133,6 +140,10 @@ pub struct LidarBranchConfig {
     /// that run with a graph (all of them with `train_stem`); evaluation never drops.
     #[serde(default)]
     pub drop_path: f32,
+    /// The arithmetic of the frozen blocks' dense layers (as the image branches'
+    /// `frozen_precision`; the sparse convolutions stay f32). Left out when default.
+    #[serde(default, skip_serializing_if = "crate::encoders::FrozenPrecision::is_default")]
+    pub frozen_precision: crate::encoders::FrozenPrecision,
 }
 
 fn reference_voxel_m() -> f32 {
@@ -206,6 +217,14 @@ fn keys(t: &toml::Table) -> String {
 }
 
 impl ModelConfig {
+    /// Sets every branch's `frozen_precision` (no stored tensor depends on it, so a
+    /// checkpoint loads under either).
+    pub fn set_frozen_precision(&mut self, precision: crate::encoders::FrozenPrecision) {
+        self.image.frozen_precision = precision;
+        self.aerial.frozen_precision = precision;
+        self.lidar.frozen_precision = precision;
+    }
+
     /// Refuses `image.panels` > 1 on a dataset whose queries do not have exactly that many
     /// camera images (the joined image would be cut inside a camera).
     pub fn check_cameras(&self, kind: magvlaq_data::DatasetKind) -> Result<()> {

@@ -169,7 +169,8 @@ impl LidarCache {
     }
 
     fn bind(&mut self, encoder: &UtoniaEncoder) {
-        let mut f = Fingerprint { ids: Vec::new(), hasher: None };
+        // The precision is among the ids, so a change of it alone rebinds.
+        let mut f = Fingerprint { ids: vec![encoder.model.frozen_precision as u64], hasher: None };
         encoder.model.visit(&mut f);
         if f.ids == self.bound_ids && !self.context.is_empty() {
             return;
@@ -186,6 +187,10 @@ impl LidarCache {
         // So does a shuffled curve order (the fixed one keeps the old keys).
         if encoder.model.config.curve_order != CurveOrder::Fixed {
             h.update(format!("{:?}", encoder.model.config.curve_order).as_bytes());
+        }
+        // So does the frozen blocks' arithmetic (f32 keeps the old keys).
+        if !encoder.model.frozen_precision.is_default() {
+            h.update(format!("|frozen_precision={}", encoder.model.frozen_precision.name()).as_bytes());
         }
         self.context = h.finalize().to_hex().to_string();
         self.bound_ids = f.ids;

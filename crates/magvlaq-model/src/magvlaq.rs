@@ -16,7 +16,7 @@ use crate::config::{ImageBranchConfig, ModelConfig};
 use crate::encoders::dinov2::{Dinov2, Dinov2Config};
 use crate::encoders::utonia::DropPathDraw;
 use crate::encoders::utonia::{load_utonia, StageOutput, Utonia, UtoniaConfig, UtoniaEncoder};
-use crate::encoders::ImageEncoder;
+use crate::encoders::{FrozenPrecision, ImageEncoder};
 use crate::error::{ModelError, Result};
 use crate::head::{GroundOutput, MagVlaqHead, PointTokens};
 use crate::lidar_cache::{LidarCache, ScanRef};
@@ -138,7 +138,7 @@ fn image_branch(
 ) -> Result<ImageEncoder> {
     let mut arch = Dinov2Config::preset(cfg.preset, cfg.registers);
     arch.pos_interpolation = cfg.pos_resize.interpolation(cfg.registers);
-    let mut vit = Dinov2::new(&arch, seed, device)?;
+    let mut vit = Dinov2::new(&arch, seed, device)?.with_frozen_precision(cfg.frozen_precision);
     if let (Some(name), Some(resolve)) = (&cfg.weights, resolve) {
         let path = resolve(name)?;
         vit = load_dinov2(vit, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;
@@ -187,6 +187,19 @@ pub(crate) fn point_tokens(stages: Vec<StageOutput>, positions: bool) -> Result<
 }
 
 impl MagVlaq {
+    /// The model with every branch's frozen blocks computing in `precision` (the config
+    /// keys `image.frozen_precision`, `aerial.frozen_precision`, `lidar.frozen_precision`
+    /// set after loading: no stored tensor depends on them).
+    pub fn with_frozen_precision(mut self, precision: FrozenPrecision) -> Self {
+        for enc in
+            std::iter::once(&mut self.image).chain(std::iter::once(&mut self.aerial)).chain(&mut self.aerial_by_type)
+        {
+            enc.vit.frozen_precision = precision;
+        }
+        self.lidar.model.frozen_precision = precision;
+        self
+    }
+
     /// Builds the model. With a resolver, every branch whose config names weights loads
     /// them; without one, all weights are random (tests, from-scratch training).
     pub fn new(cfg: &ModelConfig, resolve: Option<WeightsResolver<'_>>, device: &Device) -> Result<Self> {
@@ -206,7 +219,8 @@ impl MagVlaq {
             curve_order: cfg.lidar.curve_order,
             ..UtoniaConfig::preset(cfg.lidar.preset)
         };
-        let mut utonia = Utonia::new(&utonia_cfg, cfg.head.seed.wrapping_add(SEED_UTONIA), device)?;
+        let mut utonia = Utonia::new(&utonia_cfg, cfg.head.seed.wrapping_add(SEED_UTONIA), device)?
+            .with_frozen_precision(cfg.lidar.frozen_precision);
         if let (Some(name), Some(resolve)) = (&cfg.lidar.weights, resolve) {
             let path = resolve(name)?;
             utonia = load_utonia(utonia, read_state_dict(&path)?).map_err(|e| e.in_file(&path))?;

@@ -57,7 +57,9 @@ fn dinov2_fused_blocks_equal_the_burn_blocks() {
         let mut ws = Workspace::default();
         for block in &vit.blocks {
             reference = block.forward(reference, grid);
-            let fast = FastBlock::new(block, vit.config.layer_norm_eps).expect("snapshot").expect("no adapter");
+            let fast = FastBlock::new(block, vit.config.layer_norm_eps, Default::default())
+                .expect("snapshot")
+                .expect("no adapter");
             fast.forward(&mut fused, b, t, &mut ws);
             let err = max_abs_diff(&fused, &values(reference.clone()));
             assert!(err < TOL, "{family}: {err}");

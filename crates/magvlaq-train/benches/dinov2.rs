@@ -26,7 +26,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use magvlaq_model::adapt::AdaptMode;
 use magvlaq_model::cache::PrefixCache;
 use magvlaq_model::encoders::dinov2::{Dinov2, Dinov2Config, Dinov2Preset};
-use magvlaq_model::encoders::ImageEncoder;
+use magvlaq_model::encoders::{FrozenPrecision, ImageEncoder};
 use magvlaq_model::preprocess::{Preprocess, DEFAULT_SIZE};
 use magvlaq_train::optim::{GroupedAdam, ParamGroup};
 
@@ -50,7 +50,9 @@ const SERVE_VAR: &str = "DINOV2_BENCH_SERVE";
 /// optimiser split on stderr, per step.
 const PHASES_VAR: &str = "DINOV2_BENCH_PHASES";
 /// All cases, in report order.
-const CASES: [&str; 6] = ["fwd-s", "fwd-b", "train-s", "train-s-cached", "train-b", "train-b-cached"];
+/// `fwd-<s|b>-bf16`: the forward with `frozen_precision = bf16` (every block is frozen).
+const CASES: [&str; 8] =
+    ["fwd-s", "fwd-s-bf16", "fwd-b", "fwd-b-bf16", "train-s", "train-s-cached", "train-b", "train-b-cached"];
 
 type Res<T> = std::result::Result<T, Box<dyn Error>>;
 
@@ -87,10 +89,10 @@ fn images(device: &Device) -> Tensor<4> {
 /// One timed unit of a case: a forward pass or a training step over one batch.
 type Step = Box<dyn FnMut() -> Res<()>>;
 
-fn forward(p: Dinov2Preset) -> Res<Step> {
+fn forward(p: Dinov2Preset, precision: FrozenPrecision) -> Res<Step> {
     let device = Device::flex();
     device.seed(SEED);
-    let vit = Dinov2::new(&Dinov2Config::preset(p, false), SEED, &device)?;
+    let vit = Dinov2::new(&Dinov2Config::preset(p, false), SEED, &device)?.with_frozen_precision(precision);
     let x = images(&device);
     Ok(Box::new(move || {
         let out = vit.last_hidden_state(x.clone())?;
@@ -128,14 +130,16 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<Step> {
     }))
 }
 
-/// The step of a case named `<fwd|train>-<s|b>[-cached]`.
+/// The step of a case named `<fwd|train>-<s|b>[-cached|-bf16]`.
 fn case_step(case: &str) -> Res<Step> {
     let mut parts = case.split('-');
     let kind = parts.next().unwrap_or_default();
     let p = preset(parts.next().unwrap_or_default())?;
-    let cached = parts.next() == Some("cached");
+    let suffix = parts.next();
+    let cached = suffix == Some("cached");
+    let precision = if suffix == Some("bf16") { FrozenPrecision::Bf16 } else { FrozenPrecision::F32 };
     match kind {
-        "fwd" => forward(p),
+        "fwd" => forward(p, precision),
         "train" => train(p, cached),
         other => Err(format!("unknown case kind {other}").into()),
     }
@@ -176,9 +180,10 @@ fn main() -> Res<()> {
     }
     let wanted = std::env::var("DINOV2_BENCH_CASES").unwrap_or_else(|_| CASES.join(","));
     println!(
-        "# burn-flex DINOv2, {DEFAULT_SIZE}x{DEFAULT_SIZE}, batch {BATCH}, best of {} (SIMD level: {})",
+        "# burn-flex DINOv2, {DEFAULT_SIZE}x{DEFAULT_SIZE}, batch {BATCH}, best of {} (SIMD level: {}; bf16: {})",
         reps(),
-        magvlaq_model::kernels::cpu::isa().level()
+        magvlaq_model::kernels::cpu::isa().level(),
+        magvlaq_model::kernels::bf16::path_name()
     );
     let exe = std::env::current_exe()?;
     for case in wanted.split(',').map(str::trim).filter(|c| !c.is_empty()) {

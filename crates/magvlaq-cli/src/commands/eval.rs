@@ -57,6 +57,8 @@ pub struct EvalArgs {
     /// Queries with attention heatmaps (0: none; VLAQ aggregators only).
     #[arg(long, default_value_t = 3)]
     pub heatmaps: usize,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 /// Parses `--drop`.
@@ -158,7 +160,11 @@ pub fn eval_run(
     args: Option<&EvalArgs>,
     ui: &crate::ui::Ui,
 ) -> Result<Evaluation> {
-    let (cfg, mut spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
+    let (mut cfg, mut spec) = run.load_setup().with_context(|| format!("reading the run {}", run.root.display()))?;
+    // Before the build, so the feature caches key their entries by it too.
+    if let Some(p) = args.and_then(|a| a.precision.frozen_precision) {
+        cfg.model.set_frozen_precision(p);
+    }
     if let Some(root) = args.and_then(|a| a.root.as_ref()) {
         spec.root = root.clone();
     }
@@ -210,6 +216,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             format!("{}@{name}", setting.slug())
         }
         None => setting.slug(),
+    };
+    // Another arithmetic gets its own folder, beside the f32 results.
+    let slug = match args.precision.frozen_precision {
+        Some(p) if !p.is_default() => format!("{slug}-{}", p.name()),
+        _ => slug,
     };
     let out = args.out.clone().unwrap_or_else(|| run.root.join("eval").join(slug));
     let e = eval_run(&run, setting, args.checkpoint.as_deref(), &out, Some(args), &crate::ui::Ui::detect(false))?;

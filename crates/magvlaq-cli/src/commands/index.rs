@@ -52,6 +52,8 @@ pub struct BuildArgs {
     /// Store descriptors as half precision (half the size; search converts on the fly).
     #[arg(long)]
     pub f16: bool,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
     /// HNSW graph: auto (from 50,000 rows), always or never.
     #[arg(long, default_value = "auto")]
     pub hnsw: String,
@@ -136,6 +138,7 @@ fn build(a: &BuildArgs) -> Result<()> {
     };
     let model = TrainedModel::load(&a.checkpoint, Some(&super::embed::resolve_weights), &Device::flex())
         .with_context(|| format!("loading the checkpoint {}", a.checkpoint.display()))?;
+    let model = a.precision.apply(model);
     let ui = Ui::detect(false);
     let phase = ui.phase("index", tiles.len() as u64);
     let stage = Mutex::new(String::new());

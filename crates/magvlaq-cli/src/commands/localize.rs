@@ -8,8 +8,11 @@ use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
 use magvlaq_localize::evaluate::localize_split;
-use magvlaq_localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
-use magvlaq_retrieval::index::SearchMode;
+use magvlaq_localize::{
+    CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput, TrainedModel,
+};
+use magvlaq_model::burn::tensor::Device;
+use magvlaq_retrieval::index::{Index, SearchMode};
 
 use crate::ui::Ui;
 
@@ -38,6 +41,8 @@ pub struct LocalizerArgs {
     /// Hits within this distance of the top-1 tile refine the position estimate (metres).
     #[arg(long, default_value_t = magvlaq_localize::DEFAULT_CONSENSUS_RADIUS_M)]
     pub consensus_radius: f64,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 impl LocalizerArgs {
@@ -63,7 +68,15 @@ impl LocalizerArgs {
             camera: if self.fisheye { CameraModel::FisheyePair } else { CameraModel::Perspective },
             ..Default::default()
         };
-        Localizer::load(&self.index, &self.checkpoint, Some(&super::embed::resolve_weights), opts).with_context(|| {
+        let open = || -> Result<Localizer> {
+            let index = Index::open(&self.index)?;
+            // Checked before the model loads (as `Localizer::load` does).
+            let (_, stamp) = magvlaq_localize::checkpoint_stamp(&self.checkpoint)?;
+            index.require_model(&stamp.hash)?;
+            let model = TrainedModel::load(&self.checkpoint, Some(&super::embed::resolve_weights), &Device::flex())?;
+            Ok(Localizer::new(self.precision.apply(model), index, opts)?)
+        };
+        open().with_context(|| {
             format!("opening the index {} with the checkpoint {}", self.index.display(), self.checkpoint.display())
         })
     }

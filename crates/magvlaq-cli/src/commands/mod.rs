@@ -21,6 +21,27 @@ pub mod train;
 pub mod weights;
 pub mod weights_fetch;
 
+/// `--frozen-precision`, shared by the commands that run a trained model (eval, index
+/// build, localize, serve).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct PrecisionArgs {
+    /// The frozen encoders' dense-layer arithmetic: f32 or bf16 (operands rounded to
+    /// bfloat16, sums in f32; about 2x faster where the CPU has AVX512-BF16, see
+    /// `magvlaq doctor`). Default: the model config's (f32 unless trained otherwise).
+    #[arg(long, value_name = "f32|bf16")]
+    pub frozen_precision: Option<magvlaq_model::encoders::FrozenPrecision>,
+}
+
+impl PrecisionArgs {
+    /// The model with the asked precision applied (unchanged without the option).
+    pub fn apply(&self, model: magvlaq_localize::TrainedModel) -> magvlaq_localize::TrainedModel {
+        match self.frozen_precision {
+            Some(p) => model.with_frozen_precision(p),
+            None => model,
+        }
+    }
+}
+
 /// The split options shared by `inspect` and `train` (the reference split by default).
 #[derive(clap::Args, Debug, Clone)]
 pub struct SplitArgs {

@@ -4,13 +4,15 @@
 //! projections, the residual accumulated in place), the AVX-512 attention kernel over
 //! each image's tokens and row-parallel LayerNorm / exact GELU. LoRA updates are merged
 //! into the base weight. Blocks with an adapter take the burn path. Tested against the
-//! burn path (`tests/dinov2_fast.rs`).
+//! burn path (`tests/dinov2_fast.rs`). With [`FrozenPrecision::Bf16`] the four dense
+//! layers run in bf16 (`magvlaq_kernels::bf16`).
 
 use burn::tensor::Tensor;
 
 use super::block::Block;
 use crate::adapt::lora::Projection;
 use crate::encoders::utonia::patches::PatchGroup;
+use crate::encoders::FrozenPrecision;
 use crate::error::Result;
 use crate::kernels::dense::{
     dense_linear_from, dense_norm, gelu_inplace, silu_gate_into, tensor_values, DenseLinear, DenseNorm,
@@ -43,8 +45,9 @@ fn dense(p: &Projection) -> Result<DenseLinear> {
 
 impl FastBlock {
     /// The current weights of `block`, or None when it has an adapter (which the fused
-    /// path does not implement). `eps`: the LayerNorm epsilon.
-    pub fn new(block: &Block, eps: f64) -> Result<Option<Self>> {
+    /// path does not implement). `eps`: the LayerNorm epsilon; `precision`: the dense
+    /// layers' arithmetic.
+    pub fn new(block: &Block, eps: f64, precision: FrozenPrecision) -> Result<Option<Self>> {
         if block.mlp_adapter.is_some() || block.conv_adapter.is_some() {
             return Ok(None);
         }
@@ -52,12 +55,16 @@ impl FastBlock {
         proj.scale_outputs(&tensor_values(block.ls1.val())?);
         let mut fc2 = dense(&block.mlp.fc2)?;
         fc2.scale_outputs(&tensor_values(block.ls2.val())?);
+        let (mut qkv, mut fc1) = (dense(&block.attn.qkv)?, dense(&block.mlp.fc1)?);
+        for layer in [&mut qkv, &mut proj, &mut fc1, &mut fc2] {
+            precision.apply(layer);
+        }
         Ok(Some(Self {
             norm1: dense_norm(&block.norm1, eps)?,
-            qkv: dense(&block.attn.qkv)?,
+            qkv,
             proj,
             norm2: dense_norm(&block.norm2, eps)?,
-            fc1: dense(&block.mlp.fc1)?,
+            fc1,
             fc2,
             heads: block.attn.heads,
             swiglu: block.mlp.swiglu,

@@ -10,6 +10,7 @@ use super::embed::Embeddings;
 use super::fast::{FastBlock, Workspace};
 use super::train_op;
 use super::TokenGrid;
+use crate::encoders::FrozenPrecision;
 use crate::error::{ModelError, Result};
 use crate::init::SeededRng;
 use crate::kernels::autodiff::{layer_norm_tracked, on_flex};
@@ -26,8 +27,8 @@ pub struct FastBlocks {
 }
 
 impl FastBlocks {
-    fn get(&mut self, i: usize, block: &Block, eps: f64) -> Option<&FastBlock> {
-        self.blocks.entry(i).or_insert_with(|| FastBlock::new(block, eps).ok().flatten()).as_ref()
+    fn get(&mut self, i: usize, block: &Block, eps: f64, precision: FrozenPrecision) -> Option<&FastBlock> {
+        self.blocks.entry(i).or_insert_with(|| FastBlock::new(block, eps, precision).ok().flatten()).as_ref()
     }
 }
 
@@ -43,6 +44,9 @@ pub struct Dinov2 {
     /// The architecture.
     #[module(skip)]
     pub config: Dinov2Config,
+    /// The arithmetic of frozen blocks on the fused path (f32 unless set).
+    #[module(skip)]
+    pub frozen_precision: FrozenPrecision,
 }
 
 impl Dinov2 {
@@ -57,7 +61,14 @@ impl Dinov2 {
             blocks: (0..config.depth).map(|_| Block::new(config, &mut rng, device)).collect(),
             norm: LayerNormConfig::new(config.dim).with_epsilon(config.layer_norm_eps).init(device),
             config: config.clone(),
+            frozen_precision: FrozenPrecision::default(),
         })
+    }
+
+    /// The model with its frozen blocks' dense layers computing in `precision`.
+    pub fn with_frozen_precision(mut self, precision: FrozenPrecision) -> Self {
+        self.frozen_precision = precision;
+        self
     }
 
     /// The token grid of an input batch, checking its shape.
@@ -109,7 +120,7 @@ impl Dinov2 {
             let block = &self.blocks[i];
             let untracked = buffer.is_some() || (!x.is_tracked() && on_flex(&x));
             let fast = match untracked && !needs_grad(block) {
-                true => fast_blocks.get(i, block, self.config.layer_norm_eps),
+                true => fast_blocks.get(i, block, self.config.layer_norm_eps, self.frozen_precision),
                 false => None,
             };
             if let Some(fast) = fast {

@@ -8,6 +8,7 @@
 use super::block::Block;
 use super::geometry::StageGeometry;
 use super::neighbours::{NeighbourMap, CENTRE};
+use crate::encoders::FrozenPrecision;
 use crate::error::Result;
 use crate::kernels::dense::{
     dense_linear, dense_norm, gelu_inplace, linear_bias_into, matmul_into, sized, tensor_values, DenseLinear,
@@ -93,10 +94,11 @@ pub struct FastBlock {
 }
 
 impl FastBlock {
-    /// The current weights of `block` (LayerNorm epsilon `eps`).
-    pub fn new(block: &Block, eps: f64) -> Result<Self> {
+    /// The current weights of `block` (LayerNorm epsilon `eps`), its dense layers in
+    /// `precision` (the sparse convolution stays f32).
+    pub fn new(block: &Block, eps: f64, precision: FrozenPrecision) -> Result<Self> {
         let [_, c, _] = block.cpe.conv.weight.dims();
-        Ok(Self {
+        let mut fast = Self {
             conv_weight: tensor_values(block.cpe.conv.weight.val())?,
             conv_bias: tensor_values(block.cpe.conv.bias.val())?,
             cpe_linear: dense_linear(&block.cpe.linear)?,
@@ -110,7 +112,11 @@ impl FastBlock {
             heads: block.attn.heads,
             order_index: block.order_index,
             channels: c,
-        })
+        };
+        for layer in [&mut fast.cpe_linear, &mut fast.qkv, &mut fast.proj, &mut fast.fc1, &mut fast.fc2] {
+            precision.apply(layer);
+        }
+        Ok(fast)
     }
 
     /// x: [N, C] updated in place on the voxels of `geo`; `rope` holds the stage's angles;

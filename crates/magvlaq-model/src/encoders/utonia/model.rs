@@ -1,6 +1,7 @@
 //! The Utonia encoder: stem, then stages of (grid pooling,) blocks; features of selected
 //! stages with their coordinates and per-cloud offsets.
 
+use crate::encoders::FrozenPrecision;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::gelu;
@@ -78,6 +79,9 @@ pub struct Utonia {
     /// The architecture.
     #[module(skip)]
     pub config: UtoniaConfig,
+    /// The arithmetic of frozen blocks on the fused path (f32 unless set).
+    #[module(skip)]
+    pub frozen_precision: FrozenPrecision,
 }
 
 impl Utonia {
@@ -101,7 +105,13 @@ impl Utonia {
             let blocks = (0..config.depths[s]).map(|i| Block::new(config, s, i, rng, device)).collect();
             stages.push(Stage { down, blocks });
         }
-        Ok(Self { embedding, stages, config: config.clone() })
+        Ok(Self { embedding, stages, config: config.clone(), frozen_precision: FrozenPrecision::default() })
+    }
+
+    /// The encoder with its frozen blocks' dense layers computing in `precision`.
+    pub fn with_frozen_precision(mut self, precision: FrozenPrecision) -> Self {
+        self.frozen_precision = precision;
+        self
     }
 
     /// Errors unless `out_stages` is a non-empty list of stages of this model.
@@ -160,7 +170,12 @@ impl Utonia {
                 rope = Some((inv_freq.clone(), RopeTable::new(&geo.coord, &inv_freq)));
             }
             if let Some((_, table)) = &rope {
-                FastBlock::new(block, self.config.layer_norm_eps)?.forward(&mut values, geo, table, &mut workspace);
+                FastBlock::new(block, self.config.layer_norm_eps, self.frozen_precision)?.forward(
+                    &mut values,
+                    geo,
+                    table,
+                    &mut workspace,
+                );
             }
         }
         Ok(Tensor::from_data(TensorData::new(values, [n, c]), &device))
