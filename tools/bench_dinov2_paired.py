@@ -11,6 +11,9 @@ the median of those ratios is the figure to quote, their spread shows how far to
 
     tools/bench_dinov2_paired.py [PAIRS=12] [BURN_CASE=train-s-cached] [TORCH_CASE=train-s]
 
+TORCH_CASE `burn:<case>` pairs two burn cases instead (fwd-s-bf16 against burn:fwd-s:
+the bf16 path against f32 in the same pairing).
+
 The burn benchmark binary must be built first (tools/bench_dinov2.sh builds it; or
 `cargo bench -p magvlaq-train --bench dinov2 --no-run`); its path is
 found from cargo's JSON messages. Needs torch + transformers.
@@ -78,8 +81,12 @@ def main():
     exe = burn_binary()
     tunables = os.environ.get("BURN_GLIBC_TUNABLES", BURN_TUNABLES)
     burn = Side("burn", [exe], burn_case, {"GLIBC_TUNABLES": tunables} if tunables else {})
-    torch = Side("torch", [sys.executable, os.path.join(ROOT, "tools", "bench_dinov2_torch.py")],
-                 torch_case, {})
+    if torch_case.startswith("burn:"):
+        torch_case = torch_case[len("burn:"):]
+        torch = Side("burn-b", [exe], torch_case, {"GLIBC_TUNABLES": tunables} if tunables else {})
+    else:
+        torch = Side("torch", [sys.executable, os.path.join(ROOT, "tools", "bench_dinov2_torch.py")],
+                     torch_case, {})
     ratios = []
     for i in range(pairs):
         first, second = (burn, torch) if i % 2 == 0 else (torch, burn)
@@ -89,8 +96,9 @@ def main():
               f"torch {torch.times[-1] / BATCH:7.1f} ms/img  ratio {ratios[-1]:.3f}", flush=True)
     peaks = burn.close(), torch.close()
     q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
-    print(f"\nburn {burn_case} / PyTorch {torch_case}, {pairs} pairs, batch {BATCH}")
-    print(f"| | burn {burn_case} | PyTorch {torch_case} |")
+    other = "burn" if torch.name == "burn-b" else "PyTorch"
+    print(f"\nburn {burn_case} / {other} {torch_case}, {pairs} pairs, batch {BATCH}")
+    print(f"| | burn {burn_case} | {other} {torch_case} |")
     print("|---|---:|---:|")
     print(f"| best ms/img | {min(burn.times) / BATCH:.1f} | {min(torch.times) / BATCH:.1f} |")
     print(f"| median ms/img | {statistics.median(burn.times) / BATCH:.1f} | "

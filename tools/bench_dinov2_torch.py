@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch baseline for crates/magvlaq-train/benches/dinov2.rs (same cases, same output).
 
-HF transformers Dinov2Model (SDPA attention) with random weights, 224 x 224, batch 8,
+HF transformers Dinov2Model (SDPA attention where available, else eager) with random weights, 224 x 224, batch 8,
 torch.set_num_threads(2): forward (inference mode) of ViT-S/14 and ViT-B/14, and the
 training step (forward + backward + AdamW step, loss = mean of the final-normed patch
 tokens) with the last 2 blocks and the final norm trainable. "train-*-prefix" runs the
@@ -51,10 +51,19 @@ def case_step(case):
     torch.manual_seed(SEED)
     kind, p, *rest = case.split("-")
     dim, depth, heads = PRESETS[p]
-    cfg = Dinov2Config(hidden_size=dim, num_hidden_layers=depth, num_attention_heads=heads,
-                       intermediate_size=4 * dim, image_size=518, patch_size=14,
-                       layer_norm_eps=1e-6, hidden_act="gelu", attn_implementation="sdpa")
-    model = Dinov2Model(cfg)
+    # SDPA where this torch + transformers pair has it for DINOv2 (torch >= 2.0 and
+    # transformers >= 4.41); eager attention otherwise (Debian's torch 1.13), said on stderr.
+    model = None
+    for attn in ("sdpa", "eager"):
+        cfg = Dinov2Config(hidden_size=dim, num_hidden_layers=depth, num_attention_heads=heads,
+                           intermediate_size=4 * dim, image_size=518, patch_size=14,
+                           layer_norm_eps=1e-6, hidden_act="gelu", attn_implementation=attn)
+        try:
+            model = Dinov2Model(cfg)
+            break
+        except (ValueError, ImportError) as e:
+            print(f"bench_dinov2_torch: no {attn} attention here ({str(e)[:80]}...)", file=sys.stderr)
+    print(f"bench_dinov2_torch: torch {torch.__version__}, {attn} attention", file=sys.stderr)
     x = torch.randn(BATCH, 3, SIZE, SIZE)
     if kind == "fwd":
         model.eval()

@@ -215,6 +215,32 @@ fn index_localize_and_serve_on_the_tiny_world() {
     let f16_answer = localize_json(&folder_index, &ck, &query_args);
     assert_eq!(f16_answer["hits"][0]["east"], answer["hits"][0]["east"]);
 
+    // int8 rows, descriptors made with the bf16 frozen encoders, searched by a bf16
+    // localiser: a quarter of the bytes, the same top hit on this query.
+    let int8_index = dir.path().join("int8-index");
+    let mut c = magvlaq();
+    c.args(["index", "build", "--int8", "--frozen-precision", "bf16", "--dataset", "kitti360-ag", "--checkpoint"]);
+    c.arg(&ck).arg("--root").arg(&world).arg("--out").arg(&int8_index);
+    ok(c.output().unwrap(), "int8 index build");
+    let st: serde_json::Value = serde_json::from_str(&ok(
+        magvlaq().args(["index", "stats", "--json", "--index"]).arg(&int8_index).output().unwrap(),
+        "stats",
+    ))
+    .unwrap();
+    assert_eq!((st["dtype"].as_str(), st["rows"].as_u64().map(|r| r as usize)), (Some("i8"), Some(view.tiles.len())));
+    let mut bf16_args = query_args.to_vec();
+    bf16_args.extend(["--frozen-precision", "bf16"]);
+    let int8_answer = localize_json(&int8_index, &ck, &bf16_args);
+    assert_eq!(int8_answer["hits"][0]["row"], answer["hits"][0]["row"], "{int8_answer}");
+    for (h, d) in int8_answer["hits"].as_array().unwrap().iter().zip(&brute.distances[0]) {
+        // Both roundings together move a unit descriptor's squared distances by ~1e-2.
+        assert!((h["distance"].as_f64().unwrap() - *d as f64).abs() < 5e-2, "{h} vs {d}");
+    }
+    let mut c = magvlaq();
+    c.args(["index", "build", "--int8", "--f16", "--dataset", "kitti360-ag", "--checkpoint"]).arg(&ck);
+    c.arg("--root").arg(&world).arg("--out").arg(dir.path().join("both"));
+    assert!(fails(c.output().unwrap(), "--int8 with --f16").contains("--f16"));
+
     // The HTTP service answers as the command line does.
     let mut child = magvlaq()
         .args(["serve", "--addr", "127.0.0.1:0", "--index"])

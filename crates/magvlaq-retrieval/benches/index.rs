@@ -1,8 +1,8 @@
 //! Index benchmarks: exact top-10 against the memory and matrix-product floors, and HNSW
 //! (usearch) build time, latency, throughput and recall@10.
 //!
-//! Exact part (`MAGVLAQ_BENCH_ROWS` x 512 seeded random unit rows, default 1,000,000; f32
-//! and f16): for query batches `MAGVLAQ_BENCH_BATCHES` (default `1,10,1000`) the search
+//! Exact part (`MAGVLAQ_BENCH_ROWS` x 512 seeded random unit rows, default 1,000,000; f32,
+//! f16 and int8, with the recall@10 of f16 and int8 against f32): for query batches `MAGVLAQ_BENCH_BATCHES` (default `1,10,1000`) the search
 //! time, its ratio to streaming the same matrix once from memory (a parallel XOR fold of
 //! its bytes over all threads, measured beside it), and for batches above the streaming threshold the
 //! ratio to the same blocked matrix products without the selection (the compute floor).
@@ -28,6 +28,7 @@ use std::time::{Duration, Instant};
 use half::f16;
 use magvlaq_kernels::gemm::inner_products;
 use magvlaq_retrieval::npy::write_npy;
+use magvlaq_retrieval::quant::quantize_rows;
 use magvlaq_retrieval::{
     exact_knn_rows, l2_normalise_rows, recall_against, squared_norms_rows, Descriptors, Hnsw, HnswParams, KnnConfig,
     KnnResult, RowData, DEFAULT_BLOCK_ROWS, DEFAULT_QUERY_CHUNK,
@@ -213,11 +214,26 @@ fn bench_exact(repeats: usize) {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => panic!("norms: {e}"),
     };
+    let (mut q8, mut s8) = (Vec::new(), Vec::new());
+    quantize_rows(&db, DIM, &mut q8, &mut s8);
+    let i8_rows = RowData::I8 { q: &q8, scales: &s8 };
+    let norms8 = squared_norms_rows(i8_rows, DIM).unwrap_or_else(|e| panic!("norms: {e}"));
     let config = KnnConfig::default();
+    // Recall@10 of each storage type against the f32 search, over every query.
+    let truth = exact(RowData::F32(&db), &norms, &queries, &config);
+    for (label, data, norms) in [("f16", RowData::F16(&h), &norms16), ("i8", i8_rows, &norms8)] {
+        let found = exact(data, norms, &queries, &config);
+        println!(
+            "recall@{K} of {label} rows against f32 ({QUERIES} queries): {:.4}",
+            recall_against(&found, &truth, K)
+        );
+    }
     println!();
     println!("| rows | batch | time (ms) | per query (ms) | stream once (ms) | ratio to stream | products only (ms) | ratio to products |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|");
-    for (label, data, norms) in [("f32", RowData::F32(&db), &norms), ("f16", RowData::F16(&h), &norms16)] {
+    for (label, data, norms) in
+        [("f32", RowData::F32(&db), &norms), ("f16", RowData::F16(&h), &norms16), ("i8", i8_rows, &norms8)]
+    {
         for &b in &batches {
             let q = &queries[..b.min(QUERIES) * DIM];
             let t_knn = best_of(repeats, || {
@@ -229,6 +245,9 @@ fn bench_exact(repeats: usize) {
                 }
                 RowData::F16(d) => {
                     black_box(stream_bytes(d));
+                }
+                RowData::I8 { q, scales } => {
+                    black_box((stream_bytes(q), stream_bytes(scales)));
                 }
             });
             let ratio = t_knn.as_secs_f64() / t_stream.as_secs_f64();

@@ -204,10 +204,10 @@ impl Hnsw {
         let done = AtomicUsize::new(0);
         let this = &*self;
         (0..n).into_par_iter().try_for_each_init(
-            || vec![0.0f32; if data.is_f16() { dim } else { 0 }],
+            || vec![0.0f32; if data.widens() { dim } else { 0 }],
             |wide, i| -> Result<()> {
                 let row = data.rows_f32(i..i + 1, dim, wide);
-                if let RowData::F16(_) = data {
+                if data.widens() {
                     check_finite("HNSW rows", row, dim).map_err(|e| match e {
                         RetrievalError::NotFinite { what, col, value, .. } => {
                             RetrievalError::NotFinite { what, row: i, col, value }

@@ -328,8 +328,8 @@ impl Job<'_> {
         let m = queries.len();
         let block = self.config.block_rows.min(rows.len());
         let mut scores = vec![0.0f32; m * block];
-        // f16 rows are widened one block at a time.
-        let mut wide = if self.data.is_f16() { vec![0.0f32; block * dim] } else { Vec::new() };
+        // f16 and int8 rows are widened one block at a time.
+        let mut wide = if self.data.widens() { vec![0.0f32; block * dim] } else { Vec::new() };
         let mut start = rows.start;
         while start < rows.end {
             let end = (start + block).min(rows.end);

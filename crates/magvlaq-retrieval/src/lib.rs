@@ -46,6 +46,7 @@ pub mod knn;
 pub mod markdown;
 pub mod npy;
 pub mod positives;
+pub mod quant;
 pub mod recall;
 pub mod report;
 pub mod rows;

@@ -68,6 +68,13 @@ pub enum RowData<'a> {
     F32(&'a [f32]),
     /// IEEE half-precision rows.
     F16(&'a [half::f16]),
+    /// int8 rows with one scale per row ([`crate::quant`]).
+    I8 {
+        /// `[N, dim]`.
+        q: &'a [i8],
+        /// `[N]`.
+        scales: &'a [f32],
+    },
 }
 
 impl RowData<'_> {
@@ -76,6 +83,7 @@ impl RowData<'_> {
         match self {
             Self::F32(d) => d.len(),
             Self::F16(d) => d.len(),
+            Self::I8 { q, .. } => q.len(),
         }
     }
 
@@ -111,12 +119,22 @@ impl RowData<'_> {
                 half::slice::HalfFloatSliceExt::convert_to_f32_slice(&h[span], out);
                 out
             }
+            Self::I8 { q, scales } => {
+                let out = &mut out[..span.len()];
+                crate::quant::dequantize_rows(&q[span], &scales[rows], dim, out);
+                out
+            }
         }
     }
 
-    /// Whether rows are stored as f16 (a conversion buffer is needed to read them).
+    /// Whether rows are stored as f16.
     pub(crate) fn is_f16(&self) -> bool {
         matches!(self, Self::F16(_))
+    }
+
+    /// Whether reading rows as f32 needs a conversion buffer (f16 and int8 rows).
+    pub(crate) fn widens(&self) -> bool {
+        !matches!(self, Self::F32(_))
     }
 }
 
@@ -134,7 +152,7 @@ pub fn squared_norms_rows(data: RowData<'_>, dim: usize) -> Result<Vec<f32>> {
             check_finite(WHAT, d, dim)?;
             squared_norms(WHAT, d, dim)
         }
-        RowData::F16(_) => {
+        RowData::F16(_) | RowData::I8 { .. } => {
             let mut out = Vec::with_capacity(n);
             let mut buf = vec![0.0f32; NORM_BLOCK_ROWS.min(n) * dim];
             let mut start = 0;

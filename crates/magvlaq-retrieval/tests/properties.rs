@@ -50,7 +50,7 @@ fn any_append_history_reopens_as_its_concatenation() {
     let mut rng = Rng(0xabcd_0001);
     for case in 0..INDEX_CASES {
         let dim = 1 + rng.below(17);
-        let dtype = if rng.below(2) == 0 { Dtype::F32 } else { Dtype::F16 };
+        let dtype = [Dtype::F32, Dtype::F16, Dtype::I8][rng.below(3)];
         let dir = tempfile::tempdir().unwrap();
         let spec = IndexSpec {
             dim,
@@ -84,6 +84,14 @@ fn any_append_history_reopens_as_its_concatenation() {
             let stored: Vec<f32> = match dtype {
                 Dtype::F32 => all.clone(),
                 Dtype::F16 => all.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect(),
+                // Each row through its own scale, as the index stores it.
+                Dtype::I8 => {
+                    let (mut q, mut s) = (Vec::new(), Vec::new());
+                    magvlaq_retrieval::quant::quantize_rows(&all, dim, &mut q, &mut s);
+                    let mut back = vec![0f32; all.len()];
+                    magvlaq_retrieval::quant::dequantize_rows(&q, &s, dim, &mut back);
+                    back
+                }
             };
             let mut queries: Vec<f32> = (0..3 * dim).map(|_| rng.unit()).collect();
             l2_normalise_rows(&mut queries, dim);

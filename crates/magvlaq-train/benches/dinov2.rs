@@ -51,8 +51,24 @@ const SERVE_VAR: &str = "DINOV2_BENCH_SERVE";
 const PHASES_VAR: &str = "DINOV2_BENCH_PHASES";
 /// All cases, in report order.
 /// `fwd-<s|b>-bf16`: the forward with `frozen_precision = bf16` (every block is frozen).
-const CASES: [&str; 8] =
-    ["fwd-s", "fwd-s-bf16", "fwd-b", "fwd-b-bf16", "train-s", "train-s-cached", "train-b", "train-b-cached"];
+/// `floor-<s|b>`: the f32 matrix-product floor of the forward: one `gemm` product
+/// `[M, 2048] x [2048, 2048]` with as many multiply-adds as the forward's dense layers and
+/// attention products on the batch ([`forward_flop`]), so its ms per image is the time
+/// the forward would take at the machine's f32 product rate.
+const CASES: [&str; 10] = [
+    "floor-s",
+    "fwd-s",
+    "fwd-s-bf16",
+    "floor-b",
+    "fwd-b",
+    "fwd-b-bf16",
+    "train-s",
+    "train-s-cached",
+    "train-b",
+    "train-b-cached",
+];
+/// Side of the floor product's square operand.
+const FLOOR_SIDE: usize = 2048;
 
 type Res<T> = std::result::Result<T, Box<dyn Error>>;
 
@@ -101,6 +117,29 @@ fn forward(p: Dinov2Preset, precision: FrozenPrecision) -> Res<Step> {
     }))
 }
 
+/// FLOP of one image's forward at 224 px: per block the four dense layers (2 T d (4d + 2h))
+/// and the two attention products (4 T^2 d), T tokens, width d, MLP width h.
+fn forward_flop(config: &Dinov2Config) -> f64 {
+    let t = (1 + config.num_registers + (DEFAULT_SIZE / config.patch_size).pow(2)) as f64;
+    let (d, h) = (config.dim as f64, config.ffn_hidden as f64);
+    config.depth as f64 * (2.0 * t * d * (4.0 * d + 2.0 * h) + 4.0 * t * t * d)
+}
+
+fn floor(p: Dinov2Preset) -> Res<Step> {
+    let config = Dinov2Config::preset(p, false);
+    let flop = forward_flop(&config) * BATCH as f64;
+    let n = FLOOR_SIDE;
+    let m = (flop / (2.0 * (n * n) as f64)).round() as usize;
+    eprintln!("floor-{p:?}: {:.1} GFLOP per image, product [{m}, {n}] x [{n}, {n}]", forward_flop(&config) / 1e9);
+    let a: Vec<f32> = (0..m * n).map(|i| ((i % 97) as f32 - 48.0) / 48.0).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| ((i % 89) as f32 - 44.0) / 44.0).collect();
+    let mut c = vec![0f32; m * n];
+    Ok(Box::new(move || {
+        magvlaq_model::kernels::rows::matmul_into(&a, &b, &mut c, m, n, n);
+        Ok(())
+    }))
+}
+
 fn train(p: Dinov2Preset, cached: bool) -> Res<Step> {
     let device = Device::flex().autodiff();
     device.seed(SEED);
@@ -130,7 +169,7 @@ fn train(p: Dinov2Preset, cached: bool) -> Res<Step> {
     }))
 }
 
-/// The step of a case named `<fwd|train>-<s|b>[-cached|-bf16]`.
+/// The step of a case named `<fwd|train|floor>-<s|b>[-cached|-bf16]`.
 fn case_step(case: &str) -> Res<Step> {
     let mut parts = case.split('-');
     let kind = parts.next().unwrap_or_default();
@@ -140,6 +179,7 @@ fn case_step(case: &str) -> Res<Step> {
     let precision = if suffix == Some("bf16") { FrozenPrecision::Bf16 } else { FrozenPrecision::F32 };
     match kind {
         "fwd" => forward(p, precision),
+        "floor" => floor(p),
         "train" => train(p, cached),
         other => Err(format!("unknown case kind {other}").into()),
     }

@@ -50,8 +50,12 @@ pub struct BuildArgs {
     #[arg(long)]
     pub append: bool,
     /// Store descriptors as half precision (half the size; search converts on the fly).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "int8")]
     pub f16: bool,
+    /// Store descriptors as int8 with one scale per row (a quarter of the size; search
+    /// converts on the fly; recall@10 against f32 in the README).
+    #[arg(long)]
+    pub int8: bool,
     #[command(flatten)]
     pub precision: super::PrecisionArgs,
     /// HNSW graph: auto (from 50,000 rows), always or never.
@@ -119,7 +123,11 @@ fn build(a: &BuildArgs) -> Result<()> {
         params.expansion_search = e;
     }
     let opts = BuildOptions {
-        dtype: if a.f16 { Dtype::F16 } else { Dtype::F32 },
+        dtype: match (a.f16, a.int8) {
+            (true, _) => Dtype::F16,
+            (_, true) => Dtype::I8,
+            _ => Dtype::F32,
+        },
         hnsw: parse_policy(&a.hnsw)?,
         hnsw_params: params,
         batch: a.batch,

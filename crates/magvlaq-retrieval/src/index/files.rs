@@ -23,14 +23,30 @@ const READ_CHUNK: usize = 8 << 20;
 pub enum Values {
     F32(Vec<f32>),
     F16(Vec<f16>),
+    /// int8 rows of width `dim` with one scale per row ([`crate::quant`]).
+    I8 {
+        q: Vec<i8>,
+        scales: Vec<f32>,
+        dim: usize,
+    },
 }
 
 impl Values {
     /// Stores `rows` (`[n, dim]` f32) as `dtype`.
-    pub fn from_f32(rows: &[f32], dtype: Dtype) -> Self {
+    pub fn from_f32(rows: &[f32], dim: usize, dtype: Dtype) -> Self {
+        let mut v = Self::empty(dtype, dim, rows.len());
+        v.extend_f32(rows);
+        v
+    }
+
+    /// No values yet, room for `capacity`.
+    fn empty(dtype: Dtype, dim: usize, capacity: usize) -> Self {
         match dtype {
-            Dtype::F32 => Self::F32(rows.to_vec()),
-            Dtype::F16 => Self::F16(rows.iter().map(|&v| f16::from_f32(v)).collect()),
+            Dtype::F32 => Self::F32(Vec::with_capacity(capacity)),
+            Dtype::F16 => Self::F16(Vec::with_capacity(capacity)),
+            Dtype::I8 => {
+                Self::I8 { q: Vec::with_capacity(capacity), scales: Vec::with_capacity(capacity / dim.max(1)), dim }
+            }
         }
     }
 
@@ -38,6 +54,7 @@ impl Values {
         match self {
             Self::F32(_) => Dtype::F32,
             Self::F16(_) => Dtype::F16,
+            Self::I8 { .. } => Dtype::I8,
         }
     }
 
@@ -46,6 +63,7 @@ impl Values {
         match self {
             Self::F32(v) => v.len(),
             Self::F16(v) => v.len(),
+            Self::I8 { q, .. } => q.len(),
         }
     }
 
@@ -58,24 +76,39 @@ impl Values {
         match self {
             Self::F32(v) => v.extend_from_slice(rows),
             Self::F16(v) => v.extend(rows.iter().map(|&x| f16::from_f32(x))),
+            Self::I8 { q, scales, dim } => crate::quant::quantize_rows(rows, *dim, q, scales),
         }
     }
 
     /// Appends values of the same type (converting otherwise).
     pub fn extend_values(&mut self, other: &Values) {
-        match (self, other) {
+        match (&mut *self, other) {
             (Self::F32(a), Self::F32(b)) => a.extend_from_slice(b),
             (Self::F16(a), Self::F16(b)) => a.extend_from_slice(b),
-            (Self::F32(a), Self::F16(b)) => a.extend(b.iter().map(|x| x.to_f32())),
-            (Self::F16(a), Self::F32(b)) => a.extend(b.iter().map(|&x| f16::from_f32(x))),
+            (Self::I8 { q, scales, .. }, Self::I8 { q: bq, scales: bs, .. }) => {
+                q.extend_from_slice(bq);
+                scales.extend_from_slice(bs);
+            }
+            (_, other) => {
+                let dim = match (&*self, other) {
+                    (Self::I8 { dim, .. }, _) | (_, Self::I8 { dim, .. }) => *dim,
+                    _ => 1,
+                };
+                let wide: Vec<f32> = (0..other.len() / dim).flat_map(|r| other.row_f32(r, dim)).collect();
+                self.extend_f32(&wide);
+            }
         }
     }
 
-    /// Keeps the first `n` values.
+    /// Keeps the first `n` values (whole rows for int8).
     pub fn truncate(&mut self, n: usize) {
         match self {
             Self::F32(v) => v.truncate(n),
             Self::F16(v) => v.truncate(n),
+            Self::I8 { q, scales, dim } => {
+                q.truncate(n);
+                scales.truncate(n / (*dim).max(1));
+            }
         }
     }
 
@@ -84,6 +117,7 @@ impl Values {
         match self {
             Self::F32(v) => v[r * dim..(r + 1) * dim].to_vec(),
             Self::F16(v) => v[r * dim..(r + 1) * dim].iter().map(|x| x.to_f32()).collect(),
+            Self::I8 { q, scales, .. } => q[r * dim..(r + 1) * dim].iter().map(|&b| b as f32 * scales[r]).collect(),
         }
     }
 
@@ -100,6 +134,18 @@ impl Values {
             }
             Self::F16(v) => {
                 for chunk in v.chunks(WRITE_CHUNK_VALUES) {
+                    buf.clear();
+                    buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+                    out.write_all(&buf)?;
+                }
+            }
+            Self::I8 { q, scales, .. } => {
+                for chunk in q.chunks(WRITE_CHUNK_VALUES) {
+                    buf.clear();
+                    buf.extend(chunk.iter().map(|&b| b as u8));
+                    out.write_all(&buf)?;
+                }
+                for chunk in scales.chunks(WRITE_CHUNK_VALUES) {
                     buf.clear();
                     buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
                     out.write_all(&buf)?;
@@ -225,19 +271,19 @@ pub fn read_entry(dir: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
 
 /// Reads the descriptor values (`values` of `dtype`), verifying size and sha256 while
 /// streaming, without holding the raw bytes and the values at once.
-pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, values: usize) -> Result<Values> {
+pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, rows: usize, dim: usize) -> Result<Values> {
     let (path, mut file) = open_checked(dir, entry)?;
-    let expected = (values as u64)
-        .checked_mul(dtype.bytes() as u64)
+    let values = rows.checked_mul(dim).ok_or_else(|| corrupt(&path, "rows x dim overflows"))?;
+    let expected = dtype
+        .file_bytes(rows, dim)
         .ok_or_else(|| corrupt(&path, format!("{values} values of {} bytes overflow a file size", dtype.bytes())))?;
     if entry.bytes != expected {
         return Err(corrupt(&path, format!("{} bytes, rows x dim needs {expected}", entry.bytes)));
     }
     let mut h = Sha256::new();
-    let mut out = match dtype {
-        Dtype::F32 => Values::F32(Vec::with_capacity(values)),
-        Dtype::F16 => Values::F16(Vec::with_capacity(values)),
-    };
+    let mut out = Values::empty(dtype, dim, values);
+    // int8: the first `values` bytes are the rows, the rest the scales.
+    let mut scale_bytes: Vec<u8> = Vec::new();
     let mut buf = vec![0u8; READ_CHUNK];
     loop {
         let n = read_full(&mut file, &mut buf).map_err(|e| RetrievalError::Io { path: path.clone(), source: e })?;
@@ -253,9 +299,20 @@ pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, values: usize) -
                 v.extend(chunk.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
             }
             Values::F16(v) => v.extend(chunk.chunks_exact(2).map(|b| f16::from_le_bytes([b[0], b[1]]))),
+            Values::I8 { q, .. } => {
+                let take = (values - q.len()).min(chunk.len());
+                q.extend(chunk[..take].iter().map(|&b| b as i8));
+                scale_bytes.extend_from_slice(&chunk[take..]);
+            }
         }
     }
     check_digest(&path, entry, h)?;
+    if let Values::I8 { scales, .. } = &mut out {
+        scales.extend(scale_bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+        if scales.len() != rows {
+            return Err(corrupt(&path, format!("read {} row scales, expected {rows}", scales.len())));
+        }
+    }
     if out.len() != values {
         return Err(corrupt(&path, format!("read {} values, expected {values}", out.len())));
     }

@@ -186,7 +186,7 @@ impl Index {
         let mut index = Self {
             dir: dir.to_path_buf(),
             schema,
-            values: Values::from_f32(&[], spec.dtype),
+            values: Values::from_f32(&[], spec.dim, spec.dtype),
             norms: Vec::new(),
             tiles: Vec::new(),
             ids: HashMap::new(),
@@ -263,9 +263,7 @@ impl Index {
                 reason: format!("metric {:?}; indexes are searched by squared L2", schema.metric),
             });
         }
-        let n_values =
-            schema.rows.checked_mul(schema.dim).ok_or_else(|| corrupt(&schema_path, "rows x dim overflows"))?;
-        let values = files::read_values(dir, &schema.files.descriptors, schema.dtype, n_values)?;
+        let values = files::read_values(dir, &schema.files.descriptors, schema.dtype, schema.rows, schema.dim)?;
         let tiles = files::read_tiles(dir, &schema.files.tiles, schema.rows)?;
         let desc_path = dir.join(&schema.files.descriptors.name);
         let norms = norms_of(&values, schema.dim).map_err(|e| corrupt(&desc_path, e.to_string()))?;
@@ -350,7 +348,7 @@ impl Index {
         // second copy) and leave it again if the new generation cannot be committed.
         let old_rows = self.schema.rows;
         let old_values = self.values.len();
-        let new_part = Values::from_f32(rows, self.schema.dtype);
+        let new_part = Values::from_f32(rows, self.schema.dim, self.schema.dtype);
         let new_norms = norms_of(&new_part, dim)?;
         self.values.extend_values(&new_part);
         self.tiles.extend(tiles);
@@ -538,6 +536,7 @@ pub fn row_data(values: &Values) -> RowData<'_> {
     match values {
         Values::F32(v) => RowData::F32(v),
         Values::F16(v) => RowData::F16(v),
+        Values::I8 { q, scales, .. } => RowData::I8 { q, scales },
     }
 }
 

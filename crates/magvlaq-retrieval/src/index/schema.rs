@@ -23,6 +23,9 @@ pub enum Dtype {
     F32,
     /// Little-endian IEEE half precision; searched after conversion to f32 block by block.
     F16,
+    /// Signed bytes with one little-endian f32 scale per row ([`crate::quant`]): the file
+    /// holds every row's `dim` bytes, then the `rows` scales. Searched after conversion.
+    I8,
 }
 
 impl Dtype {
@@ -31,6 +34,16 @@ impl Dtype {
         match self {
             Self::F32 => 4,
             Self::F16 => 2,
+            Self::I8 => 1,
+        }
+    }
+
+    /// Bytes of the descriptor file of `rows` rows of `dim` values (None on overflow).
+    pub fn file_bytes(self, rows: usize, dim: usize) -> Option<u64> {
+        let values = (rows as u64).checked_mul(dim as u64)?.checked_mul(self.bytes() as u64)?;
+        match self {
+            Self::I8 => values.checked_add((rows as u64).checked_mul(4)?),
+            _ => Some(values),
         }
     }
 
@@ -39,6 +52,7 @@ impl Dtype {
         match self {
             Self::F32 => "f32",
             Self::F16 => "f16",
+            Self::I8 => "i8",
         }
     }
 }

@@ -74,7 +74,7 @@ impl Stream<'_> {
         // f16 rows are widened in registers when each is loaded once (one query group),
         // else once per block into `wide` (every group then reads f32 from cache).
         let in_registers = kernel.reads_f16() && nq <= kernel.tile_queries();
-        let widen = self.data.is_f16() && !in_registers;
+        let widen = self.data.widens() && !(self.data.is_f16() && in_registers);
         let mut wide = if widen { vec![0.0f32; block * dim] } else { Vec::new() };
         let mut start = rows.start;
         while start < rows.end {
