@@ -1,9 +1,10 @@
 //! Utonia forward (and last-stage backward) on a synthetic 64-beam LiDAR scan.
 //!
 //! `cargo run --release -p magvlaq-model --example utonia_bench --
-//! [preset] [--backward] [--profile]` with preset `base`, `base-mag-vlaq` (default),
+//! [preset] [--backward] [--profile] [--bf16]` with preset `base`, `base-mag-vlaq` (default),
 //! `small` or `tiny`. Prints the voxels after sampling and per stage, the time of each
-//! phase and the peak resident memory; `--profile` times the parts of one block per stage.
+//! phase and the peak resident memory; `--profile` times the parts of one block per stage;
+//! `--bf16` runs the frozen blocks' dense layers in bf16 (`lidar.frozen_precision`).
 
 use std::time::Instant;
 
@@ -11,6 +12,7 @@ use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
 use magvlaq_model::burn::module::{Module, ModuleVisitor, Param};
 use magvlaq_model::burn::tensor::activation::gelu;
 use magvlaq_model::burn::tensor::{Device, Tensor};
+use magvlaq_model::encoders::FrozenPrecision;
 use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
 
 /// HDL-64E-like geometry: 64 beams from +2 to -24.8 degrees, 2048 azimuth steps.
@@ -154,6 +156,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         _ => UtoniaPreset::BaseMagVlaq,
     };
     let backward = args.iter().any(|a| a == "--backward");
+    let precision = if args.iter().any(|a| a == "--bf16") { FrozenPrecision::Bf16 } else { FrozenPrecision::F32 };
+    println!(
+        "SIMD level {}, frozen precision {} (bf16 path: {})",
+        magvlaq_model::kernels::cpu::isa().level(),
+        precision.name(),
+        magvlaq_model::kernels::bf16::path_name()
+    );
     let t = Instant::now();
     let points = scan();
     let input = utonia_input(&points, None, &UtoniaInputConfig::default())?;
@@ -168,7 +177,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let stages = config.stages();
     let device = if backward { Device::flex().autodiff() } else { Device::flex() };
     let t = Instant::now();
-    let model = Utonia::new(&config, 0, &device)?;
+    let model = Utonia::new(&config, 0, &device)?.with_frozen_precision(precision);
     let mode = if backward { UtoniaAdapt::LastStages(1) } else { UtoniaAdapt::Frozen };
     let encoder = UtoniaEncoder::new(model, mode, Some(vec![stages - 1]))?;
     encoder.visit(&mut Materialise);
