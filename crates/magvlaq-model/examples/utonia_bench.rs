@@ -12,8 +12,8 @@ use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
 use magvlaq_model::burn::module::{Module, ModuleVisitor, Param};
 use magvlaq_model::burn::tensor::activation::gelu;
 use magvlaq_model::burn::tensor::{Device, Tensor};
-use magvlaq_model::encoders::FrozenPrecision;
 use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
+use magvlaq_model::encoders::FrozenPrecision;
 
 /// HDL-64E-like geometry: 64 beams from +2 to -24.8 degrees, 2048 azimuth steps.
 const BEAMS: usize = 64;
