@@ -244,8 +244,9 @@ fn packed_product(
             avx512::pack_rows(xs, k, a);
             avx512::run(panels, k, n, a, bias, o, accumulate)
         };
+        // Unreachable elsewhere: only x86-64 packs (`native()` is false on other targets).
         #[cfg(not(target_arch = "x86_64"))]
-        let _ = (panels, bias, accumulate);
+        let _ = (panels, bias, accumulate, a, o, xs);
     });
 }
 

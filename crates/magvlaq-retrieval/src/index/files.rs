@@ -80,7 +80,7 @@ impl Values {
         }
     }
 
-    /// Appends values of the same type (converting otherwise).
+    /// Appends values of the same type (converting otherwise, through f32 rows).
     pub fn extend_values(&mut self, other: &Values) {
         match (&mut *self, other) {
             (Self::F32(a), Self::F32(b)) => a.extend_from_slice(b),
@@ -269,8 +269,9 @@ pub fn read_entry(dir: &Path, entry: &FileEntry) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
-/// Reads the descriptor values (`values` of `dtype`), verifying size and sha256 while
-/// streaming, without holding the raw bytes and the values at once.
+/// Reads the descriptor values (`rows` x `dim` of `dtype`, and the row scales of int8),
+/// verifying size and sha256 while streaming, without holding the raw bytes and the
+/// values at once.
 pub fn read_values(dir: &Path, entry: &FileEntry, dtype: Dtype, rows: usize, dim: usize) -> Result<Values> {
     let (path, mut file) = open_checked(dir, entry)?;
     let values = rows.checked_mul(dim).ok_or_else(|| corrupt(&path, "rows x dim overflows"))?;
