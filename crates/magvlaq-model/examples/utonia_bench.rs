@@ -88,18 +88,6 @@ fn peak_rss_mib() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-/// CPU seconds (user + system) this process has used, from /proc/self/stat.
-fn cpu_seconds() -> f64 {
-    const TICKS_PER_SECOND: f64 = 100.0;
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    // Fields after the parenthesised command name, from `state`: utime and stime are the
-    // 12th and 13th.
-    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN);
-    (field(11) + field(12)) / TICKS_PER_SECOND
-}
-
 /// Materialises every parameter (burn initialises random parameters lazily, on first
 /// use), so that the timed runs do not include drawing 137M random weights.
 struct Materialise;
@@ -190,12 +178,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         profile(&encoder.model, &batch);
     }
     for run in 0..3 {
-        let (t, cpu) = (Instant::now(), cpu_seconds());
+        let (t, cpu) = (Instant::now(), magvlaq_model::memory::cpu_seconds());
         let out = encoder.encode(&batch)?;
         let feat = out[0].feat.clone();
         let sum: f32 = feat.clone().sum().into_scalar();
         let wall = t.elapsed().as_secs_f64();
-        println!("forward {run}: {wall:.2} s, {:.2} cores busy (checksum {sum:.3})", (cpu_seconds() - cpu) / wall);
+        println!(
+            "forward {run}: {wall:.2} s, {:.2} cores busy (checksum {sum:.3})",
+            (magvlaq_model::memory::cpu_seconds() - cpu) / wall
+        );
         if backward {
             let t = Instant::now();
             let grads = feat.sum().backward();

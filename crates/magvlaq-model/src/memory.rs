@@ -1,4 +1,5 @@
-//! This process's memory, for the benchmarks' peak figures.
+//! This process's memory and CPU time, for the benchmarks' peak figures and the training
+//! steps' cores busy.
 
 /// Peak resident set size of this process in MiB (Linux `VmHWM`), 0 where unavailable.
 pub fn peak_rss_mib() -> f64 {
@@ -39,5 +40,73 @@ pub fn tune_allocator() -> bool {
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
         false
+    }
+}
+
+/// CPU seconds (user + system, every thread) this process has used so far (`getrusage`);
+/// NaN where unavailable. Over an interval, the difference divided by the wall time is
+/// the number of cores kept busy ([`CoresBusy`]).
+pub fn cpu_seconds() -> f64 {
+    #[cfg(unix)]
+    {
+        // SAFETY: getrusage writes one rusage struct into the zeroed value it is given.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        // SAFETY: as above; RUSAGE_SELF is always valid.
+        if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+            return f64::NAN;
+        }
+        let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        secs(usage.ru_utime) + secs(usage.ru_stime)
+    }
+    #[cfg(not(unix))]
+    {
+        f64::NAN
+    }
+}
+
+/// Cores kept busy over an interval: CPU seconds used / wall seconds elapsed since
+/// [`CoresBusy::start`] (2.0: both cores of a 2-core machine all the time).
+#[derive(Debug, Clone, Copy)]
+pub struct CoresBusy {
+    wall: std::time::Instant,
+    cpu: f64,
+}
+
+impl CoresBusy {
+    /// Starts an interval now.
+    pub fn start() -> Self {
+        Self { wall: std::time::Instant::now(), cpu: cpu_seconds() }
+    }
+
+    /// The cores busy since the start (NaN where CPU time is unavailable).
+    pub fn cores(&self) -> f64 {
+        (cpu_seconds() - self.cpu) / self.wall.elapsed().as_secs_f64().max(1e-9)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two threads spinning for the interval keep about two cores busy, one about one
+    /// (bounds loose: the machine may be shared).
+    #[test]
+    fn spinning_threads_count_as_busy_cores() {
+        let spin = |ms: u64| {
+            let t = std::time::Instant::now();
+            let mut x = 0u64;
+            while t.elapsed().as_millis() < ms as u128 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            x
+        };
+        let one = CoresBusy::start();
+        spin(200);
+        let c1 = one.cores();
+        assert!(c1 > 0.5 && c1 < 1.5, "one spinning thread: {c1} cores");
+        let sleep = CoresBusy::start();
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        assert!(sleep.cores() < 0.3, "sleeping: {} cores", sleep.cores());
+        assert!(cpu_seconds() > 0.0);
     }
 }

@@ -43,6 +43,10 @@ pub struct StepLine {
     pub lr: BTreeMap<String, f64>,
     #[serde(default)]
     pub samples_per_s: Option<f64>,
+    /// Cores kept busy during the step (process CPU seconds / wall seconds; 2.0: both
+    /// cores of a 2-core machine all the time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cores_busy: Option<f64>,
     /// Global gradient norm before clipping (when clipping is on).
     #[serde(default)]
     pub grad_norm: Option<f64>,
@@ -117,6 +121,7 @@ mod tests {
             terms: BTreeMap::from([("triplet".to_string(), 0.125)]),
             lr: BTreeMap::from([("head".to_string(), 1e-5)]),
             samples_per_s: Some(3.5),
+            cores_busy: Some(1.5),
             grad_norm: None,
             dropped: Some(SensorDrop::Camera),
         }

@@ -37,7 +37,15 @@ pub enum Event {
     /// A phase with a known amount of work (mining, validation, test).
     Phase { name: String, done: usize, total: usize },
     /// After each optimisation step.
-    Step { epoch: usize, step_in_epoch: usize, steps_in_epoch: usize, loss: f64, samples_per_s: f64 },
+    Step {
+        epoch: usize,
+        step_in_epoch: usize,
+        steps_in_epoch: usize,
+        loss: f64,
+        samples_per_s: f64,
+        /// Process CPU seconds / wall seconds over the step (NaN where unavailable).
+        cores_busy: f64,
+    },
     /// After each epoch.
     Epoch(EpochRecord),
     /// Something worth a log line.
@@ -364,6 +372,7 @@ pub fn train(
                     return Ok(TrainOutcome { state, test: None, interrupted: true, caches: lp.caches });
                 }
                 let t0 = Instant::now();
+                let busy = magvlaq_model::memory::CoresBusy::start();
                 let (m, terms) = train_step(&ctx, model, &mut adam, &mut lp.caches, batch, epoch, state.steps_done)?;
                 model = m;
                 if let Some(e) = ema.as_mut() {
@@ -371,6 +380,7 @@ pub fn train(
                 }
                 state.steps_done += 1;
                 let dt = t0.elapsed().as_secs_f64();
+                let cores_busy = Some(busy.cores()).filter(|c| c.is_finite());
                 steps_s += dt;
                 let sps = batch.len() as f64 / dt.max(1e-9);
                 loss_sum += terms.loss;
@@ -382,6 +392,7 @@ pub fn train(
                     terms: terms.terms,
                     lr: lr_map(&adam),
                     samples_per_s: Some(sps),
+                    cores_busy,
                     grad_norm: terms.grad_norm,
                     dropped: terms.dropped,
                 }))?;
@@ -391,6 +402,7 @@ pub fn train(
                     steps_in_epoch,
                     loss: terms.loss,
                     samples_per_s: sps,
+                    cores_busy: cores_busy.unwrap_or(f64::NAN),
                 });
                 step_in_epoch += 1;
             }

@@ -77,7 +77,7 @@ impl<'a> TrainProgress<'a> {
                     }
                 }
             }
-            Event::Step { epoch, step_in_epoch, steps_in_epoch, loss, samples_per_s } => {
+            Event::Step { epoch, step_in_epoch, steps_in_epoch, loss, samples_per_s, cores_busy } => {
                 let Ok(mut slot) = self.epoch.lock() else { return };
                 if *step_in_epoch == 0 || slot.is_none() {
                     if let Some(p) = slot.take() {
@@ -86,7 +86,7 @@ impl<'a> TrainProgress<'a> {
                     *slot = Some(self.ui.phase(&format!("epoch {epoch}"), *steps_in_epoch as u64));
                 }
                 if let Some(p) = slot.as_ref() {
-                    p.note(&format!("loss {loss:.4}, {samples_per_s:.1} samples/s"));
+                    p.note(&format!("loss {loss:.4}, {samples_per_s:.1} samples/s, {cores_busy:.1} cores busy"));
                     p.set(*step_in_epoch as u64 + 1, *steps_in_epoch as u64);
                 }
             }

@@ -54,10 +54,12 @@ pub fn step_lines(run: &std::path::Path) -> Vec<String> {
         .expect("metrics")
         .lines()
         .filter(|l| l.contains("\"kind\":\"step\""))
-        // samples/s is wall-clock; everything else must match.
+        // samples/s and cores busy are wall-clock; everything else must match.
         .map(|l| {
             let mut v: serde_json::Value = serde_json::from_str(l).expect("json");
-            v.as_object_mut().expect("object").remove("samples_per_s");
+            let v_obj = v.as_object_mut().expect("object");
+            v_obj.remove("samples_per_s");
+            v_obj.remove("cores_busy");
             v.to_string()
         })
         .collect()
