@@ -127,9 +127,13 @@ pub fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usize, scor
         // SAFETY: the CPU features were detected by `Kernel::detect` (the only way to
         // get these variants); the shapes were checked above.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe { x86::dot_block_avx512::<false>(queries, rows.as_ptr().cast(), n, dim, scores) },
+        Kernel::Avx512 => unsafe {
+            x86::dot_block_avx512::<{ x86::ELEM_F32 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe { x86::dot_block_avx2::<false>(queries, rows.as_ptr().cast(), n, dim, scores) },
+        Kernel::Avx2Fma => unsafe {
+            x86::dot_block_avx2::<{ x86::ELEM_F32 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
         Kernel::Portable => {
             for (q, out) in queries.chunks_exact(dim).zip(scores.chunks_exact_mut(n)) {
                 for (r, s) in rows.chunks_exact(dim).zip(out) {
@@ -154,10 +158,49 @@ pub fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, 
         // SAFETY: features detected by `Kernel::detect` (AVX-512F; or AVX2, FMA and
         // F16C), shapes checked above.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe { x86::dot_block_avx512::<true>(queries, rows.as_ptr().cast(), n, dim, scores) },
+        Kernel::Avx512 => unsafe {
+            x86::dot_block_avx512::<{ x86::ELEM_F16 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe { x86::dot_block_avx2::<true>(queries, rows.as_ptr().cast(), n, dim, scores) },
+        Kernel::Avx2Fma => unsafe {
+            x86::dot_block_avx2::<{ x86::ELEM_F16 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
         Kernel::Portable => {}
+    }
+}
+
+/// As [`dot_block`] with int8 rows `[n, dim]` and one scale per row `[n]` (the
+/// retrieval crate's quantised rows: value = scale * byte): `scores[i * n + j] =
+/// scales[j] * (queries[i] . rows[j])`, each byte widened as it is loaded. Equal to
+/// [`dot_block`] on the dequantised rows up to f32 rounding (the scale is applied once,
+/// after the sum).
+///
+/// # Panics
+/// When the shapes do not match (as [`dot_block`], and `scales` one per row) or
+/// `kernel.reads_f16()` is false (the same kernels read int8).
+pub fn dot_block_i8(kernel: Kernel, queries: &[f32], rows: &[i8], scales: &[f32], dim: usize, scores: &mut [f32]) {
+    assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
+    let (m, n) = (queries.len() / dim, rows.len() / dim);
+    assert_eq!(scores.len(), m * n, "score block shape");
+    assert_eq!(scales.len(), n, "one scale per row");
+    assert!(kernel.reads_f16(), "kernel {kernel:?} does not read int8");
+    match kernel {
+        // SAFETY: features detected by `Kernel::detect` (AVX-512F; or AVX2 and FMA),
+        // shapes checked above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe {
+            x86::dot_block_avx512::<{ x86::ELEM_I8 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe {
+            x86::dot_block_avx2::<{ x86::ELEM_I8 }>(queries, rows.as_ptr().cast(), n, dim, scores)
+        },
+        Kernel::Portable => {}
+    }
+    for out in scores.chunks_exact_mut(n) {
+        for (s, &scale) in out.iter_mut().zip(scales) {
+            *s *= scale;
+        }
     }
 }
 
@@ -165,6 +208,20 @@ pub fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, 
 mod x86 {
     #![allow(clippy::needless_range_loop)]
     use std::arch::x86_64::*;
+
+    /// Row element types of the kernels' const parameter `E`.
+    pub(super) const ELEM_F32: u8 = 0;
+    pub(super) const ELEM_F16: u8 = 1;
+    pub(super) const ELEM_I8: u8 = 2;
+
+    /// Bytes per row element of type `E`.
+    const fn elem_size(e: u8) -> usize {
+        match e {
+            ELEM_F16 => 2,
+            ELEM_I8 => 1,
+            _ => 4,
+        }
+    }
 
     /// Rows per register tile (both kernels).
     const TILE_ROWS: usize = 4;
@@ -181,11 +238,11 @@ mod x86 {
     /// AVX-512F available; 16 elements readable at `at`.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn load512<const F16: bool>(rows: *const u8, at: usize) -> __m512 {
-        if F16 {
-            _mm512_cvtph_ps(_mm256_loadu_si256(rows.cast::<u16>().add(at).cast()))
-        } else {
-            _mm512_loadu_ps(rows.cast::<f32>().add(at))
+    unsafe fn load512<const E: u8>(rows: *const u8, at: usize) -> __m512 {
+        match E {
+            ELEM_F16 => _mm512_cvtph_ps(_mm256_loadu_si256(rows.cast::<u16>().add(at).cast())),
+            ELEM_I8 => _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(rows.add(at).cast()))),
+            _ => _mm512_loadu_ps(rows.cast::<f32>().add(at)),
         }
     }
 
@@ -196,13 +253,19 @@ mod x86 {
     /// AVX-512F available; `rem` elements readable at `at`.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn load512_tail<const F16: bool>(rows: *const u8, at: usize, rem: usize, mask: __mmask16) -> __m512 {
-        if F16 {
-            let mut tmp = [0u16; LANES_512];
-            std::ptr::copy_nonoverlapping(rows.cast::<u16>().add(at), tmp.as_mut_ptr(), rem);
-            _mm512_cvtph_ps(_mm256_loadu_si256(tmp.as_ptr().cast()))
-        } else {
-            _mm512_maskz_loadu_ps(mask, rows.cast::<f32>().add(at))
+    unsafe fn load512_tail<const E: u8>(rows: *const u8, at: usize, rem: usize, mask: __mmask16) -> __m512 {
+        match E {
+            ELEM_F16 => {
+                let mut tmp = [0u16; LANES_512];
+                std::ptr::copy_nonoverlapping(rows.cast::<u16>().add(at), tmp.as_mut_ptr(), rem);
+                _mm512_cvtph_ps(_mm256_loadu_si256(tmp.as_ptr().cast()))
+            }
+            ELEM_I8 => {
+                let mut tmp = [0u8; LANES_512];
+                std::ptr::copy_nonoverlapping(rows.add(at), tmp.as_mut_ptr(), rem);
+                _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(tmp.as_ptr().cast())))
+            }
+            _ => _mm512_maskz_loadu_ps(mask, rows.cast::<f32>().add(at)),
         }
     }
 
@@ -214,7 +277,7 @@ mod x86 {
     /// with `R <= n` columns writable from column 0.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn tile_avx512<const R: usize, const Q: usize, const F16: bool>(
+    unsafe fn tile_avx512<const R: usize, const Q: usize, const E: u8>(
         rows: *const u8,
         qs: *const f32,
         dim: usize,
@@ -227,7 +290,7 @@ mod x86 {
         let mut d = 0;
         while d < full {
             for i in 0..R {
-                r[i] = load512::<F16>(rows, i * dim + d);
+                r[i] = load512::<E>(rows, i * dim + d);
             }
             for qi in 0..Q {
                 let qv = _mm512_loadu_ps(qs.add(qi * dim + d));
@@ -241,7 +304,7 @@ mod x86 {
             // Masked-off lanes are neither read nor faulted.
             let mask: __mmask16 = ((1u32 << (dim - d)) - 1) as __mmask16;
             for i in 0..R {
-                r[i] = load512_tail::<F16>(rows, i * dim + d, dim - d, mask);
+                r[i] = load512_tail::<E>(rows, i * dim + d, dim - d, mask);
             }
             for qi in 0..Q {
                 let qv = _mm512_maskz_loadu_ps(mask, qs.add(qi * dim + d));
@@ -262,7 +325,7 @@ mod x86 {
     /// # Safety
     /// AVX-512F available; the shapes checked by the caller.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn dot_block_avx512<const F16: bool>(
+    pub(super) unsafe fn dot_block_avx512<const E: u8>(
         queries: &[f32],
         rows: *const u8,
         n: usize,
@@ -270,7 +333,7 @@ mod x86 {
         scores: &mut [f32],
     ) {
         let m = queries.len() / dim;
-        let size = if F16 { 2 } else { 4 };
+        let size = elem_size(E);
         let (r, q, out) = (rows, queries.as_ptr(), scores.as_mut_ptr());
         // Row tiles outer, query groups inner: the tile's rows stay in L1 while every
         // query group reads them. `n` is the row stride of the score block.
@@ -282,14 +345,14 @@ mod x86 {
                 let nq = TILE_QUERIES_512.min(m - i);
                 let (rp, qp, op) = (r.add(j * dim * size), q.add(i * dim), out.add(i * n + j));
                 match (full, nq) {
-                    (true, 4) => tile_avx512::<TILE_ROWS, 4, F16>(rp, qp, dim, op, n),
-                    (true, 3) => tile_avx512::<TILE_ROWS, 3, F16>(rp, qp, dim, op, n),
-                    (true, 2) => tile_avx512::<TILE_ROWS, 2, F16>(rp, qp, dim, op, n),
-                    (true, _) => tile_avx512::<TILE_ROWS, 1, F16>(rp, qp, dim, op, n),
-                    (false, 4) => tile_avx512::<1, 4, F16>(rp, qp, dim, op, n),
-                    (false, 3) => tile_avx512::<1, 3, F16>(rp, qp, dim, op, n),
-                    (false, 2) => tile_avx512::<1, 2, F16>(rp, qp, dim, op, n),
-                    (false, _) => tile_avx512::<1, 1, F16>(rp, qp, dim, op, n),
+                    (true, 4) => tile_avx512::<TILE_ROWS, 4, E>(rp, qp, dim, op, n),
+                    (true, 3) => tile_avx512::<TILE_ROWS, 3, E>(rp, qp, dim, op, n),
+                    (true, 2) => tile_avx512::<TILE_ROWS, 2, E>(rp, qp, dim, op, n),
+                    (true, _) => tile_avx512::<TILE_ROWS, 1, E>(rp, qp, dim, op, n),
+                    (false, 4) => tile_avx512::<1, 4, E>(rp, qp, dim, op, n),
+                    (false, 3) => tile_avx512::<1, 3, E>(rp, qp, dim, op, n),
+                    (false, 2) => tile_avx512::<1, 2, E>(rp, qp, dim, op, n),
+                    (false, _) => tile_avx512::<1, 1, E>(rp, qp, dim, op, n),
                 }
                 i += nq;
             }
@@ -313,11 +376,11 @@ mod x86 {
     /// AVX2, FMA and (for f16) F16C available; 8 elements readable at `at`.
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn load256<const F16: bool>(rows: *const u8, at: usize) -> __m256 {
-        if F16 {
-            _mm256_cvtph_ps(_mm_loadu_si128(rows.cast::<u16>().add(at).cast()))
-        } else {
-            _mm256_loadu_ps(rows.cast::<f32>().add(at))
+    unsafe fn load256<const E: u8>(rows: *const u8, at: usize) -> __m256 {
+        match E {
+            ELEM_F16 => _mm256_cvtph_ps(_mm_loadu_si128(rows.cast::<u16>().add(at).cast())),
+            ELEM_I8 => _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(rows.add(at).cast()))),
+            _ => _mm256_loadu_ps(rows.cast::<f32>().add(at)),
         }
     }
 
@@ -327,13 +390,19 @@ mod x86 {
     /// As [`load256`], `rem` elements readable at `at`.
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn load256_tail<const F16: bool>(rows: *const u8, at: usize, rem: usize, mask: __m256i) -> __m256 {
-        if F16 {
-            let mut tmp = [0u16; LANES_256];
-            std::ptr::copy_nonoverlapping(rows.cast::<u16>().add(at), tmp.as_mut_ptr(), rem);
-            _mm256_cvtph_ps(_mm_loadu_si128(tmp.as_ptr().cast()))
-        } else {
-            _mm256_maskload_ps(rows.cast::<f32>().add(at), mask)
+    unsafe fn load256_tail<const E: u8>(rows: *const u8, at: usize, rem: usize, mask: __m256i) -> __m256 {
+        match E {
+            ELEM_F16 => {
+                let mut tmp = [0u16; LANES_256];
+                std::ptr::copy_nonoverlapping(rows.cast::<u16>().add(at), tmp.as_mut_ptr(), rem);
+                _mm256_cvtph_ps(_mm_loadu_si128(tmp.as_ptr().cast()))
+            }
+            ELEM_I8 => {
+                let mut tmp = [0u8; 16];
+                std::ptr::copy_nonoverlapping(rows.add(at), tmp.as_mut_ptr(), rem);
+                _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(tmp.as_ptr().cast())))
+            }
+            _ => _mm256_maskload_ps(rows.cast::<f32>().add(at), mask),
         }
     }
 
@@ -343,7 +412,7 @@ mod x86 {
     /// AVX2, FMA and (for f16) F16C available; pointers as for [`tile_avx512`].
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn tile_avx2<const R: usize, const Q: usize, const F16: bool>(
+    unsafe fn tile_avx2<const R: usize, const Q: usize, const E: u8>(
         rows: *const u8,
         qs: *const f32,
         dim: usize,
@@ -356,7 +425,7 @@ mod x86 {
         let mut d = 0;
         while d < full {
             for i in 0..R {
-                r[i] = load256::<F16>(rows, i * dim + d);
+                r[i] = load256::<E>(rows, i * dim + d);
             }
             for qi in 0..Q {
                 let qv = _mm256_loadu_ps(qs.add(qi * dim + d));
@@ -371,7 +440,7 @@ mod x86 {
             // Lanes below `rem` have the sign bit set: those are loaded, the rest read as 0.
             let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(rem), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
             for i in 0..R {
-                r[i] = load256_tail::<F16>(rows, i * dim + d, dim - d, mask);
+                r[i] = load256_tail::<E>(rows, i * dim + d, dim - d, mask);
             }
             for qi in 0..Q {
                 let qv = _mm256_maskload_ps(qs.add(qi * dim + d), mask);
@@ -392,7 +461,7 @@ mod x86 {
     /// # Safety
     /// AVX2, FMA and (for f16) F16C available; the shapes checked by the caller.
     #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn dot_block_avx2<const F16: bool>(
+    pub(super) unsafe fn dot_block_avx2<const E: u8>(
         queries: &[f32],
         rows: *const u8,
         n: usize,
@@ -400,7 +469,7 @@ mod x86 {
         scores: &mut [f32],
     ) {
         let m = queries.len() / dim;
-        let size = if F16 { 2 } else { 4 };
+        let size = elem_size(E);
         let (r, q, out) = (rows, queries.as_ptr(), scores.as_mut_ptr());
         let mut j = 0;
         while j < n {
@@ -410,10 +479,10 @@ mod x86 {
                 let nq = TILE_QUERIES_256.min(m - i);
                 let (rp, qp, op) = (r.add(j * dim * size), q.add(i * dim), out.add(i * n + j));
                 match (full, nq) {
-                    (true, 2) => tile_avx2::<TILE_ROWS, 2, F16>(rp, qp, dim, op, n),
-                    (true, _) => tile_avx2::<TILE_ROWS, 1, F16>(rp, qp, dim, op, n),
-                    (false, 2) => tile_avx2::<1, 2, F16>(rp, qp, dim, op, n),
-                    (false, _) => tile_avx2::<1, 1, F16>(rp, qp, dim, op, n),
+                    (true, 2) => tile_avx2::<TILE_ROWS, 2, E>(rp, qp, dim, op, n),
+                    (true, _) => tile_avx2::<TILE_ROWS, 1, E>(rp, qp, dim, op, n),
+                    (false, 2) => tile_avx2::<1, 2, E>(rp, qp, dim, op, n),
+                    (false, _) => tile_avx2::<1, 1, E>(rp, qp, dim, op, n),
                 }
                 i += nq;
             }
@@ -457,6 +526,13 @@ mod tests {
                         let mut s16 = vec![f32::NAN; m * n];
                         dot_block_f16(kernel, &q, &h, dim, &mut s16);
                         assert_eq!(s16, s, "{kernel:?} f16 dim={dim} m={m} n={n}");
+                        // The same integers as bytes with power-of-two scales: exact too.
+                        let b: Vec<i8> = r.iter().map(|&v| v as i8).collect();
+                        let scales: Vec<f32> = (0..n).map(|j| [1.0, 0.5, 2.0, 0.25][j % 4]).collect();
+                        let mut s8 = vec![f32::NAN; m * n];
+                        dot_block_i8(kernel, &q, &b, &scales, dim, &mut s8);
+                        let want8: Vec<f32> = s.iter().enumerate().map(|(k, v)| v * scales[k % n]).collect();
+                        assert_eq!(s8, want8, "{kernel:?} i8 dim={dim} m={m} n={n}");
                     }
                     for i in 0..m {
                         for j in 0..n {

@@ -127,11 +127,6 @@ impl RowData<'_> {
         }
     }
 
-    /// Whether rows are stored as f16.
-    pub(crate) fn is_f16(&self) -> bool {
-        matches!(self, Self::F16(_))
-    }
-
     /// Whether reading rows as f32 needs a conversion buffer (f16 and int8 rows).
     pub(crate) fn widens(&self) -> bool {
         !matches!(self, Self::F32(_))

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use super::Metric;
 use crate::rows::RowData;
 use crate::topk::TopK;
-use magvlaq_kernels::knn::{dot_block, dot_block_f16, Kernel};
+use magvlaq_kernels::knn::{dot_block, dot_block_f16, dot_block_i8, Kernel};
 
 /// Rows scored per kernel call (128 KiB of f32 at D = 512: in L2, the tile in L1).
 pub(crate) const STREAM_BLOCK_ROWS: usize = 64;
@@ -71,10 +71,10 @@ impl Stream<'_> {
         }
         let block = STREAM_BLOCK_ROWS.min(rows.len());
         let mut scores = vec![0.0f32; nq * block];
-        // f16 rows are widened in registers when each is loaded once (one query group),
-        // else once per block into `wide` (every group then reads f32 from cache).
+        // f16 and int8 rows are widened in registers when each is loaded once (one query
+        // group), else once per block into `wide` (every group then reads f32 from cache).
         let in_registers = kernel.reads_f16() && nq <= kernel.tile_queries();
-        let widen = self.data.widens() && !(self.data.is_f16() && in_registers);
+        let widen = self.data.widens() && !in_registers;
         let mut wide = if widen { vec![0.0f32; block * dim] } else { Vec::new() };
         let mut start = rows.start;
         while start < rows.end {
@@ -84,6 +84,9 @@ impl Stream<'_> {
             match self.data {
                 RowData::F16(h) if in_registers => {
                     dot_block_f16(kernel, self.queries, &h[start * dim..end * dim], dim, s);
+                }
+                RowData::I8 { q, scales } if in_registers => {
+                    dot_block_i8(kernel, self.queries, &q[start * dim..end * dim], &scales[start..end], dim, s);
                 }
                 _ => dot_block(kernel, self.queries, self.data.rows_f32(start..end, dim, &mut wide), dim, s),
             }

@@ -264,6 +264,38 @@ fn f16_search_equals_f32_search_of_rounded_values() {
     }
 }
 
+/// int8 rows with power-of-two scales over small integers (every dequantised value,
+/// product and sum exact in f32), both paths (in registers for one query group,
+/// widened per block otherwise): equal to the brute force on the dequantised rows.
+#[test]
+fn i8_rows_equal_brute_force_on_dequantised_values() {
+    let mut rng = XorShift::new(25);
+    for &(n, dim) in &[(3, 7), (4100, 24), (1500, 65)] {
+        let q8: Vec<i8> = rng.small_ints(n * dim).iter().map(|&v| v as i8).collect();
+        let scales: Vec<f32> = (0..n).map(|j| [1.0, 0.5, 0.25, 2.0][j % 4]).collect();
+        let db: Vec<f32> = q8.iter().enumerate().map(|(i, &b)| b as f32 * scales[i / dim]).collect();
+        let rows = RowData::I8 { q: &q8, scales: &scales };
+        let norms = squared_norms_rows(rows, dim).unwrap();
+        assert_eq!(norms, squared_norms_rows(RowData::F32(&db), dim).unwrap());
+        for q in [1, 3, 17, 40] {
+            let qs = rng.small_ints(q * dim);
+            for metric in [Metric::L2, Metric::InnerProduct] {
+                let want = brute_force_knn(view(&db, dim), view(&qs, dim), 10, metric).unwrap();
+                for stream_max_queries in [0, 64] {
+                    let c = KnnConfig {
+                        stream_max_queries,
+                        block_rows: 100,
+                        threads: Some(2),
+                        ..KnnConfig::with_metric(metric)
+                    };
+                    let got = exact_knn_rows(rows, dim, &norms, view(&qs, dim), 10, &c).unwrap();
+                    assert_eq!(got, want, "n={n} dim={dim} q={q} {metric:?} stream<={stream_max_queries}");
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn rows_search_checks_its_inputs() {
     let c = KnnConfig::default();
