@@ -88,25 +88,27 @@ impl CoresBusy {
 mod tests {
     use super::*;
 
-    /// Two threads spinning for the interval keep about two cores busy, one about one
-    /// (bounds loose: the machine may be shared).
+    /// A thread spinning for the interval adds at least half its wall time to the
+    /// process's CPU time, and no interval shows more cores busy than the machine has
+    /// (other tests of this binary run beside it, so only these bounds are firm).
     #[test]
-    fn spinning_threads_count_as_busy_cores() {
-        let spin = |ms: u64| {
+    fn spinning_counts_as_busy_cores() {
+        let spin = |ms: u128| {
             let t = std::time::Instant::now();
             let mut x = 0u64;
-            while t.elapsed().as_millis() < ms as u128 {
+            while t.elapsed().as_millis() < ms {
                 x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
             }
             x
         };
-        let one = CoresBusy::start();
-        spin(200);
-        let c1 = one.cores();
-        assert!(c1 > 0.5 && c1 < 1.5, "one spinning thread: {c1} cores");
-        let sleep = CoresBusy::start();
-        std::thread::sleep(std::time::Duration::from_millis(200));
-        assert!(sleep.cores() < 0.3, "sleeping: {} cores", sleep.cores());
-        assert!(cpu_seconds() > 0.0);
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+        let before = cpu_seconds();
+        let busy = CoresBusy::start();
+        spin(300);
+        let cores = busy.cores();
+        let used = cpu_seconds() - before;
+        assert!(before.is_finite() && before >= 0.0, "cpu seconds {before}");
+        assert!(used >= 0.15, "300 ms of spinning added {used} s of CPU time");
+        assert!(cores >= 0.5 && cores <= cpus + 0.5, "{cores} cores busy on {cpus} CPUs");
     }
 }
