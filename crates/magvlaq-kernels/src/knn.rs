@@ -127,13 +127,9 @@ pub fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usize, scor
         // SAFETY: the CPU features were detected by `Kernel::detect` (the only way to
         // get these variants); the shapes were checked above.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe {
-            x86::dot_block_avx512::<{ x86::ELEM_F32 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
+        Kernel::Avx512 => unsafe { x86::dot_block_avx512::<ELEM_F32>(queries, rows.as_ptr().cast(), n, dim, scores) },
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe {
-            x86::dot_block_avx2::<{ x86::ELEM_F32 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
+        Kernel::Avx2Fma => unsafe { x86::dot_block_avx2::<ELEM_F32>(queries, rows.as_ptr().cast(), n, dim, scores) },
         Kernel::Portable => {
             for (q, out) in queries.chunks_exact(dim).zip(scores.chunks_exact_mut(n)) {
                 for (r, s) in rows.chunks_exact(dim).zip(out) {
@@ -150,23 +146,7 @@ pub fn dot_block(kernel: Kernel, queries: &[f32], rows: &[f32], dim: usize, scor
 /// # Panics
 /// When the shapes do not match (as [`dot_block`]) or `kernel.reads_f16()` is false.
 pub fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, scores: &mut [f32]) {
-    assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
-    let (m, n) = (queries.len() / dim, rows.len() / dim);
-    assert_eq!(scores.len(), m * n, "score block shape");
-    assert!(kernel.reads_f16(), "kernel {kernel:?} does not read f16");
-    match kernel {
-        // SAFETY: features detected by `Kernel::detect` (AVX-512F; or AVX2, FMA and
-        // F16C), shapes checked above.
-        #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe {
-            x86::dot_block_avx512::<{ x86::ELEM_F16 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
-        #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe {
-            x86::dot_block_avx2::<{ x86::ELEM_F16 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
-        Kernel::Portable => {}
-    }
+    narrow_block::<ELEM_F16>(kernel, queries, rows.as_ptr().cast(), rows.len(), dim, scores);
 }
 
 /// As [`dot_block`] with int8 rows `[n, dim]` and one scale per row `[n]` (the
@@ -179,29 +159,46 @@ pub fn dot_block_f16(kernel: Kernel, queries: &[f32], rows: &[f16], dim: usize, 
 /// When the shapes do not match (as [`dot_block`], and `scales` one per row) or
 /// `kernel.reads_f16()` is false (the same kernels read int8).
 pub fn dot_block_i8(kernel: Kernel, queries: &[f32], rows: &[i8], scales: &[f32], dim: usize, scores: &mut [f32]) {
-    assert!(dim > 0 && queries.len().is_multiple_of(dim) && rows.len().is_multiple_of(dim), "block shapes");
-    let (m, n) = (queries.len() / dim, rows.len() / dim);
-    assert_eq!(scores.len(), m * n, "score block shape");
-    assert_eq!(scales.len(), n, "one scale per row");
-    assert!(kernel.reads_f16(), "kernel {kernel:?} does not read int8");
-    match kernel {
-        // SAFETY: features detected by `Kernel::detect` (AVX-512F; or AVX2 and FMA),
-        // shapes checked above.
-        #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe {
-            x86::dot_block_avx512::<{ x86::ELEM_I8 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
-        #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe {
-            x86::dot_block_avx2::<{ x86::ELEM_I8 }>(queries, rows.as_ptr().cast(), n, dim, scores)
-        },
-        Kernel::Portable => {}
-    }
-    for out in scores.chunks_exact_mut(n) {
+    assert_eq!(scales.len() * dim, rows.len(), "one scale per row");
+    let n = narrow_block::<ELEM_I8>(kernel, queries, rows.as_ptr().cast(), rows.len(), dim, scores);
+    for out in scores.chunks_exact_mut(n.max(1)) {
         for (s, &scale) in out.iter_mut().zip(scales) {
             *s *= scale;
         }
     }
+}
+
+/// Row element types of the kernels' const parameter `E`.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+const ELEM_F32: u8 = 0;
+const ELEM_F16: u8 = 1;
+const ELEM_I8: u8 = 2;
+
+/// The shape checks and dispatch of the narrow-row kernels: `rows` points at `len`
+/// elements of type `E` (`[n, dim]`); returns `n`.
+fn narrow_block<const E: u8>(
+    kernel: Kernel,
+    queries: &[f32],
+    rows: *const u8,
+    len: usize,
+    dim: usize,
+    scores: &mut [f32],
+) -> usize {
+    assert!(dim > 0 && queries.len().is_multiple_of(dim) && len.is_multiple_of(dim), "block shapes");
+    let (m, n) = (queries.len() / dim, len / dim);
+    assert_eq!(scores.len(), m * n, "score block shape");
+    assert!(kernel.reads_f16(), "kernel {kernel:?} does not read narrow rows");
+    match kernel {
+        // SAFETY: features detected by `Kernel::detect` (AVX-512F; or AVX2, FMA and
+        // F16C); `rows` holds `len` elements of type `E` (the callers' slices), shapes
+        // checked above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { x86::dot_block_avx512::<E>(queries, rows, n, dim, scores) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe { x86::dot_block_avx2::<E>(queries, rows, n, dim, scores) },
+        Kernel::Portable => {}
+    }
+    n
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -209,10 +206,7 @@ mod x86 {
     #![allow(clippy::needless_range_loop)]
     use std::arch::x86_64::*;
 
-    /// Row element types of the kernels' const parameter `E`.
-    pub(super) const ELEM_F32: u8 = 0;
-    pub(super) const ELEM_F16: u8 = 1;
-    pub(super) const ELEM_I8: u8 = 2;
+    use super::{ELEM_F16, ELEM_I8};
 
     /// Bytes per row element of type `E`.
     const fn elem_size(e: u8) -> usize {

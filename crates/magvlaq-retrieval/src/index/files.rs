@@ -90,13 +90,20 @@ impl Values {
                 scales.extend_from_slice(bs);
             }
             (_, other) => {
-                let dim = match (&*self, other) {
-                    (Self::I8 { dim, .. }, _) | (_, Self::I8 { dim, .. }) => *dim,
-                    _ => 1,
-                };
+                // Mixed types: through f32 rows of the int8 side's width (any width
+                // serves f32 and f16).
+                let dim = [&*self, other].iter().find_map(|v| v.row_width()).unwrap_or(1);
                 let wide: Vec<f32> = (0..other.len() / dim).flat_map(|r| other.row_f32(r, dim)).collect();
                 self.extend_f32(&wide);
             }
+        }
+    }
+
+    /// The row width the values carry (int8 only).
+    fn row_width(&self) -> Option<usize> {
+        match self {
+            Self::I8 { dim, .. } => Some(*dim),
+            _ => None,
         }
     }
 

@@ -213,6 +213,29 @@ fn to_f16(v: &[f32]) -> Vec<half::f16> {
     v.iter().map(|&x| half::f16::from_f32(x)).collect()
 }
 
+/// `rows` (f16 or int8) searched on both paths equal the brute force over `db`, their
+/// values as f32, for a few query batches and both metrics.
+fn assert_narrow_rows_equal_brute_force(rows: RowData<'_>, db: &[f32], n: usize, dim: usize, rng: &mut XorShift) {
+    let norms = squared_norms_rows(rows, dim).unwrap();
+    assert_eq!(norms, squared_norms_rows(RowData::F32(db), dim).unwrap());
+    for q in [1, 3, 17, 40] {
+        let qs = rng.small_ints(q * dim);
+        for metric in [Metric::L2, Metric::InnerProduct] {
+            let want = brute_force_knn(view(db, dim), view(&qs, dim), 10, metric).unwrap();
+            for stream_max_queries in [0, 64] {
+                let c = KnnConfig {
+                    stream_max_queries,
+                    block_rows: 100,
+                    threads: Some(2),
+                    ..KnnConfig::with_metric(metric)
+                };
+                let got = exact_knn_rows(rows, dim, &norms, view(&qs, dim), 10, &c).unwrap();
+                assert_eq!(got, want, "n={n} dim={dim} q={q} {metric:?} stream<={stream_max_queries}");
+            }
+        }
+    }
+}
+
 /// f16 rows, both paths: equal to the brute force on the f16 values widened to f32
 /// (integer and quarter values are exact in f16 and in every f32 product and sum).
 #[test]
@@ -221,23 +244,7 @@ fn f16_rows_equal_brute_force_on_rounded_values() {
     for &(n, dim) in &[(3, 7), (4100, 24), (1500, 65)] {
         let db: Vec<f32> = rng.small_ints(n * dim).iter().map(|v| v * 0.25).collect();
         let h = to_f16(&db);
-        let norms = squared_norms_rows(RowData::F16(&h), dim).unwrap();
-        for q in [1, 3, 17, 40] {
-            let qs = rng.small_ints(q * dim);
-            for metric in [Metric::L2, Metric::InnerProduct] {
-                let want = brute_force_knn(view(&db, dim), view(&qs, dim), 10, metric).unwrap();
-                for stream_max_queries in [0, 64] {
-                    let c = KnnConfig {
-                        stream_max_queries,
-                        block_rows: 100,
-                        threads: Some(2),
-                        ..KnnConfig::with_metric(metric)
-                    };
-                    let got = exact_knn_rows(RowData::F16(&h), dim, &norms, view(&qs, dim), 10, &c).unwrap();
-                    assert_eq!(got, want, "n={n} dim={dim} q={q} {metric:?} stream<={stream_max_queries}");
-                }
-            }
-        }
+        assert_narrow_rows_equal_brute_force(RowData::F16(&h), &db, n, dim, &mut rng);
     }
 }
 
@@ -274,25 +281,7 @@ fn i8_rows_equal_brute_force_on_dequantised_values() {
         let q8: Vec<i8> = rng.small_ints(n * dim).iter().map(|&v| v as i8).collect();
         let scales: Vec<f32> = (0..n).map(|j| [1.0, 0.5, 0.25, 2.0][j % 4]).collect();
         let db: Vec<f32> = q8.iter().enumerate().map(|(i, &b)| b as f32 * scales[i / dim]).collect();
-        let rows = RowData::I8 { q: &q8, scales: &scales };
-        let norms = squared_norms_rows(rows, dim).unwrap();
-        assert_eq!(norms, squared_norms_rows(RowData::F32(&db), dim).unwrap());
-        for q in [1, 3, 17, 40] {
-            let qs = rng.small_ints(q * dim);
-            for metric in [Metric::L2, Metric::InnerProduct] {
-                let want = brute_force_knn(view(&db, dim), view(&qs, dim), 10, metric).unwrap();
-                for stream_max_queries in [0, 64] {
-                    let c = KnnConfig {
-                        stream_max_queries,
-                        block_rows: 100,
-                        threads: Some(2),
-                        ..KnnConfig::with_metric(metric)
-                    };
-                    let got = exact_knn_rows(rows, dim, &norms, view(&qs, dim), 10, &c).unwrap();
-                    assert_eq!(got, want, "n={n} dim={dim} q={q} {metric:?} stream<={stream_max_queries}");
-                }
-            }
-        }
+        assert_narrow_rows_equal_brute_force(RowData::I8 { q: &q8, scales: &scales }, &db, n, dim, &mut rng);
     }
 }
 
