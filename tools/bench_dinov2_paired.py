@@ -12,7 +12,9 @@ the median of those ratios is the figure to quote, their spread shows how far to
     tools/bench_dinov2_paired.py [PAIRS=12] [BURN_CASE=train-s-cached] [TORCH_CASE=train-s]
 
 TORCH_CASE `burn:<case>` pairs two burn cases instead (fwd-s-bf16 against burn:fwd-s:
-the bf16 path against f32 in the same pairing).
+the bf16 path against f32 in the same pairing); with `DINOV2_BENCH_BASELINE=<binary>` that
+side runs another build's bench binary (a copy of an older commit's), to pair a change
+against what it replaces.
 
 The burn benchmark binary must be built first (tools/bench_dinov2.sh builds it; or
 `cargo bench -p magvlaq-train --bench dinov2 --no-run`); its path is
@@ -83,7 +85,8 @@ def main():
     burn = Side("burn", [exe], burn_case, {"GLIBC_TUNABLES": tunables} if tunables else {})
     if torch_case.startswith("burn:"):
         torch_case = torch_case[len("burn:"):]
-        torch = Side("burn-b", [exe], torch_case, {"GLIBC_TUNABLES": tunables} if tunables else {})
+        baseline = os.environ.get("DINOV2_BENCH_BASELINE", exe)
+        torch = Side("burn-b", [baseline], torch_case, {"GLIBC_TUNABLES": tunables} if tunables else {})
     else:
         torch = Side("torch", [sys.executable, os.path.join(ROOT, "tools", "bench_dinov2_torch.py")],
                      torch_case, {})

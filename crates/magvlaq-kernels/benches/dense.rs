@@ -3,9 +3,10 @@
 //!
 //! - `floor`: `gemm` on a 2048^3 f32 product, the best of the repetitions, in GFLOP/s.
 //!   The ViT-S forward's f32 floor is its 12.2 GFLOP per image at that rate.
-//! - each shape: f32 (`DenseLinear::forward_into`, `gemm`) and bf16
-//!   (`PackedBf16::product`), interleaved, best of the repetitions, and the ratio
-//!   bf16 / f32 in this one process.
+//! - each shape: f32 (`DenseLinear::forward_into` on unpacked weights, `gemm`), bf16
+//!   (`PackedBf16::product`) and packed f32 (`PackedF32::product`, the AVX2 path of
+//!   prepacked layers), interleaved, best of the repetitions, the ratio bf16 / f32 and the
+//!   median over repetitions of packed-f32 / f32, in this one process.
 //!
 //! Run: `cargo bench -p magvlaq-kernels --bench dense` (`DENSE_BENCH_REPS`, default 10).
 
@@ -13,6 +14,7 @@ use std::time::Instant;
 
 use magvlaq_kernels::bf16::{self, PackedBf16};
 use magvlaq_kernels::cpu;
+use magvlaq_kernels::packed::PackedF32;
 use magvlaq_kernels::rows::DenseLinear;
 
 /// Side of the square floor product.
@@ -71,21 +73,33 @@ fn main() {
         let bias = values(n, 5);
         let dense = DenseLinear::new(w.clone(), Some(bias.clone()), k, n).expect("shape");
         let packed = PackedBf16::new(&w, k, n);
+        let packed32 = PackedF32::new(&w, k, n);
         let mut out32 = Vec::new();
         let mut out16 = vec![0f32; ROWS * n];
-        let (mut t32, mut t16) = (f64::INFINITY, f64::INFINITY);
+        let mut outp = vec![0f32; ROWS * n];
+        let (mut t32, mut t16, mut tp) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
+        let mut ratios = Vec::new();
         for _ in 0..reps {
-            t32 = t32.min(best(1, || dense.forward_into(&x, &mut out32)));
+            let a = best(1, || dense.forward_into(&x, &mut out32));
+            t32 = t32.min(a);
             t16 = t16.min(best(1, || packed.product(&x, Some(&bias), &mut out16, false)));
+            let b = best(1, || packed32.product(&x, Some(&bias), &mut outp, false));
+            tp = tp.min(b);
+            ratios.push(b / a);
         }
+        ratios.sort_by(f64::total_cmp);
+        let packed_ratio = ratios[ratios.len() / 2];
         total = (total.0 + t32, total.1 + t16);
         let gf = |t: f64| 2.0 * (ROWS * k * n) as f64 / t / 1e9;
         println!(
-            "case={name} rows={ROWS} k={k} n={n} f32_ms={:.2} bf16_ms={:.2} f32_gflops={:.1} bf16_gflops={:.1} ratio={:.3}",
+            "case={name} rows={ROWS} k={k} n={n} f32_ms={:.2} bf16_ms={:.2} packed_f32_ms={:.2} f32_gflops={:.1} \
+             bf16_gflops={:.1} packed_f32_gflops={:.1} ratio={:.3} packed_f32_ratio={packed_ratio:.3}",
             t32 * 1e3,
             t16 * 1e3,
+            tp * 1e3,
             gf(t32),
             gf(t16),
+            gf(tp),
             t16 / t32
         );
     }

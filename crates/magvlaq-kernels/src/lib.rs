@@ -13,6 +13,7 @@
 //!   dense layer [`rows::DenseLinear`].
 //! - [`knn`]: register-tiled dot blocks of queries against database rows (f32 and f16).
 //! - [`bf16`]: bf16 matrix products for frozen inference (AVX512-BF16, or emulated).
+//! - [`packed`]: f32 products against a weight packed once (frozen layers, AVX2 + FMA).
 //!
 //! The `unsafe` surface: the `#[target_feature]` kernels (each called only after
 //! [`cpu::isa`] found its features), raw views into buffers (each block states the
@@ -26,6 +27,7 @@ pub mod bf16;
 pub mod gemm;
 pub mod grad;
 pub mod knn;
+pub mod packed;
 pub mod rows;
 
 pub use attention::{patch_attention, patch_attention_into, patch_attention_with, Kernel, PatchGroup};

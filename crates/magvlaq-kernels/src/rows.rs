@@ -9,6 +9,7 @@ use std::mem::MaybeUninit;
 use crate::bf16::PackedBf16;
 use crate::fresh;
 use crate::gemm::{self, Threads, View, ViewMut};
+use crate::packed::PackedF32;
 
 multiversion!(layer_norm_rows_v => layer_norm_rows(yo: &mut [f32], xi: &[f32], gamma: &[f32], beta: Option<&[f32]>, eps: f64));
 multiversion!(gelu_slice_v => gelu_slice(chunk: &mut [f32]));
@@ -64,10 +65,11 @@ pub fn sized(v: &mut Vec<f32>, n: usize) {
 }
 
 /// A linear layer (a snapshot of a model's): `y = x W + b`, W `[d_in, d_out]` row-major;
-/// in f32, or in bf16 after [`to_bf16`](DenseLinear::to_bf16).
+/// in f32 (through `gemm`, or against a weight packed once after
+/// [`prepack`](DenseLinear::prepack)), or in bf16 after [`to_bf16`](DenseLinear::to_bf16).
 #[derive(Debug, Clone)]
 pub struct DenseLinear {
-    /// `[d_in, d_out]` (empty once the layer runs in bf16).
+    /// `[d_in, d_out]` (empty once the layer runs in bf16 or prepacked).
     pub weight: Vec<f32>,
     /// `[d_out]`.
     pub bias: Option<Vec<f32>>,
@@ -77,6 +79,8 @@ pub struct DenseLinear {
     pub d_out: usize,
     /// The weight packed for bf16 products, when the layer runs in bf16.
     pub bf16: Option<PackedBf16>,
+    /// The weight packed for f32 products, after [`prepack`](DenseLinear::prepack).
+    pub packed: Option<PackedF32>,
 }
 
 impl DenseLinear {
@@ -84,13 +88,25 @@ impl DenseLinear {
     /// when the lengths do not fit that shape.
     pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Option<Self> {
         let fits = weight.len() == d_in * d_out && bias.as_ref().is_none_or(|b| b.len() == d_out);
-        fits.then_some(Self { weight, bias, d_in, d_out, bf16: None })
+        fits.then_some(Self { weight, bias, d_in, d_out, bf16: None, packed: None })
+    }
+
+    /// Packs the f32 weight once for the products to come, where that is faster on this
+    /// CPU ([`crate::packed::preferred`]: AVX2 + FMA without AVX-512), and releases the
+    /// row-major copy; elsewhere (and in bf16) nothing changes. For frozen layers: apply
+    /// output scales first.
+    pub fn prepack(&mut self) {
+        if self.bf16.is_none() && self.packed.is_none() && crate::packed::preferred() {
+            self.packed = Some(PackedF32::new(&self.weight, self.d_in, self.d_out));
+            self.weight = Vec::new();
+        }
     }
 
     /// Runs the layer in bf16 from now on ([`crate::bf16`]: the weight and each input
     /// rounded to bf16, sums in f32); the f32 weight is released. Apply output scales
     /// ([`scale_outputs`](Self::scale_outputs)) first.
     pub fn to_bf16(&mut self) {
+        assert!(self.packed.is_none(), "to_bf16 after prepack");
         if self.bf16.is_none() {
             self.bf16 = Some(PackedBf16::new(&self.weight, self.d_in, self.d_out));
             self.weight = Vec::new();
@@ -102,7 +118,7 @@ impl DenseLinear {
     /// # Panics
     /// On a layer already in bf16 (its f32 weight is gone): scale first.
     pub fn scale_outputs(&mut self, scale: &[f32]) {
-        assert!(self.bf16.is_none(), "scale_outputs after to_bf16");
+        assert!(self.bf16.is_none() && self.packed.is_none(), "scale_outputs after to_bf16 or prepack");
         scale_cols(&mut self.weight, scale);
         if let Some(b) = &mut self.bias {
             scale_cols(b, scale);
@@ -124,6 +140,11 @@ impl DenseLinear {
             packed.product(x, self.bias.as_deref(), out, false);
             return;
         }
+        if let Some(packed) = &self.packed {
+            sized(out, rows * self.d_out);
+            packed.product(x, self.bias.as_deref(), out, false);
+            return;
+        }
         match &self.bias {
             Some(b) => linear_bias_into(x, &self.weight, b, out),
             None => {
@@ -137,6 +158,10 @@ impl DenseLinear {
     /// dst += x W + b. x: [rows, d_in], dst: [rows, d_out]
     pub fn forward_add(&self, x: &[f32], dst: &mut [f32]) {
         if let Some(packed) = &self.bf16 {
+            packed.product(x, self.bias.as_deref(), dst, true);
+            return;
+        }
+        if let Some(packed) = &self.packed {
             packed.product(x, self.bias.as_deref(), dst, true);
             return;
         }
@@ -498,6 +523,31 @@ mod tests {
                 assert!((residual[i * n + j] - (1.0 + scale[j] * want)).abs() < 1e-4);
             }
         }
+    }
+
+    /// A prepacked layer gives the unpacked layer's outputs in both forms (the packed path
+    /// where this CPU prefers it, else the same gemm path: the test holds either way and
+    /// says which it ran).
+    #[test]
+    fn prepacked_layer_equals_the_unpacked_one() {
+        let (m, k, n) = (45, 400, 40);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 5.3).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32 - 5.0) / 71.0).collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 / 10.0).collect();
+        let plain = DenseLinear::new(w.clone(), Some(b.clone()), k, n).expect("shape");
+        let mut packed = plain.clone();
+        packed.prepack();
+        assert_eq!(packed.packed.is_some(), crate::packed::preferred());
+        assert_eq!(packed.weight.is_empty(), crate::packed::preferred());
+        let (y, yp) = (plain.forward(&a), packed.forward(&a));
+        let mut r = vec![1.0f32; m * n];
+        let mut rp = r.clone();
+        plain.forward_add(&a, &mut r);
+        packed.forward_add(&a, &mut rp);
+        for (got, want) in yp.iter().zip(&y).chain(rp.iter().zip(&r)) {
+            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+        }
+        println!("prepacked layer: packed path {}", packed.packed.is_some());
     }
 
     /// A layer in bf16 gives the bf16 product of its (scaled) weight, in both forms.

@@ -30,6 +30,7 @@ use magvlaq_data::imageio::hconcat;
 use magvlaq_data::lidar::UtoniaInputConfig;
 use magvlaq_geo::{utm_to_latlon, Utm};
 use magvlaq_model::embed::{colour_from_camera, scan_input};
+use magvlaq_model::encoders::FrozenPrecision;
 use magvlaq_model::magvlaq::WeightsResolver;
 use magvlaq_retrieval::index::{zone_label, Index, SearchMode};
 use magvlaq_retrieval::Descriptors;
@@ -70,6 +71,9 @@ pub struct LocalizerOptions {
     pub camera: CameraModel,
     /// Sampling and channels; the voxel size is always the model's (`lidar.voxel_m`).
     pub lidar: UtoniaInputConfig,
+    /// The frozen encoders' arithmetic, applied by [`Localizer::load`] (None: the
+    /// checkpoint config's).
+    pub frozen_precision: Option<FrozenPrecision>,
 }
 
 impl Default for LocalizerOptions {
@@ -82,6 +86,7 @@ impl Default for LocalizerOptions {
             calib: None,
             camera: CameraModel::Perspective,
             lidar: UtoniaInputConfig::default(),
+            frozen_precision: None,
         }
     }
 }
@@ -95,7 +100,8 @@ pub struct Localizer {
 
 impl Localizer {
     /// Opens (and verifies) the index, refuses a checkpoint of another model before
-    /// loading it, then loads the model (`resolve`: see [`TrainedModel::load`]).
+    /// loading it, then loads the model (`resolve`: see [`TrainedModel::load`]) with
+    /// `opts.frozen_precision` applied.
     pub fn load(
         index: &Path,
         checkpoint: &Path,
@@ -105,7 +111,10 @@ impl Localizer {
         let index = Index::open(index)?;
         let (_, stamp) = checkpoint_stamp(checkpoint)?;
         index.require_model(&stamp.hash)?;
-        let model = TrainedModel::load(checkpoint, resolve, &Device::flex())?;
+        let mut model = TrainedModel::load(checkpoint, resolve, &Device::flex())?;
+        if let Some(precision) = opts.frozen_precision {
+            model = model.with_frozen_precision(precision);
+        }
         Self::new(model, index, opts)
     }
 

@@ -1,10 +1,17 @@
 //! Utonia forward (and last-stage backward) on a synthetic 64-beam LiDAR scan.
 //!
 //! `cargo run --release -p magvlaq-model --example utonia_bench --
-//! [preset] [--backward] [--profile] [--bf16]` with preset `base`, `base-mag-vlaq` (default),
-//! `small` or `tiny`. Prints the voxels after sampling and per stage, the time of each
-//! phase and the peak resident memory; `--profile` times the parts of one block per stage;
-//! `--bf16` runs the frozen blocks' dense layers in bf16 (`lidar.frozen_precision`).
+//! [preset] [--backward] [--profile] [--bf16] [--dump FILE]` with preset `base`,
+//! `base-mag-vlaq` (default), `small` or `tiny`. Prints the voxels after sampling and per
+//! stage, the time of each phase and the peak resident memory; `--profile` times the parts
+//! of one block per stage; `--bf16` runs the frozen blocks' dense layers in bf16
+//! (`lidar.frozen_precision`); `--dump FILE` writes the sampled scan (`coord [M, 3]`,
+//! `grid_coord [M, 3]`, `feat [M, 9]`, f32) as safetensors for
+//! `tools/bench_utonia_official.py`, which runs the official model on the same voxels.
+//!
+//! Each timed run builds the geometry (serialisation, patches, neighbour pairs: what the
+//! official model does inside its forward) and then encodes; `total` is the sum, the
+//! figure to set beside the official forward.
 
 use std::time::Instant;
 
@@ -14,6 +21,7 @@ use magvlaq_model::burn::tensor::activation::gelu;
 use magvlaq_model::burn::tensor::{Device, Tensor};
 use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
 use magvlaq_model::encoders::FrozenPrecision;
+use magvlaq_model::weights::{write_safetensors, RawTensor, StateDict};
 
 /// HDL-64E-like geometry: 64 beams from +2 to -24.8 degrees, 2048 azimuth steps.
 const BEAMS: usize = 64;
@@ -78,6 +86,19 @@ fn scan() -> Vec<[f32; 3]> {
     pts
 }
 
+/// Writes the sampled scan for the official model (grid coordinates as exact f32 values).
+fn dump(path: &std::path::Path, input: &magvlaq_data::lidar::UtoniaInput) -> Result<(), Box<dyn std::error::Error>> {
+    let m = input.len();
+    let tensor = |data: Vec<f32>, c: usize| RawTensor { shape: vec![m, c], data };
+    let mut dict = StateDict::new();
+    dict.insert("coord".into(), tensor(input.coord.iter().flatten().copied().collect(), 3));
+    dict.insert("grid_coord".into(), tensor(input.grid.iter().flatten().map(|&g| g as f32).collect(), 3));
+    dict.insert("feat".into(), tensor(input.feat.iter().flatten().copied().collect(), input.feat[0].len()));
+    write_safetensors(path, &dict)?;
+    println!("wrote the sampled scan to {}", path.display());
+    Ok(())
+}
+
 fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     status
@@ -137,7 +158,8 @@ fn profile(model: &Utonia, batch: &UtoniaBatch) {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let preset = match args.iter().find(|a| !a.starts_with("--")).map(String::as_str) {
+    let dump_file = args.iter().position(|a| a == "--dump").and_then(|i| args.get(i + 1));
+    let preset = match args.iter().find(|a| !a.starts_with("--") && Some(*a) != dump_file).map(String::as_str) {
         Some("base") => UtoniaPreset::Base,
         Some("small") => UtoniaPreset::Small,
         Some("tiny") => UtoniaPreset::Tiny,
@@ -160,6 +182,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         input.len(),
         t.elapsed().as_secs_f64()
     );
+    if let Some(i) = args.iter().position(|a| a == "--dump") {
+        let path = args.get(i + 1).ok_or("--dump needs a file")?;
+        dump(std::path::Path::new(path), &input)?;
+    }
 
     let config = UtoniaConfig::preset(preset);
     let stages = config.stages();
@@ -179,12 +205,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     for run in 0..3 {
         let (t, cpu) = (Instant::now(), magvlaq_model::memory::cpu_seconds());
+        let batch = UtoniaBatch::new(std::slice::from_ref(&input), &config, stages, &device)?;
+        let geometry = t.elapsed().as_secs_f64();
         let out = encoder.encode(&batch)?;
         let feat = out[0].feat.clone();
         let sum: f32 = feat.clone().sum().into_scalar();
         let wall = t.elapsed().as_secs_f64();
         println!(
-            "forward {run}: {wall:.2} s, {:.2} cores busy (checksum {sum:.3})",
+            "forward {run}: geometry {geometry:.2} s + encode {:.2} s = total {wall:.2} s, {:.2} cores busy \
+             (checksum {sum:.3})",
+            wall - geometry,
             (magvlaq_model::memory::cpu_seconds() - cpu) / wall
         );
         if backward {

@@ -8,11 +8,8 @@ use magvlaq_data::calib::Kitti360Calib;
 use magvlaq_data::types::PointFormat;
 use magvlaq_data::{DatasetConfig, DatasetKind, MapSelection, Split};
 use magvlaq_localize::evaluate::localize_split;
-use magvlaq_localize::{
-    CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput, TrainedModel,
-};
-use magvlaq_model::burn::tensor::Device;
-use magvlaq_retrieval::index::{Index, SearchMode};
+use magvlaq_localize::{CameraModel, DecodeLimits, Localization, Localizer, LocalizerOptions, QueryInput};
+use magvlaq_retrieval::index::SearchMode;
 
 use crate::ui::Ui;
 
@@ -66,17 +63,10 @@ impl LocalizerArgs {
             consensus_radius_m: self.consensus_radius,
             calib,
             camera: if self.fisheye { CameraModel::FisheyePair } else { CameraModel::Perspective },
+            frozen_precision: self.precision.frozen_precision,
             ..Default::default()
         };
-        let open = || -> Result<Localizer> {
-            let index = Index::open(&self.index)?;
-            // Checked before the model loads (as `Localizer::load` does).
-            let (_, stamp) = magvlaq_localize::checkpoint_stamp(&self.checkpoint)?;
-            index.require_model(&stamp.hash)?;
-            let model = TrainedModel::load(&self.checkpoint, Some(&super::embed::resolve_weights), &Device::flex())?;
-            Ok(Localizer::new(self.precision.apply(model), index, opts)?)
-        };
-        open().with_context(|| {
+        Localizer::load(&self.index, &self.checkpoint, Some(&super::embed::resolve_weights), opts).with_context(|| {
             format!("opening the index {} with the checkpoint {}", self.index.display(), self.checkpoint.display())
         })
     }

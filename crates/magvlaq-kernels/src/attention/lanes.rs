@@ -1,6 +1,6 @@
-//! The vector attention kernels, written once: `lane_kernel!` expands to the kernel for one
-//! x86-64 vector width (the AVX-512 one in [`super::avx512`], the AVX2 + FMA one in
-//! [`super::avx2`]). One query row per vector lane, so every step is a full-width vertical
+//! The lane attention kernel, written once for any x86-64 vector width: `lane_kernel!`
+//! expands to the AVX-512 kernel of [`super::avx512`] (the AVX2 + FMA one,
+//! [`super::avx2`], is register-tiled instead; it shares `vector_exp_neg!`). One query row per vector lane, so every step is a full-width vertical
 //! operation:
 //!
 //! 1. `Q^T` of a block of `LANES` rows (`[d][LANES]`, scaled by `1/sqrt(d)`) is loaded into
@@ -12,7 +12,8 @@
 //!    dims held in registers; then `O^T / sum` is transposed into the output.
 //!
 //! The chunk widths follow the register file: AVX-512's 32 registers hold 18 query dims
-//! (a Utonia head) and 8 accumulators; AVX2's 16 hold 8 and 4.
+//! (a Utonia head) and 8 accumulators. (With AVX2's 16 registers the same scheme holds 8
+//! dims and 4 accumulators, too few chains to hide the FMA latency: see `avx2`.)
 
 /// Calls `$f::<TC>($args)` for a chunk width `$tc` of a kernel's `CHUNKS`.
 macro_rules! by_chunk {
@@ -24,6 +25,42 @@ macro_rules! by_chunk {
             4 => $f::<4>($($arg),*),
             2 => $f::<2>($($arg),*),
             _ => $f::<1>($($arg),*),
+        }
+    };
+}
+
+/// Expands to `fn exp_neg(x: $v) -> $v`: e^x for x <= 0 on every lane, the Cephes
+/// polynomial of the portable kernel on one vector width (shared by the lane kernels and
+/// the tiled AVX2 one).
+macro_rules! vector_exp_neg {
+    (
+        feature: $feature:literal, vector: $v:ty,
+        ops: {
+            set1: $set1:ident, add: $add:ident, sub: $sub:ident, mul: $mul:ident, max: $max:ident,
+            fmadd: $fmadd:ident, fnmadd: $fnmadd:ident,
+            add_i32: $add_i32:ident, sub_i32: $sub_i32:ident, set1_i32: $set1_i32:ident,
+            slli_i32: $slli_i32:ident, shift: $shift:ty, as_bits: $as_bits:ident, from_bits: $from_bits:ident
+        }
+    ) => {
+        /// e^x for x <= 0 on every lane.
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn exp_neg(x: $v) -> $v {
+            use super::portable::{EXP_BIAS, EXP_MIN, EXP_POLY, LN2_HI, LN2_LO, LOG2E, MANTISSA_BITS, ROUND_MAGIC};
+            let x = $max(x, $set1(EXP_MIN));
+            let magic = $set1(ROUND_MAGIC);
+            let t = $fmadd(x, $set1(LOG2E), magic);
+            let n = $sub(t, magic);
+            let r = $fnmadd(n, $set1(LN2_HI), x);
+            let r = $fnmadd(n, $set1(LN2_LO), r);
+            let mut p = $set1(EXP_POLY[0]);
+            for c in &EXP_POLY[1..] {
+                p = $fmadd(p, r, $set1(*c));
+            }
+            let e = $add($fmadd($mul(p, r), r, r), $set1(1.0));
+            let bits = $sub_i32($as_bits(t), $set1_i32(ROUND_MAGIC.to_bits() as i32));
+            let scale = $slli_i32::<{ MANTISSA_BITS as $shift }>($add_i32(bits, $set1_i32(EXP_BIAS as i32)));
+            $mul(e, $from_bits(scale))
         }
     };
 }
@@ -49,7 +86,6 @@ macro_rules! lane_kernel {
             slli_i32: $slli_i32:ident, shift: $shift:ty, as_bits: $as_bits:ident, from_bits: $from_bits:ident
         }
     ) => {
-        use super::portable::{EXP_BIAS, EXP_MIN, EXP_POLY, LN2_HI, LN2_LO, LOG2E, MANTISSA_BITS, ROUND_MAGIC};
         use super::Job;
 
         /// Query rows per block: one per vector lane.
@@ -77,24 +113,13 @@ macro_rules! lane_kernel {
             }
         }
 
-        /// e^x for x <= 0 on every lane (the Cephes polynomial of the portable kernel).
-        #[inline]
-        #[target_feature(enable = $feature)]
-        fn exp_neg(x: $v) -> $v {
-            let x = $max(x, $set1(EXP_MIN));
-            let magic = $set1(ROUND_MAGIC);
-            let t = $fmadd(x, $set1(LOG2E), magic);
-            let n = $sub(t, magic);
-            let r = $fnmadd(n, $set1(LN2_HI), x);
-            let r = $fnmadd(n, $set1(LN2_LO), r);
-            let mut p = $set1(EXP_POLY[0]);
-            for c in &EXP_POLY[1..] {
-                p = $fmadd(p, r, $set1(*c));
+        vector_exp_neg! {
+            feature: $feature, vector: $v,
+            ops: {
+                set1: $set1, add: $add, sub: $sub, mul: $mul, max: $max, fmadd: $fmadd, fnmadd: $fnmadd,
+                add_i32: $add_i32, sub_i32: $sub_i32, set1_i32: $set1_i32, slli_i32: $slli_i32, shift: $shift,
+                as_bits: $as_bits, from_bits: $from_bits
             }
-            let e = $add($fmadd($mul(p, r), r, r), $set1(1.0));
-            let bits = $sub_i32($as_bits(t), $set1_i32(ROUND_MAGIC.to_bits() as i32));
-            let scale = $slli_i32::<{ MANTISSA_BITS as $shift }>($add_i32(bits, $set1_i32(EXP_BIAS as i32)));
-            $mul(e, $from_bits(scale))
         }
 
         /// The chunk for the `rem` dims left: all of them where `EXACT_CHUNKS` has it, else

@@ -23,10 +23,13 @@ impl FrozenPrecision {
         *self == Self::default()
     }
 
-    /// Puts a dense layer snapshot into this precision.
+    /// Puts a dense layer snapshot into this precision: bf16, or f32 against a weight
+    /// packed once where the CPU runs that faster (`DenseLinear::prepack`: AVX2 + FMA
+    /// without AVX-512; same sums, in another order).
     pub fn apply(self, layer: &mut DenseLinear) {
-        if self == Self::Bf16 {
-            layer.to_bf16();
+        match self {
+            Self::Bf16 => layer.to_bf16(),
+            Self::F32 => layer.prepack(),
         }
     }
 
