@@ -29,6 +29,12 @@ includes serialisation and spconv's neighbour (indice) search, as utonia_bench's
 threads (REFERENCE.md section 4), which changes values, not the work done.
 
 Prints one line per run (`forward N: S s`) and `peak RSS N MiB`.
+
+`--save DIR` also writes the model's state dict (`DIR/official_weights.safetensors`) and
+the last stage of one forward on one thread (`DIR/official_output.safetensors`: `feat`,
+`grid_coord`); `utonia_bench base --weights DIR/official_weights.safetensors --compare
+DIR/official_output.safetensors` then runs our encoder with the same weights on the same
+scan and prints the difference (the whole-model parity check).
 """
 import resource
 import sys
@@ -100,8 +106,35 @@ def allow_conv_bias_on_cpu():
     SparseConvolution.forward = forward
 
 
+def save_parity(model, data, save_dir):
+    """The state dict and one single-threaded forward's last stage, for utonia_bench."""
+    import os
+    from safetensors.torch import save_file
+    os.makedirs(save_dir, exist_ok=True)
+    state = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()
+             if v.dtype.is_floating_point}
+    weights = os.path.join(save_dir, "official_weights.safetensors")
+    save_file(state, weights)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        out = model(data())
+    torch.set_num_threads(threads)
+    output = os.path.join(save_dir, "official_output.safetensors")
+    save_file({"feat": out.feat.contiguous().float(),
+               "grid_coord": out.grid_coord.contiguous().float()}, output)
+    print(f"wrote {len(state)} tensors to {weights} and the last stage "
+          f"({out.feat.shape[0]} x {out.feat.shape[1]}) to {output}")
+
+
 def main():
-    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    save_dir = None
+    if "--save" in sys.argv:
+        i = sys.argv.index("--save")
+        if i + 1 >= len(sys.argv):
+            raise SystemExit("--save needs a directory")
+        save_dir = sys.argv[i + 1]
+    args = [a for a in sys.argv[1:] if not a.startswith("--") and a != save_dir]
     if len(args) < 2:
         raise SystemExit(__doc__)
     checkout, scan_path = args[0], args[1]
@@ -147,6 +180,9 @@ def main():
             "offset": torch.tensor([n], dtype=torch.int64),
             "grid_size": torch.tensor(GRID_SIZE),
         }
+
+    if save_dir is not None:
+        save_parity(model, data, save_dir)
 
     with torch.inference_mode():
         out = model(data())

@@ -9,6 +9,11 @@
 //! `grid_coord [M, 3]`, `feat [M, 9]`, f32) as safetensors for
 //! `tools/bench_utonia_official.py`, which runs the official model on the same voxels.
 //!
+//! `--weights FILE` loads a Utonia state dict (the official model's, as
+//! `tools/bench_utonia_official.py --save DIR` writes it) instead of the seeded random
+//! initialisation, and `--compare FILE` sets the last stage's output beside that script's
+//! (rows matched by grid coordinate): the whole-model parity check on the same scan.
+//!
 //! Each timed run builds the geometry (serialisation, patches, neighbour pairs: what the
 //! official model does inside its forward) and then encodes; `total` is the sum, the
 //! figure to set beside the official forward.
@@ -19,9 +24,11 @@ use magvlaq_data::lidar::{utonia_input, UtoniaInputConfig};
 use magvlaq_model::burn::module::{Module, ModuleVisitor, Param};
 use magvlaq_model::burn::tensor::activation::gelu;
 use magvlaq_model::burn::tensor::{Device, Tensor};
-use magvlaq_model::encoders::utonia::{Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset};
+use magvlaq_model::encoders::utonia::{
+    load_utonia, StageOutput, Utonia, UtoniaAdapt, UtoniaBatch, UtoniaConfig, UtoniaEncoder, UtoniaPreset,
+};
 use magvlaq_model::encoders::FrozenPrecision;
-use magvlaq_model::weights::{write_safetensors, RawTensor, StateDict};
+use magvlaq_model::weights::{read_state_dict, write_safetensors, RawTensor, StateDict};
 
 /// HDL-64E-like geometry: 64 beams from +2 to -24.8 degrees, 2048 azimuth steps.
 const BEAMS: usize = 64;
@@ -99,6 +106,50 @@ fn dump(path: &std::path::Path, input: &magvlaq_data::lidar::UtoniaInput) -> Res
     Ok(())
 }
 
+/// Sets our last stage beside the official one (`feat [M, C]`, `grid_coord [M, 3]` in
+/// `path`): rows matched by grid coordinate; prints the largest absolute difference, it
+/// over the largest official value, and the lowest row cosine.
+fn compare(path: &std::path::Path, ours: &StageOutput) -> Result<(), Box<dyn std::error::Error>> {
+    let theirs = read_state_dict(path)?;
+    let get = |key: &str| theirs.get(key).ok_or_else(|| format!("{}: no `{key}` tensor", path.display()));
+    let (feat, grid) = (get("feat")?, get("grid_coord")?);
+    let [m, c] = [feat.shape[0], feat.shape[1]];
+    let mine: Vec<f32> = ours.feat.clone().into_data().try_to_vec::<f32>().map_err(|e| format!("{e:?}"))?;
+    let our_c = ours.feat.dims()[1];
+    println!("compare: official {m} rows x {c}, ours {} rows x {our_c}", ours.grid.len());
+    if c != our_c || m != ours.grid.len() {
+        return Err("the official and our last stages differ in shape".into());
+    }
+    let row_of: std::collections::HashMap<[u32; 3], usize> =
+        ours.grid.iter().enumerate().map(|(i, g)| (*g, i)).collect();
+    let (mut max_abs, mut max_ref, mut min_cos, mut unmatched) = (0f64, 0f64, f64::INFINITY, 0usize);
+    for r in 0..m {
+        let key = [0, 1, 2].map(|j| grid.data[r * 3 + j] as u32);
+        let Some(&i) = row_of.get(&key) else {
+            unmatched += 1;
+            continue;
+        };
+        let (a, b) = (&feat.data[r * c..(r + 1) * c], &mine[i * c..(i + 1) * c]);
+        let (mut dot, mut na, mut nb) = (0f64, 0f64, 0f64);
+        for (&x, &y) in a.iter().zip(b) {
+            let (x, y) = (f64::from(x), f64::from(y));
+            max_abs = max_abs.max((x - y).abs());
+            max_ref = max_ref.max(x.abs());
+            dot += x * y;
+            na += x * x;
+            nb += y * y;
+        }
+        min_cos = min_cos.min(dot / (na.sqrt() * nb.sqrt()).max(f64::MIN_POSITIVE));
+    }
+    println!(
+        "compare: {} rows matched by grid ({unmatched} not), max |ours - official| {max_abs:.3e} \
+         ({:.3e} of the largest official value {max_ref:.3}), lowest row cosine {min_cos:.7}",
+        m - unmatched,
+        max_abs / max_ref.max(f64::MIN_POSITIVE)
+    );
+    Ok(())
+}
+
 fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     status
@@ -158,8 +209,9 @@ fn profile(model: &Utonia, batch: &UtoniaBatch) {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let dump_file = args.iter().position(|a| a == "--dump").and_then(|i| args.get(i + 1));
-    let preset = match args.iter().find(|a| !a.starts_with("--") && Some(*a) != dump_file).map(String::as_str) {
+    let value = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1));
+    let values = [value("--dump"), value("--weights"), value("--compare")];
+    let preset = match args.iter().find(|a| !a.starts_with("--") && !values.contains(&Some(*a))).map(String::as_str) {
         Some("base") => UtoniaPreset::Base,
         Some("small") => UtoniaPreset::Small,
         Some("tiny") => UtoniaPreset::Tiny,
@@ -191,7 +243,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let stages = config.stages();
     let device = if backward { Device::flex().autodiff() } else { Device::flex() };
     let t = Instant::now();
-    let model = Utonia::new(&config, 0, &device)?.with_frozen_precision(precision);
+    let mut model = Utonia::new(&config, 0, &device)?;
+    if let Some(path) = value("--weights") {
+        model = load_utonia(model, read_state_dict(std::path::Path::new(path))?)?;
+        println!("weights from {path}");
+    }
+    let model = model.with_frozen_precision(precision);
     let mode = if backward { UtoniaAdapt::LastStages(1) } else { UtoniaAdapt::Frozen };
     let encoder = UtoniaEncoder::new(model, mode, Some(vec![stages - 1]))?;
     encoder.visit(&mut Materialise);
@@ -210,6 +267,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let out = encoder.encode(&batch)?;
         let feat = out[0].feat.clone();
         let sum: f32 = feat.clone().sum().into_scalar();
+        if run == 0 {
+            if let Some(path) = value("--compare") {
+                compare(std::path::Path::new(path), &out[0])?;
+            }
+        }
         let wall = t.elapsed().as_secs_f64();
         println!(
             "forward {run}: geometry {geometry:.2} s + encode {:.2} s = total {wall:.2} s, {:.2} cores busy \

@@ -1,5 +1,7 @@
 //! Utonia parity with tools/utonia_reference.py (a torch forward written from the formulas
-//! of REFERENCE section 4) on a tiny random-weight model and two small clouds: every
+//! of REFERENCE section 4) and with the official Pointcept/Utonia code
+//! (tools/make_utonia_official_fixture.py: the forward only) on a tiny random-weight model
+//! and two small clouds: every
 //! stage's features, coordinates and voxels, the gradients, the released checkpoint
 //! layout (`.pth` with `state_dict`), safetensors round trips, key errors, presets and the
 //! adaptation modes.
@@ -95,6 +97,37 @@ fn every_stage_matches_the_reference() {
     let err = max_abs_diff(&values(single[2].feat.clone()), &io["single.stage2.feat"].data);
     eprintln!("single cloud stage 2: max |diff| {err:.2e}");
     assert!(err < FORWARD_TOL, "single cloud: {err}");
+}
+
+/// The same weights and clouds through the OFFICIAL Pointcept/Utonia code (its
+/// PointTransformerV3 on spconv's CPU convolutions, `tools/make_utonia_official_fixture.py`):
+/// every stage's voxels in the same order, the same pooled coordinates, and the features
+/// within the forward tolerance.
+#[test]
+fn every_stage_matches_the_official_code() {
+    let device = Device::flex();
+    let official = read_safetensors(&fixture("tiny.official.safetensors")).expect("official fixture");
+    let model = tiny(&device);
+    let outs = run(&model, &clouds(&io()), &device);
+    assert_eq!(outs.len(), 3);
+    for o in &outs {
+        let s = o.stage;
+        let feat = &official[&format!("stage{s}.feat")];
+        assert_eq!(feat.shape, vec![o.coord.len(), o.feat.dims()[1]], "stage {s} shape");
+        let grid: Vec<f32> = o.grid.iter().flatten().map(|&v| v as f32).collect();
+        assert_eq!(grid, official[&format!("stage{s}.grid")].data, "stage {s} voxels and their order");
+        let coord: Vec<f32> = o.coord.iter().flatten().copied().collect();
+        let coord_err = max_abs_diff(&coord, &official[&format!("stage{s}.coord")].data);
+        assert!(coord_err < 1e-6, "stage {s} pooled coordinates: {coord_err}");
+        // The official batch index of each voxel against our cloud ranges.
+        let batch = &official[&format!("stage{s}.batch")].data;
+        for cloud in 0..o.offsets.len() {
+            assert!(o.cloud_range(cloud).all(|i| batch[i] as usize == cloud), "stage {s} cloud {cloud}");
+        }
+        let err = max_abs_diff(&values(o.feat.clone()), &feat.data);
+        eprintln!("stage {s} against the official code: {} voxels, max |diff| {err:.2e}", o.coord.len());
+        assert!(err < FORWARD_TOL, "stage {s} features against the official code: {err}");
+    }
 }
 
 /// Torch `[out, in]` gradient as our `[in, out]`.
