@@ -58,20 +58,7 @@ macro_rules! by_tile {
 }
 
 /// Scratch of one worker.
-pub(in crate::attention) struct Scratch {
-    /// `[d][LANES]` scaled queries of the block, transposed.
-    qt: Vec<f32>,
-    /// `[len][LANES]` scores, then probabilities, transposed.
-    st: Vec<f32>,
-    /// `[d][LANES]` outputs of the block, transposed.
-    ot: Vec<f32>,
-}
-
-impl Scratch {
-    pub(in crate::attention) fn new() -> Self {
-        Self { qt: Vec::new(), st: Vec::new(), ot: Vec::new() }
-    }
-}
+pub(in crate::attention) type Scratch = super::lanes::LaneScratch;
 
 /// Phase 1 for `NK` keys: `st[i] = sum_t qt[t] * k_i[t]` (rows of `LANES`), `t < d`.
 ///
@@ -154,22 +141,10 @@ pub(in crate::attention) unsafe fn head_job(job: Job<'_>, out: *mut f32, s: &mut
     let k = unsafe { base.add(start * rs + c + head * d) };
     let v = unsafe { base.add(start * rs + 2 * c + head * d) };
     let scale = 1.0 / (d as f32).sqrt();
-    s.qt.clear();
-    s.qt.resize(d * LANES, 0.0);
-    s.st.clear();
-    s.st.resize(len * LANES, 0.0);
-    s.ot.clear();
-    s.ot.resize(d * LANES, 0.0);
+    s.reset(d, len, LANES);
     for r0 in (0..len).step_by(LANES) {
         let rows = LANES.min(len - r0);
-        // Lanes past the patch's rows keep zero queries: finite scores, outputs unused.
-        s.qt.fill(0.0);
-        for lane in 0..rows {
-            let q = &qkv[(start + r0 + lane) * rs + head * d..][..d];
-            for (t, &x) in q.iter().enumerate() {
-                s.qt[t * LANES + lane] = x * scale;
-            }
-        }
+        s.load_queries(&job, r0, rows, LANES, scale);
         let st = s.st.as_mut_ptr();
         for j0 in (0..len).step_by(TILE) {
             let nk = TILE.min(len - j0);

@@ -15,6 +15,52 @@
 //! (a Utonia head) and 8 accumulators. (With AVX2's 16 registers the same scheme holds 8
 //! dims and 4 accumulators, too few chains to hide the FMA latency: see `avx2`.)
 
+use super::Job;
+
+/// Scratch of one worker of a lane kernel (the AVX-512 template's and the AVX2 kernel's).
+pub(in crate::attention) struct LaneScratch {
+    /// `[d][lanes]` scaled queries of the block, transposed.
+    pub(in crate::attention) qt: Vec<f32>,
+    /// `[len][lanes]` scores, then probabilities, transposed.
+    pub(in crate::attention) st: Vec<f32>,
+    /// `[d][lanes]` outputs of the block, transposed.
+    pub(in crate::attention) ot: Vec<f32>,
+}
+
+impl LaneScratch {
+    pub(in crate::attention) fn new() -> Self {
+        Self { qt: Vec::new(), st: Vec::new(), ot: Vec::new() }
+    }
+
+    /// Sizes the buffers for a job of `len` rows of `d` dims, `lanes` query rows per block.
+    pub(in crate::attention) fn reset(&mut self, d: usize, len: usize, lanes: usize) {
+        for (buf, n) in [(&mut self.qt, d * lanes), (&mut self.st, len * lanes), (&mut self.ot, d * lanes)] {
+            buf.clear();
+            buf.resize(n, 0.0);
+        }
+    }
+
+    /// Loads the job's query rows `r0..r0 + rows`, scaled, into `qt` (`[d][lanes]`); the
+    /// lanes past `rows` keep zero queries (finite scores, outputs unused).
+    pub(in crate::attention) fn load_queries(
+        &mut self,
+        job: &Job<'_>,
+        r0: usize,
+        rows: usize,
+        lanes: usize,
+        scale: f32,
+    ) {
+        let (d, rs) = (job.d, 3 * job.heads * job.d);
+        self.qt.fill(0.0);
+        for lane in 0..rows {
+            let q = &job.qkv[(job.start + r0 + lane) * rs + job.head * d..][..d];
+            for (t, &x) in q.iter().enumerate() {
+                self.qt[t * lanes + lane] = x * scale;
+            }
+        }
+    }
+}
+
 /// Calls `$f::<TC>($args)` for a chunk width `$tc` of a kernel's `CHUNKS`.
 macro_rules! by_chunk {
     ($tc:expr, $f:ident, $($arg:expr),*) => {
@@ -98,20 +144,7 @@ macro_rules! lane_kernel {
         const EXACT_CHUNKS: &[usize] = &[$($exact),*];
 
         /// Scratch of one worker.
-        pub(in crate::attention) struct Scratch {
-            /// `[d][LANES]` scaled queries of the block, transposed.
-            qt: Vec<f32>,
-            /// `[len][LANES]` scores, then probabilities, transposed.
-            st: Vec<f32>,
-            /// `[d][LANES]` outputs of the block, transposed.
-            ot: Vec<f32>,
-        }
-
-        impl Scratch {
-            pub(in crate::attention) fn new() -> Self {
-                Self { qt: Vec::new(), st: Vec::new(), ot: Vec::new() }
-            }
-        }
+        pub(in crate::attention) type Scratch = super::lanes::LaneScratch;
 
         vector_exp_neg! {
             feature: $feature, vector: $v,
@@ -225,21 +258,10 @@ macro_rules! lane_kernel {
             let k = unsafe { base.add(start * rs + c + head * d) };
             let v = unsafe { base.add(start * rs + 2 * c + head * d) };
             let scale = 1.0 / (d as f32).sqrt();
-            s.qt.clear();
-            s.qt.resize(d * LANES, 0.0);
-            s.st.clear();
-            s.st.resize(len * LANES, 0.0);
-            s.ot.clear();
-            s.ot.resize(d * LANES, 0.0);
+            s.reset(d, len, LANES);
             for r0 in (0..len).step_by(LANES) {
                 let rows = LANES.min(len - r0);
-                s.qt.fill(0.0);
-                for lane in 0..rows {
-                    let q = &qkv[(start + r0 + lane) * rs + head * d..][..d];
-                    for (t, &x) in q.iter().enumerate() {
-                        s.qt[t * LANES + lane] = x * scale;
-                    }
-                }
+                s.load_queries(&job, r0, rows, LANES, scale);
                 let mut t0 = 0;
                 while t0 < d {
                     let tc = chunk(d - t0);
