@@ -41,13 +41,18 @@ pub fn round_bf16(x: f32) -> f32 {
     half::bf16::from_f32(x).to_f32()
 }
 
-/// Whether this CPU runs the native AVX512-BF16 kernel (else the f32 emulation).
+/// Whether this CPU runs the native AVX512-BF16 kernel (else the f32 emulation; also
+/// when [`crate::cpu::SIMD_CAP_VAR`] caps the level below AVX-512).
 pub fn native() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         use std::sync::OnceLock;
         static NATIVE: OnceLock<bool> = OnceLock::new();
-        *NATIVE.get_or_init(|| is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16"))
+        *NATIVE.get_or_init(|| {
+            crate::cpu::isa() == crate::cpu::Isa::Avx512
+                && is_x86_feature_detected!("avx512f")
+                && is_x86_feature_detected!("avx512bf16")
+        })
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

@@ -66,10 +66,60 @@ impl Isa {
     }
 }
 
-/// The probe's answer for this CPU (computed once).
+/// Environment variable that caps the level every kernel family dispatches to:
+/// `avx512`, `avx2` or `portable` (a level above the CPU's changes nothing). For
+/// benchmarks and bug reports: the AVX2 paths on an AVX-512 machine, or the portable ones
+/// anywhere. Read once, at the first kernel call. It covers this crate's kernels (and
+/// the bf16 path); the `gemm` crate's products pick their own level.
+pub const SIMD_CAP_VAR: &str = "MAGVLAQ_SIMD";
+
+/// The level the kernels use (computed once): the probe's answer for this CPU, capped by
+/// [`SIMD_CAP_VAR`] when it is set. A value that names no level is reported on stderr and
+/// ignored.
 pub fn isa() -> Isa {
     static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
-    *ISA.get_or_init(|| level_of(&features()))
+    *ISA.get_or_init(|| {
+        let cpu = level_of(&features());
+        match std::env::var(SIMD_CAP_VAR) {
+            Err(_) => cpu,
+            Ok(name) => match parse_level(&name) {
+                Some(cap) => capped(cpu, cap),
+                None => {
+                    eprintln!("magvlaq: {SIMD_CAP_VAR}={name:?} is not avx512, avx2 or portable; ignored");
+                    cpu
+                }
+            },
+        }
+    })
+}
+
+/// The CPU's level before any cap (what [`isa`] gives without [`SIMD_CAP_VAR`]).
+pub fn cpu_level() -> Isa {
+    level_of(&features())
+}
+
+/// A level by its [`SIMD_CAP_VAR`] name (case-insensitive; `avx2+fma` and `none` too).
+pub fn parse_level(name: &str) -> Option<Isa> {
+    match name.trim().to_ascii_lowercase().as_str() {
+        "avx512" | "avx-512" => Some(Isa::Avx512),
+        "avx2" | "avx2+fma" => Some(Isa::Avx2),
+        "portable" | "none" => Some(Isa::Portable),
+        _ => None,
+    }
+}
+
+/// The lower of the CPU's level and the cap.
+pub fn capped(cpu: Isa, cap: Isa) -> Isa {
+    let rank = |l: Isa| match l {
+        Isa::Portable => 0,
+        Isa::Avx2 => 1,
+        Isa::Avx512 => 2,
+    };
+    if rank(cap) < rank(cpu) {
+        cap
+    } else {
+        cpu
+    }
 }
 
 /// The level a CPU with these [`features`] gets (name, present).
@@ -124,6 +174,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_cap_lowers_the_level_and_never_raises_it() {
+        use Isa::*;
+        for (cpu, cap, want) in [
+            (Avx512, Avx2, Avx2),
+            (Avx512, Portable, Portable),
+            (Avx512, Avx512, Avx512),
+            (Avx2, Avx512, Avx2),
+            (Avx2, Portable, Portable),
+            (Portable, Avx512, Portable),
+        ] {
+            assert_eq!(capped(cpu, cap), want, "{cpu:?} capped at {cap:?}");
+        }
+        assert_eq!(parse_level("AVX2"), Some(Avx2));
+        assert_eq!(parse_level(" avx512 "), Some(Avx512));
+        assert_eq!(parse_level("avx2+fma"), Some(Avx2));
+        assert_eq!(parse_level("portable"), Some(Portable));
+        assert_eq!(parse_level("sse4"), None);
+        assert_eq!(parse_level(""), None);
+    }
+
+    #[test]
     fn the_probe_agrees_with_std() {
         #[cfg(target_arch = "x86_64")]
         {
@@ -133,8 +204,10 @@ mod tests {
                 (true, false) => Isa::Avx2,
                 _ => Isa::Portable,
             };
-            assert_eq!(isa(), want);
+            assert_eq!(cpu_level(), want);
         }
+        let cap = std::env::var(SIMD_CAP_VAR).ok().and_then(|v| parse_level(&v));
+        assert_eq!(isa(), cap.map_or(cpu_level(), |c| capped(cpu_level(), c)));
         #[cfg(not(target_arch = "x86_64"))]
         assert_eq!(isa(), Isa::Portable);
         assert!(supports(Isa::Portable) && supports(isa()));

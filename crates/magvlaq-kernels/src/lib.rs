@@ -47,6 +47,7 @@ pub fn paths() -> Vec<(&'static str, &'static str)> {
         ("row operations (LayerNorm, GELU, softmax)", path),
         ("attention", attention::path_name()),
         ("k-NN dot blocks", knn::Kernel::detect().name()),
+        ("f32 dense layers (frozen)", packed::path_name()),
         ("bf16 dense layers (frozen_precision = \"bf16\")", bf16::path_name()),
     ]
 }

@@ -33,6 +33,15 @@ pub fn preferred() -> bool {
     cpu::isa() == Isa::Avx2
 }
 
+/// The frozen f32 dense layers' path, for `magvlaq doctor` and benchmark lines.
+pub fn path_name() -> &'static str {
+    if preferred() {
+        "packed once, avx2+fma (6 x 16 tiles)"
+    } else {
+        "gemm (packs per call)"
+    }
+}
+
 /// A weight `[k, n]` packed into panels of [`PANEL`] columns.
 #[derive(Debug, Clone)]
 pub struct PackedF32 {

@@ -104,7 +104,16 @@ fn report() -> Vec<Section> {
     let mut cpu = Section::new("cpu");
     let features = magvlaq_kernels::cpu::features();
     cpu.add("model", proc_field("/proc/cpuinfo", "model name").unwrap_or_else(|| "unknown (no /proc/cpuinfo)".into()));
-    cpu.add("SIMD level", magvlaq_kernels::cpu::isa().level());
+    let (level, cpu_level) = (magvlaq_kernels::cpu::isa(), magvlaq_kernels::cpu::cpu_level());
+    let cap_var = magvlaq_kernels::cpu::SIMD_CAP_VAR;
+    cpu.add(
+        "SIMD level",
+        if level == cpu_level {
+            format!("{} (${cap_var} caps it)", level.level())
+        } else {
+            format!("{} (capped by ${cap_var}; the CPU has {})", level.level(), cpu_level.level())
+        },
+    );
     let list: Vec<String> = features.iter().map(|(f, on)| format!("{f} {}", if *on { "yes" } else { "no" })).collect();
     cpu.add("features", list.join(", "));
     for (family, path) in magvlaq_kernels::paths() {
