@@ -1,7 +1,8 @@
-//! The AVX-512 attention kernel: [`lane_kernel!`](super::lanes)'s scheme on 512-bit
-//! vectors, sixteen query rows at once. Head dims of 18 (Utonia) and 64 (DINOv2) both fill
-//! the FMA units this way (18 query dims and 8 keys in registers), where general GEMM
-//! kernels waste most of their tile on an 18-wide inner dimension.
+//! The AVX-512 attention kernel: [`tiled_kernel!`](super::lanes)'s scheme on 512-bit
+//! vectors, 32 query rows per block (two vectors), register tiles of 2 x 8 (16
+//! accumulators of the 32 registers; tiles of 12 ran no faster). One query row per lane
+//! fills the FMA units for head dims of 18 (Utonia) as well as 64 (DINOv2), where general
+//! GEMM kernels waste most of their tile on an 18-wide inner dimension.
 
 use std::arch::x86_64::{
     __m512, _mm512_add_epi32, _mm512_add_ps, _mm512_castps_si512, _mm512_castsi512_ps, _mm512_div_ps, _mm512_fmadd_ps,
@@ -9,13 +10,11 @@ use std::arch::x86_64::{
     _mm512_setzero_ps, _mm512_slli_epi32, _mm512_storeu_ps, _mm512_sub_epi32, _mm512_sub_ps,
 };
 
-lane_kernel! {
+tiled_kernel! {
     feature: "avx512f",
     vector: __m512,
-    lanes: 16,
-    keys: 8,
-    exact_chunks: [18],
-    chunks: [16, 8, 4, 2, 1],
+    width: 16,
+    tile: 8,
     ops: {
         load: _mm512_loadu_ps, store: _mm512_storeu_ps, set1: _mm512_set1_ps, zero: _mm512_setzero_ps,
         add: _mm512_add_ps, sub: _mm512_sub_ps, mul: _mm512_mul_ps, div: _mm512_div_ps, max: _mm512_max_ps,

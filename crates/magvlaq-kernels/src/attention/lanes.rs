@@ -1,23 +1,25 @@
-//! The lane attention kernel, written once for any x86-64 vector width: `lane_kernel!`
-//! expands to the AVX-512 kernel of [`super::avx512`] (the AVX2 + FMA one,
-//! [`super::avx2`], is register-tiled instead; it shares `vector_exp_neg!`). One query row per vector lane, so every step is a full-width vertical
-//! operation:
+//! The lane attention kernels, written once for any x86-64 vector width: `tiled_kernel!`
+//! expands to the AVX2 + FMA kernel ([`super::avx2`], 8-lane vectors, tiles of 6) and the
+//! AVX-512 one ([`super::avx512`], 16 lanes, tiles of 8). One query row per vector lane,
+//! two vectors of rows per block, and both products in register tiles of 2 vectors x TILE,
+//! as a matrix-product micro-kernel:
 //!
-//! 1. `Q^T` of a block of `LANES` rows (`[d][LANES]`, scaled by `1/sqrt(d)`) is loaded into
-//!    registers in chunks of dims; each key contributes `sum_t Q^T[t] * k[j][t]` with
-//!    `k[j][t]` broadcast from memory, `KEYS` keys at a time, giving the transposed scores
-//!    `S^T[j]` (`[len][LANES]`).
-//! 2. The softmax over keys is a vertical max, exp and sum over the `S^T` rows.
-//! 3. `O^T[t] = sum_j P^T[j] * v[j][t]`, again with `v[j][t]` broadcast, in chunks of output
-//!    dims held in registers; then `O^T / sum` is transposed into the output.
+//! 1. scores: `S^T[j] = sum_t Q^T[t] * k_j[t]` for TILE keys at once, over all head dims
+//!    in one pass (2 x TILE accumulators, 2 query loads and TILE key broadcasts per dim),
+//!    with `Q^T` the block's `[d][LANES]` queries scaled by `1/sqrt(d)`;
+//! 2. the softmax over keys, vertically (max, exp, sum per lane over the `S^T` rows);
+//! 3. outputs: `O^T[t] = sum_j P^T[j] * v_j[t]` for TILE output dims at once (2
+//!    probability loads and TILE value broadcasts per key); then `O^T / sum` is
+//!    transposed into the output.
 //!
-//! The chunk widths follow the register file: AVX-512's 32 registers hold 18 query dims
-//! (a Utonia head) and 8 accumulators. (With AVX2's 16 registers the same scheme holds 8
-//! dims and 4 accumulators, too few chains to hide the FMA latency: see `avx2`.)
+//! Until 2026-12-24 the AVX-512 kernel held chunks of query dims in registers and 8 key
+//! accumulators instead (18 dims for a Utonia head); the tiled scheme, written first for
+//! AVX2's 16 registers (where that scheme left 4 FMA chains where the latency needs about
+//! 10), took 0.85-0.9 of its time on AVX-512 too (README, Attention kernels).
 
 use super::Job;
 
-/// Scratch of one worker of a lane kernel (the AVX-512 template's and the AVX2 kernel's).
+/// Scratch of one worker of a lane kernel.
 pub(in crate::attention) struct LaneScratch {
     /// `[d][lanes]` scaled queries of the block, transposed.
     pub(in crate::attention) qt: Vec<f32>,
@@ -61,23 +63,8 @@ impl LaneScratch {
     }
 }
 
-/// Calls `$f::<TC>($args)` for a chunk width `$tc` of a kernel's `CHUNKS`.
-macro_rules! by_chunk {
-    ($tc:expr, $f:ident, $($arg:expr),*) => {
-        match $tc {
-            18 => $f::<18>($($arg),*),
-            16 => $f::<16>($($arg),*),
-            8 => $f::<8>($($arg),*),
-            4 => $f::<4>($($arg),*),
-            2 => $f::<2>($($arg),*),
-            _ => $f::<1>($($arg),*),
-        }
-    };
-}
-
 /// Expands to `fn exp_neg(x: $v) -> $v`: e^x for x <= 0 on every lane, the Cephes
-/// polynomial of the portable kernel on one vector width (shared by the lane kernels and
-/// the tiled AVX2 one).
+/// polynomial of the portable kernel on one vector width.
 macro_rules! vector_exp_neg {
     (
         feature: $feature:literal, vector: $v:ty,
@@ -111,19 +98,33 @@ macro_rules! vector_exp_neg {
     };
 }
 
-/// Expands to a kernel module body: `LANES`, `Scratch` and `head_job` for one vector type.
-/// `$feature` is the `target_feature` string; `$v` the vector type; `$chunks` the register
-/// chunk widths, widest first, and `$exact` widths used only for exactly that many dims
-/// (each must appear in `by_chunk!`'s list); the rest name the intrinsics of that width
-/// (`shift`: the integer type of the shift intrinsic's immediate).
-macro_rules! lane_kernel {
+/// Calls `$f::<N>($args)` for a tile width `$n` in 1..=8.
+macro_rules! by_tile {
+    ($n:expr, $f:ident, $($arg:expr),*) => {
+        match $n {
+            8 => $f::<8>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            _ => $f::<1>($($arg),*),
+        }
+    };
+}
+
+/// Expands to a kernel module body (`LANES`, `Scratch`, `head_job`) for one vector type:
+/// `$width` f32 lanes per vector, two vectors of query rows per block, register tiles of
+/// 2 vectors x `$tile` (<= 8) keys or output dims. `$feature` is the `target_feature`
+/// string; the rest name the intrinsics of that width (`shift`: the integer type of the
+/// shift intrinsic's immediate).
+macro_rules! tiled_kernel {
     (
         feature: $feature:literal,
         vector: $v:ty,
-        lanes: $lanes:literal,
-        keys: $keys:literal,
-        exact_chunks: [$($exact:literal),*],
-        chunks: [$($chunk:literal),+],
+        width: $width:literal,
+        tile: $tile:literal,
         ops: {
             load: $load:ident, store: $store:ident, set1: $set1:ident, zero: $zero:ident,
             add: $add:ident, sub: $sub:ident, mul: $mul:ident, div: $div:ident, max: $max:ident,
@@ -134,14 +135,14 @@ macro_rules! lane_kernel {
     ) => {
         use super::Job;
 
-        /// Query rows per block: one per vector lane.
-        pub(in crate::attention) const LANES: usize = $lanes;
-        /// Keys scored together in phase 1 (independent accumulator chains).
-        const KEYS: usize = $keys;
-        /// Register chunk widths of dims, widest first.
-        const CHUNKS: &[usize] = &[$($chunk),+];
-        /// Widths taken only when exactly that many dims are left (a whole Utonia head).
-        const EXACT_CHUNKS: &[usize] = &[$($exact),*];
+        /// f32 lanes of one vector.
+        const WIDTH: usize = $width;
+        /// Vectors of query rows per block.
+        const VECS: usize = 2;
+        /// Query rows per block.
+        pub(in crate::attention) const LANES: usize = WIDTH * VECS;
+        /// Keys (scores) or output dims (values) per register tile.
+        const TILE: usize = $tile;
 
         /// Scratch of one worker.
         pub(in crate::attention) type Scratch = super::lanes::LaneScratch;
@@ -155,88 +156,66 @@ macro_rules! lane_kernel {
             }
         }
 
-        /// The chunk for the `rem` dims left: all of them where `EXACT_CHUNKS` has it, else
-        /// the widest of `CHUNKS` that fits.
-        fn chunk(rem: usize) -> usize {
-            if EXACT_CHUNKS.contains(&rem) {
-                return rem;
-            }
-            CHUNKS.iter().copied().find(|&c| c <= rem).unwrap_or(1)
-        }
-
-        /// Phase 1 on dims `t0..t0 + TC`: `st[j] (+)= sum_t qt[t0 + t] * k_j[t0 + t]`.
+        /// Phase 1 for `NK` keys: `st[i] = sum_t qt[t] * k_i[t]` (rows of `LANES`), `t < d`.
         ///
         /// # Safety
-        /// The CPU has the kernel's features; `k` points at key 0's dim 0 with keys `rs`
-        /// floats apart; `len` keys with `t0 + TC` dims each are readable; `qt` holds
-        /// `(t0 + TC) * LANES` and `st` `len * LANES` floats.
+        /// The CPU has the kernel's features; `qt` holds `d * LANES` floats, `st`
+        /// `NK * LANES`; key `i < NK` starts at `k + i * rs` with `d` readable floats.
         #[inline]
         #[target_feature(enable = $feature)]
-        unsafe fn scores<const TC: usize>(qt: &[f32], k: *const f32, rs: usize, t0: usize, st: &mut [f32], first: bool) {
-            let len = st.len() / LANES;
-            let mut q = [$zero(); TC];
-            for (t, qv) in q.iter_mut().enumerate() {
-                // SAFETY: qt holds (t0 + TC) * LANES floats.
-                *qv = unsafe { $load(qt.as_ptr().add((t0 + t) * LANES)) };
+        unsafe fn score_tile<const NK: usize>(qt: *const f32, d: usize, k: *const f32, rs: usize, st: *mut f32) {
+            let mut acc = [[$zero(); VECS]; NK];
+            for t in 0..d {
+                // SAFETY: t < d rows of LANES floats in qt.
+                let (q0, q1) = unsafe { ($load(qt.add(t * LANES)), $load(qt.add(t * LANES + WIDTH))) };
+                for (i, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: key i < NK, dim t < d.
+                    let kv = $set1(unsafe { *k.add(i * rs + t) });
+                    a[0] = $fmadd(q0, kv, a[0]);
+                    a[1] = $fmadd(q1, kv, a[1]);
+                }
             }
-            let st_ptr = st.as_mut_ptr();
-            let mut j = 0;
-            while j + KEYS <= len {
-                let mut acc = [$zero(); KEYS];
-                if !first {
-                    for (i, a) in acc.iter_mut().enumerate() {
-                        // SAFETY: row j + i < len of LANES floats in st.
-                        *a = unsafe { $load(st_ptr.add((j + i) * LANES)) };
-                    }
+            for (i, a) in acc.iter().enumerate() {
+                // SAFETY: st holds NK rows of LANES floats.
+                unsafe {
+                    $store(st.add(i * LANES), a[0]);
+                    $store(st.add(i * LANES + WIDTH), a[1]);
                 }
-                for (t, qv) in q.iter().enumerate() {
-                    for (i, a) in acc.iter_mut().enumerate() {
-                        // SAFETY: key j + i < len, dim t0 + t of its readable dims.
-                        let kv = unsafe { *k.add((j + i) * rs + t0 + t) };
-                        *a = $fmadd(*qv, $set1(kv), *a);
-                    }
-                }
-                for (i, a) in acc.iter().enumerate() {
-                    // SAFETY: as the loads above.
-                    unsafe { $store(st_ptr.add((j + i) * LANES), *a) };
-                }
-                j += KEYS;
-            }
-            while j < len {
-                // SAFETY: row j < len of LANES floats in st.
-                let mut a = if first { $zero() } else { unsafe { $load(st_ptr.add(j * LANES)) } };
-                for (t, qv) in q.iter().enumerate() {
-                    // SAFETY: key j < len, dim t0 + t readable.
-                    let kv = unsafe { *k.add(j * rs + t0 + t) };
-                    a = $fmadd(*qv, $set1(kv), a);
-                }
-                // SAFETY: as the load above.
-                unsafe { $store(st_ptr.add(j * LANES), a) };
-                j += 1;
             }
         }
 
-        /// Phase 3 on output dims `t0..t0 + TC`: `ot[t0 + t] = inv * sum_j st[j] * v_j[t0 + t]`.
+        /// Phase 3 for `NT` output dims: `ot[t] = inv * sum_j st[j] * v_j[t]`, `j < len`.
         ///
         /// # Safety
-        /// As [`scores`], with `v` in place of `k`; `ot` holds `(t0 + TC) * LANES` floats.
+        /// The CPU has the kernel's features; `st` holds `len * LANES` floats, `ot`
+        /// `NT * LANES`; value row `j < len` starts at `v + j * rs` with `NT` readable floats.
         #[inline]
         #[target_feature(enable = $feature)]
-        unsafe fn values<const TC: usize>(st: &[f32], v: *const f32, rs: usize, t0: usize, inv: $v, ot: &mut [f32]) {
-            let len = st.len() / LANES;
-            let mut acc = [$zero(); TC];
+        unsafe fn value_tile<const NT: usize>(
+            st: *const f32,
+            len: usize,
+            v: *const f32,
+            rs: usize,
+            inv: [$v; VECS],
+            ot: *mut f32,
+        ) {
+            let mut acc = [[$zero(); VECS]; NT];
             for j in 0..len {
-                // SAFETY: row j < len of LANES floats in st.
-                let p = unsafe { $load(st.as_ptr().add(j * LANES)) };
+                // SAFETY: j < len rows of LANES floats in st.
+                let (p0, p1) = unsafe { ($load(st.add(j * LANES)), $load(st.add(j * LANES + WIDTH))) };
                 for (t, a) in acc.iter_mut().enumerate() {
-                    // SAFETY: value row j < len, dim t0 + t readable.
-                    let vv = unsafe { *v.add(j * rs + t0 + t) };
-                    *a = $fmadd(p, $set1(vv), *a);
+                    // SAFETY: value row j < len, dim t < NT.
+                    let vv = $set1(unsafe { *v.add(j * rs + t) });
+                    a[0] = $fmadd(p0, vv, a[0]);
+                    a[1] = $fmadd(p1, vv, a[1]);
                 }
             }
             for (t, a) in acc.iter().enumerate() {
-                // SAFETY: ot holds (t0 + TC) * LANES floats.
-                unsafe { $store(ot.as_mut_ptr().add((t0 + t) * LANES), $mul(*a, inv)) };
+                // SAFETY: ot holds NT rows of LANES floats.
+                unsafe {
+                    $store(ot.add(t * LANES), $mul(a[0], inv[0]));
+                    $store(ot.add(t * LANES + WIDTH), $mul(a[1], inv[1]));
+                }
             }
         }
 
@@ -262,33 +241,38 @@ macro_rules! lane_kernel {
             for r0 in (0..len).step_by(LANES) {
                 let rows = LANES.min(len - r0);
                 s.load_queries(&job, r0, rows, LANES, scale);
-                let mut t0 = 0;
-                while t0 < d {
-                    let tc = chunk(d - t0);
-                    // SAFETY: the features (this function's contract); k's len keys have d dims.
-                    unsafe { by_chunk!(tc, scores, &s.qt, k, rs, t0, &mut s.st, t0 == 0) };
-                    t0 += tc;
+                let st = s.st.as_mut_ptr();
+                for j0 in (0..len).step_by(TILE) {
+                    let nk = TILE.min(len - j0);
+                    // SAFETY: keys j0..j0 + nk < len, d dims each; st rows j0..j0 + nk < len.
+                    unsafe { by_tile!(nk, score_tile, s.qt.as_ptr(), d, k.add(j0 * rs), rs, st.add(j0 * LANES)) };
                 }
-                let mut max = $set1(f32::NEG_INFINITY);
+                let mut max = [$set1(f32::NEG_INFINITY); VECS];
                 for row in s.st.chunks_exact(LANES) {
-                    // SAFETY: a row of LANES floats.
-                    max = $max(max, unsafe { $load(row.as_ptr()) });
+                    for (h, m) in max.iter_mut().enumerate() {
+                        // SAFETY: a row of LANES floats.
+                        *m = $max(*m, unsafe { $load(row.as_ptr().add(h * WIDTH)) });
+                    }
                 }
-                let mut sum = $zero();
+                let mut sum = [$zero(); VECS];
                 for row in s.st.chunks_exact_mut(LANES) {
-                    // SAFETY: a row of LANES floats.
-                    let e = exp_neg($sub(unsafe { $load(row.as_ptr()) }, max));
-                    // SAFETY: as the load.
-                    unsafe { $store(row.as_mut_ptr(), e) };
-                    sum = $add(sum, e);
+                    for h in 0..VECS {
+                        // SAFETY: a row of LANES floats.
+                        unsafe {
+                            let p = row.as_mut_ptr().add(h * WIDTH);
+                            let e = exp_neg($sub($load(p), max[h]));
+                            $store(p, e);
+                            sum[h] = $add(sum[h], e);
+                        }
+                    }
                 }
-                let inv = $div($set1(1.0), sum);
-                let mut t0 = 0;
-                while t0 < d {
-                    let tc = chunk(d - t0);
-                    // SAFETY: as the scores above, with v.
-                    unsafe { by_chunk!(tc, values, &s.st, v, rs, t0, inv, &mut s.ot) };
-                    t0 += tc;
+                let one = $set1(1.0);
+                let inv = [$div(one, sum[0]), $div(one, sum[1])];
+                let ot = s.ot.as_mut_ptr();
+                for t0 in (0..d).step_by(TILE) {
+                    let nt = TILE.min(d - t0);
+                    // SAFETY: value dims t0..t0 + nt < d of len rows; ot rows t0..t0 + nt < d.
+                    unsafe { by_tile!(nt, value_tile, s.st.as_ptr(), len, v.add(t0), rs, inv, ot.add(t0 * LANES)) };
                 }
                 for lane in 0..rows {
                     // SAFETY: row start + r0 + lane < P; columns head * d .. head * d + d < C.
