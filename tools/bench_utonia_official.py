@@ -127,6 +127,18 @@ def save_parity(model, data, save_dir):
           f"({out.feat.shape[0]} x {out.feat.shape[1]}) to {output}")
 
 
+def fix_pooling_curves():
+    """GridPooling has its own shuffle flag (default on): fix the curves there too."""
+    import utonia.model as official
+    pool_init = official.GridPooling.__init__
+
+    def fixed_pool_init(self, *a, **kw):
+        kw["shuffle_orders"] = False
+        pool_init(self, *a, **kw)
+
+    official.GridPooling.__init__ = fixed_pool_init
+
+
 def main():
     save_dir = None
     if "--save" in sys.argv:
@@ -151,15 +163,7 @@ def main():
     config = dict(BASE)
     if "--mag-vlaq" in sys.argv:
         config["enc_patch_size"] = MAG_VLAQ_PATCHES
-    # GridPooling has its own shuffle flag (default on); fix the curves there too.
-    import utonia.model as official
-    pool_init = official.GridPooling.__init__
-
-    def fixed_pool_init(self, *a, **kw):
-        kw["shuffle_orders"] = False
-        pool_init(self, *a, **kw)
-
-    official.GridPooling.__init__ = fixed_pool_init
+    fix_pooling_curves()
 
     scan = load_file(scan_path)
     n = scan["coord"].shape[0]

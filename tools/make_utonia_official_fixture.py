@@ -13,7 +13,8 @@ writes every stage's output to `tiny.official.safetensors`: `stage{s}.feat` `[M_
 
 The official code on the CPU needs the two shims `tools/bench_utonia_official.py`
 describes (torch.segment_reduce for torch_scatter.segment_csr; spconv's CPU convolution
-without a bias, the bias added after); both are taken from that script. Runs on one
+without a bias, the bias added after) and its fixed pooling curves; all are taken from
+that script. Runs on one
 thread (spconv's CPU convolution races with several). Needs torch, spconv, addict, timm,
 safetensors.
 """
@@ -35,16 +36,9 @@ def main():
     shims.install_segment_csr_shim()
     sys.path.insert(0, sys.argv[1])
     from utonia.model import PointTransformerV3
-    import utonia.model as official
     from safetensors.torch import load_file, save_file
     shims.allow_conv_bias_on_cpu()
-    pool_init = official.GridPooling.__init__
-
-    def fixed_pool_init(self, *a, **kw):
-        kw["shuffle_orders"] = False
-        pool_init(self, *a, **kw)
-
-    official.GridPooling.__init__ = fixed_pool_init
+    shims.fix_pooling_curves()
     torch.set_num_threads(1)
 
     checkpoint = torch.load(FIXTURES / "tiny.pth", map_location="cpu", weights_only=False)

@@ -48,11 +48,8 @@ pub fn native() -> bool {
     {
         use std::sync::OnceLock;
         static NATIVE: OnceLock<bool> = OnceLock::new();
-        *NATIVE.get_or_init(|| {
-            crate::cpu::isa() == crate::cpu::Isa::Avx512
-                && is_x86_feature_detected!("avx512f")
-                && is_x86_feature_detected!("avx512bf16")
-        })
+        // The level is AVX-512 only where avx512f is present (and not capped lower).
+        *NATIVE.get_or_init(|| crate::cpu::isa() == crate::cpu::Isa::Avx512 && is_x86_feature_detected!("avx512bf16"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

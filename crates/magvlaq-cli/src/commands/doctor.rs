@@ -109,7 +109,7 @@ fn report() -> Vec<Section> {
     cpu.add(
         "SIMD level",
         if level == cpu_level {
-            format!("{} (${cap_var} caps it)", level.level())
+            format!("{} (${cap_var} can lower it)", level.level())
         } else {
             format!("{} (capped by ${cap_var}; the CPU has {})", level.level(), cpu_level.level())
         },
